@@ -1,0 +1,9 @@
+//! `sim`: a deterministic 2D urban driving simulator.
+//!
+//! The crate turns maps (our own town specs or SUMO networks) into a lane graph, runs a 10 Hz
+//! closed-loop simulation of an ego vehicle among background traffic and walkers on rapier2d,
+//! and reports CARLA-leaderboard infraction events. It has no learning code: agents live in
+//! their own crates and talk to the simulator through [`env::Env`].
+
+pub mod geom;
+pub mod map;
