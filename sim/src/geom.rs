@@ -97,7 +97,12 @@ pub fn point_in_polygon(p: Vec2, poly: &[Vec2]) -> bool {
 pub fn box_corners(pose: &Pose, half_length: f32, half_width: f32) -> [Vec2; 4] {
     let f = pose.forward() * half_length;
     let l = pose.left() * half_width;
-    [pose.pos - f - l, pose.pos + f - l, pose.pos + f + l, pose.pos - f + l]
+    [
+        pose.pos - f - l,
+        pose.pos + f - l,
+        pose.pos + f + l,
+        pose.pos - f + l,
+    ]
 }
 
 /// An open polyline with its cumulative arc length.
@@ -158,7 +163,11 @@ impl Polyline {
         let s = s.clamp(0.0, self.length());
         let i = self.segment_at(s);
         let seg = self.cum[i + 1] - self.cum[i];
-        let t = if seg > 0.0 { (s - self.cum[i]) / seg } else { 0.0 };
+        let t = if seg > 0.0 {
+            (s - self.cum[i]) / seg
+        } else {
+            0.0
+        };
         self.points[i].lerp(self.points[i + 1], t)
     }
 
@@ -177,7 +186,11 @@ impl Polyline {
     /// Projects `p`: returns (arc position s, signed lateral offset, positive to the left,
     /// distance). Searches every segment; the map's spatial index narrows the candidates first.
     pub fn project(&self, p: Vec2) -> Projection {
-        let mut best = Projection { s: 0.0, lateral: 0.0, distance: f32::INFINITY };
+        let mut best = Projection {
+            s: 0.0,
+            lateral: 0.0,
+            distance: f32::INFINITY,
+        };
         for i in 0..self.points.len() - 1 {
             let pr = self.project_on_segment(p, i);
             if pr.distance < best.distance {
@@ -194,7 +207,11 @@ impl Polyline {
         let s = self.cum[i] + t * (self.cum[i + 1] - self.cum[i]);
         let dir = (b - a).normalize_or_zero();
         let lateral = dir.perp_dot(p - q).signum() * p.distance(q);
-        Projection { s, lateral, distance: p.distance(q) }
+        Projection {
+            s,
+            lateral,
+            distance: p.distance(q),
+        }
     }
 
     /// Number of segments.
@@ -208,12 +225,24 @@ impl Polyline {
         let n = self.points.len();
         let mut out = Vec::with_capacity(n);
         for i in 0..n {
-            let d_prev = if i > 0 { (self.points[i] - self.points[i - 1]).normalize_or_zero() } else { Vec2::ZERO };
-            let d_next = if i + 1 < n { (self.points[i + 1] - self.points[i]).normalize_or_zero() } else { Vec2::ZERO };
+            let d_prev = if i > 0 {
+                (self.points[i] - self.points[i - 1]).normalize_or_zero()
+            } else {
+                Vec2::ZERO
+            };
+            let d_next = if i + 1 < n {
+                (self.points[i + 1] - self.points[i]).normalize_or_zero()
+            } else {
+                Vec2::ZERO
+            };
             let d = (d_prev + d_next).normalize_or_zero();
             let normal = Vec2::new(-d.y, d.x);
             // Keep the offset distance constant at corners (miter), bounded for sharp turns.
-            let cos_half = if i > 0 && i + 1 < n { normal.dot(Vec2::new(-d_next.y, d_next.x)).max(0.5) } else { 1.0 };
+            let cos_half = if i > 0 && i + 1 < n {
+                normal.dot(Vec2::new(-d_next.y, d_next.x)).max(0.5)
+            } else {
+                1.0
+            };
             out.push(self.points[i] + normal * (offset / cos_half));
         }
         Polyline::new(out)
@@ -223,7 +252,9 @@ impl Polyline {
     pub fn resample(&self, step: f32) -> Vec<Vec2> {
         let len = self.length();
         let n = (len / step).ceil().max(1.0) as usize;
-        (0..=n).map(|k| self.point_at(len * k as f32 / n as f32)).collect()
+        (0..=n)
+            .map(|k| self.point_at(len * k as f32 / n as f32))
+            .collect()
     }
 
     /// The reversed polyline.
@@ -264,7 +295,12 @@ mod tests {
 
     #[test]
     fn polyline_arc_length_and_projection() {
-        let pl = Polyline::new(vec![Vec2::new(0.0, 0.0), Vec2::new(10.0, 0.0), Vec2::new(10.0, 10.0)]).unwrap();
+        let pl = Polyline::new(vec![
+            Vec2::new(0.0, 0.0),
+            Vec2::new(10.0, 0.0),
+            Vec2::new(10.0, 10.0),
+        ])
+        .unwrap();
         assert_eq!(pl.length(), 20.0);
         assert_eq!(pl.point_at(15.0), Vec2::new(10.0, 5.0));
         let pr = pl.project(Vec2::new(5.0, 2.0));
@@ -276,7 +312,12 @@ mod tests {
 
     #[test]
     fn offset_keeps_distance() {
-        let pl = Polyline::new(vec![Vec2::new(0.0, 0.0), Vec2::new(10.0, 0.0), Vec2::new(10.0, 10.0)]).unwrap();
+        let pl = Polyline::new(vec![
+            Vec2::new(0.0, 0.0),
+            Vec2::new(10.0, 0.0),
+            Vec2::new(10.0, 10.0),
+        ])
+        .unwrap();
         let left = pl.offset(1.0).unwrap();
         assert!((left.points()[1] - Vec2::new(9.0, 1.0)).length() < 1e-5);
     }
@@ -292,6 +333,9 @@ mod tests {
         let pose = Pose::new(Vec2::new(3.0, 4.0), 0.7);
         let w = Vec2::new(-2.0, 9.0);
         assert!((pose.to_world(pose.to_local(w)) - w).length() < 1e-5);
-        assert!(point_in_polygon(Vec2::new(0.5, 0.5), &[Vec2::ZERO, Vec2::X, Vec2::ONE, Vec2::Y]));
+        assert!(point_in_polygon(
+            Vec2::new(0.5, 0.5),
+            &[Vec2::ZERO, Vec2::X, Vec2::ONE, Vec2::Y]
+        ));
     }
 }
