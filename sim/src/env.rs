@@ -1,0 +1,285 @@
+//! The environment: one ego on one route among background traffic, stepped at 10 Hz.
+//!
+//! [`Env::new`] takes a shared lane graph and a [`Scenario`] (route, weather, traffic counts,
+//! seed, criteria); [`Env::reset`] rebuilds the whole world from the seed, so resetting and
+//! re-creating the environment give the same episode bit for bit. [`Env::step`] applies an
+//! [`Action`] (clamping anything non-finite or out of range, and counting it), advances the
+//! walkers, the traffic and the physics, and returns the new state, the infraction events of
+//! the step and the termination reason, if any.
+
+use std::sync::Arc;
+
+use glam::Vec2;
+use serde::{Deserialize, Serialize};
+
+use crate::geom::Pose;
+use crate::infractions::{Criteria, EgoSample, Infraction, Monitor, Progress, Termination};
+use crate::map::{LaneGraph, Route};
+use crate::physics::{BodyKind, Control, Physics, PhysicsParams, VehicleParams};
+use crate::rng::Digest;
+use crate::traffic::{EgoView, Traffic};
+use crate::walkers::{Walkers, WALKER_HALF_EXTENT};
+use crate::weather::Weather;
+
+/// Control period [s]: 10 Hz, as the paper's data.
+pub const DT: f32 = 0.1;
+
+/// An agent's command. Both fields in [−1, 1]; `accel` ≥ 0 is throttle, < 0 brake.
+#[derive(Clone, Copy, Debug, PartialEq, Default, Serialize, Deserialize)]
+pub struct Action {
+    /// Steering, −1 full left … +1 full right? No: +1 is full *left* (counter-clockwise), as yaw.
+    pub steer: f32,
+    /// Throttle (≥ 0) or brake (< 0).
+    pub accel: f32,
+}
+
+impl Action {
+    /// A new action.
+    pub fn new(steer: f32, accel: f32) -> Self {
+        Self { steer, accel }
+    }
+
+    /// The action made safe for the physics, and whether anything had to change: NaN becomes
+    /// 0, infinities and out-of-range values are clamped to [−1, 1].
+    pub fn sanitised(self) -> (Action, bool) {
+        let fix = |x: f32| if x.is_nan() { 0.0 } else { x.clamp(-1.0, 1.0) };
+        let a = Action { steer: fix(self.steer), accel: fix(self.accel) };
+        let changed = a.steer.to_bits() != self.steer.to_bits() || a.accel.to_bits() != self.accel.to_bits();
+        (a, changed)
+    }
+
+    /// The `[steer, accel]` array form used everywhere outside the simulator.
+    pub fn to_array(self) -> [f32; 2] {
+        [self.steer, self.accel]
+    }
+}
+
+/// Everything that defines an episode besides the map.
+#[derive(Clone, Debug)]
+pub struct Scenario {
+    /// The planned route.
+    pub route: Route,
+    /// Weather.
+    pub weather: Weather,
+    /// Number of background vehicles.
+    pub vehicles: usize,
+    /// Number of walkers.
+    pub walkers: usize,
+    /// Episode seed.
+    pub seed: u64,
+    /// Leaderboard criteria.
+    pub criteria: Criteria,
+    /// Optional step limit (None: the criteria's timeout decides).
+    pub max_steps: Option<u32>,
+    /// Ego vehicle parameters.
+    pub vehicle: VehicleParams,
+}
+
+impl Scenario {
+    /// A scenario with leaderboard defaults.
+    pub fn new(route: Route, weather: Weather, vehicles: usize, walkers: usize, seed: u64) -> Self {
+        Self { route, weather, vehicles, walkers, seed, criteria: Criteria::default(), max_steps: None, vehicle: VehicleParams::default() }
+    }
+}
+
+/// The ego's state after a step.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EgoState {
+    /// Pose.
+    pub pose: Pose,
+    /// World-frame velocity [m/s].
+    pub velocity: Vec2,
+    /// Speed [m/s].
+    pub speed: f32,
+    /// The control applied in the last step.
+    pub control: Control,
+}
+
+/// What a step returns.
+#[derive(Clone, Debug)]
+pub struct StepResult {
+    /// The ego after the step.
+    pub ego: EgoState,
+    /// Infraction events of this step.
+    pub events: Vec<Infraction>,
+    /// Why the episode ended, if it did.
+    pub termination: Option<Termination>,
+    /// Route progress.
+    pub progress: Progress,
+    /// Simulation time after the step [s].
+    pub time: f32,
+    /// Whether the action had to be clamped.
+    pub action_clamped: bool,
+}
+
+/// A running episode.
+pub struct Env {
+    map: Arc<LaneGraph>,
+    scenario: Scenario,
+    physics: Physics,
+    traffic: Traffic,
+    walkers: Walkers,
+    monitor: Monitor,
+    time: f32,
+    steps: u32,
+    clamped_actions: u32,
+    last_control: Control,
+    done: Option<Termination>,
+}
+
+impl Env {
+    /// Builds the world for `scenario` on `map` and resets it.
+    pub fn new(map: Arc<LaneGraph>, scenario: Scenario) -> Self {
+        let monitor = Monitor::new(&scenario.route, scenario.criteria.clone());
+        let mut env = Env {
+            map,
+            physics: Physics::new(PhysicsParams::default()),
+            traffic: Traffic { vehicles: Vec::new(), ..Traffic::spawn_empty() },
+            walkers: Walkers::default(),
+            monitor,
+            scenario,
+            time: 0.0,
+            steps: 0,
+            clamped_actions: 0,
+            last_control: Control::default(),
+            done: None,
+        };
+        env.reset();
+        env
+    }
+
+    /// Rebuilds the episode from the scenario's seed and returns the ego's first state.
+    pub fn reset(&mut self) -> EgoState {
+        let sc = &self.scenario;
+        let fx = sc.weather.effects();
+        let start = sc.route.line.pose_at(0.0);
+        self.physics = Physics::new(PhysicsParams::default());
+        self.physics.spawn_ego(start, 0.0, sc.vehicle);
+        self.traffic = Traffic::spawn(&self.map, sc.vehicles, sc.seed, &fx, start.pos);
+        self.walkers = Walkers::spawn(&self.map, sc.walkers, sc.seed, &fx);
+        for v in &self.traffic.vehicles {
+            let pose = v.pose(&self.map);
+            self.physics.add_kinematic(BodyKind::Vehicle(v.id), pose, v.half_length, v.half_width);
+        }
+        for w in &self.walkers.walkers {
+            self.physics.add_kinematic(BodyKind::Walker(w.id), w.pose, WALKER_HALF_EXTENT, WALKER_HALF_EXTENT);
+        }
+        self.monitor = Monitor::new(&sc.route, sc.criteria.clone());
+        self.time = 0.0;
+        self.steps = 0;
+        self.clamped_actions = 0;
+        self.last_control = Control::default();
+        self.done = None;
+        self.ego_state()
+    }
+
+    /// Advances one control step (0.1 s).
+    pub fn step(&mut self, action: Action) -> StepResult {
+        let (action, clamped) = action.sanitised();
+        if clamped {
+            self.clamped_actions += 1;
+        }
+        let control = Control { throttle: action.accel.max(0.0), brake: (-action.accel).max(0.0), steer: action.steer };
+        let fx = self.scenario.weather.effects();
+        let prev = self.physics.ego();
+        let vp = self.scenario.vehicle;
+        let ego_view = EgoView { pose: prev.pose, speed: prev.velocity.length(), half_length: vp.length / 2.0, half_width: vp.width / 2.0 };
+        let t_next = self.time + DT;
+
+        self.walkers.step(&self.map, DT);
+        let walker_pos = self.walkers.positions();
+        self.traffic.step(&self.map, DT, t_next, &ego_view, &walker_pos, &fx);
+        for v in &self.traffic.vehicles {
+            self.physics.set_kinematic_target(BodyKind::Vehicle(v.id), v.pose(&self.map));
+        }
+        for w in &self.walkers.walkers {
+            self.physics.set_kinematic_target(BodyKind::Walker(w.id), w.pose);
+        }
+        let contacts = self.physics.step(DT, control, fx.friction);
+        self.time = t_next;
+        self.steps += 1;
+        self.last_control = control;
+
+        let ego_parties: Vec<BodyKind> = contacts
+            .iter()
+            .filter_map(|c| match (c.a, c.b) {
+                (BodyKind::Ego, other) | (other, BodyKind::Ego) => Some(other),
+                _ => None,
+            })
+            .collect();
+        let now = self.physics.ego();
+        let sample = EgoSample { pose: now.pose, prev_pose: prev.pose, speed: now.velocity.length(), half_length: vp.length / 2.0, half_width: vp.width / 2.0 };
+        let mut events = Vec::new();
+        let mut termination = self.monitor.observe(&self.map, &self.scenario.route, &sample, &ego_parties, self.time, DT, &mut events);
+        if termination.is_none() && self.scenario.max_steps.is_some_and(|m| self.steps >= m) {
+            termination = Some(Termination::StepLimit);
+        }
+        if termination.is_some() {
+            self.done = termination;
+        }
+        StepResult { ego: self.ego_state(), events, termination, progress: self.monitor.progress(), time: self.time, action_clamped: clamped }
+    }
+
+    /// The ego's current state.
+    pub fn ego_state(&self) -> EgoState {
+        let e = self.physics.ego();
+        EgoState { pose: e.pose, velocity: e.velocity, speed: e.velocity.length(), control: self.last_control }
+    }
+
+    /// The lane graph.
+    pub fn map(&self) -> &LaneGraph {
+        &self.map
+    }
+
+    /// The scenario.
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    /// Background traffic.
+    pub fn traffic(&self) -> &Traffic {
+        &self.traffic
+    }
+
+    /// Walkers.
+    pub fn walkers(&self) -> &Walkers {
+        &self.walkers
+    }
+
+    /// The route monitor.
+    pub fn monitor(&self) -> &Monitor {
+        &self.monitor
+    }
+
+    /// Simulation time [s].
+    pub fn time(&self) -> f32 {
+        self.time
+    }
+
+    /// Steps since reset.
+    pub fn steps(&self) -> u32 {
+        self.steps
+    }
+
+    /// Actions that had to be clamped since reset.
+    pub fn clamped_actions(&self) -> u32 {
+        self.clamped_actions
+    }
+
+    /// Why the episode ended, once it has.
+    pub fn termination(&self) -> Option<Termination> {
+        self.done
+    }
+
+    /// A digest of the whole world state: ego, vehicles, walkers, time.
+    pub fn state_digest(&self) -> u64 {
+        let mut d = Digest::default();
+        let e = self.physics.ego();
+        for x in [e.pose.pos.x, e.pose.pos.y, e.pose.yaw, e.velocity.x, e.velocity.y, self.time] {
+            d.f32(x);
+        }
+        self.traffic.digest(&mut d);
+        self.walkers.digest(&mut d);
+        d.0
+    }
+}

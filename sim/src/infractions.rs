@@ -1,0 +1,477 @@
+//! Infraction events and the route criteria of the CARLA leaderboard 1.0.
+//!
+//! [`Criteria`] holds every threshold as a field (defaults from the leaderboard's code, see
+//! the field docs); [`Monitor`] watches the ego each step and emits [`Infraction`]s with the
+//! time, the position and the other party, and decides when a route ends.
+//!
+//! Choices where a 2D world differs from CARLA's:
+//! - *Layout collisions* are the ego leaving the drivable area (any body corner off every
+//!   lane strip and junction), since the world has no kerbs or walls. One event per excursion,
+//!   with the leaderboard's 3 m / 5 m de-duplication.
+//! - *Red light*: the ego's front crossing a stop line while its signal is red, heading along
+//!   the lane. When several signals share a stop line's lane (a turn arrow beside a straight
+//!   green), the connector the ego then takes decides.
+//! - *Route progress* looks up to [`Criteria::progress_window`] waypoints ahead, not the
+//!   leaderboard's 3: it runs at 20 Hz, we at 10 Hz, and highway speeds pass more than one 1 m
+//!   waypoint a step.
+//! - *Outside route lanes* follows the leaderboard's `OutsideRouteLanesTest`: route progress
+//!   made while off every driving lane (farther than half the lane width + 1.3 m from its
+//!   centre) or in a lane against its direction, outside junctions.
+
+use glam::Vec2;
+use serde::{Deserialize, Serialize};
+
+use crate::geom::{box_corners, point_in_polygon, segments_intersect, wrap_angle, Pose};
+use crate::map::{LaneGraph, LightState, Route, StopSignId};
+use crate::physics::BodyKind;
+
+/// Leaderboard 1.0 criteria parameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Criteria {
+    /// Seconds below `blocked_speed` that end the route as blocked (LB1: 180 s).
+    pub blocked_seconds: f32,
+    /// Speed under which the ego counts as standing [m/s] (LB1: 0.1).
+    pub blocked_speed: f32,
+    /// Route timeout per metre of route [s/m] (LB1: 0.8).
+    pub timeout_seconds_per_metre: f32,
+    /// Route timeout constant [s] (LB1: 5).
+    pub timeout_base_seconds: f32,
+    /// Distance to the route that ends it as deviated [m] (LB1: 30).
+    pub deviation_distance: f32,
+    /// Distance beyond which route progress counts as off-route progress [m] (LB1: 15).
+    pub off_route_distance: f32,
+    /// Share of the route driven off-route that ends it as deviated (LB1: 0.3).
+    pub off_route_share: f32,
+    /// Completion share over which, near the end, the route counts as completed (LB1: 0.99).
+    pub completion_share: f32,
+    /// Distance to the last waypoint within which completion counts [m] (LB1: 10).
+    pub completion_distance: f32,
+    /// Margin beyond half a lane width that counts as outside the lanes [m] (LB1: 1.3).
+    pub outside_lane_margin: f32,
+    /// Speed a stop at a stop sign must fall below [m/s] (LB1: 0.1).
+    pub stop_speed: f32,
+    /// Seconds during which a second collision with the same actor is ignored (LB1: 5).
+    pub collision_same_actor_seconds: f32,
+    /// A collision within this distance of a registered one is ignored [m] (LB1: 3).
+    pub collision_merge_distance: f32,
+    /// Registered collision points are forgotten beyond this distance [m] (LB1: 5).
+    pub collision_forget_distance: f32,
+    /// Route waypoints searched ahead for progress (LB1: 3 at 20 Hz; see the module docs).
+    pub progress_window: usize,
+    /// Whether any collision ends the episode (data collection; LB1: false).
+    pub terminate_on_collision: bool,
+}
+
+impl Default for Criteria {
+    fn default() -> Self {
+        Self {
+            blocked_seconds: 180.0,
+            blocked_speed: 0.1,
+            timeout_seconds_per_metre: 0.8,
+            timeout_base_seconds: 5.0,
+            deviation_distance: 30.0,
+            off_route_distance: 15.0,
+            off_route_share: 0.3,
+            completion_share: 0.99,
+            completion_distance: 10.0,
+            outside_lane_margin: 1.3,
+            stop_speed: 0.1,
+            collision_same_actor_seconds: 5.0,
+            collision_merge_distance: 3.0,
+            collision_forget_distance: 5.0,
+            progress_window: 10,
+            terminate_on_collision: false,
+        }
+    }
+}
+
+/// Who the ego collided with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Party {
+    /// A walker, by id.
+    Walker(u32),
+    /// A background vehicle, by id.
+    Vehicle(u32),
+    /// The static layout (left the drivable area).
+    Layout,
+}
+
+/// What happened.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InfractionKind {
+    /// Collision with a walker (×0.50).
+    CollisionWalker,
+    /// Collision with a vehicle (×0.60).
+    CollisionVehicle,
+    /// Collision with the layout (×0.65).
+    CollisionLayout,
+    /// Red light run (×0.70).
+    RedLight,
+    /// Stop sign run (×0.80).
+    StopSign,
+    /// Route deviation (ends the route).
+    RouteDeviation,
+    /// Agent blocked (ends the route).
+    AgentBlocked,
+    /// Route timeout (ends the route).
+    Timeout,
+}
+
+/// An infraction event.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Infraction {
+    /// What happened.
+    pub kind: InfractionKind,
+    /// Simulation time [s].
+    pub time: f32,
+    /// Where [m].
+    pub position: [f32; 2],
+    /// The other party, for collisions.
+    pub other: Option<Party>,
+}
+
+/// Why an episode ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Termination {
+    /// Route completed.
+    Completed,
+    /// Drove too far from the route.
+    RouteDeviation,
+    /// Stood still too long.
+    Blocked,
+    /// Ran out of time.
+    Timeout,
+    /// Collided, with `Criteria::terminate_on_collision`.
+    Collision,
+    /// The scenario's step limit.
+    StepLimit,
+}
+
+/// The ego state the monitor needs.
+#[derive(Clone, Copy, Debug)]
+pub struct EgoSample {
+    /// Pose now.
+    pub pose: Pose,
+    /// Pose before the step.
+    pub prev_pose: Pose,
+    /// Speed [m/s].
+    pub speed: f32,
+    /// Half length [m].
+    pub half_length: f32,
+    /// Half width [m].
+    pub half_width: f32,
+}
+
+#[derive(Clone, Debug)]
+struct PendingRed {
+    time: f32,
+    position: Vec2,
+    lane: u32,
+    waited: u32,
+}
+
+/// Watches the ego along its route.
+#[derive(Clone, Debug)]
+pub struct Monitor {
+    criteria: Criteria,
+    /// Cumulative route distance at each waypoint [m].
+    cum: Vec<f32>,
+    /// Furthest passed waypoint.
+    index: usize,
+    /// Route length [m].
+    length: f32,
+    /// Route progress made while outside lanes [m].
+    outside_m: f32,
+    /// Route progress made while farther than `off_route_distance` [m].
+    off_route_m: f32,
+    standing_for: f32,
+    timeout: f32,
+    collisions: Vec<(Party, f32, Vec2)>,
+    off_layout: bool,
+    last_red_lane: Option<u32>,
+    pending_red: Option<PendingRed>,
+    stop_affected: Option<(StopSignId, f32)>,
+    completed: bool,
+}
+
+/// The monitor's summary of a route so far.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    /// Route completion in percent (0–100).
+    pub completion: f32,
+    /// Route length [m].
+    pub route_length: f32,
+    /// Route progress made outside the lanes [m].
+    pub outside_lanes_m: f32,
+    /// Whether the route was completed.
+    pub completed: bool,
+}
+
+impl Monitor {
+    /// A monitor for `route`.
+    pub fn new(route: &Route, criteria: Criteria) -> Self {
+        let pts = route.line.points();
+        let mut cum = Vec::with_capacity(pts.len());
+        let mut acc = 0.0;
+        cum.push(0.0);
+        for w in pts.windows(2) {
+            acc += w[0].distance(w[1]);
+            cum.push(acc);
+        }
+        let timeout = criteria.timeout_seconds_per_metre * acc + criteria.timeout_base_seconds;
+        Self {
+            criteria,
+            cum,
+            index: 0,
+            length: acc,
+            outside_m: 0.0,
+            off_route_m: 0.0,
+            standing_for: 0.0,
+            timeout: timeout.floor(),
+            collisions: Vec::new(),
+            off_layout: false,
+            last_red_lane: None,
+            pending_red: None,
+            stop_affected: None,
+            completed: false,
+        }
+    }
+
+    /// The criteria in force.
+    pub fn criteria(&self) -> &Criteria {
+        &self.criteria
+    }
+
+    /// Route completion so far.
+    pub fn progress(&self) -> Progress {
+        let completion = if self.completed { 100.0 } else { 100.0 * self.cum[self.index] / self.length.max(1e-6) };
+        Progress { completion, route_length: self.length, outside_lanes_m: self.outside_m, completed: self.completed }
+    }
+
+    /// Index of the furthest passed route waypoint.
+    pub fn route_index(&self) -> usize {
+        self.index
+    }
+
+    /// Observes one step: the ego after it, the physics contacts that started during it and
+    /// the time `t` [s] after it. Appends events to `events` and returns a termination.
+    pub fn observe(
+        &mut self,
+        map: &LaneGraph,
+        route: &Route,
+        ego: &EgoSample,
+        contacts: &[BodyKind],
+        t: f32,
+        dt: f32,
+        events: &mut Vec<Infraction>,
+    ) -> Option<Termination> {
+        let c = self.criteria.clone();
+        let pos = ego.pose.pos;
+        let at = |kind, other| Infraction { kind, time: t, position: [pos.x, pos.y], other };
+        let events_before = events.len();
+
+        // Collisions with actors.
+        self.collisions.retain(|(_, _, p)| p.distance(pos) <= c.collision_forget_distance);
+        for other in contacts {
+            let party = match *other {
+                BodyKind::Vehicle(id) => Party::Vehicle(id),
+                BodyKind::Walker(id) => Party::Walker(id),
+                BodyKind::Ego => continue,
+            };
+            if self.register_collision(party, t, pos) {
+                let kind = if matches!(party, Party::Walker(_)) { InfractionKind::CollisionWalker } else { InfractionKind::CollisionVehicle };
+                events.push(at(kind, Some(party)));
+            }
+        }
+        // Layout: any corner off the drivable area.
+        let corners = box_corners(&ego.pose, ego.half_length, ego.half_width);
+        let off = corners.iter().find(|p| !map.is_drivable(**p)).copied();
+        match off {
+            Some(p) if !self.off_layout => {
+                self.off_layout = true;
+                if self.register_collision(Party::Layout, t, p) {
+                    events.push(Infraction { kind: InfractionKind::CollisionLayout, time: t, position: [p.x, p.y], other: Some(Party::Layout) });
+                }
+            }
+            None => self.off_layout = false,
+            _ => {}
+        }
+
+        self.red_lights(map, ego, t, events);
+        self.stop_signs(map, ego, t, events);
+
+        // Route progress.
+        let pts = route.line.points();
+        let before = self.cum[self.index];
+        let last = pts.len() - 1;
+        let end = (self.index + c.progress_window).min(last);
+        for i in (self.index + 1)..=end {
+            let fwd = if i < last { pts[i + 1] - pts[i] } else { pts[i] - pts[i - 1] };
+            if (pos - pts[i]).dot(fwd) > 0.0 {
+                self.index = i;
+            }
+        }
+        let gained = self.cum[self.index] - before;
+
+        // Outside lanes / wrong direction.
+        if gained > 0.0 && self.outside_lanes(map, &ego.pose) {
+            self.outside_m += gained;
+        }
+
+        // Route deviation.
+        let search_end = (self.index + 5).min(last);
+        let dist = pts[self.index..=search_end].iter().map(|p| p.distance(pos)).fold(f32::INFINITY, f32::min);
+        if dist > c.off_route_distance {
+            self.off_route_m += gained;
+        }
+        let deviated = dist >= c.deviation_distance || self.off_route_m > c.off_route_share * self.length;
+
+        // Completion.
+        let share = self.cum[self.index] / self.length.max(1e-6);
+        if share > c.completion_share && pos.distance(pts[last]) < c.completion_distance {
+            self.completed = true;
+            return Some(Termination::Completed);
+        }
+        if deviated {
+            events.push(at(InfractionKind::RouteDeviation, None));
+            return Some(Termination::RouteDeviation);
+        }
+        // Blocked and timeout.
+        if ego.speed < c.blocked_speed {
+            self.standing_for += dt;
+        } else {
+            self.standing_for = 0.0;
+        }
+        if self.standing_for > c.blocked_seconds {
+            events.push(at(InfractionKind::AgentBlocked, None));
+            return Some(Termination::Blocked);
+        }
+        if t > self.timeout {
+            events.push(at(InfractionKind::Timeout, None));
+            return Some(Termination::Timeout);
+        }
+        let collided = events[events_before..].iter().any(|e| {
+            matches!(e.kind, InfractionKind::CollisionWalker | InfractionKind::CollisionVehicle | InfractionKind::CollisionLayout)
+        });
+        if collided && c.terminate_on_collision {
+            return Some(Termination::Collision);
+        }
+        None
+    }
+
+    /// Applies the leaderboard's de-duplication; true when the collision counts.
+    fn register_collision(&mut self, party: Party, t: f32, p: Vec2) -> bool {
+        let c = &self.criteria;
+        let same_actor_recent = party != Party::Layout
+            && self.collisions.iter().any(|(q, when, _)| *q == party && t - when < c.collision_same_actor_seconds);
+        let near_registered = self.collisions.iter().any(|(_, _, q)| q.distance(p) < c.collision_merge_distance);
+        if same_actor_recent || near_registered {
+            return false;
+        }
+        self.collisions.push((party, t, p));
+        true
+    }
+
+    fn outside_lanes(&self, map: &LaneGraph, pose: &Pose) -> bool {
+        let Some(hit) = map.nearest_lane(pose.pos, 30.0) else { return true };
+        let lane = map.lane(hit.lane);
+        if hit.distance > lane.width / 2.0 + self.criteria.outside_lane_margin {
+            return true;
+        }
+        if lane.junction.is_some() || map.junctions.iter().any(|j| point_in_polygon(pose.pos, &j.polygon)) {
+            return false;
+        }
+        // Wrong lane: the nearest lane points against the ego and no aligned lane is as close.
+        let against = wrap_angle(lane.centre.heading_at(hit.s) - pose.yaw).abs() > 150f32.to_radians();
+        if !against {
+            return false;
+        }
+        let aligned = map.nearest_lane_aligned(pose.pos, pose.yaw, 120f32.to_radians(), lane.width / 2.0 + 0.01);
+        aligned.is_none()
+    }
+
+    fn red_lights(&mut self, map: &LaneGraph, ego: &EgoSample, t: f32, events: &mut Vec<Infraction>) {
+        let front = ego.pose.pos + ego.pose.forward() * ego.half_length;
+        let prev_front = ego.prev_pose.pos + ego.prev_pose.forward() * ego.half_length;
+        // Resolve a pending crossing by the connector the ego took.
+        if let Some(p) = self.pending_red.as_mut() {
+            p.waited += 1;
+            let lane_now = map.nearest_lane_aligned(ego.pose.pos, ego.pose.yaw, 1.0, 3.0).map(|h| h.lane);
+            let lines: Vec<_> = map.stop_lines.iter().filter(|l| l.lane == p.lane).collect();
+            let taken = lines.iter().find(|l| lane_now.is_some_and(|ln| l.connectors.contains(&ln)));
+            let decided = taken.map(|l| map.signal_state(l.signal, p.time) == LightState::Red);
+            let decided = decided.or(if p.waited > 30 { Some(false) } else { None });
+            if let Some(red) = decided {
+                let p = self.pending_red.take().expect("pending is set");
+                if red {
+                    self.last_red_lane = Some(p.lane);
+                    events.push(Infraction { kind: InfractionKind::RedLight, time: p.time, position: [p.position.x, p.position.y], other: None });
+                }
+            }
+        }
+        if front.distance(prev_front) < 1e-4 {
+            return;
+        }
+        let mut crossed_lane = None;
+        let (mut reds, mut total) = (0, 0);
+        for line in &map.stop_lines {
+            if !segments_intersect(prev_front, front, line.a, line.b) {
+                continue;
+            }
+            let lane = map.lane(line.lane);
+            let lane_yaw = lane.centre.heading_at(lane.length());
+            if wrap_angle(lane_yaw - ego.pose.yaw).abs() > std::f32::consts::FRAC_PI_2 {
+                continue;
+            }
+            crossed_lane = Some(line.lane);
+            total += 1;
+            if map.signal_state(line.signal, t) == LightState::Red {
+                reds += 1;
+            }
+        }
+        let Some(lane) = crossed_lane else { return };
+        if self.last_red_lane == Some(lane) && reds > 0 {
+            return;
+        }
+        if reds == total && reds > 0 {
+            self.last_red_lane = Some(lane);
+            events.push(Infraction { kind: InfractionKind::RedLight, time: t, position: [front.x, front.y], other: None });
+        } else if reds > 0 {
+            self.pending_red = Some(PendingRed { time: t, position: front, lane, waited: 0 });
+        }
+    }
+
+    fn stop_signs(&mut self, map: &LaneGraph, ego: &EgoSample, t: f32, events: &mut Vec<Infraction>) {
+        let pos = ego.pose.pos;
+        let inside = map.stop_signs.iter().enumerate().find(|(_, s)| {
+            let lane = map.lane(s.lane);
+            point_in_polygon(pos, &s.zone)
+                && wrap_angle(lane.centre.heading_at(lane.length()) - ego.pose.yaw).abs() < std::f32::consts::FRAC_PI_2
+        });
+        match (self.stop_affected, inside) {
+            (None, Some((i, _))) => self.stop_affected = Some((i as StopSignId, ego.speed)),
+            (Some((id, min_speed)), Some((i, _))) if id == i as StopSignId => {
+                self.stop_affected = Some((id, min_speed.min(ego.speed)));
+            }
+            (Some((_, min_speed)), other) => {
+                if min_speed >= self.criteria.stop_speed {
+                    events.push(Infraction { kind: InfractionKind::StopSign, time: t, position: [pos.x, pos.y], other: None });
+                }
+                self.stop_affected = other.map(|(i, _)| (i as StopSignId, ego.speed));
+            }
+            (None, None) => {}
+        }
+    }
+}
+
+/// The stop sign the ego is inside the zone of and has not yet stopped at, if any (for the BEV).
+impl Monitor {
+    /// The stop sign whose zone the ego is in and where it has not stopped yet.
+    pub fn pending_stop_sign(&self) -> Option<StopSignId> {
+        self.stop_affected.filter(|(_, v)| *v >= self.criteria.stop_speed).map(|(id, _)| id)
+    }
+}
