@@ -7,3 +7,4 @@
 
 pub mod geom;
 pub mod map;
+pub mod physics;
