@@ -12,7 +12,11 @@
 //!   two kinematic bodies are detected too (`KINEMATIC_KINEMATIC`), except walker–walker pairs,
 //!   which crowds would make noisy and which nobody scores.
 //! * **Contact events**: [`Physics::step`] returns the contacts that *started* during the
-//!   control step, once per pair, sorted.
+//!   control step (rapier `CollisionEvent::Started`, which fires within rapier's 2 cm
+//!   prediction distance), once per pair, sorted. A pair that stays in contact is not reported
+//!   again; one that separates is re-armed only after
+//!   [`PhysicsParams::contact_rearm_steps`] control steps apart, because rapier's touching
+//!   state flickers while boxes scrape along each other.
 //!
 //! # Vehicle model
 //!
@@ -172,11 +176,15 @@ pub struct PhysicsParams {
     pub substeps: u32,
     /// Friction coefficient of body–body contacts [-] (not the road: that is `mu` of `step`).
     pub body_friction: f32,
+    /// Control steps a pair must stay apart before a new contact between them is reported
+    /// [steps]. Rapier's touching state flickers while two boxes scrape or bounce; without
+    /// this one impact would read as several. 0 reports every re-touch.
+    pub contact_rearm_steps: u32,
 }
 
 impl Default for PhysicsParams {
     fn default() -> Self {
-        Self { substeps: 4, body_friction: 0.3 }
+        Self { substeps: 4, body_friction: 0.3, contact_rearm_steps: 10 }
     }
 }
 
@@ -193,10 +201,13 @@ struct Ego {
     steer: f32,
 }
 
-/// Collects started collision events during a rapier step.
+/// A collision event of rapier, in our terms: (started?, first party, second party, point).
+type PairEvent = (bool, BodyKind, BodyKind, Vec2);
+
+/// Collects the collision events (started and stopped, in emission order) of rapier steps.
 #[derive(Default)]
 struct Collector {
-    started: Mutex<Vec<(BodyKind, BodyKind, Vec2)>>,
+    events: Mutex<Vec<PairEvent>>,
 }
 
 impl EventHandler for Collector {
@@ -207,13 +218,18 @@ impl EventHandler for Collector {
         event: CollisionEvent,
         contact_pair: Option<&ContactPair>,
     ) {
-        let CollisionEvent::Started(h1, h2, _) = event else { return };
+        let (started, h1, h2) = match event {
+            CollisionEvent::Started(h1, h2, _) => (true, h1, h2),
+            CollisionEvent::Stopped(h1, h2, _) => (false, h1, h2),
+        };
         let (Some(c1), Some(c2)) = (colliders.get(h1), colliders.get(h2)) else { return };
         let (Some(k1), Some(k2)) = (BodyKind::decode(c1.user_data), BodyKind::decode(c2.user_data)) else {
             return;
         };
         let mut point = 0.5 * (c1.translation() + c2.translation());
-        if let Some(PairContacts::Rigid(rigid)) = contact_pair.map(|p| &p.contacts) {
+        if !started {
+            // Nothing to locate.
+        } else if let Some(PairContacts::Rigid(rigid)) = contact_pair.map(|p| &p.contacts) {
             if let Some(m) = rigid.manifolds.iter().find(|m| !m.points.is_empty()) {
                 let (p1, p2) = (c1.position(), c2.position());
                 // The manifold's collider order may differ from the event's.
@@ -226,8 +242,8 @@ impl EventHandler for Collector {
             }
         }
         let (a, b) = if k1 <= k2 { (k1, k2) } else { (k2, k1) };
-        if let Ok(mut v) = self.started.lock() {
-            v.push((a, b, point));
+        if let Ok(mut v) = self.events.lock() {
+            v.push((started, a, b, point));
         }
     }
 
@@ -255,6 +271,12 @@ pub struct Physics {
     ego: Option<Ego>,
     kinematics: BTreeMap<BodyKind, Kinematic>,
     collector: Collector,
+    /// Pairs in contact now (by rapier's started/stopped events).
+    touching: BTreeSet<(BodyKind, BodyKind)>,
+    /// Pairs that separated recently, with the control step at which they did.
+    released: BTreeMap<(BodyKind, BodyKind), u64>,
+    /// Control steps done.
+    step_count: u64,
 }
 
 fn to_rapier(pose: Pose) -> rapier2d::math::Pose {
@@ -281,16 +303,24 @@ impl Physics {
         let params = PhysicsParams {
             substeps: params.substeps.max(1),
             body_friction: if params.body_friction.is_finite() { params.body_friction.max(0.0) } else { 0.3 },
+            contact_rearm_steps: params.contact_rearm_steps,
         };
-        Self { world, params, ego: None, kinematics: BTreeMap::new(), collector: Collector::default() }
+        Self {
+            world,
+            params,
+            ego: None,
+            kinematics: BTreeMap::new(),
+            collector: Collector::default(),
+            touching: BTreeSet::new(),
+            released: BTreeMap::new(),
+            step_count: 0,
+        }
     }
 
     /// Places the ego at `pose`, moving forward at `speed` [m/s] (negative reads as 0), with
     /// wheels straight. Replaces any previous ego. Bad parameters are replaced by defaults.
     pub fn spawn_ego(&mut self, pose: Pose, speed: f32, vehicle: VehicleParams) {
-        if let Some(old) = self.ego.take() {
-            self.world.remove_body_with_colliders(old.body, true);
-        }
+        self.remove(BodyKind::Ego);
         let vehicle = vehicle.sanitized();
         let pose = if pose_is_finite(&pose) { pose } else { Pose::default() };
         let speed = if speed.is_finite() { speed.max(0.0) } else { 0.0 };
@@ -356,6 +386,8 @@ impl Physics {
             BodyKind::Ego => self.ego.take().map(|e| e.body),
             _ => self.kinematics.remove(&kind).map(|k| k.body),
         };
+        self.touching.retain(|&(a, b)| a != kind && b != kind);
+        self.released.retain(|&(a, b), _| a != kind && b != kind);
         match handle {
             Some(h) => {
                 self.world.remove_body_with_colliders(h, true);
@@ -420,14 +452,28 @@ impl Physics {
         for kin in self.kinematics.values_mut() {
             kin.start = kin.target;
         }
-        let mut started = match self.collector.started.lock() {
+        self.step_count += 1;
+        let now = self.step_count;
+        let events = match self.collector.events.lock() {
             Ok(mut v) => std::mem::take(&mut *v),
             Err(_) => Vec::new(),
         };
-        // One event per pair per step; keep the first point (events come in substep order).
-        let mut seen = BTreeSet::new();
-        started.retain(|(a, b, _)| seen.insert((*a, *b)));
-        let mut out: Vec<Contact> = started.into_iter().map(|(a, b, point)| Contact { a, b, point }).collect();
+        // One report per pair: the first start of a pair that is not touching and has been
+        // apart for more than `contact_rearm_steps` (events come in substep order).
+        let rearm = u64::from(self.params.contact_rearm_steps);
+        let mut out: Vec<Contact> = Vec::new();
+        for (started, a, b, point) in events {
+            let pair = (a, b);
+            if started {
+                let armed = self.released.get(&pair).is_none_or(|&t| now - t > rearm);
+                if self.touching.insert(pair) && armed && !out.iter().any(|c| (c.a, c.b) == pair) {
+                    out.push(Contact { a, b, point });
+                }
+            } else if self.touching.remove(&pair) {
+                self.released.insert(pair, now);
+            }
+        }
+        self.released.retain(|_, t| now - *t <= rearm);
         out.sort_by(|x, y| (x.a, x.b).cmp(&(y.a, y.b)));
         out
     }
