@@ -27,7 +27,7 @@ pub const DT: f32 = 0.1;
 /// An agent's command. Both fields in [−1, 1]; `accel` ≥ 0 is throttle, < 0 brake.
 #[derive(Clone, Copy, Debug, PartialEq, Default, Serialize, Deserialize)]
 pub struct Action {
-    /// Steering, −1 full left … +1 full right? No: +1 is full *left* (counter-clockwise), as yaw.
+    /// Steering: +1 full right, −1 full left (CARLA's convention).
     pub steer: f32,
     /// Throttle (≥ 0) or brake (< 0).
     pub accel: f32,
@@ -131,10 +131,11 @@ impl Env {
     /// Builds the world for `scenario` on `map` and resets it.
     pub fn new(map: Arc<LaneGraph>, scenario: Scenario) -> Self {
         let monitor = Monitor::new(&scenario.route, scenario.criteria.clone());
+        let traffic = Traffic::spawn(&map, 0, 0, &Weather::ClearNoon.effects(), Vec2::ZERO);
         let mut env = Env {
             map,
             physics: Physics::new(PhysicsParams::default()),
-            traffic: Traffic { vehicles: Vec::new(), ..Traffic::spawn_empty() },
+            traffic,
             walkers: Walkers::default(),
             monitor,
             scenario,
@@ -179,9 +180,10 @@ impl Env {
         if clamped {
             self.clamped_actions += 1;
         }
-        let control = Control { throttle: action.accel.max(0.0), brake: (-action.accel).max(0.0), steer: action.steer };
+        // The physics steers counter-clockwise for positive input; actions use CARLA's sign.
+        let control = Control { throttle: action.accel.max(0.0), brake: (-action.accel).max(0.0), steer: -action.steer };
         let fx = self.scenario.weather.effects();
-        let prev = self.physics.ego();
+        let prev = self.physics_ego();
         let vp = self.scenario.vehicle;
         let ego_view = EgoView { pose: prev.pose, speed: prev.velocity.length(), half_length: vp.length / 2.0, half_width: vp.width / 2.0 };
         let t_next = self.time + DT;
@@ -207,7 +209,7 @@ impl Env {
                 _ => None,
             })
             .collect();
-        let now = self.physics.ego();
+        let now = self.physics_ego();
         let sample = EgoSample { pose: now.pose, prev_pose: prev.pose, speed: now.velocity.length(), half_length: vp.length / 2.0, half_width: vp.width / 2.0 };
         let mut events = Vec::new();
         let mut termination = self.monitor.observe(&self.map, &self.scenario.route, &sample, &ego_parties, self.time, DT, &mut events);
@@ -222,8 +224,12 @@ impl Env {
 
     /// The ego's current state.
     pub fn ego_state(&self) -> EgoState {
-        let e = self.physics.ego();
+        let e = self.physics_ego();
         EgoState { pose: e.pose, velocity: e.velocity, speed: e.velocity.length(), control: self.last_control }
+    }
+
+    fn physics_ego(&self) -> crate::physics::EgoState {
+        self.physics.ego().expect("reset always spawns the ego")
     }
 
     /// The lane graph.
@@ -274,7 +280,7 @@ impl Env {
     /// A digest of the whole world state: ego, vehicles, walkers, time.
     pub fn state_digest(&self) -> u64 {
         let mut d = Digest::default();
-        let e = self.physics.ego();
+        let e = self.physics_ego();
         for x in [e.pose.pos.x, e.pose.pos.y, e.pose.yaw, e.velocity.x, e.velocity.y, self.time] {
             d.f32(x);
         }

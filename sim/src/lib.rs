@@ -8,3 +8,13 @@
 pub mod geom;
 pub mod map;
 pub mod physics;
+pub mod env;
+pub mod infractions;
+pub mod rng;
+pub mod traffic;
+pub mod walkers;
+pub mod weather;
+
+pub use env::{Action, Env, Scenario, StepResult};
+pub mod pilot;
+pub mod raster;
