@@ -129,7 +129,11 @@ pub struct Control {
 impl Control {
     fn sanitized(self) -> Self {
         let c = |v: f32, lo: f32| if v.is_finite() { v.clamp(lo, 1.0) } else { 0.0 };
-        Self { throttle: c(self.throttle, 0.0), brake: c(self.brake, 0.0), steer: c(self.steer, -1.0) }
+        Self {
+            throttle: c(self.throttle, 0.0),
+            brake: c(self.brake, 0.0),
+            steer: c(self.steer, -1.0),
+        }
     }
 }
 
@@ -165,7 +169,10 @@ impl EgoState {
     }
     /// Velocity in the vehicle frame: (forward, left) [m/s].
     pub fn local_velocity(&self) -> Vec2 {
-        Vec2::new(self.velocity.dot(self.pose.forward()), self.velocity.dot(self.pose.left()))
+        Vec2::new(
+            self.velocity.dot(self.pose.forward()),
+            self.velocity.dot(self.pose.left()),
+        )
     }
 }
 
@@ -184,7 +191,11 @@ pub struct PhysicsParams {
 
 impl Default for PhysicsParams {
     fn default() -> Self {
-        Self { substeps: 4, body_friction: 0.3, contact_rearm_steps: 10 }
+        Self {
+            substeps: 4,
+            body_friction: 0.3,
+            contact_rearm_steps: 10,
+        }
     }
 }
 
@@ -222,8 +233,13 @@ impl EventHandler for Collector {
             CollisionEvent::Started(h1, h2, _) => (true, h1, h2),
             CollisionEvent::Stopped(h1, h2, _) => (false, h1, h2),
         };
-        let (Some(c1), Some(c2)) = (colliders.get(h1), colliders.get(h2)) else { return };
-        let (Some(k1), Some(k2)) = (BodyKind::decode(c1.user_data), BodyKind::decode(c2.user_data)) else {
+        let (Some(c1), Some(c2)) = (colliders.get(h1), colliders.get(h2)) else {
+            return;
+        };
+        let (Some(k1), Some(k2)) = (
+            BodyKind::decode(c1.user_data),
+            BodyKind::decode(c2.user_data),
+        ) else {
             return;
         };
         let mut point = 0.5 * (c1.translation() + c2.translation());
@@ -302,7 +318,11 @@ impl Physics {
         ip.max_ccd_substeps = 0;
         let params = PhysicsParams {
             substeps: params.substeps.max(1),
-            body_friction: if params.body_friction.is_finite() { params.body_friction.max(0.0) } else { 0.3 },
+            body_friction: if params.body_friction.is_finite() {
+                params.body_friction.max(0.0)
+            } else {
+                0.3
+            },
             contact_rearm_steps: params.contact_rearm_steps,
         };
         Self {
@@ -322,31 +342,61 @@ impl Physics {
     pub fn spawn_ego(&mut self, pose: Pose, speed: f32, vehicle: VehicleParams) {
         self.remove(BodyKind::Ego);
         let vehicle = vehicle.sanitized();
-        let pose = if pose_is_finite(&pose) { pose } else { Pose::default() };
-        let speed = if speed.is_finite() { speed.max(0.0) } else { 0.0 };
+        let pose = if pose_is_finite(&pose) {
+            pose
+        } else {
+            Pose::default()
+        };
+        let speed = if speed.is_finite() {
+            speed.max(0.0)
+        } else {
+            0.0
+        };
         let rb = RigidBodyBuilder::dynamic()
             .pose(to_rapier(pose))
             .linvel(pose.forward() * speed)
             .can_sleep(false)
             .ccd_enabled(false)
-            .additional_mass_properties(MassProperties::new(Vec2::ZERO, vehicle.mass, vehicle.yaw_inertia));
+            .additional_mass_properties(MassProperties::new(
+                Vec2::ZERO,
+                vehicle.mass,
+                vehicle.yaw_inertia,
+            ));
         let collider = ColliderBuilder::cuboid(0.5 * vehicle.length, 0.5 * vehicle.width)
             .density(0.0)
             .friction(self.params.body_friction)
             .restitution(0.0)
             .user_data(BodyKind::Ego.encode())
             .active_events(ActiveEvents::COLLISION_EVENTS)
-            .collision_groups(InteractionGroups::new(GROUP_EGO, Group::ALL, InteractionTestMode::And));
+            .collision_groups(InteractionGroups::new(
+                GROUP_EGO,
+                Group::ALL,
+                InteractionTestMode::And,
+            ));
         let (body, _) = self.world.insert(rb, collider);
-        self.ego = Some(Ego { body, params: vehicle, steer: 0.0 });
+        self.ego = Some(Ego {
+            body,
+            params: vehicle,
+            steer: 0.0,
+        });
     }
 
     /// Adds a kinematic vehicle or walker box (half extents [m]) at `pose`, replacing one with
     /// the same kind. Returns `false` (and does nothing) for [`BodyKind::Ego`], a non-finite
     /// pose or non-positive extents.
-    pub fn add_kinematic(&mut self, kind: BodyKind, pose: Pose, half_length: f32, half_width: f32) -> bool {
+    pub fn add_kinematic(
+        &mut self,
+        kind: BodyKind,
+        pose: Pose,
+        half_length: f32,
+        half_width: f32,
+    ) -> bool {
         let valid = |v: f32| v.is_finite() && v > 0.0;
-        if kind == BodyKind::Ego || !pose_is_finite(&pose) || !valid(half_length) || !valid(half_width) {
+        if kind == BodyKind::Ego
+            || !pose_is_finite(&pose)
+            || !valid(half_length)
+            || !valid(half_width)
+        {
             return false;
         }
         self.remove(kind);
@@ -360,10 +410,23 @@ impl Physics {
             .restitution(0.0)
             .user_data(kind.encode())
             .active_events(ActiveEvents::COLLISION_EVENTS)
-            .active_collision_types(ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_KINEMATIC)
-            .collision_groups(InteractionGroups::new(member, filter, InteractionTestMode::And));
+            .active_collision_types(
+                ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_KINEMATIC,
+            )
+            .collision_groups(InteractionGroups::new(
+                member,
+                filter,
+                InteractionTestMode::And,
+            ));
         let (body, _) = self.world.insert(rb, collider);
-        self.kinematics.insert(kind, Kinematic { body, start: pose, target: pose });
+        self.kinematics.insert(
+            kind,
+            Kinematic {
+                body,
+                start: pose,
+                target: pose,
+            },
+        );
         true
     }
 
@@ -406,7 +469,11 @@ impl Physics {
             return Vec::new();
         }
         let control = control.sanitized();
-        let mu = if mu.is_finite() { mu.clamp(0.0, 2.0) } else { 1.0 };
+        let mu = if mu.is_finite() {
+            mu.clamp(0.0, 2.0)
+        } else {
+            1.0
+        };
         let n = self.params.substeps;
         let h = dt / n as f32;
         self.world.integration_parameters.dt = h;
@@ -474,7 +541,7 @@ impl Physics {
             }
         }
         self.released.retain(|_, t| now - *t <= rearm);
-        out.sort_by(|x, y| (x.a, x.b).cmp(&(y.a, y.b)));
+        out.sort_by_key(|c| (c.a, c.b));
         out
     }
 
@@ -482,7 +549,12 @@ impl Physics {
     pub fn ego(&self) -> Option<EgoState> {
         let ego = self.ego.as_ref()?;
         let body = self.world.bodies.get(ego.body)?;
-        Some(EgoState { pose: pose_of(body), velocity: body.linvel(), yaw_rate: body.angvel(), steer_angle: ego.steer })
+        Some(EgoState {
+            pose: pose_of(body),
+            velocity: body.linvel(),
+            yaw_rate: body.angvel(),
+            steer_angle: ego.steer,
+        })
     }
 
     /// The current pose of a kinematic body, if it exists.
@@ -495,7 +567,15 @@ impl Physics {
     /// run digests. Feeds nothing without an ego.
     pub fn digest_into(&self, h: &mut impl FnMut(&[u8])) {
         if let Some(s) = self.ego() {
-            for v in [s.pose.pos.x, s.pose.pos.y, s.pose.yaw, s.velocity.x, s.velocity.y, s.yaw_rate, s.steer_angle] {
+            for v in [
+                s.pose.pos.x,
+                s.pose.pos.y,
+                s.pose.yaw,
+                s.velocity.x,
+                s.velocity.y,
+                s.yaw_rate,
+                s.steer_angle,
+            ] {
                 h(&v.to_bits().to_le_bytes());
             }
         }

@@ -94,15 +94,28 @@ impl VehicleParams {
         self.length = pos(self.length, d.length);
         self.width = pos(self.width, d.width);
         self.wheelbase = pos(self.wheelbase, d.wheelbase);
-        if !(self.cg_to_front.is_finite() && self.cg_to_front > 0.0 && self.cg_to_front < self.wheelbase) {
+        if !(self.cg_to_front.is_finite()
+            && self.cg_to_front > 0.0
+            && self.cg_to_front < self.wheelbase)
+        {
             self.cg_to_front = 0.5 * self.wheelbase;
         }
         self.mass = pos(self.mass, d.mass);
         self.yaw_inertia = pos(self.yaw_inertia, d.yaw_inertia);
-        self.max_steer = if self.max_steer.is_finite() { self.max_steer.clamp(0.0, 1.4) } else { d.max_steer };
-        self.max_steer_rate = if self.max_steer_rate > 0.0 { self.max_steer_rate } else { d.max_steer_rate };
-        self.cornering_stiffness_front = pos(self.cornering_stiffness_front, d.cornering_stiffness_front);
-        self.cornering_stiffness_rear = pos(self.cornering_stiffness_rear, d.cornering_stiffness_rear);
+        self.max_steer = if self.max_steer.is_finite() {
+            self.max_steer.clamp(0.0, 1.4)
+        } else {
+            d.max_steer
+        };
+        self.max_steer_rate = if self.max_steer_rate > 0.0 {
+            self.max_steer_rate
+        } else {
+            d.max_steer_rate
+        };
+        self.cornering_stiffness_front =
+            pos(self.cornering_stiffness_front, d.cornering_stiffness_front);
+        self.cornering_stiffness_rear =
+            pos(self.cornering_stiffness_rear, d.cornering_stiffness_rear);
         self.max_drive_force = nonneg(self.max_drive_force, d.max_drive_force);
         self.max_power = nonneg(self.max_power, d.max_power);
         self.drive_front_share = share(self.drive_front_share, d.drive_front_share);
@@ -168,7 +181,11 @@ pub(crate) fn body_forces(
     let rr_max = p.rolling_resistance * m * GRAVITY;
     let resist_max = brake_max + rr_max;
     let resist = (drive - drag + m * vx / h).clamp(-resist_max, resist_max);
-    let brake_share = if resist_max > 0.0 { brake_max / resist_max } else { 0.0 };
+    let brake_share = if resist_max > 0.0 {
+        brake_max / resist_max
+    } else {
+        0.0
+    };
     let brake_force = resist * brake_share;
     let rr_force = resist - brake_force;
     let fx_front = drive * p.drive_front_share - brake_force * p.brake_front_share;
@@ -190,7 +207,10 @@ pub(crate) fn body_forces(
     let rhs2 = iz * r + h * a * (fx_front * sd + kf * cd * vx * sd);
     let det = a11 * a22 - a12 * a21;
     let (vy_n, r_n) = if det.is_finite() && det > 1e-6 * m * iz {
-        ((rhs1 * a22 - a12 * rhs2) / det, (a11 * rhs2 - a21 * rhs1) / det)
+        (
+            (rhs1 * a22 - a12 * rhs2) / det,
+            (a11 * rhs2 - a21 * rhs1) / det,
+        )
     } else {
         (vy, r)
     };
@@ -218,5 +238,8 @@ pub(crate) fn body_forces(
             fx -= vx_next * m / h;
         }
     }
-    BodyForces { force: Vec2::new(fx, fy), torque }
+    BodyForces {
+        force: Vec2::new(fx, fy),
+        torque,
+    }
 }
