@@ -374,3 +374,39 @@ fn physics_high_speed_cornering_converges_in_substeps_and_saturates() {
         "{slippery:?}"
     );
 }
+
+#[test]
+fn physics_kinematic_vehicle_pushes_braked_ego() {
+    let mut p = world_with_ego(0.0);
+    let pusher = BodyKind::Vehicle(3);
+    // Behind the ego (rear bumper at x = −2.45), moving forward at 3 m/s.
+    p.add_kinematic(pusher, Pose::new(Vec2::new(-6.0, 0.0), 0.0), 2.4, 1.0);
+    let mut contacts = Vec::new();
+    for k in 1..=30 {
+        p.set_kinematic_target(
+            pusher,
+            Pose::new(Vec2::new(-6.0 + 0.3 * k as f32, 0.0), 0.0),
+        );
+        contacts.extend(p.step(
+            DT,
+            Control {
+                throttle: 0.0,
+                brake: 1.0,
+                steer: 0.0,
+            },
+            1.0,
+        ));
+    }
+    let s = ego(&p);
+    println!("pushed ego: {s:?}, contacts {contacts:?}");
+    assert_eq!(
+        contacts.iter().map(|c| (c.a, c.b)).collect::<Vec<_>>(),
+        vec![(BodyKind::Ego, pusher)]
+    );
+    // The pusher front is at 3.0 + 2.4 = 5.4 m: the ego's rear (x − 2.45) is no further back.
+    assert!(s.pose.pos.x > 5.4 + 2.45 - 0.1, "{s:?}");
+    assert!(
+        s.pose.pos.y.abs() < 0.05 && s.pose.yaw.abs() < 0.02,
+        "{s:?}"
+    );
+}
