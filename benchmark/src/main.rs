@@ -3,8 +3,8 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use clap::{Parser, Subcommand};
 use benchmark::{mapdraw, perf, source};
+use clap::{Parser, Subcommand};
 use sim::map::town::EMBEDDED_TOWNS;
 
 /// Deterministic 2D urban driving simulator and offline-RL leaderboard.
@@ -85,20 +85,51 @@ fn run(cli: Cli) -> Result<()> {
             anyhow::bail!("the leaderboard pipeline is not built yet; see `benchmark --help` for the commands that exist")
         }
         Some(Command::Towns) => towns(),
-        Some(Command::Map { town, net, out, px_per_m, routes, time }) => {
+        Some(Command::Map {
+            town,
+            net,
+            out,
+            px_per_m,
+            routes,
+            time,
+        }) => {
             let t = source::town_from(town.as_deref(), net.as_deref())?;
             let planned: Vec<_> = if routes {
-                (0..t.routes.len()).map(|i| t.plan(i)).collect::<Result<_, _>>().context("planning the town's routes")?
+                (0..t.routes.len())
+                    .map(|i| t.plan(i))
+                    .collect::<Result<_, _>>()
+                    .context("planning the town's routes")?
             } else {
                 Vec::new()
             };
-            let opt = mapdraw::DrawOptions { px_per_m: mapdraw::fit_resolution(&t.graph, px_per_m, 8000), time, ..Default::default() };
+            let opt = mapdraw::DrawOptions {
+                px_per_m: mapdraw::fit_resolution(&t.graph, px_per_m, 8000),
+                time,
+                ..Default::default()
+            };
             let img = mapdraw::draw_map(&t.graph, &planned, &opt);
-            img.save(&out).with_context(|| format!("cannot write {}", out.display()))?;
-            eprintln!("wrote {} ({}×{} px, {:.2} px/m)", out.display(), img.width(), img.height(), opt.px_per_m);
+            img.save(&out)
+                .with_context(|| format!("cannot write {}", out.display()))?;
+            eprintln!(
+                "wrote {} ({}×{} px, {:.2} px/m)",
+                out.display(),
+                img.width(),
+                img.height(),
+                opt.px_per_m
+            );
             Ok(())
         }
-        Some(Command::Perf { what: PerfCommand::Sim { town, vehicles, walkers, steps, seed, json } }) => {
+        Some(Command::Perf {
+            what:
+                PerfCommand::Sim {
+                    town,
+                    vehicles,
+                    walkers,
+                    steps,
+                    seed,
+                    json,
+                },
+        }) => {
             let t = source::embedded_town(&town)?;
             let r = perf::sim_throughput(&town, &t, vehicles, walkers, steps, seed)?;
             if json {
@@ -115,7 +146,10 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 fn towns() -> Result<()> {
-    println!("{:<10} {:>14} {:>6} {:>9} {:>8} {:>10} {:>10} {:>7}", "town", "size [m]", "lanes", "lane km", "junct.", "lights", "stop signs", "routes");
+    println!(
+        "{:<10} {:>14} {:>6} {:>9} {:>8} {:>10} {:>10} {:>7}",
+        "town", "size [m]", "lanes", "lane km", "junct.", "lights", "stop signs", "routes"
+    );
     for name in EMBEDDED_TOWNS {
         let t = source::embedded_town(name)?;
         let g = &t.graph;

@@ -31,18 +31,43 @@ pub struct SimPerf {
 
 /// Runs the ego along the town's routes with the route follower for `steps` steps, resetting
 /// on each termination (cycling through routes), and measures the rate.
-pub fn sim_throughput(town_name: &str, town: &Town, vehicles: usize, walkers: usize, steps: u64, seed: u64) -> Result<SimPerf> {
+pub fn sim_throughput(
+    town_name: &str,
+    town: &Town,
+    vehicles: usize,
+    walkers: usize,
+    steps: u64,
+    seed: u64,
+) -> Result<SimPerf> {
     let graph: Arc<LaneGraph> = Arc::new(town.graph.clone());
-    anyhow::ensure!(!town.routes.is_empty(), "town '{town_name}' has no routes to drive");
+    anyhow::ensure!(
+        !town.routes.is_empty(),
+        "town '{town_name}' has no routes to drive"
+    );
     let follower = RouteFollower::default();
     let make = |k: usize| -> Result<Env> {
-        let route = town.plan(k % town.routes.len()).with_context(|| format!("route {k} of '{town_name}'"))?;
-        Ok(Env::new(graph.clone(), Scenario::new(route, Weather::ClearNoon, vehicles, walkers, seed + k as u64)))
+        let route = town
+            .plan(k % town.routes.len())
+            .with_context(|| format!("route {k} of '{town_name}'"))?;
+        Ok(Env::new(
+            graph.clone(),
+            Scenario::new(
+                route,
+                Weather::ClearNoon,
+                vehicles,
+                walkers,
+                seed + k as u64,
+            ),
+        ))
     };
     // Warm-up: one short episode, not timed.
     let mut env = make(0)?;
     for _ in 0..50 {
-        let a = follower.act(&env.scenario().route, env.monitor().route_index(), &env.ego_state());
+        let a = follower.act(
+            &env.scenario().route,
+            env.monitor().route_index(),
+            &env.ego_state(),
+        );
         env.step(a);
     }
     let mut episode = 1usize;
@@ -50,7 +75,11 @@ pub fn sim_throughput(town_name: &str, town: &Town, vehicles: usize, walkers: us
     let t0 = Instant::now();
     let mut done = 0u64;
     while done < steps {
-        let a = follower.act(&env.scenario().route, env.monitor().route_index(), &env.ego_state());
+        let a = follower.act(
+            &env.scenario().route,
+            env.monitor().route_index(),
+            &env.ego_state(),
+        );
         let r = env.step(a);
         done += 1;
         if r.termination.is_some() {
@@ -59,5 +88,13 @@ pub fn sim_throughput(town_name: &str, town: &Town, vehicles: usize, walkers: us
         }
     }
     let secs = t0.elapsed().as_secs_f64();
-    Ok(SimPerf { steps_per_sec: done as f64 / secs, steps: done, episodes: episode as u64, town: town_name.to_string(), vehicles, walkers, seconds: secs })
+    Ok(SimPerf {
+        steps_per_sec: done as f64 / secs,
+        steps: done,
+        episodes: episode as u64,
+        town: town_name.to_string(),
+        vehicles,
+        walkers,
+        seconds: secs,
+    })
 }

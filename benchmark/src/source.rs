@@ -14,7 +14,10 @@ pub fn embedded_town(name: &str) -> Result<Town> {
 /// Loads a SUMO `.net.xml` network as a town without fixed routes.
 pub fn sumo_town(path: &Path) -> Result<Town> {
     let graph = sim::map::sumo::load_net(path)?;
-    Ok(Town { graph, routes: Vec::new() })
+    Ok(Town {
+        graph,
+        routes: Vec::new(),
+    })
 }
 
 /// Loads a town from exactly one of a name or a network file.

@@ -43,8 +43,12 @@ impl Action {
     /// 0, infinities and out-of-range values are clamped to [−1, 1].
     pub fn sanitised(self) -> (Action, bool) {
         let fix = |x: f32| if x.is_nan() { 0.0 } else { x.clamp(-1.0, 1.0) };
-        let a = Action { steer: fix(self.steer), accel: fix(self.accel) };
-        let changed = a.steer.to_bits() != self.steer.to_bits() || a.accel.to_bits() != self.accel.to_bits();
+        let a = Action {
+            steer: fix(self.steer),
+            accel: fix(self.accel),
+        };
+        let changed =
+            a.steer.to_bits() != self.steer.to_bits() || a.accel.to_bits() != self.accel.to_bits();
         (a, changed)
     }
 
@@ -78,7 +82,16 @@ pub struct Scenario {
 impl Scenario {
     /// A scenario with leaderboard defaults.
     pub fn new(route: Route, weather: Weather, vehicles: usize, walkers: usize, seed: u64) -> Self {
-        Self { route, weather, vehicles, walkers, seed, criteria: Criteria::default(), max_steps: None, vehicle: VehicleParams::default() }
+        Self {
+            route,
+            weather,
+            vehicles,
+            walkers,
+            seed,
+            criteria: Criteria::default(),
+            max_steps: None,
+            vehicle: VehicleParams::default(),
+        }
     }
 }
 
@@ -160,10 +173,16 @@ impl Env {
         self.walkers = Walkers::spawn(&self.map, sc.walkers, sc.seed, &fx);
         for v in &self.traffic.vehicles {
             let pose = v.pose(&self.map);
-            self.physics.add_kinematic(BodyKind::Vehicle(v.id), pose, v.half_length, v.half_width);
+            self.physics
+                .add_kinematic(BodyKind::Vehicle(v.id), pose, v.half_length, v.half_width);
         }
         for w in &self.walkers.walkers {
-            self.physics.add_kinematic(BodyKind::Walker(w.id), w.pose, WALKER_HALF_EXTENT, WALKER_HALF_EXTENT);
+            self.physics.add_kinematic(
+                BodyKind::Walker(w.id),
+                w.pose,
+                WALKER_HALF_EXTENT,
+                WALKER_HALF_EXTENT,
+            );
         }
         self.monitor = Monitor::new(&sc.route, sc.criteria.clone());
         self.time = 0.0;
@@ -181,21 +200,33 @@ impl Env {
             self.clamped_actions += 1;
         }
         // The physics steers counter-clockwise for positive input; actions use CARLA's sign.
-        let control = Control { throttle: action.accel.max(0.0), brake: (-action.accel).max(0.0), steer: -action.steer };
+        let control = Control {
+            throttle: action.accel.max(0.0),
+            brake: (-action.accel).max(0.0),
+            steer: -action.steer,
+        };
         let fx = self.scenario.weather.effects();
         let prev = self.physics_ego();
         let vp = self.scenario.vehicle;
-        let ego_view = EgoView { pose: prev.pose, speed: prev.velocity.length(), half_length: vp.length / 2.0, half_width: vp.width / 2.0 };
+        let ego_view = EgoView {
+            pose: prev.pose,
+            speed: prev.velocity.length(),
+            half_length: vp.length / 2.0,
+            half_width: vp.width / 2.0,
+        };
         let t_next = self.time + DT;
 
         self.walkers.step(&self.map, DT);
         let walker_pos = self.walkers.positions();
-        self.traffic.step(&self.map, DT, t_next, &ego_view, &walker_pos, &fx);
+        self.traffic
+            .step(&self.map, DT, t_next, &ego_view, &walker_pos, &fx);
         for v in &self.traffic.vehicles {
-            self.physics.set_kinematic_target(BodyKind::Vehicle(v.id), v.pose(&self.map));
+            self.physics
+                .set_kinematic_target(BodyKind::Vehicle(v.id), v.pose(&self.map));
         }
         for w in &self.walkers.walkers {
-            self.physics.set_kinematic_target(BodyKind::Walker(w.id), w.pose);
+            self.physics
+                .set_kinematic_target(BodyKind::Walker(w.id), w.pose);
         }
         let contacts = self.physics.step(DT, control, fx.friction);
         self.time = t_next;
@@ -210,22 +241,48 @@ impl Env {
             })
             .collect();
         let now = self.physics_ego();
-        let sample = EgoSample { pose: now.pose, prev_pose: prev.pose, speed: now.velocity.length(), half_length: vp.length / 2.0, half_width: vp.width / 2.0 };
+        let sample = EgoSample {
+            pose: now.pose,
+            prev_pose: prev.pose,
+            speed: now.velocity.length(),
+            half_length: vp.length / 2.0,
+            half_width: vp.width / 2.0,
+            time: self.time,
+            dt: DT,
+        };
         let mut events = Vec::new();
-        let mut termination = self.monitor.observe(&self.map, &self.scenario.route, &sample, &ego_parties, self.time, DT, &mut events);
+        let mut termination = self.monitor.observe(
+            &self.map,
+            &self.scenario.route,
+            &sample,
+            &ego_parties,
+            &mut events,
+        );
         if termination.is_none() && self.scenario.max_steps.is_some_and(|m| self.steps >= m) {
             termination = Some(Termination::StepLimit);
         }
         if termination.is_some() {
             self.done = termination;
         }
-        StepResult { ego: self.ego_state(), events, termination, progress: self.monitor.progress(), time: self.time, action_clamped: clamped }
+        StepResult {
+            ego: self.ego_state(),
+            events,
+            termination,
+            progress: self.monitor.progress(),
+            time: self.time,
+            action_clamped: clamped,
+        }
     }
 
     /// The ego's current state.
     pub fn ego_state(&self) -> EgoState {
         let e = self.physics_ego();
-        EgoState { pose: e.pose, velocity: e.velocity, speed: e.velocity.length(), control: self.last_control }
+        EgoState {
+            pose: e.pose,
+            velocity: e.velocity,
+            speed: e.velocity.length(),
+            control: self.last_control,
+        }
     }
 
     fn physics_ego(&self) -> crate::physics::EgoState {
@@ -281,7 +338,14 @@ impl Env {
     pub fn state_digest(&self) -> u64 {
         let mut d = Digest::default();
         let e = self.physics_ego();
-        for x in [e.pose.pos.x, e.pose.pos.y, e.pose.yaw, e.velocity.x, e.velocity.y, self.time] {
+        for x in [
+            e.pose.pos.x,
+            e.pose.pos.y,
+            e.pose.yaw,
+            e.velocity.x,
+            e.velocity.y,
+            self.time,
+        ] {
             d.f32(x);
         }
         self.traffic.digest(&mut d);

@@ -164,6 +164,10 @@ pub struct EgoSample {
     pub half_length: f32,
     /// Half width [m].
     pub half_width: f32,
+    /// Simulation time after the step [s].
+    pub time: f32,
+    /// Step length [s].
+    pub dt: f32,
 }
 
 #[derive(Clone, Debug)]
@@ -248,8 +252,17 @@ impl Monitor {
 
     /// Route completion so far.
     pub fn progress(&self) -> Progress {
-        let completion = if self.completed { 100.0 } else { 100.0 * self.cum[self.index] / self.length.max(1e-6) };
-        Progress { completion, route_length: self.length, outside_lanes_m: self.outside_m, completed: self.completed }
+        let completion = if self.completed {
+            100.0
+        } else {
+            100.0 * self.cum[self.index] / self.length.max(1e-6)
+        };
+        Progress {
+            completion,
+            route_length: self.length,
+            outside_lanes_m: self.outside_m,
+            completed: self.completed,
+        }
     }
 
     /// Index of the furthest passed route waypoint.
@@ -257,25 +270,30 @@ impl Monitor {
         self.index
     }
 
-    /// Observes one step: the ego after it, the physics contacts that started during it and
-    /// the time `t` [s] after it. Appends events to `events` and returns a termination.
+    /// Observes one step: the ego after it (with the time) and the parties of the physics
+    /// contacts with the ego that started during it. Appends events to `events` and returns a termination.
     pub fn observe(
         &mut self,
         map: &LaneGraph,
         route: &Route,
         ego: &EgoSample,
         contacts: &[BodyKind],
-        t: f32,
-        dt: f32,
         events: &mut Vec<Infraction>,
     ) -> Option<Termination> {
+        let (t, dt) = (ego.time, ego.dt);
         let c = self.criteria.clone();
         let pos = ego.pose.pos;
-        let at = |kind, other| Infraction { kind, time: t, position: [pos.x, pos.y], other };
+        let at = |kind, other| Infraction {
+            kind,
+            time: t,
+            position: [pos.x, pos.y],
+            other,
+        };
         let events_before = events.len();
 
         // Collisions with actors.
-        self.collisions.retain(|(_, _, p)| p.distance(pos) <= c.collision_forget_distance);
+        self.collisions
+            .retain(|(_, _, p)| p.distance(pos) <= c.collision_forget_distance);
         for other in contacts {
             let party = match *other {
                 BodyKind::Vehicle(id) => Party::Vehicle(id),
@@ -283,7 +301,11 @@ impl Monitor {
                 BodyKind::Ego => continue,
             };
             if self.register_collision(party, t, pos) {
-                let kind = if matches!(party, Party::Walker(_)) { InfractionKind::CollisionWalker } else { InfractionKind::CollisionVehicle };
+                let kind = if matches!(party, Party::Walker(_)) {
+                    InfractionKind::CollisionWalker
+                } else {
+                    InfractionKind::CollisionVehicle
+                };
                 events.push(at(kind, Some(party)));
             }
         }
@@ -294,7 +316,12 @@ impl Monitor {
             Some(p) if !self.off_layout => {
                 self.off_layout = true;
                 if self.register_collision(Party::Layout, t, p) {
-                    events.push(Infraction { kind: InfractionKind::CollisionLayout, time: t, position: [p.x, p.y], other: Some(Party::Layout) });
+                    events.push(Infraction {
+                        kind: InfractionKind::CollisionLayout,
+                        time: t,
+                        position: [p.x, p.y],
+                        other: Some(Party::Layout),
+                    });
                 }
             }
             None => self.off_layout = false,
@@ -310,7 +337,11 @@ impl Monitor {
         let last = pts.len() - 1;
         let end = (self.index + c.progress_window).min(last);
         for i in (self.index + 1)..=end {
-            let fwd = if i < last { pts[i + 1] - pts[i] } else { pts[i] - pts[i - 1] };
+            let fwd = if i < last {
+                pts[i + 1] - pts[i]
+            } else {
+                pts[i] - pts[i - 1]
+            };
             if (pos - pts[i]).dot(fwd) > 0.0 {
                 self.index = i;
             }
@@ -324,11 +355,15 @@ impl Monitor {
 
         // Route deviation.
         let search_end = (self.index + 5).min(last);
-        let dist = pts[self.index..=search_end].iter().map(|p| p.distance(pos)).fold(f32::INFINITY, f32::min);
+        let dist = pts[self.index..=search_end]
+            .iter()
+            .map(|p| p.distance(pos))
+            .fold(f32::INFINITY, f32::min);
         if dist > c.off_route_distance {
             self.off_route_m += gained;
         }
-        let deviated = dist >= c.deviation_distance || self.off_route_m > c.off_route_share * self.length;
+        let deviated =
+            dist >= c.deviation_distance || self.off_route_m > c.off_route_share * self.length;
 
         // Completion.
         let share = self.cum[self.index] / self.length.max(1e-6);
@@ -355,7 +390,12 @@ impl Monitor {
             return Some(Termination::Timeout);
         }
         let collided = events[events_before..].iter().any(|e| {
-            matches!(e.kind, InfractionKind::CollisionWalker | InfractionKind::CollisionVehicle | InfractionKind::CollisionLayout)
+            matches!(
+                e.kind,
+                InfractionKind::CollisionWalker
+                    | InfractionKind::CollisionVehicle
+                    | InfractionKind::CollisionLayout
+            )
         });
         if collided && c.terminate_on_collision {
             return Some(Termination::Collision);
@@ -367,8 +407,14 @@ impl Monitor {
     fn register_collision(&mut self, party: Party, t: f32, p: Vec2) -> bool {
         let c = &self.criteria;
         let same_actor_recent = party != Party::Layout
-            && self.collisions.iter().any(|(q, when, _)| *q == party && t - when < c.collision_same_actor_seconds);
-        let near_registered = self.collisions.iter().any(|(_, _, q)| q.distance(p) < c.collision_merge_distance);
+            && self
+                .collisions
+                .iter()
+                .any(|(q, when, _)| *q == party && t - when < c.collision_same_actor_seconds);
+        let near_registered = self
+            .collisions
+            .iter()
+            .any(|(_, _, q)| q.distance(p) < c.collision_merge_distance);
         if same_actor_recent || near_registered {
             return false;
         }
@@ -377,39 +423,67 @@ impl Monitor {
     }
 
     fn outside_lanes(&self, map: &LaneGraph, pose: &Pose) -> bool {
-        let Some(hit) = map.nearest_lane(pose.pos, 30.0) else { return true };
+        let Some(hit) = map.nearest_lane(pose.pos, 30.0) else {
+            return true;
+        };
         let lane = map.lane(hit.lane);
         if hit.distance > lane.width / 2.0 + self.criteria.outside_lane_margin {
             return true;
         }
-        if lane.junction.is_some() || map.junctions.iter().any(|j| point_in_polygon(pose.pos, &j.polygon)) {
+        if lane.junction.is_some()
+            || map
+                .junctions
+                .iter()
+                .any(|j| point_in_polygon(pose.pos, &j.polygon))
+        {
             return false;
         }
         // Wrong lane: the nearest lane points against the ego and no aligned lane is as close.
-        let against = wrap_angle(lane.centre.heading_at(hit.s) - pose.yaw).abs() > 150f32.to_radians();
+        let against =
+            wrap_angle(lane.centre.heading_at(hit.s) - pose.yaw).abs() > 150f32.to_radians();
         if !against {
             return false;
         }
-        let aligned = map.nearest_lane_aligned(pose.pos, pose.yaw, 120f32.to_radians(), lane.width / 2.0 + 0.01);
+        let aligned = map.nearest_lane_aligned(
+            pose.pos,
+            pose.yaw,
+            120f32.to_radians(),
+            lane.width / 2.0 + 0.01,
+        );
         aligned.is_none()
     }
 
-    fn red_lights(&mut self, map: &LaneGraph, ego: &EgoSample, t: f32, events: &mut Vec<Infraction>) {
+    fn red_lights(
+        &mut self,
+        map: &LaneGraph,
+        ego: &EgoSample,
+        t: f32,
+        events: &mut Vec<Infraction>,
+    ) {
         let front = ego.pose.pos + ego.pose.forward() * ego.half_length;
         let prev_front = ego.prev_pose.pos + ego.prev_pose.forward() * ego.half_length;
         // Resolve a pending crossing by the connector the ego took.
         if let Some(p) = self.pending_red.as_mut() {
             p.waited += 1;
-            let lane_now = map.nearest_lane_aligned(ego.pose.pos, ego.pose.yaw, 1.0, 3.0).map(|h| h.lane);
+            let lane_now = map
+                .nearest_lane_aligned(ego.pose.pos, ego.pose.yaw, 1.0, 3.0)
+                .map(|h| h.lane);
             let lines: Vec<_> = map.stop_lines.iter().filter(|l| l.lane == p.lane).collect();
-            let taken = lines.iter().find(|l| lane_now.is_some_and(|ln| l.connectors.contains(&ln)));
+            let taken = lines
+                .iter()
+                .find(|l| lane_now.is_some_and(|ln| l.connectors.contains(&ln)));
             let decided = taken.map(|l| map.signal_state(l.signal, p.time) == LightState::Red);
             let decided = decided.or(if p.waited > 30 { Some(false) } else { None });
             if let Some(red) = decided {
                 let p = self.pending_red.take().expect("pending is set");
                 if red {
                     self.last_red_lane = Some(p.lane);
-                    events.push(Infraction { kind: InfractionKind::RedLight, time: p.time, position: [p.position.x, p.position.y], other: None });
+                    events.push(Infraction {
+                        kind: InfractionKind::RedLight,
+                        time: p.time,
+                        position: [p.position.x, p.position.y],
+                        other: None,
+                    });
                 }
             }
         }
@@ -439,18 +513,35 @@ impl Monitor {
         }
         if reds == total && reds > 0 {
             self.last_red_lane = Some(lane);
-            events.push(Infraction { kind: InfractionKind::RedLight, time: t, position: [front.x, front.y], other: None });
+            events.push(Infraction {
+                kind: InfractionKind::RedLight,
+                time: t,
+                position: [front.x, front.y],
+                other: None,
+            });
         } else if reds > 0 {
-            self.pending_red = Some(PendingRed { time: t, position: front, lane, waited: 0 });
+            self.pending_red = Some(PendingRed {
+                time: t,
+                position: front,
+                lane,
+                waited: 0,
+            });
         }
     }
 
-    fn stop_signs(&mut self, map: &LaneGraph, ego: &EgoSample, t: f32, events: &mut Vec<Infraction>) {
+    fn stop_signs(
+        &mut self,
+        map: &LaneGraph,
+        ego: &EgoSample,
+        t: f32,
+        events: &mut Vec<Infraction>,
+    ) {
         let pos = ego.pose.pos;
         let inside = map.stop_signs.iter().enumerate().find(|(_, s)| {
             let lane = map.lane(s.lane);
             point_in_polygon(pos, &s.zone)
-                && wrap_angle(lane.centre.heading_at(lane.length()) - ego.pose.yaw).abs() < std::f32::consts::FRAC_PI_2
+                && wrap_angle(lane.centre.heading_at(lane.length()) - ego.pose.yaw).abs()
+                    < std::f32::consts::FRAC_PI_2
         });
         match (self.stop_affected, inside) {
             (None, Some((i, _))) => self.stop_affected = Some((i as StopSignId, ego.speed)),
@@ -459,7 +550,12 @@ impl Monitor {
             }
             (Some((_, min_speed)), other) => {
                 if min_speed >= self.criteria.stop_speed {
-                    events.push(Infraction { kind: InfractionKind::StopSign, time: t, position: [pos.x, pos.y], other: None });
+                    events.push(Infraction {
+                        kind: InfractionKind::StopSign,
+                        time: t,
+                        position: [pos.x, pos.y],
+                        other: None,
+                    });
                 }
                 self.stop_affected = other.map(|(i, _)| (i as StopSignId, ego.speed));
             }
@@ -468,10 +564,11 @@ impl Monitor {
     }
 }
 
-/// The stop sign the ego is inside the zone of and has not yet stopped at, if any (for the BEV).
 impl Monitor {
     /// The stop sign whose zone the ego is in and where it has not stopped yet.
     pub fn pending_stop_sign(&self) -> Option<StopSignId> {
-        self.stop_affected.filter(|(_, v)| *v >= self.criteria.stop_speed).map(|(id, _)| id)
+        self.stop_affected
+            .filter(|(_, v)| *v >= self.criteria.stop_speed)
+            .map(|(id, _)| id)
     }
 }

@@ -5,11 +5,11 @@
 //! and reports CARLA-leaderboard infraction events. It has no learning code: agents live in
 //! their own crates and talk to the simulator through [`env::Env`].
 
+pub mod env;
 pub mod geom;
+pub mod infractions;
 pub mod map;
 pub mod physics;
-pub mod env;
-pub mod infractions;
 pub mod rng;
 pub mod traffic;
 pub mod walkers;

@@ -23,7 +23,13 @@ pub struct RouteFollower {
 
 impl Default for RouteFollower {
     fn default() -> Self {
-        Self { speed: 8.0, lookahead_base: 4.0, lookahead_gain: 0.6, wheelbase: 2.85, max_steer: 0.61 }
+        Self {
+            speed: 8.0,
+            lookahead_base: 4.0,
+            lookahead_gain: 0.6,
+            wheelbase: 2.85,
+            max_steer: 0.61,
+        }
     }
 }
 
@@ -47,7 +53,11 @@ impl RouteFollower {
         // Positive delta turns left; actions steer right for positive values.
         let steer = (-delta / self.max_steer).clamp(-1.0, 1.0);
         let heading_err = wrap_angle(alpha).abs();
-        let v_target = if heading_err > 0.8 { self.speed * 0.4 } else { self.speed };
+        let v_target = if heading_err > 0.8 {
+            self.speed * 0.4
+        } else {
+            self.speed
+        };
         let accel = (0.5 * (v_target - ego.speed)).clamp(-1.0, 1.0);
         Action::new(steer, accel)
     }

@@ -10,7 +10,12 @@ use glam::Vec2;
 
 /// Calls `span(row, x0, x1)` for every run of pixels whose centres lie inside `poly`
 /// (even-odd rule), clipped to a `width` × `height` grid.
-pub fn fill_polygon(poly: &[Vec2], width: usize, height: usize, mut span: impl FnMut(usize, usize, usize)) {
+pub fn fill_polygon(
+    poly: &[Vec2],
+    width: usize,
+    height: usize,
+    mut span: impl FnMut(usize, usize, usize),
+) {
     if poly.len() < 3 || width == 0 || height == 0 {
         return;
     }
@@ -60,7 +65,13 @@ pub fn thick_segment(a: Vec2, b: Vec2, thickness: f32) -> [Vec2; 4] {
 
 /// Fills a polyline drawn with `thickness`, segment by segment, with round-ish joints (each
 /// segment extended by half the thickness so that corners close).
-pub fn fill_polyline(points: &[Vec2], thickness: f32, width: usize, height: usize, mut span: impl FnMut(usize, usize, usize)) {
+pub fn fill_polyline(
+    points: &[Vec2],
+    thickness: f32,
+    width: usize,
+    height: usize,
+    mut span: impl FnMut(usize, usize, usize),
+) {
     for w in points.windows(2) {
         let d = (w[1] - w[0]).normalize_or(Vec2::X) * (thickness / 2.0);
         let quad = thick_segment(w[0] - d, w[1] + d, thickness);
@@ -82,19 +93,27 @@ pub struct Mask {
 impl Mask {
     /// An all-zero mask.
     pub fn new(width: usize, height: usize) -> Self {
-        Self { width, height, data: vec![0; width * height] }
+        Self {
+            width,
+            height,
+            data: vec![0; width * height],
+        }
     }
     /// Sets the pixels inside `poly` to `value`.
     pub fn fill_polygon(&mut self, poly: &[Vec2], value: u8) {
         let w = self.width;
         let data = &mut self.data;
-        fill_polygon(poly, w, self.height, |r, c0, c1| data[r * w + c0..r * w + c1].fill(value));
+        fill_polygon(poly, w, self.height, |r, c0, c1| {
+            data[r * w + c0..r * w + c1].fill(value)
+        });
     }
     /// Sets the pixels under a thick polyline to `value`.
     pub fn fill_polyline(&mut self, points: &[Vec2], thickness: f32, value: u8) {
         let w = self.width;
         let data = &mut self.data;
-        fill_polyline(points, thickness, w, self.height, |r, c0, c1| data[r * w + c0..r * w + c1].fill(value));
+        fill_polyline(points, thickness, w, self.height, |r, c0, c1| {
+            data[r * w + c0..r * w + c1].fill(value)
+        });
     }
     /// The pixel at (column, row).
     pub fn get(&self, col: usize, row: usize) -> u8 {
@@ -109,7 +128,15 @@ mod tests {
     #[test]
     fn square_covers_exact_pixels() {
         let mut m = Mask::new(10, 10);
-        m.fill_polygon(&[Vec2::new(2.0, 2.0), Vec2::new(5.0, 2.0), Vec2::new(5.0, 4.0), Vec2::new(2.0, 4.0)], 9);
+        m.fill_polygon(
+            &[
+                Vec2::new(2.0, 2.0),
+                Vec2::new(5.0, 2.0),
+                Vec2::new(5.0, 4.0),
+                Vec2::new(2.0, 4.0),
+            ],
+            9,
+        );
         let count = m.data.iter().filter(|&&v| v == 9).count();
         assert_eq!(count, 6);
         assert_eq!(m.get(2, 2), 9);
@@ -120,7 +147,15 @@ mod tests {
     #[test]
     fn shapes_outside_are_clipped() {
         let mut m = Mask::new(4, 4);
-        m.fill_polygon(&[Vec2::new(-5.0, -5.0), Vec2::new(20.0, -5.0), Vec2::new(20.0, 20.0), Vec2::new(-5.0, 20.0)], 1);
+        m.fill_polygon(
+            &[
+                Vec2::new(-5.0, -5.0),
+                Vec2::new(20.0, -5.0),
+                Vec2::new(20.0, 20.0),
+                Vec2::new(-5.0, 20.0),
+            ],
+            1,
+        );
         assert!(m.data.iter().all(|&v| v == 1));
         let mut m = Mask::new(4, 4);
         m.fill_polyline(&[Vec2::new(-10.0, -10.0), Vec2::new(-5.0, -10.0)], 2.0, 1);

@@ -160,7 +160,8 @@ pub fn idm_accel(d: &DriverParams, v: f32, v0: f32, obstacle: Option<(f32, f32)>
     let interaction = match obstacle {
         Some((gap, lead_speed)) => {
             let dv = v - lead_speed;
-            let s_star = d.min_gap + (v * d.time_gap + v * dv / (2.0 * (d.accel * d.decel).sqrt())).max(0.0);
+            let s_star =
+                d.min_gap + (v * d.time_gap + v * dv / (2.0 * (d.accel * d.decel).sqrt())).max(0.0);
             (s_star / gap.max(0.05)).powi(2)
         }
         None => 0.0,
@@ -171,7 +172,13 @@ pub fn idm_accel(d: &DriverParams, v: f32, v0: f32, obstacle: Option<(f32, f32)>
 impl Traffic {
     /// Spawns `count` vehicles on random lanes outside junctions, spaced apart and away from
     /// `keep_clear` (the ego's start) by at least 15 m.
-    pub fn spawn(map: &LaneGraph, count: usize, seed: u64, weather: &WeatherEffects, keep_clear: Vec2) -> Self {
+    pub fn spawn(
+        map: &LaneGraph,
+        count: usize,
+        seed: u64,
+        weather: &WeatherEffects,
+        keep_clear: Vec2,
+    ) -> Self {
         let mut spawn_rng = stream(seed, Purpose::VehicleSpawn, 0);
         let mut t = Traffic {
             vehicles: Vec::with_capacity(count),
@@ -217,23 +224,37 @@ impl Traffic {
 
     /// Advances every vehicle by `dt` [s] at simulation time `t` [s] (the time after the step).
     /// `walkers` are walker positions.
-    pub fn step(&mut self, map: &LaneGraph, dt: f32, t: f32, ego: &EgoView, walkers: &[Vec2], weather: &WeatherEffects) {
+    pub fn step(
+        &mut self,
+        map: &LaneGraph,
+        dt: f32,
+        t: f32,
+        ego: &EgoView,
+        walkers: &[Vec2],
+        weather: &WeatherEffects,
+    ) {
         self.order.clear();
-        self.order.extend(self.vehicles.iter().enumerate().map(|(i, v)| (v.lane, v.s, i as u32)));
-        self.order.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+        self.order.extend(
+            self.vehicles
+                .iter()
+                .enumerate()
+                .map(|(i, v)| (v.lane, v.s, i as u32)),
+        );
+        self.order
+            .sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
         let n = self.vehicles.len();
-        let mut accels = vec![0.0f32; n];
-        for i in 0..n {
-            let obstacle = self.obstacle_for(map, i, t, ego, walkers);
-            let v = &self.vehicles[i];
-            let v0 = map.lane(v.lane).speed_limit * v.driver.speed_factor;
-            let a = idm_accel(&v.driver, v.speed, v0, obstacle.map(|o| (o.gap, o.speed)));
-            accels[i] = a.max(-MAX_DECEL);
-        }
+        let accels: Vec<f32> = (0..n)
+            .map(|i| {
+                let obstacle = self.obstacle_for(map, i, t, ego, walkers);
+                let v = &self.vehicles[i];
+                let v0 = map.lane(v.lane).speed_limit * v.driver.speed_factor;
+                idm_accel(&v.driver, v.speed, v0, obstacle.map(|o| (o.gap, o.speed)))
+                    .max(-MAX_DECEL)
+            })
+            .collect();
         let mut respawn = Vec::new();
-        for i in 0..n {
-            let v = &mut self.vehicles[i];
-            v.speed = (v.speed + accels[i] * dt).max(0.0);
+        for (i, (v, a)) in self.vehicles.iter_mut().zip(&accels).enumerate() {
+            v.speed = (v.speed + a * dt).max(0.0);
             let before = v.lane;
             v.s += v.speed * dt;
             if v.speed < 0.1 {
@@ -297,7 +318,12 @@ impl Traffic {
                 continue;
             }
             let others_free = self.vehicles.iter().enumerate().all(|(j, v)| {
-                j == i || if v.lane == lane { (v.s - s).abs() > SPAWN_SPACING } else { v.pose(map).pos.distance(p) > SPAWN_SPACING * 0.6 }
+                j == i
+                    || if v.lane == lane {
+                        (v.s - s).abs() > SPAWN_SPACING
+                    } else {
+                        v.pose(map).pos.distance(p) > SPAWN_SPACING * 0.6
+                    }
             });
             if !others_free {
                 continue;
@@ -312,16 +338,32 @@ impl Traffic {
     }
 
     /// The nearest obstacle ahead of vehicle `i`: leaders, junction stops, the ego, walkers.
-    fn obstacle_for(&mut self, map: &LaneGraph, i: usize, t: f32, ego: &EgoView, walkers: &[Vec2]) -> Option<Obstacle> {
+    fn obstacle_for(
+        &mut self,
+        map: &LaneGraph,
+        i: usize,
+        t: f32,
+        ego: &EgoView,
+        walkers: &[Vec2],
+    ) -> Option<Obstacle> {
         let me = &self.vehicles[i];
         let lookahead = (me.speed * 4.0 + 15.0).max(35.0);
         let mut best = self.leader(map, i, lookahead);
         let pose = me.pose(map);
         // Ego in the corridor ahead.
         let local = pose.to_local(ego.pose.pos);
-        if local.x > 0.0 && local.x < lookahead && local.y.abs() < me.half_width + ego.half_width + 0.3 {
+        if local.x > 0.0
+            && local.x < lookahead
+            && local.y.abs() < me.half_width + ego.half_width + 0.3
+        {
             let ego_long = ego.speed * (ego.pose.yaw - pose.yaw).cos();
-            best = nearer(best, Some(Obstacle { gap: local.x - me.half_length - ego.half_length, speed: ego_long.max(0.0) }));
+            best = nearer(
+                best,
+                Some(Obstacle {
+                    gap: local.x - me.half_length - ego.half_length,
+                    speed: ego_long.max(0.0),
+                }),
+            );
         }
         // Walkers in the corridor ahead.
         for w in walkers {
@@ -330,7 +372,13 @@ impl Traffic {
             }
             let l = pose.to_local(*w);
             if l.x > 0.0 && l.x < 25.0 && l.y.abs() < me.half_width + 1.2 {
-                best = nearer(best, Some(Obstacle { gap: l.x - me.half_length - 1.0, speed: 0.0 }));
+                best = nearer(
+                    best,
+                    Some(Obstacle {
+                        gap: l.x - me.half_length - 1.0,
+                        speed: 0.0,
+                    }),
+                );
             }
         }
         nearer(best, self.junction_stop(map, i, t, ego))
@@ -349,7 +397,13 @@ impl Traffic {
             let min_s = if k == 0 { me.s } else { f32::NEG_INFINITY };
             if let Some((s, j)) = self.first_on_lane(lane, min_s, i) {
                 let o = &self.vehicles[j];
-                best = nearer(best, Some(Obstacle { gap: base + s - me.half_length - o.half_length, speed: o.speed }));
+                best = nearer(
+                    best,
+                    Some(Obstacle {
+                        gap: base + s - me.half_length - o.half_length,
+                        speed: o.speed,
+                    }),
+                );
             }
             // Sibling connectors: bodies overlap near the shared start.
             if map.lane(lane).junction.is_some() && (k > 0 || me.s < 8.0) {
@@ -361,7 +415,13 @@ impl Traffic {
                         if let Some((s, j)) = self.first_on_lane(sib, min_s, i) {
                             if s < 8.0 {
                                 let o = &self.vehicles[j];
-                                best = nearer(best, Some(Obstacle { gap: base + s - me.half_length - o.half_length, speed: o.speed }));
+                                best = nearer(
+                                    best,
+                                    Some(Obstacle {
+                                        gap: base + s - me.half_length - o.half_length,
+                                        speed: o.speed,
+                                    }),
+                                );
                             }
                         }
                     }
@@ -377,12 +437,24 @@ impl Traffic {
 
     /// The first vehicle on `lane` with s > `min_s`, other than `skip`.
     fn first_on_lane(&self, lane: LaneId, min_s: f32, skip: usize) -> Option<(f32, usize)> {
-        let start = self.order.partition_point(|e| e.0 < lane || (e.0 == lane && e.1 <= min_s));
-        self.order[start..].iter().take_while(|e| e.0 == lane).find(|e| e.2 as usize != skip).map(|e| (e.1, e.2 as usize))
+        let start = self
+            .order
+            .partition_point(|e| e.0 < lane || (e.0 == lane && e.1 <= min_s));
+        self.order[start..]
+            .iter()
+            .take_while(|e| e.0 == lane)
+            .find(|e| e.2 as usize != skip)
+            .map(|e| (e.1, e.2 as usize))
     }
 
     /// A stop point at the end of vehicle `i`'s lane when it may not enter the junction.
-    fn junction_stop(&mut self, map: &LaneGraph, i: usize, t: f32, ego: &EgoView) -> Option<Obstacle> {
+    fn junction_stop(
+        &mut self,
+        map: &LaneGraph,
+        i: usize,
+        t: f32,
+        ego: &EgoView,
+    ) -> Option<Obstacle> {
         let me = &self.vehicles[i];
         let lane = map.lane(me.lane);
         if lane.junction.is_some() || me.reserved {
@@ -396,11 +468,16 @@ impl Traffic {
         if to_line > decide_at.max(12.0) {
             return None;
         }
-        let stop = Some(Obstacle { gap: to_line + 0.3, speed: 0.0 });
+        let stop = Some(Obstacle {
+            gap: to_line + 0.3,
+            speed: 0.0,
+        });
         if let Some(sig) = connector.signal {
             match map.signal_state(sig, t) {
                 LightState::Red => return stop,
-                LightState::Yellow if to_line > me.speed * me.speed / (2.0 * YELLOW_STOP_DECEL) => return stop,
+                LightState::Yellow if to_line > me.speed * me.speed / (2.0 * YELLOW_STOP_DECEL) => {
+                    return stop
+                }
                 _ => {}
             }
         }
@@ -427,7 +504,12 @@ impl Traffic {
                 return false;
             }
             let oc = map.lane(other);
-            if conn.yields && !oc.yields && oc.signal.is_none_or(|s| !map.signal_state(s, t).must_stop()) {
+            if conn.yields
+                && !oc.yields
+                && oc
+                    .signal
+                    .is_none_or(|s| !map.signal_state(s, t).must_stop())
+            {
                 // Priority traffic approaching the conflicting connector soon.
                 let approaching = self.vehicles.iter().enumerate().any(|(j, v)| {
                     j != i && v.path.first() == Some(&other) && {
@@ -441,7 +523,10 @@ impl Traffic {
             }
             // The ego on or next to a conflicting connector.
             let hit = oc.centre.project(ego.pose.pos);
-            if hit.distance < oc.width / 2.0 + ego.half_width && hit.s > 0.5 && hit.s < oc.length() - 0.5 {
+            if hit.distance < oc.width / 2.0 + ego.half_width
+                && hit.s > 0.5
+                && hit.s < oc.length() - 0.5
+            {
                 return false;
             }
         }
@@ -480,11 +565,25 @@ impl Traffic {
 
 /// Lanes where vehicles may spawn: outside junctions, not ending at a dead end.
 fn spawn_lanes(map: &LaneGraph) -> Vec<LaneId> {
-    (0..map.lanes.len() as LaneId).filter(|&l| map.lane(l).junction.is_none() && !map.lane(l).successors.is_empty()).collect()
+    (0..map.lanes.len() as LaneId)
+        .filter(|&l| map.lane(l).junction.is_none() && !map.lane(l).successors.is_empty())
+        .collect()
 }
 
-fn new_vehicle(map: &LaneGraph, id: u32, generation: u32, lane: LaneId, s: f32, seed: u64, weather: &WeatherEffects) -> Vehicle {
-    let mut rng = stream(seed, Purpose::Vehicle, ((generation as u64) << 32) | id as u64);
+fn new_vehicle(
+    map: &LaneGraph,
+    id: u32,
+    generation: u32,
+    lane: LaneId,
+    s: f32,
+    seed: u64,
+    weather: &WeatherEffects,
+) -> Vehicle {
+    let mut rng = stream(
+        seed,
+        Purpose::Vehicle,
+        ((generation as u64) << 32) | id as u64,
+    );
     let driver = DriverParams {
         accel: rng.random_range(1.6..2.4),
         decel: 3.0,

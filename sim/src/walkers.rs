@@ -80,8 +80,14 @@ impl Walkers {
             return out;
         }
         let mut spawn_rng = stream(seed, Purpose::WalkerSpawn, 0);
-        let sidewalks: Vec<u32> = (0..map.walk_paths.len() as u32).filter(|&p| !map.walk_paths[p as usize].crossing).collect();
-        let pool = if sidewalks.is_empty() { (0..map.walk_paths.len() as u32).collect() } else { sidewalks };
+        let sidewalks: Vec<u32> = (0..map.walk_paths.len() as u32)
+            .filter(|&p| !map.walk_paths[p as usize].crossing)
+            .collect();
+        let pool = if sidewalks.is_empty() {
+            (0..map.walk_paths.len() as u32).collect()
+        } else {
+            sidewalks
+        };
         for id in 0..count as u32 {
             let path = pool[spawn_rng.random_range(0..pool.len())];
             let wp = &map.walk_paths[path as usize];
@@ -91,7 +97,15 @@ impl Walkers {
             let lateral = rng.random_range(-0.3..0.3) * wp.width;
             let speed = rng.random_range(1.0..1.6) * weather.walker_speed_factor;
             let jaywalker = rng.random::<f32>() < JAYWALKER_SHARE;
-            let mut w = Walker { id, mode: WalkerMode::OnPath { path, s, dir }, lateral, speed, jaywalker, pose: Pose::default(), rng };
+            let mut w = Walker {
+                id,
+                mode: WalkerMode::OnPath { path, s, dir },
+                lateral,
+                speed,
+                jaywalker,
+                pose: Pose::default(),
+                rng,
+            };
             w.pose = pose_of(map, &w);
             out.walkers.push(w);
         }
@@ -127,7 +141,11 @@ fn pose_of(map: &LaneGraph, w: &Walker) -> Pose {
         WalkerMode::OnPath { path, s, dir } => {
             let line = &map.walk_paths[path as usize].line;
             let base = line.pose_at(s);
-            let yaw = if dir > 0.0 { base.yaw } else { base.yaw + std::f32::consts::PI };
+            let yaw = if dir > 0.0 {
+                base.yaw
+            } else {
+                base.yaw + std::f32::consts::PI
+            };
             Pose::new(base.pos + base.left() * w.lateral, yaw)
         }
         WalkerMode::Jaywalking { from, to, progress } => {
@@ -151,21 +169,37 @@ fn step_walker(map: &LaneGraph, w: &mut Walker, dt: f32) {
                 let side = match map.nearest_lane(here.pos, 10.0) {
                     Some(h) => {
                         let lp = map.lane(h.lane).centre.point_at(h.s);
-                        if (lp - here.pos).dot(left) >= 0.0 { 1.0 } else { -1.0 }
+                        if (lp - here.pos).dot(left) >= 0.0 {
+                            1.0
+                        } else {
+                            -1.0
+                        }
                     }
                     None => 1.0,
                 };
                 let to = here.pos + left * side * JAYWALK_SPAN;
-                w.mode = WalkerMode::Jaywalking { from: here.pos, to, progress: 0.0 };
+                w.mode = WalkerMode::Jaywalking {
+                    from: here.pos,
+                    to,
+                    progress: 0.0,
+                };
                 return;
             }
             let mut ns = s + dir * step;
             let len = wp.line.length();
             if ns < 0.0 || ns > len {
-                let at_end = if ns > len { wp.line.points()[wp.line.points().len() - 1] } else { wp.line.points()[0] };
+                let at_end = if ns > len {
+                    wp.line.points()[wp.line.points().len() - 1]
+                } else {
+                    wp.line.points()[0]
+                };
                 let links = &wp.links;
                 if links.is_empty() {
-                    w.mode = WalkerMode::OnPath { path, s: ns.clamp(0.0, len), dir: -dir };
+                    w.mode = WalkerMode::OnPath {
+                        path,
+                        s: ns.clamp(0.0, len),
+                        dir: -dir,
+                    };
                     return;
                 }
                 let next = links[w.rng.random_range(0..links.len())];
@@ -174,10 +208,18 @@ fn step_walker(map: &LaneGraph, w: &mut Walker, dt: f32) {
                 let p1 = nl.points()[nl.points().len() - 1];
                 if p0.distance(at_end) <= p1.distance(at_end) {
                     ns = 0.0;
-                    w.mode = WalkerMode::OnPath { path: next, s: ns, dir: 1.0 };
+                    w.mode = WalkerMode::OnPath {
+                        path: next,
+                        s: ns,
+                        dir: 1.0,
+                    };
                 } else {
                     ns = nl.length();
-                    w.mode = WalkerMode::OnPath { path: next, s: ns, dir: -1.0 };
+                    w.mode = WalkerMode::OnPath {
+                        path: next,
+                        s: ns,
+                        dir: -1.0,
+                    };
                 }
                 return;
             }
@@ -195,9 +237,17 @@ fn step_walker(map: &LaneGraph, w: &mut Walker, dt: f32) {
                         best = (pr.distance, i as u32, pr.s);
                     }
                 }
-                w.mode = WalkerMode::OnPath { path: best.1, s: best.2, dir: if w.rng.random_bool(0.5) { 1.0 } else { -1.0 } };
+                w.mode = WalkerMode::OnPath {
+                    path: best.1,
+                    s: best.2,
+                    dir: if w.rng.random_bool(0.5) { 1.0 } else { -1.0 },
+                };
             } else {
-                w.mode = WalkerMode::Jaywalking { from, to, progress: np };
+                w.mode = WalkerMode::Jaywalking {
+                    from,
+                    to,
+                    progress: np,
+                };
             }
         }
     }

@@ -43,7 +43,12 @@ pub struct WeatherEffects {
 
 impl Weather {
     /// The four training weathers of the paper.
-    pub const TRAINING: [Weather; 4] = [Weather::ClearNoon, Weather::WetNoon, Weather::HardRainNoon, Weather::ClearSunset];
+    pub const TRAINING: [Weather; 4] = [
+        Weather::ClearNoon,
+        Weather::WetNoon,
+        Weather::HardRainNoon,
+        Weather::ClearSunset,
+    ];
     /// The unseen weathers used in the test town.
     pub const TEST: [Weather; 2] = [Weather::SoftRainSunset, Weather::WetSunset];
     /// Every preset.
@@ -66,11 +71,18 @@ impl Weather {
             Weather::SoftRainSunset => (0.7, 0.9, 1.25, 1.1),
             Weather::HardRainNoon | Weather::HardRainSunset => (0.55, 0.8, 1.5, 1.2),
         };
-        WeatherEffects { friction, speed_factor, gap_factor, walker_speed_factor }
+        WeatherEffects {
+            friction,
+            speed_factor,
+            gap_factor,
+            walker_speed_factor,
+        }
     }
 
     /// Parses a CARLA-style name (`ClearNoon`, case-insensitive).
     pub fn parse(name: &str) -> Option<Weather> {
-        Self::ALL.into_iter().find(|w| format!("{w:?}").eq_ignore_ascii_case(name))
+        Self::ALL
+            .into_iter()
+            .find(|w| format!("{w:?}").eq_ignore_ascii_case(name))
     }
 }
