@@ -1,0 +1,179 @@
+//! The environment on a hand-built ring road: routes complete, actions are sanitised,
+//! infractions fire with the leaderboard's rules.
+
+use std::sync::Arc;
+
+use glam::Vec2;
+use sim::geom::Polyline;
+use sim::infractions::{InfractionKind, Termination};
+use sim::map::{BoundaryKind, Lane, LaneGraph, MapParts};
+use sim::pilot::RouteFollower;
+use sim::weather::Weather;
+use sim::{Action, Env, Scenario};
+
+/// A counter-clockwise two-lane ring of radius ~80 m, each lane cut in two halves.
+fn ring() -> LaneGraph {
+    let arc = |r: f32, a0: f32, a1: f32| {
+        let n = 120;
+        Polyline::new((0..=n).map(|k| {
+            let a = a0 + (a1 - a0) * k as f32 / n as f32;
+            Vec2::new(r * a.cos(), r * a.sin())
+        }).collect()).expect("arc")
+    };
+    let pi = std::f32::consts::PI;
+    let mk = |name: &str, line: Polyline, succ: u32, left: Option<u32>, right: Option<u32>| Lane {
+        name: name.into(),
+        centre: line,
+        width: 3.5,
+        left_boundary: if left.is_some() { BoundaryKind::Broken } else { BoundaryKind::Solid },
+        right_boundary: if right.is_some() { BoundaryKind::Broken } else { BoundaryKind::Solid },
+        speed_limit: 12.0,
+        successors: vec![succ],
+        predecessors: vec![],
+        left_neighbour: left,
+        right_neighbour: right,
+        junction: None,
+        signal: None,
+        yields: false,
+        stop_sign: None,
+        conflicts: vec![],
+    };
+    // Counter-clockwise travel: the right side is the outside. Outer lane r = 81.75, inner 78.25.
+    let lanes = vec![
+        mk("outer:a", arc(81.75, 0.0, pi), 1, Some(2), None),
+        mk("outer:b", arc(81.75, pi, 2.0 * pi), 0, Some(3), None),
+        mk("inner:a", arc(78.25, 0.0, pi), 3, None, Some(0)),
+        mk("inner:b", arc(78.25, pi, 2.0 * pi), 2, None, Some(1)),
+    ];
+    LaneGraph::build(MapParts { name: "ring".into(), lanes, ..Default::default() }).expect("ring builds")
+}
+
+fn scenario(map: &LaneGraph, vehicles: usize, seed: u64) -> Scenario {
+    // From the east, counter-clockwise (heading north), three quarters of the way round.
+    let route = map.plan_route(Vec2::new(81.75, 1.0), std::f32::consts::FRAC_PI_2, Vec2::new(0.0, -81.75)).expect("plans");
+    Scenario::new(route, Weather::ClearNoon, vehicles, 0, seed)
+}
+
+#[test]
+fn follower_completes_the_route_without_infractions() {
+    let map = Arc::new(ring());
+    let sc = scenario(&map, 0, 1);
+    let len = sc.route.length();
+    assert!((len - 81.75 * 1.5 * std::f32::consts::PI).abs() < 3.0, "route length {len}");
+    let mut env = Env::new(map, sc);
+    let follower = RouteFollower::default();
+    let mut events = Vec::new();
+    let mut end = None;
+    for _ in 0..2000 {
+        let a = follower.act(&env.scenario().route, env.monitor().route_index(), &env.ego_state());
+        let r = env.step(a);
+        events.extend(r.events);
+        if let Some(t) = r.termination {
+            end = Some((t, r.progress));
+            break;
+        }
+    }
+    let (t, progress) = end.expect("the route ends");
+    assert_eq!(t, Termination::Completed);
+    assert_eq!(progress.completion, 100.0);
+    assert!(events.is_empty(), "no infractions on an empty ring: {events:?}");
+    assert_eq!(progress.outside_lanes_m, 0.0);
+}
+
+#[test]
+fn bad_actions_are_clamped_and_counted() {
+    let map = Arc::new(ring());
+    let mut env = Env::new(map, scenario(&map_clone(), 0, 2));
+    for a in [Action::new(f32::NAN, 0.5), Action::new(0.0, f32::INFINITY), Action::new(-7.0, 0.2), Action::new(0.1, 0.3)] {
+        let r = env.step(a);
+        assert!(r.ego.pose.pos.is_finite() && r.ego.velocity.is_finite());
+    }
+    assert_eq!(env.clamped_actions(), 3);
+    let (a, changed) = Action::new(f32::NEG_INFINITY, f32::NAN).sanitised();
+    assert!(changed);
+    assert_eq!(a, Action::new(-1.0, 0.0));
+}
+
+fn map_clone() -> LaneGraph {
+    ring()
+}
+
+#[test]
+fn standing_still_ends_as_blocked_and_timeout_is_set_by_length() {
+    let map = Arc::new(ring());
+    let mut sc = scenario(&map, 0, 3);
+    sc.criteria.blocked_seconds = 5.0;
+    let mut env = Env::new(map.clone(), sc);
+    let mut last = None;
+    for _ in 0..100 {
+        let r = env.step(Action::new(0.0, -1.0));
+        if r.termination.is_some() {
+            last = Some((r.termination.unwrap(), r.events));
+            break;
+        }
+    }
+    let (t, events) = last.expect("blocked within 10 s");
+    assert_eq!(t, Termination::Blocked);
+    assert_eq!(events.len(), 1);
+    assert_eq!(events[0].kind, InfractionKind::AgentBlocked);
+    assert!((env.time() - 5.1).abs() < 0.01, "blocked after 5 s standing, at {}", env.time());
+
+    // Timeout: 0.8 s/m × length + 5 s, floored; with blocking disabled.
+    let mut sc = scenario(&map, 0, 3);
+    sc.criteria.blocked_seconds = f32::INFINITY;
+    let expected = (0.8 * sc.route.length() + 5.0).floor();
+    let mut env = Env::new(map, sc);
+    let t = loop {
+        let r = env.step(Action::new(0.0, -1.0));
+        if let Some(t) = r.termination {
+            break t;
+        }
+    };
+    assert_eq!(t, Termination::Timeout);
+    assert!(env.time() > expected && env.time() < expected + 0.15, "timeout at {} for {expected}", env.time());
+}
+
+#[test]
+fn leaving_the_road_is_a_layout_collision_and_deviation_ends_the_route() {
+    let map = Arc::new(ring());
+    let mut env = Env::new(map, scenario(&ring(), 0, 4));
+    // Drive straight north off the ring (the route curves left).
+    let mut kinds = Vec::new();
+    let mut end = None;
+    for _ in 0..600 {
+        let r = env.step(Action::new(0.0, 0.6));
+        kinds.extend(r.events.iter().map(|e| e.kind));
+        if let Some(t) = r.termination {
+            end = Some(t);
+            break;
+        }
+    }
+    assert_eq!(kinds.iter().filter(|k| **k == InfractionKind::CollisionLayout).count(), 1, "{kinds:?}");
+    assert_eq!(end, Some(Termination::RouteDeviation));
+    assert_eq!(*kinds.last().unwrap(), InfractionKind::RouteDeviation);
+}
+
+#[test]
+fn reset_and_recreate_give_the_same_episode() {
+    let map = Arc::new(ring());
+    let run = |env: &mut Env| {
+        let f = RouteFollower::default();
+        (0..300)
+            .map(|_| {
+                let a = f.act(&env.scenario().route, env.monitor().route_index(), &env.ego_state());
+                env.step(a);
+                env.state_digest()
+            })
+            .collect::<Vec<u64>>()
+    };
+    let mut env = Env::new(map.clone(), scenario(&map, 12, 5));
+    let first = run(&mut env);
+    env.reset();
+    let again = run(&mut env);
+    let mut fresh = Env::new(map.clone(), scenario(&map, 12, 5));
+    let recreated = run(&mut fresh);
+    assert_eq!(first, again);
+    assert_eq!(first, recreated);
+    let mut other = Env::new(map.clone(), scenario(&map, 12, 6));
+    assert_ne!(first, run(&mut other), "another seed gives another episode");
+}
