@@ -10,6 +10,7 @@
 pub mod index;
 pub mod route;
 pub mod signals;
+pub mod sumo;
 pub mod town;
 
 use glam::Vec2;
