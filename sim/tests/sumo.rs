@@ -31,7 +31,11 @@ fn tiny_net_imports_exactly() {
     assert_eq!(g.name, "tiny_tl");
     // 2 + 2 driving lanes on the edges, 2 connectors; the sidewalk is no driving lane.
     assert_eq!(g.lanes.len(), 6);
-    assert_eq!(g.junctions.len(), 1, "dead ends without internal lanes need no entry");
+    assert_eq!(
+        g.junctions.len(),
+        1,
+        "dead ends without internal lanes need no entry"
+    );
     assert_eq!(g.light_groups.len(), 1);
     assert_eq!(g.stop_lines.len(), 2);
     assert!(g.stop_signs.is_empty());
@@ -48,7 +52,10 @@ fn tiny_net_imports_exactly() {
     assert_eq!(g.lane(out1).width, 3.0);
     assert!((g.lane(out0).speed_limit - 11.11).abs() < 1e-5);
     assert_eq!(l1.left_neighbour, Some(in2));
-    assert_eq!(l1.right_neighbour, None, "the sidewalk is no lane-change target");
+    assert_eq!(
+        l1.right_neighbour, None,
+        "the sidewalk is no lane-change target"
+    );
     assert_eq!(l1.right_boundary, BoundaryKind::Solid);
     assert_eq!(l1.left_boundary, BoundaryKind::Broken);
     assert_eq!(g.lane(in2).right_neighbour, Some(in1));
@@ -81,7 +88,10 @@ fn tiny_net_imports_exactly() {
     assert_eq!(lg.phases[0].states, vec![LightState::Green; 2]);
     assert_eq!(lg.phases[1].states, vec![LightState::Yellow; 2]);
     assert_eq!(lg.phases[2].states, vec![LightState::Red; 2]);
-    assert_eq!(g.signal_state(SignalLink { group: 0, link: 1 }, 26.0), LightState::Yellow);
+    assert_eq!(
+        g.signal_state(SignalLink { group: 0, link: 1 }, 26.0),
+        LightState::Yellow
+    );
 
     // Stop lines across the incoming lanes' ends.
     let sl = g.stop_lines.iter().find(|s| s.lane == in1).unwrap();
@@ -114,7 +124,10 @@ fn truncated_xml_is_a_syntax_error() {
     let err = parse_net(half, TINY_NAME).unwrap_err();
     assert!(matches!(err, SumoError::Xml { .. }), "{err:?}");
     let msg = err.to_string();
-    assert!(msg.contains(TINY_NAME) && msg.contains("XML syntax error at line"), "{msg}");
+    assert!(
+        msg.contains(TINY_NAME) && msg.contains("XML syntax error at line"),
+        "{msg}"
+    );
     // Every prefix fails cleanly, none panics.
     for cut in (0..TINY.len() - 10).step_by(97) {
         assert!(parse_net(&TINY[..cut], TINY_NAME).is_err());
@@ -123,10 +136,7 @@ fn truncated_xml_is_a_syntax_error() {
 
 #[test]
 fn one_point_normal_lane_is_rejected() {
-    let xml = TINY.replace(
-        r#"shape="0.00,-1.75 50.00,-1.75""#,
-        r#"shape="0.00,-1.75""#,
-    );
+    let xml = TINY.replace(r#"shape="0.00,-1.75 50.00,-1.75""#, r#"shape="0.00,-1.75""#);
     expect_invalid(&xml, &["lane 'in_1'", "shape has 1 point"]);
 }
 
@@ -138,7 +148,10 @@ fn unknown_edge_in_connection_is_rejected() {
     );
     expect_invalid(
         &xml,
-        &["connection from 'in' to 'nowhere'", "unknown edge 'nowhere'"],
+        &[
+            "connection from 'in' to 'nowhere'",
+            "unknown edge 'nowhere'",
+        ],
     );
 }
 
@@ -151,7 +164,10 @@ fn non_numeric_speed_is_rejected() {
 #[test]
 fn other_bad_references_are_rejected() {
     let xml = TINY.replacen(r#"tl="C""#, r#"tl="X""#, 1);
-    expect_invalid(&xml, &["connection from 'in' to 'out'", "unknown tlLogic 'X'"]);
+    expect_invalid(
+        &xml,
+        &["connection from 'in' to 'out'", "unknown tlLogic 'X'"],
+    );
     let xml = TINY.replacen(r#"via=":C_0_0""#, r#"via=":C_9_0""#, 1);
     expect_invalid(&xml, &["unknown lane ':C_9_0'"]);
     let xml = TINY.replacen(r#"state="GG""#, r#"state="GQ""#, 1);
@@ -186,7 +202,11 @@ fn carla_towns() -> Vec<(String, PathBuf)> {
         .unwrap()
         .filter_map(|e| {
             let p = e.ok()?.path();
-            let name = p.file_name()?.to_str()?.strip_suffix(".net.xml")?.to_string();
+            let name = p
+                .file_name()?
+                .to_str()?
+                .strip_suffix(".net.xml")?
+                .to_string();
             Some((name, p))
         })
         .collect();
@@ -255,7 +275,12 @@ fn reachable(g: &LaneGraph, from: LaneId) -> Vec<bool> {
     while let Some(l) = queue.pop_front() {
         let lane = g.lane(l);
         let nbs = [lane.left_neighbour, lane.right_neighbour];
-        for n in lane.successors.iter().copied().chain(nbs.into_iter().flatten()) {
+        for n in lane
+            .successors
+            .iter()
+            .copied()
+            .chain(nbs.into_iter().flatten())
+        {
             if !seen[n as usize] {
                 seen[n as usize] = true;
                 queue.push_back(n);
@@ -358,4 +383,16 @@ fn carla_drivable_area() {
     }
     println!("{name}: {off_road} points 30 m off road checked");
     assert!(off_road > 50);
+}
+
+#[test]
+fn zero_length_route_at_a_lane_end_does_not_panic() {
+    let g = parse_net(TINY, TINY_NAME).unwrap();
+    let (in1, c0) = (lane_by_name(&g, "in_1"), lane_by_name(&g, ":C_0_0"));
+    // From the very end of a lane to the very start of its successor: the same point.
+    let r = g.plan_between(in1, 50.0, c0, 0.0).unwrap();
+    assert_eq!(r.steps.len(), 2);
+    assert!(r.length() > 0.0);
+    let r = g.plan_between(in1, 50.0, in1, 50.0).unwrap();
+    assert_eq!(r.steps.len(), 1);
 }

@@ -289,10 +289,11 @@ impl LaneGraph {
             }
         }
         let raw = Polyline::new(pts.clone()).unwrap_or_else(|| {
-            // A route shorter than a few centimetres: keep one metre of its lane.
+            // A route shorter than a few centimetres: keep (up to) one metre of its first lane,
+            // ending no later than the lane's end, which may be where the route starts.
             let c = &self.lane(steps[0].lane).centre;
-            Polyline::new(vec![c.point_at(s_from), c.point_at(s_from + 1.0)])
-                .expect("lanes are longer than a metre")
+            let s = s_from.min(c.length() - 1.0).max(0.0);
+            c.slice(s, s + 1.0).unwrap_or_else(|| c.clone())
         });
         let line = Polyline::new(raw.resample(1.0)).unwrap_or(raw);
         Route { steps, line }

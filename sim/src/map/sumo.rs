@@ -253,10 +253,7 @@ fn parse_shape(v: &str) -> Result<Vec<Vec2>, String> {
 
 /// Whether a SUMO permission pair lets passenger cars use a lane.
 fn allows_passenger(allow: Option<&str>, disallow: Option<&str>) -> Option<bool> {
-    let names = |s: &str| {
-        s.split_whitespace()
-            .any(|c| c == "passenger" || c == "all")
-    };
+    let names = |s: &str| s.split_whitespace().any(|c| c == "passenger" || c == "all");
     match (allow, disallow) {
         (Some(a), _) => Some(names(a)),
         (None, Some(d)) => Some(!names(d)),
@@ -652,10 +649,10 @@ impl<'a> Importer<'a> {
         el: &str,
         role: &str,
     ) -> Result<Option<usize>, SumoError> {
-        let lanes = self
-            .edges
-            .get(edge)
-            .ok_or_else(|| self.cx.err(el, format!("{role} refers to unknown edge '{edge}'")))?;
+        let lanes = self.edges.get(edge).ok_or_else(|| {
+            self.cx
+                .err(el, format!("{role} refers to unknown edge '{edge}'"))
+        })?;
         let id = lanes.get(index).copied().flatten().ok_or_else(|| {
             self.cx.err(
                 el,
@@ -853,7 +850,10 @@ mod tests {
         assert_eq!(allows_passenger(Some("pedestrian"), None), Some(false));
         assert_eq!(allows_passenger(None, Some("pedestrian tram")), Some(true));
         assert_eq!(allows_passenger(None, Some("all")), Some(false));
-        assert_eq!(allows_passenger(Some("emergency authority"), None), Some(false));
+        assert_eq!(
+            allows_passenger(Some("emergency authority"), None),
+            Some(false)
+        );
         assert_eq!(town_name("../maps/Town03.net.xml"), "Town03");
         assert_eq!(
             parse_shape("1,2 3.5,4,0.1").unwrap(),
