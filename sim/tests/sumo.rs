@@ -222,8 +222,10 @@ fn carla_towns_load() {
         let dt = t0.elapsed();
         let connectors = g.lanes.iter().filter(|l| l.junction.is_some()).count();
         let signalled = g.lanes.iter().filter(|l| l.signal.is_some()).count();
+        let tiny = g.lanes.iter().filter(|l| l.length() <= 0.1001).count();
         println!(
-            "{name}: {} lanes ({connectors} connectors, {signalled} signalled), {} junctions, \
+            "{name}: {} lanes ({connectors} connectors, {signalled} signalled, {tiny} ≤ 0.1 m), \
+             {} junctions, \
              {} light groups, {} stop lines, {} stop signs, {} walk paths, {:.0} m of road, \
              loaded in {:.1} ms",
             g.lanes.len(),
