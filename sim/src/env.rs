@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::geom::Pose;
 use crate::infractions::{Criteria, EgoSample, Infraction, Monitor, Progress, Termination};
 use crate::map::{LaneGraph, Route};
-use crate::physics::{BodyKind, Control, Physics, PhysicsParams, VehicleParams};
+use crate::physics::{BodyKind, Contact, Control, Physics, PhysicsParams, VehicleParams};
 use crate::rng::Digest;
 use crate::traffic::{EgoView, Traffic};
 use crate::walkers::{Walkers, WALKER_HALF_EXTENT};
@@ -138,6 +138,17 @@ pub struct Env {
     clamped_actions: u32,
     last_control: Control,
     done: Option<Termination>,
+    background: BackgroundContacts,
+    last_contacts: Vec<Contact>,
+}
+
+/// Contacts among background actors since reset (the ego's are infractions instead).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BackgroundContacts {
+    /// Vehicle–vehicle contacts.
+    pub vehicle_vehicle: u32,
+    /// Vehicle–walker contacts.
+    pub vehicle_walker: u32,
 }
 
 impl Env {
@@ -157,6 +168,8 @@ impl Env {
             clamped_actions: 0,
             last_control: Control::default(),
             done: None,
+            background: BackgroundContacts::default(),
+            last_contacts: Vec::new(),
         };
         env.reset();
         env
@@ -190,6 +203,7 @@ impl Env {
         self.clamped_actions = 0;
         self.last_control = Control::default();
         self.done = None;
+        self.background = BackgroundContacts::default();
         self.ego_state()
     }
 
@@ -214,7 +228,8 @@ impl Env {
             half_length: vp.length / 2.0,
             half_width: vp.width / 2.0,
         };
-        let t_next = self.time + DT;
+        // Time from the step count, so it never drifts by accumulated rounding.
+        let t_next = (self.steps + 1) as f32 * DT;
 
         self.walkers.step(&self.map, DT);
         let walker_pos = self.walkers.positions();
@@ -233,6 +248,15 @@ impl Env {
         self.steps += 1;
         self.last_control = control;
 
+        for c in &contacts {
+            match (c.a, c.b) {
+                (BodyKind::Vehicle(_), BodyKind::Vehicle(_)) => self.background.vehicle_vehicle += 1,
+                (BodyKind::Vehicle(_), BodyKind::Walker(_)) | (BodyKind::Walker(_), BodyKind::Vehicle(_)) => {
+                    self.background.vehicle_walker += 1
+                }
+                _ => {}
+            }
+        }
         let ego_parties: Vec<BodyKind> = contacts
             .iter()
             .filter_map(|c| match (c.a, c.b) {
@@ -240,6 +264,7 @@ impl Env {
                 _ => None,
             })
             .collect();
+        self.last_contacts = contacts;
         let now = self.physics_ego();
         let sample = EgoSample {
             pose: now.pose,
@@ -327,6 +352,16 @@ impl Env {
     /// Actions that had to be clamped since reset.
     pub fn clamped_actions(&self) -> u32 {
         self.clamped_actions
+    }
+
+    /// Contacts among background actors since reset.
+    pub fn background_contacts(&self) -> BackgroundContacts {
+        self.background
+    }
+
+    /// Every physics contact that started in the last step, background ones included.
+    pub fn last_contacts(&self) -> &[Contact] {
+        &self.last_contacts
     }
 
     /// Why the episode ended, once it has.

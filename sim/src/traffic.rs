@@ -122,7 +122,7 @@ pub struct TrafficStats {
     pub respawned_stuck: u32,
     /// Vehicles respawned because their path ended.
     pub respawned_dead_end: u32,
-    /// Times a background vehicle entered a connector whose light was red.
+    /// Times a background vehicle's front crossed a stop line on red.
     pub red_light_runs: u32,
 }
 
@@ -199,7 +199,11 @@ impl Traffic {
             if len < 8.0 {
                 continue;
             }
-            let s = spawn_rng.random_range(3.0..(len - 3.0));
+            if len < 16.0 {
+                continue;
+            }
+            // Not near the lane's end, where a light may already be red.
+            let s = spawn_rng.random_range(3.0..(len - 10.0));
             let p = map.lane(lane).centre.point_at(s);
             if p.distance(keep_clear) < 15.0 || !t.is_free(map, lane, s, p) {
                 continue;
@@ -256,7 +260,17 @@ impl Traffic {
         for (i, (v, a)) in self.vehicles.iter_mut().zip(&accels).enumerate() {
             v.speed = (v.speed + a * dt).max(0.0);
             let before = v.lane;
+            let front_before = v.s + v.half_length;
             v.s += v.speed * dt;
+            // A red-light run: the front crosses the end of an approach lane on red.
+            let before_len = map.lane(before).length();
+            if map.lane(before).junction.is_none() && front_before <= before_len && v.s + v.half_length > before_len {
+                let signal = v.path.first().and_then(|c| map.lane(*c).signal);
+                if signal.is_some_and(|sig| map.signal_state(sig, t) == LightState::Red) {
+                    if std::env::var("SIM_DEBUG").is_ok() { eprintln!("RED RUN t {t} v#{} lane {} s {} speed {} res {} gen {} front_before {front_before} len {before_len} state_prev {:?}", v.id, map.lane(before).name, v.s, v.speed, v.reserved, v.generation, map.signal_state(signal.unwrap(), t - dt)); }
+                    self.stats.red_light_runs += 1;
+                }
+            }
             if v.speed < 0.1 {
                 v.stuck_for += dt;
                 if map.lane(v.lane).stop_sign.is_some() && map.lane(v.lane).length() - v.s < 8.0 {
@@ -273,11 +287,6 @@ impl Traffic {
                     break;
                 }
                 let next = v.path.remove(0);
-                if let Some(sig) = map.lane(next).signal {
-                    if map.signal_state(sig, t) == LightState::Red {
-                        self.stats.red_light_runs += 1;
-                    }
-                }
                 v.lane = next;
                 v.s = overflow;
                 v.reserved = false;
@@ -312,7 +321,10 @@ impl Traffic {
             if len < 8.0 {
                 continue;
             }
-            let s = self.respawn_rng.random_range(3.0..(len - 3.0));
+            if len < 16.0 {
+                continue;
+            }
+            let s = self.respawn_rng.random_range(3.0..(len - 10.0));
             let p = map.lane(lane).centre.point_at(s);
             if p.distance(ego) < RESPAWN_MIN_DISTANCE {
                 continue;
@@ -456,88 +468,111 @@ impl Traffic {
         ego: &EgoView,
     ) -> Option<Obstacle> {
         let me = &self.vehicles[i];
-        let lane = map.lane(me.lane);
-        if lane.junction.is_some() || me.reserved {
-            return None;
-        }
-        let next = *me.path.first()?;
+        // The approach lane: the current lane, or (from inside a junction) the next lane of the
+        // path that leads into another junction; `k` indexes its first connector in `path`.
+        let mut dist_to_end = map.lane(me.lane).length() - me.s;
+        let (approach, k) = if map.lane(me.lane).junction.is_none() {
+            (me.lane, 0)
+        } else {
+            let mut found = None;
+            for (m, &l) in me.path.iter().enumerate() {
+                dist_to_end += map.lane(l).length();
+                if map.lane(l).junction.is_none() {
+                    found = Some((l, m + 1));
+                    break;
+                }
+            }
+            found?
+        };
+        let next = *me.path.get(k)?;
         let connector = map.lane(next);
         connector.junction?;
-        let to_line = lane.length() - me.s - me.half_length;
+        let lane = map.lane(approach);
+        let to_line = dist_to_end - me.half_length;
         let decide_at = me.speed * me.speed / (2.0 * 4.0) + 8.0;
         if to_line > decide_at.max(12.0) {
             return None;
         }
-        let stop = Some(Obstacle {
-            gap: to_line + 0.3,
-            speed: 0.0,
-        });
+        let stop = Some(Obstacle { gap: to_line + 0.3, speed: 0.0 });
+        // Signals override a reservation: a light that turns while the vehicle waits behind
+        // its leader stops it again. Past the line (front beyond it) it can only go on.
         if let Some(sig) = connector.signal {
-            match map.signal_state(sig, t) {
-                LightState::Red => return stop,
-                LightState::Yellow if to_line > me.speed * me.speed / (2.0 * YELLOW_STOP_DECEL) => {
-                    return stop
+            let must_stop = match map.signal_state(sig, t) {
+                LightState::Red => to_line > 0.0,
+                LightState::Yellow => {
+                    // Stop if it can; also if a slow leader just past the line would keep it
+                    // from clearing the line before red.
+                    to_line > me.speed * me.speed / (2.0 * YELLOW_STOP_DECEL)
+                        || self.leader(map, i, to_line + 8.0).is_some_and(|l| l.gap < to_line + 8.0 && l.speed < 0.5 * me.speed)
                 }
-                _ => {}
+                _ => false,
+            };
+            if must_stop {
+                self.vehicles[i].reserved = false;
+                return stop;
             }
         }
-        if lane.stop_sign.is_some() && !me.stopped_at_sign {
+        let me = &self.vehicles[i];
+        if me.reserved {
+            return None;
+        }
+        if lane.stop_sign.is_some() && (!me.stopped_at_sign || approach != me.lane) {
             return stop;
         }
-        if !self.may_enter(map, i, next, t, ego) {
+        if !self.may_enter(map, i, k, t, ego) {
             return stop;
         }
         self.vehicles[i].reserved = true;
         None
     }
 
-    /// Whether vehicle `i` may enter connector `c` now.
-    fn may_enter(&self, map: &LaneGraph, i: usize, c: LaneId, t: f32, ego: &EgoView) -> bool {
-        let conn = map.lane(c);
+    /// Whether vehicle `i` may enter the junction whose first connector is `path[k]` now. SUMO
+    /// splits turns into chains of connectors, so the whole chain up to the exit lane is
+    /// checked: no conflicting connector of any link may be claimed by another vehicle.
+    fn may_enter(&self, map: &LaneGraph, i: usize, k: usize, t: f32, ego: &EgoView) -> bool {
         let me = &self.vehicles[i];
-        for &other in &conn.conflicts {
-            // Anyone on, or holding a reservation for, a conflicting connector.
-            let busy = self.vehicles.iter().enumerate().any(|(j, v)| {
-                j != i && (v.lane == other || (v.reserved && v.path.first() == Some(&other)))
-            });
-            if busy {
-                return false;
-            }
-            let oc = map.lane(other);
-            if conn.yields
-                && !oc.yields
-                && oc
-                    .signal
-                    .is_none_or(|s| !map.signal_state(s, t).must_stop())
-            {
-                // Priority traffic approaching the conflicting connector soon.
-                let approaching = self.vehicles.iter().enumerate().any(|(j, v)| {
-                    j != i && v.path.first() == Some(&other) && {
-                        let d = map.lane(v.lane).length() - v.s;
-                        d < 5.0 || d / v.speed.max(0.1) < YIELD_HORIZON
+        let chain: Vec<LaneId> = me.path[k..].iter().copied().take_while(|l| map.lane(*l).junction.is_some()).collect();
+        for &link in &chain {
+            let conn = map.lane(link);
+            for &other in &conn.conflicts {
+                if chain.contains(&other) {
+                    continue;
+                }
+                let busy = self.vehicles.iter().enumerate().any(|(j, v)| j != i && claims(map, v, other));
+                if busy {
+                    return false;
+                }
+                let oc = map.lane(other);
+                let priority_may_go = oc.signal.is_none_or(|s| !map.signal_state(s, t).must_stop());
+                if conn.yields && !oc.yields && priority_may_go {
+                    // Priority traffic about to enter the conflicting connector.
+                    let approaching = self.vehicles.iter().enumerate().any(|(j, v)| {
+                        j != i
+                            && map.lane(v.lane).junction.is_none()
+                            && will_take(map, v, other)
+                            && {
+                                let d = map.lane(v.lane).length() - v.s;
+                                d < 5.0 || d / v.speed.max(0.1) < YIELD_HORIZON
+                            }
+                    });
+                    if approaching {
+                        return false;
                     }
-                });
-                if approaching {
+                }
+                // The ego on or next to a conflicting connector.
+                let hit = oc.centre.project(ego.pose.pos);
+                if hit.distance < oc.width / 2.0 + ego.half_width && hit.s > 0.5 && hit.s < oc.length() - 0.5 {
                     return false;
                 }
             }
-            // The ego on or next to a conflicting connector.
-            let hit = oc.centre.project(ego.pose.pos);
-            if hit.distance < oc.width / 2.0 + ego.half_width
-                && hit.s > 0.5
-                && hit.s < oc.length() - 0.5
-            {
+            // The ego on this vehicle's own connectors.
+            let own = conn.centre.project(ego.pose.pos);
+            if own.distance < conn.width / 2.0 + ego.half_width && own.s < conn.length() - 0.5 {
                 return false;
             }
         }
-        // Also the ego inside this connector's own path near its start.
-        let own = conn.centre.project(ego.pose.pos);
-        if own.distance < conn.width / 2.0 + ego.half_width && own.s < conn.length() - 0.5 {
-            return false;
-        }
         // Room on the exit lane.
-        if let Some(&exit) = conn.successors.first() {
-            let exit = me.path.get(1).copied().unwrap_or(exit);
+        if let Some(&exit) = me.path.get(k + chain.len()) {
             if let Some((s, j)) = self.first_on_lane(exit, f32::NEG_INFINITY, i) {
                 let o = &self.vehicles[j];
                 if s - o.half_length < me.half_length * 2.0 + 2.0 && o.speed < 1.0 {
@@ -561,6 +596,23 @@ impl Traffic {
             d.f32(v.speed);
         }
     }
+}
+
+/// Whether `v` holds junction connector `lane`: it drives on it, or it is inside the
+/// junction or holds a reservation and `lane` lies on the rest of its connector chain.
+fn claims(map: &LaneGraph, v: &Vehicle, lane: LaneId) -> bool {
+    if v.lane == lane {
+        return true;
+    }
+    if map.lane(v.lane).junction.is_none() && !v.reserved {
+        return false;
+    }
+    will_take(map, v, lane)
+}
+
+/// Whether `lane` is on the connector chain at the head of `v`'s path.
+fn will_take(map: &LaneGraph, v: &Vehicle, lane: LaneId) -> bool {
+    v.path.iter().take_while(|l| map.lane(**l).junction.is_some()).any(|l| *l == lane)
 }
 
 /// Lanes where vehicles may spawn: outside junctions, not ending at a dead end.

@@ -398,3 +398,35 @@ fn zero_length_route_at_a_lane_end_does_not_panic() {
     let r = g.plan_between(in1, 50.0, in1, 50.0).unwrap();
     assert_eq!(r.steps.len(), 1);
 }
+
+/// An imported CARLA town runs 1000 steps with 40 vehicles and 20 walkers without a panic, a
+/// deadlock (most vehicles keep moving) or a collision among background vehicles.
+#[test]
+fn carla_traffic_runs_without_deadlock() {
+    use rand::SeedableRng;
+    use std::sync::Arc;
+    for (name, path) in carla_towns() {
+        let graph = Arc::new(sim::map::sumo::load_net(&path).expect("loads"));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let route = graph.random_route(&mut rng, 300.0, 1500.0, 500).expect("a random route");
+        let mut env = sim::Env::new(graph, sim::Scenario::new(route, sim::weather::Weather::ClearNoon, 40, 20, 3));
+        let follower = sim::pilot::RouteFollower::default();
+        let mut moving = 0.0;
+        for k in 0..1000 {
+            let a = follower.act(&env.scenario().route, env.monitor().route_index(), &env.ego_state());
+            if env.step(a).termination.is_some() {
+                env.reset();
+            }
+            if k >= 800 {
+                let v = &env.traffic().vehicles;
+                moving += v.iter().filter(|v| v.speed > 0.5).count() as f32 / v.len() as f32;
+            }
+        }
+        let moving = moving / 200.0;
+        let contacts = env.background_contacts();
+        eprintln!("{name}: moving share {moving:.2}, {:?}, {:?}", contacts, env.traffic().stats);
+        assert!(moving > 0.3, "{name}: only {moving:.2} of the vehicles keep moving");
+        assert_eq!(contacts.vehicle_vehicle, 0, "{name}: background vehicles collided");
+        assert_eq!(env.traffic().stats.red_light_runs, 0, "{name}: background vehicles ran red lights");
+    }
+}

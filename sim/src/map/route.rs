@@ -131,6 +131,28 @@ impl LaneGraph {
         self.plan_between(from.lane, from.s, to.lane, to.s)
     }
 
+    /// Draws a random route between `min_len` and `max_len` metres: random start and end
+    /// points on lanes outside junctions, planned, kept if the length fits. `None` after
+    /// `tries` failures.
+    pub fn random_route(&self, rng: &mut impl rand::Rng, min_len: f32, max_len: f32, tries: usize) -> Option<Route> {
+        let open: Vec<LaneId> = (0..self.lanes.len() as LaneId).filter(|&l| self.lane(l).junction.is_none()).collect();
+        if open.is_empty() {
+            return None;
+        }
+        for _ in 0..tries {
+            let a = open[rng.random_range(0..open.len())];
+            let b = open[rng.random_range(0..open.len())];
+            let sa = rng.random_range(0.0..1.0) * self.lane(a).length();
+            let sb = rng.random_range(0.0..1.0) * self.lane(b).length();
+            if let Ok(r) = self.plan_between(a, sa, b, sb) {
+                if (min_len..=max_len).contains(&r.length()) {
+                    return Some(r);
+                }
+            }
+        }
+        None
+    }
+
     /// Plans a route from arc position `s_from` on lane `from` to `s_to` on lane `to`.
     pub fn plan_between(
         &self,
