@@ -10,6 +10,7 @@
 pub mod index;
 pub mod route;
 pub mod signals;
+pub mod spec;
 pub mod town;
 
 use glam::Vec2;
@@ -19,7 +20,8 @@ use crate::geom::{point_in_polygon, segments_intersect, Polyline};
 pub use index::{LaneHit, SpatialIndex};
 pub use route::{Route, RouteError, RouteStep};
 pub use signals::LightState;
-pub use town::{RouteSpec, Town};
+pub use spec::{build_town, SpecError};
+pub use town::{load_embedded, RouteSpec, Town, TownError, EMBEDDED_TOWNS};
 
 /// Index of a lane in [`LaneGraph::lanes`].
 pub type LaneId = u32;
