@@ -94,5 +94,164 @@ traffic lights at two of them.
     t.write()
 
 
+def downtown():
+    t = Town("downtown", """
+downtown: dense urban centre like CARLA's Town03 (400 x 400 m), the training town the
+leaderboard evaluates in. Main streets (2 lanes each way) on the perimeter and on the two
+central axes, which meet at a two-lane roundabout; one-way streets (2 lanes) northbound at
+x = 100 and southbound at x = 300; two-way side streets (1 lane each way) at y = 100 and
+y = 300. Twelve junctions have traffic lights, the rest are priority or stop junctions.
+""", lane_width=3.5, speed_limit_kmh=40.0, corner_radius=25.0)
+    G = [0, 100, 200, 300, 400]
+    tl = {(100, 100), (300, 100), (100, 300), (300, 300), (200, 100), (200, 300), (100, 200),
+          (300, 200), (200, 0), (200, 400), (0, 200), (400, 200)}
+    stop = {(0, 100), (400, 300)}
+    nid = lambda x, y: f"n{x}_{y}"
+    for x in G:
+        for y in G:
+            if (x in (0, 400)) and (y in (0, 400)):
+                continue
+            if (x, y) == (200, 200):
+                continue
+            c = "traffic_light" if (x, y) in tl else ("stop" if (x, y) in stop else None)
+            t.node(nid(x, y), x, y, c)
+    R = 32
+    ring = {"rs": (200, 200 - R), "re": (200 + R, 200), "rn": (200, 200 + R), "rw": (200 - R, 200)}
+    for k, (x, y) in ring.items():
+        t.node(k, x, y, "roundabout")
+    for a, b in [("rs", "re"), ("re", "rn"), ("rn", "rw"), ("rw", "rs")]:
+        t.road(f"ring_{a}_{b}", a, b, nf=2, nb=0, arc=(200, 200), speed=25, prio=3)
+    # Perimeter (main, 2 + 2).
+    for y in (0, 400):
+        for x0, x1 in [(100, 200), (200, 300)]:
+            t.road(f"perim_{x0}_{y}", nid(x0, y), nid(x1, y), nf=2, nb=2, prio=2)
+    for x in (0, 400):
+        for y0, y1 in [(100, 200), (200, 300)]:
+            t.road(f"perim_{x}_{y0}", nid(x, y0), nid(x, y1), nf=2, nb=2, prio=2)
+    t.road("corner_sw", nid(0, 100), nid(100, 0), nf=2, nb=2, via=[(0, 0)], prio=2)
+    t.road("corner_se", nid(300, 0), nid(400, 100), nf=2, nb=2, via=[(400, 0)], prio=2)
+    t.road("corner_ne", nid(400, 300), nid(300, 400), nf=2, nb=2, via=[(400, 400)], prio=2)
+    t.road("corner_nw", nid(100, 400), nid(0, 300), nf=2, nb=2, via=[(0, 400)], prio=2)
+    # One-way streets.
+    for y0, y1 in zip(G, G[1:]):
+        t.road(f"oneway_n_{y0}", nid(100, y0), nid(100, y1), nf=2, nb=0, prio=1)
+    for y1, y0 in zip(G, G[1:]):
+        t.road(f"oneway_s_{y0}", nid(300, y0), nid(300, y1), nf=2, nb=0, prio=1)
+    # Central axes into the roundabout.
+    t.road("main_s0", nid(200, 0), nid(200, 100), nf=2, nb=2, prio=2)
+    t.road("main_s1", nid(200, 100), "rs", nf=2, nb=2, prio=2)
+    t.road("main_n1", "rn", nid(200, 300), nf=2, nb=2, prio=2)
+    t.road("main_n0", nid(200, 300), nid(200, 400), nf=2, nb=2, prio=2)
+    t.road("main_w0", nid(0, 200), nid(100, 200), nf=2, nb=2, prio=2)
+    t.road("main_w1", nid(100, 200), "rw", nf=2, nb=2, prio=2)
+    t.road("main_e1", "re", nid(300, 200), nf=2, nb=2, prio=2)
+    t.road("main_e0", nid(300, 200), nid(400, 200), nf=2, nb=2, prio=2)
+    # Side streets.
+    for y in (100, 300):
+        for x0, x1 in zip(G, G[1:]):
+            t.road(f"side_{y}_{x0}", nid(x0, y), nid(x1, y), speed=30, prio=1 if x0 in (100, 200) else 0)
+    t.write()
+
+
+def ringroad():
+    t = Town("ringroad", """
+ringroad: a highway loop like CARLA's Town04 (about 720 x 520 m): 3 lanes each way at
+90 km/h with wide rounded corners, around a small town (a central cross of 2 + 2 streets and a
+ring of 1 + 1 streets). Four link roads join the town to the highway at junctions, two with
+traffic lights and two where the highway has priority.
+""", lane_width=3.5, speed_limit_kmh=40.0, corner_radius=25.0)
+    t.node("hn", 0, 250, "traffic_light")
+    t.node("he", 350, 0)
+    t.node("hs", 0, -250, "traffic_light")
+    t.node("hw", -350, 0)
+    hw = dict(nf=3, nb=3, speed=90, prio=3, radius=80, sidewalk=False)
+    t.road("hwy_ne", "hn", "he", via=[(350, 250)], **hw)
+    t.road("hwy_se", "he", "hs", via=[(350, -250)], **hw)
+    t.road("hwy_sw", "hs", "hw", via=[(-350, -250)], **hw)
+    t.road("hwy_nw", "hw", "hn", via=[(-350, 250)], **hw)
+    t.node("tc", 0, 0, "traffic_light")
+    t.node("tn", 0, 100, "stop")
+    t.node("ts", 0, -100, "all_way_stop")
+    t.node("te", 150, 0)
+    t.node("tw", -150, 0)
+    for k in ("tn", "ts", "te", "tw"):
+        t.road(f"centre_{k}", "tc", k, nf=2, nb=2, speed=50, prio=2)
+    t.road("town_ne", "tn", "te", via=[(150, 100)], prio=1)
+    t.road("town_se", "te", "ts", via=[(150, -100)], prio=1)
+    t.road("town_sw", "ts", "tw", via=[(-150, -100)], prio=1)
+    t.road("town_nw", "tw", "tn", via=[(-150, 100)], prio=1)
+    for k, h in [("tn", "hn"), ("ts", "hs"), ("te", "he"), ("tw", "hw")]:
+        t.road(f"link_{k}", k, h, nf=2, nb=2, speed=60, prio=2)
+    t.write()
+
+
+def boulevard():
+    t = Town("boulevard", """
+boulevard: long straight multi-lane roads like CARLA's Town06 (1 km x 350 m). Boulevard A
+(y = 0, 4 lanes each way) and boulevard B (y = 200, 3 lanes each way) at 60 km/h, joined by
+seven cross streets (2 + 2) with traffic lights at both ends, end roads at x = 0 and x = 1000,
+and a southern street (y = -150) reached by three streets south of A.
+""", lane_width=3.5, speed_limit_kmh=40.0, corner_radius=25.0)
+    X = list(range(0, 1001, 125))
+    for x in X:
+        edge = x in (0, 1000)
+        t.node(f"a{x}", x, 0, None if edge else "traffic_light")
+        t.node(f"b{x}", x, 200, None if edge else "traffic_light")
+    for x0, x1 in zip(X, X[1:]):
+        t.road(f"blvd_a_{x0}", f"a{x0}", f"a{x1}", nf=4, nb=4, speed=60, prio=2)
+        t.road(f"blvd_b_{x0}", f"b{x0}", f"b{x1}", nf=3, nb=3, speed=60, prio=2)
+    for x in X:
+        t.road(f"cross_{x}", f"a{x}", f"b{x}", nf=2, nb=2, prio=1)
+    t.node("s250", 250, -150, "priority")
+    t.node("s500", 500, -150, "stop")
+    t.node("s750", 750, -150, "priority")
+    for x in (250, 500, 750):
+        t.road(f"south_{x}", f"s{x}", f"a{x}", nf=2, nb=2, prio=0 if x == 500 else 1)
+    t.road("south_w", "s250", "s500", nf=2, nb=2, prio=1)
+    t.road("south_e", "s500", "s750", nf=2, nb=2, prio=1)
+    t.write()
+
+
+def gridtown():
+    t = Town("gridtown", """
+gridtown: a regular grid like CARLA's Town05 (480 x 360 m), the unseen test town. Every
+street has 2 lanes each way; the six interior cross junctions and two perimeter T-junctions
+have traffic lights, the other perimeter T-junctions give the perimeter priority. The outer
+corners are rounded.
+""", lane_width=3.5, speed_limit_kmh=40.0, corner_radius=25.0)
+    XS, YS = [0, 120, 240, 360, 480], [0, 120, 240, 360]
+    nid = lambda x, y: f"g{x}_{y}"
+    corners = {(XS[0], YS[0]), (XS[-1], YS[0]), (XS[0], YS[-1]), (XS[-1], YS[-1])}
+    for x in XS:
+        for y in YS:
+            if (x, y) in corners:
+                continue
+            inner = x not in (XS[0], XS[-1]) and y not in (YS[0], YS[-1])
+            tl = inner or (x, y) in {(240, 0), (240, 360)}
+            t.node(nid(x, y), x, y, "traffic_light" if tl else None)
+    lanes = dict(nf=2, nb=2)
+    for y in YS:
+        xs = [x for x in XS if (x, y) not in corners]
+        perim = y in (YS[0], YS[-1])
+        for x0, x1 in zip(xs, xs[1:]):
+            t.road(f"h{y}_{x0}", nid(x0, y), nid(x1, y), prio=1 if perim else 0,
+                   speed=50 if perim else 40, **lanes)
+    for x in XS:
+        ys = [y for y in YS if (x, y) not in corners]
+        perim = x in (XS[0], XS[-1])
+        for y0, y1 in zip(ys, ys[1:]):
+            t.road(f"v{x}_{y0}", nid(x, y0), nid(x, y1), prio=1 if perim else 0,
+                   speed=50 if perim else 40, **lanes)
+    t.road("corner_sw", nid(0, 120), nid(120, 0), via=[(0, 0)], prio=1, speed=50, **lanes)
+    t.road("corner_se", nid(360, 0), nid(480, 120), via=[(480, 0)], prio=1, speed=50, **lanes)
+    t.road("corner_ne", nid(480, 240), nid(360, 360), via=[(480, 360)], prio=1, speed=50, **lanes)
+    t.road("corner_nw", nid(120, 360), nid(0, 240), via=[(0, 360)], prio=1, speed=50, **lanes)
+    t.write()
+
+
 if __name__ == "__main__":
     hamlet()
+    downtown()
+    ringroad()
+    boulevard()
+    gridtown()

@@ -55,7 +55,9 @@
 //! rightmost outgoing lane, a left turn from the leftmost into the leftmost, straight from lane
 //! `i` to lane `min(i, m - 1)` (and the leftmost incoming lane also feeds any extra outgoing
 //! lanes). An incoming lane left without any movement (the middle lane at a T-junction) takes
-//! the first of straight, left, right that exists, aligned to the side of the turn. Each
+//! the first of straight, left, right that exists, aligned to the side of the turn; an
+//! outgoing lane left without any (the inner lanes behind a right-turn-only exit) is fed from
+//! the source lane of its nearest fed neighbour. Each
 //! connector is a cubic Bézier from the incoming end pose to the outgoing start pose, sampled
 //! every metre; turns get the speed limit `min(25 km/h, sqrt(2.5 m/s² · R))` with `R` the
 //! turn's radius from chord and angle. The junction polygon is the convex hull of the connector
@@ -552,7 +554,7 @@ pub fn build_parts(spec: &TownSpec, file: &str) -> Result<MapParts, SpecError> {
         for a in 0..dirs.len() {
             for b in (a + 1)..dirs.len() {
                 let s = dirs[a].perp_dot(dirs[b]).abs();
-                if dirs[a].dot(dirs[b]) > -0.9 {
+                if dirs[a].dot(dirs[b]) > -0.8 {
                     min_sin = min_sin.min(s);
                 }
             }
@@ -965,6 +967,36 @@ fn build_junction(
                     from_end: ai,
                     from_lane: inc[i],
                     to_lane: out[o],
+                    turn,
+                });
+            }
+        }
+    }
+    // Outgoing lanes no movement reaches (the inner lanes after a right-turn-only exit) are
+    // fed by the connector source of the nearest fed lane of the same road.
+    for b in ends {
+        let out = road_lanes[b.road].outgoing(b.at_to);
+        let fed: Vec<bool> = out
+            .iter()
+            .map(|o| conns.iter().any(|c| c.to_lane == *o))
+            .collect();
+        for j in 0..out.len() {
+            if fed[j] {
+                continue;
+            }
+            let nearest = (0..out.len())
+                .filter(|&k| fed[k])
+                .min_by_key(|&k| (k as isize - j as isize).unsigned_abs());
+            let Some(k) = nearest else { continue };
+            let src = conns
+                .iter()
+                .find(|c| c.to_lane == out[k])
+                .map(|c| (c.from_end, c.from_lane, c.turn));
+            if let Some((from_end, from_lane, turn)) = src {
+                conns.push(Conn {
+                    from_end,
+                    from_lane,
+                    to_lane: out[j],
                     turn,
                 });
             }
