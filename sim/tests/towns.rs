@@ -21,7 +21,11 @@ fn connected(g: &LaneGraph, a: LaneId, b: LaneId) -> bool {
 #[test]
 fn every_route_plans_connected_and_in_range() {
     for (name, town) in towns() {
-        assert!(town.routes.len() >= 20, "{name}: {} routes", town.routes.len());
+        assert!(
+            town.routes.len() >= 20,
+            "{name}: {} routes",
+            town.routes.len()
+        );
         for (i, r) in town.routes.iter().enumerate() {
             let route = town
                 .plan(i)
@@ -43,7 +47,9 @@ fn every_route_plans_connected_and_in_range() {
             }
         }
         // The fixed routes include turns at junctions and lane changes.
-        let plans: Vec<_> = (0..town.routes.len()).map(|i| town.plan(i).unwrap()).collect();
+        let plans: Vec<_> = (0..town.routes.len())
+            .map(|i| town.plan(i).unwrap())
+            .collect();
         let turns = plans.iter().any(|p| {
             p.steps.iter().any(|s| {
                 let l = town.graph.lane(s.lane);
@@ -68,15 +74,30 @@ fn lanes_and_connectors_are_linked() {
         let g = &town.graph;
         for l in &g.lanes {
             // The embedded towns have no dead-end roads.
-            assert!(!l.successors.is_empty(), "{name}: lane {} is a dead end", l.name);
-            assert!(!l.predecessors.is_empty(), "{name}: lane {} is never entered", l.name);
+            assert!(
+                !l.successors.is_empty(),
+                "{name}: lane {} is a dead end",
+                l.name
+            );
+            assert!(
+                !l.predecessors.is_empty(),
+                "{name}: lane {} is never entered",
+                l.name
+            );
         }
         for j in &g.junctions {
-            assert!(!j.connectors.is_empty(), "{name}: junction {} is empty", j.name);
+            assert!(
+                !j.connectors.is_empty(),
+                "{name}: junction {} is empty",
+                j.name
+            );
             assert!(j.polygon.len() >= 3);
             for &c in &j.connectors {
                 let l = g.lane(c);
-                assert_eq!(l.junction.map(|x| &g.junctions[x as usize].name), Some(&j.name));
+                assert_eq!(
+                    l.junction.map(|x| &g.junctions[x as usize].name),
+                    Some(&j.name)
+                );
                 assert_eq!(l.predecessors.len(), 1, "{name}: {}", l.name);
                 assert_eq!(l.successors.len(), 1, "{name}: {}", l.name);
             }
@@ -97,7 +118,12 @@ fn lanes_and_connectors_are_linked() {
                         continue;
                     }
                     if cross(la.centre.points(), lb.centre.points()) {
-                        assert!(la.conflicts.contains(&b), "{name}: {} x {}", la.name, lb.name);
+                        assert!(
+                            la.conflicts.contains(&b),
+                            "{name}: {} x {}",
+                            la.name,
+                            lb.name
+                        );
                         assert!(lb.conflicts.contains(&a));
                     }
                 }
@@ -145,25 +171,22 @@ fn drivable_on_lanes_not_beyond_roads() {
         }
         // 20 m beyond the outer edge of a long lane's middle, away from everything else.
         let mut checked = 0;
-        for l in g.lanes.iter().filter(|l| l.junction.is_none() && l.length() > 60.0) {
+        for (id, l) in g.lanes.iter().enumerate() {
+            if l.junction.is_some() || l.length() < 60.0 {
+                continue;
+            }
             let pose = l.centre.pose_at(l.length() / 2.0);
             let p = pose.pos - pose.left() * (l.width / 2.0 + 20.0);
-            if g.lanes_within(p, 25.0).iter().all(|h| h.lane == l.id_hint(g)) {
+            // Only where no other lane comes near (open space, not the next street).
+            if g.lanes_within(p, 25.0)
+                .iter()
+                .all(|h| h.lane == id as LaneId)
+            {
                 assert!(!g.is_drivable(p), "{name}: {p} beyond {}", l.name);
                 checked += 1;
             }
         }
         assert!(checked > 0, "{name}: no open space next to a road");
-    }
-}
-
-/// Lane id by name identity (lanes do not store their own id).
-trait IdHint {
-    fn id_hint(&self, g: &LaneGraph) -> LaneId;
-}
-impl IdHint for sim::map::Lane {
-    fn id_hint(&self, g: &LaneGraph) -> LaneId {
-        g.lanes.iter().position(|l| l.name == self.name).unwrap() as LaneId
     }
 }
 
@@ -174,22 +197,37 @@ fn bad_specs_name_file_and_item() {
     let truncated = &good[..good.len() - 5];
     let e = build_town(truncated, "trunc.toml").unwrap_err().to_string();
     assert!(e.starts_with("trunc.toml:13:"), "{e}");
-    let e = build_town(&good.replace("to = \"b\"", "to = \"b\"\nlanes = 2"), "key.toml")
-        .unwrap_err()
-        .to_string();
+    let e = build_town(
+        &good.replace("to = \"b\"", "to = \"b\"\nlanes = 2"),
+        "key.toml",
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.starts_with("key.toml:") && e.contains("lanes"), "{e}");
     let e = build_town(&good.replace("to = \"b\"", "to = \"q\""), "ref.toml")
         .unwrap_err()
         .to_string();
-    assert!(e.contains("ref.toml") && e.contains("road 'r'") && e.contains("'q'"), "{e}");
+    assert!(
+        e.contains("ref.toml") && e.contains("road 'r'") && e.contains("'q'"),
+        "{e}"
+    );
     let e = build_town(&format!("{good}lanes_forward = 0\n"), "zero.toml")
         .unwrap_err()
         .to_string();
-    assert!(e.contains("zero.toml: road 'r'") && e.contains("zero"), "{e}");
-    let e = parse_routes("[[route]]\nname = \"a\"\nstart = [0.0, 0.0]\n", "r.routes.toml")
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("r.routes.toml") && e.contains("start_yaw_deg"), "{e}");
+    assert!(
+        e.contains("zero.toml: road 'r'") && e.contains("zero"),
+        "{e}"
+    );
+    let e = parse_routes(
+        "[[route]]\nname = \"a\"\nstart = [0.0, 0.0]\n",
+        "r.routes.toml",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("r.routes.toml") && e.contains("start_yaw_deg"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -256,7 +294,11 @@ fn generate_routes() {
             continue;
         }
         // Keep a share of lane-change routes where the town has multi-lane roads.
-        if lc == 0 && changes < 8 && out.len() >= 16 && g.lanes.iter().any(|l| l.left_neighbour.is_some()) {
+        if lc == 0
+            && changes < 8
+            && out.len() >= 16
+            && g.lanes.iter().any(|l| l.left_neighbour.is_some())
+        {
             continue;
         }
         changes += usize::from(lc > 0);
@@ -278,4 +320,34 @@ fn generate_routes() {
     }
     println!("# Evaluation routes of {name}: generated by `generate_routes` in sim/tests/towns.rs\n# (deterministic random lane pairs, 350-1400 m, at least one turn).\n");
     println!("{}", out.join("\n"));
+}
+
+/// Prints each town's size and contents (`cargo test --release -p sim --test towns town_stats
+/// -- --ignored --nocapture`).
+#[test]
+#[ignore]
+fn town_stats() {
+    for (name, town) in towns() {
+        let g = &town.graph;
+        let lens: Vec<f32> = (0..town.routes.len())
+            .map(|i| town.plan(i).unwrap().length())
+            .collect();
+        let (lo, hi) = g.bounds;
+        println!(
+            "{name}: bounds ({:.0}, {:.0})-({:.0}, {:.0}) = {:.0} x {:.0} m, {} lanes ({} connectors), {:.0} m of road lanes, {} junctions ({} roundabout), {} light groups, {} stop lines, {} stop signs, {} walk paths, {} routes {:.0}-{:.0} m",
+            lo.x, lo.y, hi.x, hi.y, hi.x - lo.x, hi.y - lo.y,
+            g.lanes.len(),
+            g.lanes.iter().filter(|l| l.junction.is_some()).count(),
+            g.total_lane_length(),
+            g.junctions.len(),
+            g.junctions.iter().filter(|j| j.control == JunctionControl::Roundabout).count(),
+            g.light_groups.len(),
+            g.stop_lines.len(),
+            g.stop_signs.len(),
+            g.walk_paths.len(),
+            lens.len(),
+            lens.iter().cloned().fold(f32::INFINITY, f32::min),
+            lens.iter().cloned().fold(0.0, f32::max),
+        );
+    }
 }

@@ -422,13 +422,25 @@ fn invalid(file: &str, item: String, problem: impl Into<String>) -> SpecError {
 pub fn build_parts(spec: &TownSpec, file: &str) -> Result<MapParts, SpecError> {
     let d = &spec.defaults;
     if !(d.lane_width.is_finite() && d.lane_width > 0.5 && d.lane_width < 20.0) {
-        return Err(invalid(file, "defaults".into(), "lane_width must be in (0.5, 20) m"));
+        return Err(invalid(
+            file,
+            "defaults".into(),
+            "lane_width must be in (0.5, 20) m",
+        ));
     }
     if !(d.speed_limit_kmh.is_finite() && d.speed_limit_kmh > 0.0) {
-        return Err(invalid(file, "defaults".into(), "speed_limit_kmh must be positive"));
+        return Err(invalid(
+            file,
+            "defaults".into(),
+            "speed_limit_kmh must be positive",
+        ));
     }
     if spec.road.is_empty() {
-        return Err(invalid(file, format!("town '{}'", spec.name), "has no roads"));
+        return Err(invalid(
+            file,
+            format!("town '{}'", spec.name),
+            "has no roads",
+        ));
     }
     // Nodes.
     let mut node_index: HashMap<&str, usize> = HashMap::new();
@@ -452,7 +464,11 @@ pub fn build_parts(spec: &TownSpec, file: &str) -> Result<MapParts, SpecError> {
         }
         let find = |id: &str, which: &str| {
             node_index.get(id).copied().ok_or_else(|| {
-                invalid(file, item.clone(), format!("{which} node '{id}' does not exist"))
+                invalid(
+                    file,
+                    item.clone(),
+                    format!("{which} node '{id}' does not exist"),
+                )
             })
         };
         let from = find(&r.from, "from")?;
@@ -465,15 +481,27 @@ pub fn build_parts(spec: &TownSpec, file: &str) -> Result<MapParts, SpecError> {
             ));
         }
         if r.lanes_forward > 8 || r.lanes_backward > 8 {
-            return Err(invalid(file, item, "has more than 8 lanes in one direction"));
+            return Err(invalid(
+                file,
+                item,
+                "has more than 8 lanes in one direction",
+            ));
         }
         let width = r.lane_width.unwrap_or(d.lane_width);
         if !(width.is_finite() && width > 0.5 && width < 20.0) {
-            return Err(invalid(file, item, format!("lane_width {width} is outside (0.5, 20) m")));
+            return Err(invalid(
+                file,
+                item,
+                format!("lane_width {width} is outside (0.5, 20) m"),
+            ));
         }
         let kmh = r.speed_limit_kmh.unwrap_or(d.speed_limit_kmh);
         if !(kmh.is_finite() && kmh > 0.0 && kmh < 300.0) {
-            return Err(invalid(file, item, format!("speed_limit_kmh {kmh} is not in (0, 300)")));
+            return Err(invalid(
+                file,
+                item,
+                format!("speed_limit_kmh {kmh} is not in (0, 300)"),
+            ));
         }
         let radius = r.corner_radius.unwrap_or(d.corner_radius);
         if !(radius.is_finite() && radius >= 0.0) {
@@ -667,9 +695,14 @@ pub fn build_parts(spec: &TownSpec, file: &str) -> Result<MapParts, SpecError> {
         for i in 0..r.nb {
             let off = ((r.nb - i) as f32 - 0.5) * r.width;
             let centre = lane_line(off)?.reversed();
-            parts
-                .lanes
-                .push(road_lane(format!("{}:b{i}", r.spec.id), centre, r, i, r.nb, base_b));
+            parts.lanes.push(road_lane(
+                format!("{}:b{i}", r.spec.id),
+                centre,
+                r,
+                i,
+                r.nb,
+                base_b,
+            ));
             rl.bwd.push(base_b + i as LaneId);
         }
         road_lanes.push(rl);
@@ -706,7 +739,15 @@ pub fn build_parts(spec: &TownSpec, file: &str) -> Result<MapParts, SpecError> {
         );
     }
     // Sidewalks.
-    build_walks(spec, &roads, &trimmed_refs, &ends, &kinds, &node_pos, &mut parts);
+    build_walks(
+        spec,
+        &roads,
+        &trimmed_refs,
+        &ends,
+        &kinds,
+        &node_pos,
+        &mut parts,
+    );
     Ok(parts)
 }
 
@@ -1008,9 +1049,7 @@ fn build_junction(
         .map(|e| roads[e.road].spec.priority)
         .max()
         .unwrap_or(0);
-    let all_equal = ends
-        .iter()
-        .all(|e| roads[e.road].spec.priority == max_prio);
+    let all_equal = ends.iter().all(|e| roads[e.road].spec.priority == max_prio);
     let is_ring = |e: &End| {
         let r = &roads[e.road];
         r.nb == 0
@@ -1119,13 +1158,15 @@ fn build_junction(
         let e = &ends[c.from_end];
         let yields = match control {
             NodeControl::TrafficLight => {
-                c.turn == Turn::Left && has_oncoming_peer(c.from_end, &|o| axis[o] == axis[c.from_end])
+                c.turn == Turn::Left
+                    && has_oncoming_peer(c.from_end, &|o| axis[o] == axis[c.from_end])
             }
             NodeControl::Roundabout => !is_ring(e),
             NodeControl::AllWayStop => true,
             NodeControl::Priority | NodeControl::Stop => {
                 minor(e)
-                    || (c.turn == Turn::Left && has_oncoming_peer(c.from_end, &|o| !minor(&ends[o])))
+                    || (c.turn == Turn::Left
+                        && has_oncoming_peer(c.from_end, &|o| !minor(&ends[o])))
             }
         };
         let signal = group.map(|g| SignalLink {
@@ -1137,9 +1178,8 @@ fn build_junction(
         });
         let width = a.width;
         for k in 0..line.points().len() {
-            let pose = line.pose_at(
-                line.length() * k as f32 / (line.points().len() - 1).max(1) as f32,
-            );
+            let pose =
+                line.pose_at(line.length() * k as f32 / (line.points().len() - 1).max(1) as f32);
             hull_pts.push(pose.pos + pose.left() * width / 2.0);
             hull_pts.push(pose.pos - pose.left() * width / 2.0);
         }
@@ -1230,16 +1270,14 @@ fn convex_hull(mut pts: Vec<Vec2>) -> Vec<Vec2> {
     let cross = |o: Vec2, a: Vec2, b: Vec2| (a - o).perp_dot(b - o);
     let mut lower: Vec<Vec2> = Vec::new();
     for &p in &pts {
-        while lower.len() >= 2 && cross(lower[lower.len() - 2], lower[lower.len() - 1], p) <= 0.0
-        {
+        while lower.len() >= 2 && cross(lower[lower.len() - 2], lower[lower.len() - 1], p) <= 0.0 {
             lower.pop();
         }
         lower.push(p);
     }
     let mut upper: Vec<Vec2> = Vec::new();
     for &p in pts.iter().rev() {
-        while upper.len() >= 2 && cross(upper[upper.len() - 2], upper[upper.len() - 1], p) <= 0.0
-        {
+        while upper.len() >= 2 && cross(upper[upper.len() - 2], upper[upper.len() - 1], p) <= 0.0 {
             upper.pop();
         }
         upper.push(p);
@@ -1283,7 +1321,10 @@ fn build_walks(
         let (rp, lp) = (right.points(), left.points());
         // At the from end, facing away from the node is the from→to direction.
         side_ends.insert((ri, false), (rp[0], lp[0]));
-        side_ends.insert((ri, true), (*lp.last().unwrap_or(&lp[0]), *rp.last().unwrap_or(&rp[0])));
+        side_ends.insert(
+            (ri, true),
+            (*lp.last().unwrap_or(&lp[0]), *rp.last().unwrap_or(&rp[0])),
+        );
         push(parts, right.points().to_vec(), false);
         push(parts, left.points().to_vec(), false);
     }
@@ -1389,7 +1430,12 @@ to = "b"
             for &s in &l.successors {
                 let end = *l.centre.points().last().unwrap();
                 let start = g.lanes[s as usize].centre.points()[0];
-                assert!(end.distance(start) < 1e-3, "{} -> {}", l.name, g.lanes[s as usize].name);
+                assert!(
+                    end.distance(start) < 1e-3,
+                    "{} -> {}",
+                    l.name,
+                    g.lanes[s as usize].name
+                );
             }
         }
         // r1:f0 continues into r2:b0 (r2 runs c→b, so its backward lanes leave b).
@@ -1456,7 +1502,10 @@ to = "j"
         assert_eq!(g.stop_signs.len(), 1);
         for &c in &g.junctions[0].connectors {
             let l = &g.lanes[c as usize];
-            assert_eq!(l.yields, l.name.starts_with("j:side") || l.name.contains("main_e:b1>side"));
+            assert_eq!(
+                l.yields,
+                l.name.starts_with("j:side") || l.name.contains("main_e:b1>side")
+            );
         }
         // No U-turns.
         assert!(!conns.iter().any(|c| c.contains("main_w:f0>main_w")));
@@ -1466,14 +1515,34 @@ to = "j"
     fn bad_inputs_are_named_errors() {
         let e = build_town("name = \"x\"\n[[node]\n", "bad.toml").unwrap_err();
         assert!(matches!(e, SpecError::Toml { line: 2, .. }), "{e}");
-        let e = build_town(&STRAIGHT.replace("lanes_backward = 0", "lanes_backward = 0\ncolour = 1"), "k.toml").unwrap_err();
-        assert!(e.to_string().contains("k.toml") && e.to_string().contains("colour"), "{e}");
+        let e = build_town(
+            &STRAIGHT.replace("lanes_backward = 0", "lanes_backward = 0\ncolour = 1"),
+            "k.toml",
+        )
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("k.toml") && e.to_string().contains("colour"),
+            "{e}"
+        );
         let e = build_town(&STRAIGHT.replace("to = \"b\"", "to = \"zz\""), "u.toml").unwrap_err();
-        assert!(e.to_string().contains("road 'r'") && e.to_string().contains("'zz'"), "{e}");
-        let e = build_town(&STRAIGHT.replace("lanes_forward = 2", "lanes_forward = 0"), "z.toml").unwrap_err();
-        assert!(e.to_string().contains("z.toml: road 'r'") && e.to_string().contains("zero"), "{e}");
+        assert!(
+            e.to_string().contains("road 'r'") && e.to_string().contains("'zz'"),
+            "{e}"
+        );
+        let e = build_town(
+            &STRAIGHT.replace("lanes_forward = 2", "lanes_forward = 0"),
+            "z.toml",
+        )
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("z.toml: road 'r'") && e.to_string().contains("zero"),
+            "{e}"
+        );
         let e = build_town(&STRAIGHT.replace("x = 100.0", "x = 0.0"), "d.toml").unwrap_err();
-        assert!(e.to_string().contains("road 'r'") && e.to_string().contains("degenerate"), "{e}");
+        assert!(
+            e.to_string().contains("road 'r'") && e.to_string().contains("degenerate"),
+            "{e}"
+        );
         let dup = format!("{STRAIGHT}\n[[road]]\nid = \"r\"\nfrom = \"a\"\nto = \"b\"\n");
         let e = build_town(&dup, "dup.toml").unwrap_err();
         assert!(e.to_string().contains("duplicate road id"), "{e}");
