@@ -1492,7 +1492,7 @@ to = "j"
         assert!(conns.contains(&"j:main_w:f1>main_e:f1".to_string()));
         assert!(conns.contains(&"j:main_w:f0>side:b0".to_string()));
         assert!(!conns.contains(&"j:main_w:f1>side:b0".to_string()));
-        // Left turn from the leftmost eastbound... westbound lane into the side road.
+        // Left turn from the leftmost westbound lane into the side road.
         assert!(conns.contains(&"j:main_e:b1>side:b0".to_string()));
         // The side road: right into main_e:f0, left into main_w:b1, with a stop sign.
         assert!(conns.contains(&"j:side:f0>main_e:f0".to_string()));
