@@ -25,23 +25,55 @@ fn main() {
         }
     };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-    let route = graph.random_route(&mut rng, 300.0, 1500.0, 500).expect("a route");
-    let mut env = Env::new(graph.clone(), Scenario::new(route, Weather::ClearNoon, vehicles, 20, 3));
+    let route = graph
+        .random_route(&mut rng, 300.0, 1500.0, 500)
+        .expect("a route");
+    let mut env = Env::new(
+        graph.clone(),
+        Scenario::new(route, Weather::ClearNoon, vehicles, 20, 3),
+    );
     let f = RouteFollower::default();
     for k in 0..steps {
-        let a = f.act(&env.scenario().route, env.monitor().route_index(), &env.ego_state());
+        let a = f.act(
+            &env.scenario().route,
+            env.monitor().route_index(),
+            &env.ego_state(),
+        );
         let r = env.step(a);
         for c in env.last_contacts() {
             if let (BodyKind::Vehicle(a), BodyKind::Vehicle(b)) = (c.a, c.b) {
                 let va = &env.traffic().vehicles[a as usize];
                 let vb = &env.traffic().vehicles[b as usize];
-                let desc = |v: &sim::traffic::Vehicle| format!("#{} lane {} ({}) s {:.1} v {:.1} path {:?} res {}", v.id, v.lane, graph.lane(v.lane).name, v.s, v.speed, v.path.iter().map(|l| graph.lane(*l).name.clone()).collect::<Vec<_>>(), v.reserved);
-                println!("step {k}: contact at {:?}\n   {}\n   {}", c.point, desc(va), desc(vb));
+                let desc = |v: &sim::traffic::Vehicle| {
+                    format!(
+                        "#{} lane {} ({}) s {:.1} v {:.1} path {:?} res {}",
+                        v.id,
+                        v.lane,
+                        graph.lane(v.lane).name,
+                        v.s,
+                        v.speed,
+                        v.path
+                            .iter()
+                            .map(|l| graph.lane(*l).name.clone())
+                            .collect::<Vec<_>>(),
+                        v.reserved
+                    )
+                };
+                println!(
+                    "step {k}: contact at {:?}\n   {}\n   {}",
+                    c.point,
+                    desc(va),
+                    desc(vb)
+                );
             }
         }
         if r.termination.is_some() {
             env.reset();
         }
     }
-    println!("background contacts {:?}, stats {:?}", env.background_contacts(), env.traffic().stats);
+    println!(
+        "background contacts {:?}, stats {:?}",
+        env.background_contacts(),
+        env.traffic().stats
+    );
 }

@@ -250,8 +250,11 @@ impl Env {
 
         for c in &contacts {
             match (c.a, c.b) {
-                (BodyKind::Vehicle(_), BodyKind::Vehicle(_)) => self.background.vehicle_vehicle += 1,
-                (BodyKind::Vehicle(_), BodyKind::Walker(_)) | (BodyKind::Walker(_), BodyKind::Vehicle(_)) => {
+                (BodyKind::Vehicle(_), BodyKind::Vehicle(_)) => {
+                    self.background.vehicle_vehicle += 1
+                }
+                (BodyKind::Vehicle(_), BodyKind::Walker(_))
+                | (BodyKind::Walker(_), BodyKind::Vehicle(_)) => {
                     self.background.vehicle_walker += 1
                 }
                 _ => {}

@@ -91,14 +91,31 @@ pub struct Vehicle {
     pub reserved: bool,
     /// Respawn counter, feeding its random stream after a respawn.
     pub generation: u32,
+    /// Heading [rad], filtered so that a kinked lane does not swing the body.
+    pub yaw: f32,
     /// Its random stream.
     rng: ChaCha8Rng,
 }
 
 impl Vehicle {
-    /// World pose of the centre.
+    /// World pose of the centre: the lane point at `s` with the smoothed heading.
     pub fn pose(&self, map: &LaneGraph) -> Pose {
-        map.lane(self.lane).centre.pose_at(self.s)
+        Pose::new(map.lane(self.lane).centre.point_at(self.s), self.yaw)
+    }
+}
+
+/// Share of the heading error corrected each step (a first-order filter).
+const YAW_FILTER: f32 = 0.5;
+
+/// The lane's heading around `s`: the chord over ±1.5 m, which irons out the kinks that
+/// converted networks have in short connector lanes.
+fn chord_heading(map: &LaneGraph, lane: LaneId, s: f32) -> f32 {
+    let c = &map.lane(lane).centre;
+    let d = c.point_at(s + 1.5) - c.point_at(s - 1.5);
+    if d.length_squared() < 1e-6 {
+        c.heading_at(s)
+    } else {
+        d.y.atan2(d.x)
     }
 }
 
@@ -196,9 +213,6 @@ impl Traffic {
             attempts += 1;
             let lane = candidates[spawn_rng.random_range(0..candidates.len())];
             let len = map.lane(lane).length();
-            if len < 8.0 {
-                continue;
-            }
             if len < 16.0 {
                 continue;
             }
@@ -264,10 +278,12 @@ impl Traffic {
             v.s += v.speed * dt;
             // A red-light run: the front crosses the end of an approach lane on red.
             let before_len = map.lane(before).length();
-            if map.lane(before).junction.is_none() && front_before <= before_len && v.s + v.half_length > before_len {
+            if map.lane(before).junction.is_none()
+                && front_before <= before_len
+                && v.s + v.half_length > before_len
+            {
                 let signal = v.path.first().and_then(|c| map.lane(*c).signal);
                 if signal.is_some_and(|sig| map.signal_state(sig, t) == LightState::Red) {
-                    if std::env::var("SIM_DEBUG").is_ok() { eprintln!("RED RUN t {t} v#{} lane {} s {} speed {} res {} gen {} front_before {front_before} len {before_len} state_prev {:?}", v.id, map.lane(before).name, v.s, v.speed, v.reserved, v.generation, map.signal_state(signal.unwrap(), t - dt)); }
                     self.stats.red_light_runs += 1;
                 }
             }
@@ -295,7 +311,13 @@ impl Traffic {
             if v.lane != before || v.path.len() < 3 {
                 extend_path(map, v);
             }
-            // Waiting at a red light is not being stuck.
+            if !dead_end {
+                let target = chord_heading(map, v.lane, v.s);
+                v.yaw = crate::geom::wrap_angle(
+                    v.yaw + YAW_FILTER * crate::geom::wrap_angle(target - v.yaw),
+                );
+            }
+            // STUCK_SECONDS is longer than any red phase, so a queue at a light is not stuck.
             if dead_end {
                 respawn.push((i, false));
             } else if v.stuck_for > STUCK_SECONDS {
@@ -318,9 +340,6 @@ impl Traffic {
         for _ in 0..200 {
             let lane = candidates[self.respawn_rng.random_range(0..candidates.len())];
             let len = map.lane(lane).length();
-            if len < 8.0 {
-                continue;
-            }
             if len < 16.0 {
                 continue;
             }
@@ -376,6 +395,30 @@ impl Traffic {
                     speed: ego_long.max(0.0),
                 }),
             );
+        }
+        // Any other vehicle close ahead in the corridor, heading roughly the same way: a
+        // safety net for lanes that overlap or converge where the map's topology does not
+        // say so (converted networks have some near junction corners).
+        for (j, o) in self.vehicles.iter().enumerate() {
+            if j == i {
+                continue;
+            }
+            let op = o.pose(map);
+            if op.pos.distance_squared(pose.pos) > 15.0 * 15.0 {
+                continue;
+            }
+            let l = pose.to_local(op.pos);
+            let aligned = crate::geom::wrap_angle(op.yaw - pose.yaw).abs() < 1.3;
+            if aligned && l.x > 0.0 && l.x < 12.0 && l.y.abs() < me.half_width + o.half_width + 0.2
+            {
+                best = nearer(
+                    best,
+                    Some(Obstacle {
+                        gap: l.x - me.half_length - o.half_length,
+                        speed: o.speed,
+                    }),
+                );
+            }
         }
         // Walkers in the corridor ahead.
         for w in walkers {
@@ -459,7 +502,11 @@ impl Traffic {
             .map(|e| (e.1, e.2 as usize))
     }
 
-    /// A stop point at the end of vehicle `i`'s lane when it may not enter the junction.
+    /// A stop point at the end of the first approach lane (along vehicle `i`'s lane and path,
+    /// within its decision distance) whose junction it may not enter: a red or yellow light,
+    /// a stop sign not yet stopped at, or, for the nearest junction, no reservation. Every
+    /// junction entry within reach is checked, so a red light behind a short lane between two
+    /// junctions is seen before the first junction is entered.
     fn junction_stop(
         &mut self,
         map: &LaneGraph,
@@ -468,61 +515,68 @@ impl Traffic {
         ego: &EgoView,
     ) -> Option<Obstacle> {
         let me = &self.vehicles[i];
-        // The approach lane: the current lane, or (from inside a junction) the next lane of the
-        // path that leads into another junction; `k` indexes its first connector in `path`.
-        let mut dist_to_end = map.lane(me.lane).length() - me.s;
-        let (approach, k) = if map.lane(me.lane).junction.is_none() {
-            (me.lane, 0)
-        } else {
-            let mut found = None;
-            for (m, &l) in me.path.iter().enumerate() {
-                dist_to_end += map.lane(l).length();
-                if map.lane(l).junction.is_none() {
-                    found = Some((l, m + 1));
-                    break;
+        let (cur, speed, half_length, stopped_at_sign) =
+            (me.lane, me.speed, me.half_length, me.stopped_at_sign);
+        // The path is at most a few lanes: copy it so the vehicle can be updated in the loop.
+        let mut path = [0 as LaneId; 8];
+        let n = me.path.len().min(path.len());
+        path[..n].copy_from_slice(&me.path[..n]);
+        let decide_at = (speed * speed / (2.0 * 4.0) + 8.0).max(12.0);
+        let mut dist_to_end = map.lane(cur).length() - me.s;
+        let mut first_entry = true;
+        for idx in 0..n {
+            let lane_id = if idx == 0 { cur } else { path[idx - 1] };
+            if idx > 0 {
+                dist_to_end += map.lane(lane_id).length();
+            }
+            let to_line = dist_to_end - half_length;
+            if to_line > decide_at {
+                return None;
+            }
+            let lane = map.lane(lane_id);
+            let connector = map.lane(path[idx]);
+            if lane.junction.is_some() || connector.junction.is_none() {
+                continue;
+            }
+            let stop = Some(Obstacle {
+                gap: to_line + 0.3,
+                speed: 0.0,
+            });
+            // Signals override a reservation: a light that turns while the vehicle waits
+            // behind its leader stops it again. Past the line (front beyond it) it goes on.
+            if let Some(sig) = connector.signal {
+                let must_stop = match map.signal_state(sig, t) {
+                    LightState::Red => to_line > 0.0,
+                    LightState::Yellow => {
+                        // Stop if it can; also if a slow leader just past the line would keep
+                        // it from clearing the line before red.
+                        to_line > speed * speed / (2.0 * YELLOW_STOP_DECEL)
+                            || self
+                                .leader(map, i, to_line + 8.0)
+                                .is_some_and(|l| l.gap < to_line + 8.0 && l.speed < 0.5 * speed)
+                    }
+                    _ => false,
+                };
+                if must_stop {
+                    if first_entry {
+                        self.vehicles[i].reserved = false;
+                    }
+                    return stop;
                 }
             }
-            found?
-        };
-        let next = *me.path.get(k)?;
-        let connector = map.lane(next);
-        connector.junction?;
-        let lane = map.lane(approach);
-        let to_line = dist_to_end - me.half_length;
-        let decide_at = me.speed * me.speed / (2.0 * 4.0) + 8.0;
-        if to_line > decide_at.max(12.0) {
-            return None;
-        }
-        let stop = Some(Obstacle { gap: to_line + 0.3, speed: 0.0 });
-        // Signals override a reservation: a light that turns while the vehicle waits behind
-        // its leader stops it again. Past the line (front beyond it) it can only go on.
-        if let Some(sig) = connector.signal {
-            let must_stop = match map.signal_state(sig, t) {
-                LightState::Red => to_line > 0.0,
-                LightState::Yellow => {
-                    // Stop if it can; also if a slow leader just past the line would keep it
-                    // from clearing the line before red.
-                    to_line > me.speed * me.speed / (2.0 * YELLOW_STOP_DECEL)
-                        || self.leader(map, i, to_line + 8.0).is_some_and(|l| l.gap < to_line + 8.0 && l.speed < 0.5 * me.speed)
-                }
-                _ => false,
-            };
-            if must_stop {
-                self.vehicles[i].reserved = false;
+            if lane.stop_sign.is_some() && (idx > 0 || !stopped_at_sign) {
                 return stop;
             }
+            if first_entry {
+                first_entry = false;
+                if !self.vehicles[i].reserved {
+                    if !self.may_enter(map, i, idx, t, ego) {
+                        return stop;
+                    }
+                    self.vehicles[i].reserved = true;
+                }
+            }
         }
-        let me = &self.vehicles[i];
-        if me.reserved {
-            return None;
-        }
-        if lane.stop_sign.is_some() && (!me.stopped_at_sign || approach != me.lane) {
-            return stop;
-        }
-        if !self.may_enter(map, i, k, t, ego) {
-            return stop;
-        }
-        self.vehicles[i].reserved = true;
         None
     }
 
@@ -531,19 +585,29 @@ impl Traffic {
     /// checked: no conflicting connector of any link may be claimed by another vehicle.
     fn may_enter(&self, map: &LaneGraph, i: usize, k: usize, t: f32, ego: &EgoView) -> bool {
         let me = &self.vehicles[i];
-        let chain: Vec<LaneId> = me.path[k..].iter().copied().take_while(|l| map.lane(*l).junction.is_some()).collect();
+        let chain: Vec<LaneId> = me.path[k..]
+            .iter()
+            .copied()
+            .take_while(|l| map.lane(*l).junction.is_some())
+            .collect();
         for &link in &chain {
             let conn = map.lane(link);
             for &other in &conn.conflicts {
                 if chain.contains(&other) {
                     continue;
                 }
-                let busy = self.vehicles.iter().enumerate().any(|(j, v)| j != i && claims(map, v, other));
+                let busy = self
+                    .vehicles
+                    .iter()
+                    .enumerate()
+                    .any(|(j, v)| j != i && claims(map, v, other));
                 if busy {
                     return false;
                 }
                 let oc = map.lane(other);
-                let priority_may_go = oc.signal.is_none_or(|s| !map.signal_state(s, t).must_stop());
+                let priority_may_go = oc
+                    .signal
+                    .is_none_or(|s| !map.signal_state(s, t).must_stop());
                 if conn.yields && !oc.yields && priority_may_go {
                     // Priority traffic about to enter the conflicting connector.
                     let approaching = self.vehicles.iter().enumerate().any(|(j, v)| {
@@ -561,7 +625,10 @@ impl Traffic {
                 }
                 // The ego on or next to a conflicting connector.
                 let hit = oc.centre.project(ego.pose.pos);
-                if hit.distance < oc.width / 2.0 + ego.half_width && hit.s > 0.5 && hit.s < oc.length() - 0.5 {
+                if hit.distance < oc.width / 2.0 + ego.half_width
+                    && hit.s > 0.5
+                    && hit.s < oc.length() - 0.5
+                {
                     return false;
                 }
             }
@@ -594,6 +661,7 @@ impl Traffic {
             d.u64(((v.id as u64) << 32) | v.lane as u64);
             d.f32(v.s);
             d.f32(v.speed);
+            d.f32(v.yaw);
         }
     }
 }
@@ -612,7 +680,10 @@ fn claims(map: &LaneGraph, v: &Vehicle, lane: LaneId) -> bool {
 
 /// Whether `lane` is on the connector chain at the head of `v`'s path.
 fn will_take(map: &LaneGraph, v: &Vehicle, lane: LaneId) -> bool {
-    v.path.iter().take_while(|l| map.lane(**l).junction.is_some()).any(|l| *l == lane)
+    v.path
+        .iter()
+        .take_while(|l| map.lane(**l).junction.is_some())
+        .any(|l| *l == lane)
 }
 
 /// Lanes where vehicles may spawn: outside junctions, not ending at a dead end.
@@ -658,6 +729,7 @@ fn new_vehicle(
         stopped_at_sign: false,
         reserved: false,
         generation,
+        yaw: chord_heading(map, lane, s),
         rng,
     };
     v.speed = map.lane(lane).speed_limit * 0.5 * v.driver.speed_factor;

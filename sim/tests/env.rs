@@ -15,18 +15,31 @@ use sim::{Action, Env, Scenario};
 fn ring() -> LaneGraph {
     let arc = |r: f32, a0: f32, a1: f32| {
         let n = 120;
-        Polyline::new((0..=n).map(|k| {
-            let a = a0 + (a1 - a0) * k as f32 / n as f32;
-            Vec2::new(r * a.cos(), r * a.sin())
-        }).collect()).expect("arc")
+        Polyline::new(
+            (0..=n)
+                .map(|k| {
+                    let a = a0 + (a1 - a0) * k as f32 / n as f32;
+                    Vec2::new(r * a.cos(), r * a.sin())
+                })
+                .collect(),
+        )
+        .expect("arc")
     };
     let pi = std::f32::consts::PI;
     let mk = |name: &str, line: Polyline, succ: u32, left: Option<u32>, right: Option<u32>| Lane {
         name: name.into(),
         centre: line,
         width: 3.5,
-        left_boundary: if left.is_some() { BoundaryKind::Broken } else { BoundaryKind::Solid },
-        right_boundary: if right.is_some() { BoundaryKind::Broken } else { BoundaryKind::Solid },
+        left_boundary: if left.is_some() {
+            BoundaryKind::Broken
+        } else {
+            BoundaryKind::Solid
+        },
+        right_boundary: if right.is_some() {
+            BoundaryKind::Broken
+        } else {
+            BoundaryKind::Solid
+        },
         speed_limit: 12.0,
         successors: vec![succ],
         predecessors: vec![],
@@ -45,12 +58,23 @@ fn ring() -> LaneGraph {
         mk("inner:a", arc(78.25, 0.0, pi), 3, None, Some(0)),
         mk("inner:b", arc(78.25, pi, 2.0 * pi), 2, None, Some(1)),
     ];
-    LaneGraph::build(MapParts { name: "ring".into(), lanes, ..Default::default() }).expect("ring builds")
+    LaneGraph::build(MapParts {
+        name: "ring".into(),
+        lanes,
+        ..Default::default()
+    })
+    .expect("ring builds")
 }
 
 fn scenario(map: &LaneGraph, vehicles: usize, seed: u64) -> Scenario {
     // From the east, counter-clockwise (heading north), three quarters of the way round.
-    let route = map.plan_route(Vec2::new(81.75, 1.0), std::f32::consts::FRAC_PI_2, Vec2::new(0.0, -81.75)).expect("plans");
+    let route = map
+        .plan_route(
+            Vec2::new(81.75, 1.0),
+            std::f32::consts::FRAC_PI_2,
+            Vec2::new(0.0, -81.75),
+        )
+        .expect("plans");
     Scenario::new(route, Weather::ClearNoon, vehicles, 0, seed)
 }
 
@@ -59,13 +83,20 @@ fn follower_completes_the_route_without_infractions() {
     let map = Arc::new(ring());
     let sc = scenario(&map, 0, 1);
     let len = sc.route.length();
-    assert!((len - 81.75 * 1.5 * std::f32::consts::PI).abs() < 3.0, "route length {len}");
+    assert!(
+        (len - 81.75 * 1.5 * std::f32::consts::PI).abs() < 3.0,
+        "route length {len}"
+    );
     let mut env = Env::new(map, sc);
     let follower = RouteFollower::default();
     let mut events = Vec::new();
     let mut end = None;
     for _ in 0..2000 {
-        let a = follower.act(&env.scenario().route, env.monitor().route_index(), &env.ego_state());
+        let a = follower.act(
+            &env.scenario().route,
+            env.monitor().route_index(),
+            &env.ego_state(),
+        );
         let r = env.step(a);
         events.extend(r.events);
         if let Some(t) = r.termination {
@@ -76,7 +107,10 @@ fn follower_completes_the_route_without_infractions() {
     let (t, progress) = end.expect("the route ends");
     assert_eq!(t, Termination::Completed);
     assert_eq!(progress.completion, 100.0);
-    assert!(events.is_empty(), "no infractions on an empty ring: {events:?}");
+    assert!(
+        events.is_empty(),
+        "no infractions on an empty ring: {events:?}"
+    );
     assert_eq!(progress.outside_lanes_m, 0.0);
 }
 
@@ -84,7 +118,12 @@ fn follower_completes_the_route_without_infractions() {
 fn bad_actions_are_clamped_and_counted() {
     let map = Arc::new(ring());
     let mut env = Env::new(map, scenario(&map_clone(), 0, 2));
-    for a in [Action::new(f32::NAN, 0.5), Action::new(0.0, f32::INFINITY), Action::new(-7.0, 0.2), Action::new(0.1, 0.3)] {
+    for a in [
+        Action::new(f32::NAN, 0.5),
+        Action::new(0.0, f32::INFINITY),
+        Action::new(-7.0, 0.2),
+        Action::new(0.1, 0.3),
+    ] {
         let r = env.step(a);
         assert!(r.ego.pose.pos.is_finite() && r.ego.velocity.is_finite());
     }
@@ -116,7 +155,11 @@ fn standing_still_ends_as_blocked_and_timeout_is_set_by_length() {
     assert_eq!(t, Termination::Blocked);
     assert_eq!(events.len(), 1);
     assert_eq!(events[0].kind, InfractionKind::AgentBlocked);
-    assert!((env.time() - 5.1).abs() < 0.01, "blocked after 5 s standing, at {}", env.time());
+    assert!(
+        (env.time() - 5.1).abs() < 0.01,
+        "blocked after 5 s standing, at {}",
+        env.time()
+    );
 
     // Timeout: 0.8 s/m × length + 5 s, floored; with blocking disabled.
     let mut sc = scenario(&map, 0, 3);
@@ -130,7 +173,11 @@ fn standing_still_ends_as_blocked_and_timeout_is_set_by_length() {
         }
     };
     assert_eq!(t, Termination::Timeout);
-    assert!(env.time() > expected && env.time() < expected + 0.15, "timeout at {} for {expected}", env.time());
+    assert!(
+        env.time() > expected && env.time() < expected + 0.15,
+        "timeout at {} for {expected}",
+        env.time()
+    );
 }
 
 #[test]
@@ -148,7 +195,14 @@ fn leaving_the_road_is_a_layout_collision_and_deviation_ends_the_route() {
             break;
         }
     }
-    assert_eq!(kinds.iter().filter(|k| **k == InfractionKind::CollisionLayout).count(), 1, "{kinds:?}");
+    assert_eq!(
+        kinds
+            .iter()
+            .filter(|k| **k == InfractionKind::CollisionLayout)
+            .count(),
+        1,
+        "{kinds:?}"
+    );
     assert_eq!(end, Some(Termination::RouteDeviation));
     assert_eq!(*kinds.last().unwrap(), InfractionKind::RouteDeviation);
 }
@@ -160,7 +214,11 @@ fn reset_and_recreate_give_the_same_episode() {
         let f = RouteFollower::default();
         (0..300)
             .map(|_| {
-                let a = f.act(&env.scenario().route, env.monitor().route_index(), &env.ego_state());
+                let a = f.act(
+                    &env.scenario().route,
+                    env.monitor().route_index(),
+                    &env.ego_state(),
+                );
                 env.step(a);
                 env.state_digest()
             })

@@ -7,7 +7,8 @@ use sim::map::{BoundaryKind, Lane, LaneGraph, MapError, MapParts, RouteError};
 fn lane(name: &str, pts: &[(f32, f32)], succ: &[u32]) -> Lane {
     Lane {
         name: name.into(),
-        centre: Polyline::new(pts.iter().map(|&(x, y)| Vec2::new(x, y)).collect()).expect("valid test polyline"),
+        centre: Polyline::new(pts.iter().map(|&(x, y)| Vec2::new(x, y)).collect())
+            .expect("valid test polyline"),
         width: 3.5,
         left_boundary: BoundaryKind::Solid,
         right_boundary: BoundaryKind::Solid,
@@ -35,17 +36,26 @@ fn graph() -> LaneGraph {
     l1.right_neighbour = Some(0);
     let l2 = lane("s:f0", &[(200.0, -5.25), (300.0, -5.25)], &[]);
     let l3 = lane("island", &[(0.0, 500.0), (100.0, 500.0)], &[]);
-    LaneGraph::build(MapParts { name: "test".into(), lanes: vec![l0, l1, l2, l3], ..Default::default() }).expect("valid graph")
+    LaneGraph::build(MapParts {
+        name: "test".into(),
+        lanes: vec![l0, l1, l2, l3],
+        ..Default::default()
+    })
+    .expect("valid graph")
 }
 
 #[test]
 fn nearest_lane_and_arc_position() {
     let g = graph();
-    let hit = g.nearest_lane(Vec2::new(50.0, -4.0), 10.0).expect("a lane nearby");
+    let hit = g
+        .nearest_lane(Vec2::new(50.0, -4.0), 10.0)
+        .expect("a lane nearby");
     assert_eq!(hit.lane, 0);
     assert!((hit.s - 50.0).abs() < 1e-4);
     assert!((hit.lateral - 1.25).abs() < 1e-4, "lateral {}", hit.lateral);
-    let hit = g.nearest_lane(Vec2::new(50.0, -2.0), 10.0).expect("a lane nearby");
+    let hit = g
+        .nearest_lane(Vec2::new(50.0, -2.0), 10.0)
+        .expect("a lane nearby");
     assert_eq!(hit.lane, 1);
     assert!(g.nearest_lane(Vec2::new(50.0, 100.0), 10.0).is_none());
     // Predecessors are derived.
@@ -59,7 +69,11 @@ fn drivable_area_and_radius_queries() {
     assert!(g.is_drivable(Vec2::new(10.0, -0.1)));
     assert!(!g.is_drivable(Vec2::new(10.0, 0.2)));
     assert!(!g.is_drivable(Vec2::new(10.0, 30.0)));
-    let near: Vec<u32> = g.lanes_within(Vec2::new(199.0, -4.0), 3.0).iter().map(|h| h.lane).collect();
+    let near: Vec<u32> = g
+        .lanes_within(Vec2::new(199.0, -4.0), 3.0)
+        .iter()
+        .map(|h| h.lane)
+        .collect();
     assert_eq!(near, vec![0, 1, 2]);
 }
 
@@ -67,7 +81,9 @@ fn drivable_area_and_radius_queries() {
 fn route_changes_lane_when_needed() {
     let g = graph();
     // From the left lane to the continuation of the right lane: one lane change.
-    let r = g.plan_route(Vec2::new(10.0, -1.75), 0.0, Vec2::new(280.0, -5.25)).expect("route plans");
+    let r = g
+        .plan_route(Vec2::new(10.0, -1.75), 0.0, Vec2::new(280.0, -5.25))
+        .expect("route plans");
     let lanes: Vec<u32> = r.steps.iter().map(|s| s.lane).collect();
     assert_eq!(lanes, vec![1, 0, 2]);
     assert!((r.length() - 270.0).abs() < 2.0, "length {}", r.length());
@@ -83,26 +99,67 @@ fn route_changes_lane_when_needed() {
 #[test]
 fn unreachable_and_off_map_routes_are_clear_errors() {
     let g = graph();
-    let e = g.plan_route(Vec2::new(10.0, -5.25), 0.0, Vec2::new(50.0, 500.0)).unwrap_err();
-    assert_eq!(e, RouteError::Unreachable { from: "r:f0".into(), to: "island".into() });
-    assert!(e.to_string().contains("no lane path leads from lane 'r:f0' to lane 'island'"));
-    let e = g.plan_route(Vec2::new(10.0, 40.0), 0.0, Vec2::new(50.0, -5.25)).unwrap_err();
-    assert!(matches!(e, RouteError::OffMap { which: "start", .. }), "{e}");
+    let e = g
+        .plan_route(Vec2::new(10.0, -5.25), 0.0, Vec2::new(50.0, 500.0))
+        .unwrap_err();
+    assert_eq!(
+        e,
+        RouteError::Unreachable {
+            from: "r:f0".into(),
+            to: "island".into()
+        }
+    );
+    assert!(e
+        .to_string()
+        .contains("no lane path leads from lane 'r:f0' to lane 'island'"));
+    let e = g
+        .plan_route(Vec2::new(10.0, 40.0), 0.0, Vec2::new(50.0, -5.25))
+        .unwrap_err();
+    assert!(
+        matches!(e, RouteError::OffMap { which: "start", .. }),
+        "{e}"
+    );
     // Driving against the lane direction does not snap onto it.
-    let e = g.plan_route(Vec2::new(10.0, -5.25), std::f32::consts::PI, Vec2::new(50.0, -5.25)).unwrap_err();
-    assert!(matches!(e, RouteError::OffMap { which: "start", .. }), "{e}");
+    let e = g
+        .plan_route(
+            Vec2::new(10.0, -5.25),
+            std::f32::consts::PI,
+            Vec2::new(50.0, -5.25),
+        )
+        .unwrap_err();
+    assert!(
+        matches!(e, RouteError::OffMap { which: "start", .. }),
+        "{e}"
+    );
 }
 
 #[test]
 fn bad_parts_are_refused() {
     let mut l = lane("bad", &[(0.0, 0.0), (10.0, 0.0)], &[7]);
-    let e = LaneGraph::build(MapParts { name: "t".into(), lanes: vec![l.clone()], ..Default::default() }).unwrap_err();
+    let e = LaneGraph::build(MapParts {
+        name: "t".into(),
+        lanes: vec![l.clone()],
+        ..Default::default()
+    })
+    .unwrap_err();
     assert!(matches!(e, MapError::BadReference { id: 7, .. }), "{e}");
     l.successors.clear();
     l.width = 0.0;
-    let e = LaneGraph::build(MapParts { name: "t".into(), lanes: vec![l], ..Default::default() }).unwrap_err();
+    let e = LaneGraph::build(MapParts {
+        name: "t".into(),
+        lanes: vec![l],
+        ..Default::default()
+    })
+    .unwrap_err();
     assert!(e.to_string().contains("lane 'bad': width 0"), "{e}");
-    let e = LaneGraph::build(MapParts { name: "t".into(), ..Default::default() }).unwrap_err();
+    let e = LaneGraph::build(MapParts {
+        name: "t".into(),
+        ..Default::default()
+    })
+    .unwrap_err();
     assert_eq!(e, MapError::Empty("t".into()));
-    assert!(Polyline::new(vec![Vec2::ZERO]).is_none(), "a lane with one point is not a polyline");
+    assert!(
+        Polyline::new(vec![Vec2::ZERO]).is_none(),
+        "a lane with one point is not a polyline"
+    );
 }

@@ -134,8 +134,16 @@ impl LaneGraph {
     /// Draws a random route between `min_len` and `max_len` metres: random start and end
     /// points on lanes outside junctions, planned, kept if the length fits. `None` after
     /// `tries` failures.
-    pub fn random_route(&self, rng: &mut impl rand::Rng, min_len: f32, max_len: f32, tries: usize) -> Option<Route> {
-        let open: Vec<LaneId> = (0..self.lanes.len() as LaneId).filter(|&l| self.lane(l).junction.is_none()).collect();
+    pub fn random_route(
+        &self,
+        rng: &mut impl rand::Rng,
+        min_len: f32,
+        max_len: f32,
+        tries: usize,
+    ) -> Option<Route> {
+        let open: Vec<LaneId> = (0..self.lanes.len() as LaneId)
+            .filter(|&l| self.lane(l).junction.is_none())
+            .collect();
         if open.is_empty() {
             return None;
         }

@@ -116,6 +116,20 @@ pub fn embedded_sources(name: &str) -> Option<(&'static str, &'static str)> {
     })
 }
 
+/// Default background traffic of a town: (vehicles, walkers). Scaled to each town's lane
+/// length and character, in the spirit of Roach's per-town counts (denser in the city, more
+/// vehicles on the long multi-lane roads). Other names (imported networks) get 40 / 20.
+pub fn default_traffic(name: &str) -> (usize, usize) {
+    match name {
+        "hamlet" => (30, 30),
+        "downtown" => (50, 30),
+        "ringroad" => (60, 20),
+        "boulevard" => (70, 30),
+        "gridtown" => (50, 40),
+        _ => (40, 20),
+    }
+}
+
 /// Loads embedded town `name` (one of [`EMBEDDED_TOWNS`]).
 pub fn load_embedded(name: &str) -> Result<Town, TownError> {
     let (spec, routes) = embedded_sources(name).ok_or_else(|| TownError::Unknown {
