@@ -142,6 +142,17 @@ pub struct Env {
     last_contacts: Vec<Contact>,
 }
 
+/// Per-part state digests (see [`Env::part_digests`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PartDigests {
+    /// Ego pose, velocity, yaw rate, steer angle and the time.
+    pub ego: u64,
+    /// Every background vehicle's lane, position, speed and heading.
+    pub vehicles: u64,
+    /// Every walker's pose.
+    pub walkers: u64,
+}
+
 /// Contacts among background actors since reset (the ego's are infractions instead).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct BackgroundContacts {
@@ -374,7 +385,18 @@ impl Env {
 
     /// A digest of the whole world state: ego, vehicles, walkers, time.
     pub fn state_digest(&self) -> u64 {
+        let p = self.part_digests();
         let mut d = Digest::default();
+        for x in [p.ego, p.vehicles, p.walkers] {
+            d.u64(x);
+        }
+        d.0
+    }
+
+    /// Digests of each part of the world state, so that a determinism failure names the
+    /// part that diverged.
+    pub fn part_digests(&self) -> PartDigests {
+        let mut ego = Digest::default();
         let e = self.physics_ego();
         for x in [
             e.pose.pos.x,
@@ -382,12 +404,20 @@ impl Env {
             e.pose.yaw,
             e.velocity.x,
             e.velocity.y,
+            e.yaw_rate,
+            e.steer_angle,
             self.time,
         ] {
-            d.f32(x);
+            ego.f32(x);
         }
-        self.traffic.digest(&mut d);
-        self.walkers.digest(&mut d);
-        d.0
+        let mut vehicles = Digest::default();
+        self.traffic.digest(&mut vehicles);
+        let mut walkers = Digest::default();
+        self.walkers.digest(&mut walkers);
+        PartDigests {
+            ego: ego.0,
+            vehicles: vehicles.0,
+            walkers: walkers.0,
+        }
     }
 }

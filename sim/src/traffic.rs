@@ -154,6 +154,8 @@ pub struct Traffic {
     respawn_rng: ChaCha8Rng,
     /// (lane, s, vehicle index) sorted, rebuilt every step.
     order: Vec<(LaneId, f32, u32)>,
+    /// Vehicle poses at the start of the step, in vehicle order.
+    poses: Vec<Pose>,
 }
 
 /// An obstacle ahead: distance from the front bumper [m] and its speed [m/s].
@@ -203,6 +205,7 @@ impl Traffic {
             seed,
             respawn_rng: stream(seed, Purpose::Respawn, 0),
             order: Vec::with_capacity(count),
+            poses: Vec::with_capacity(count),
         };
         let candidates = spawn_lanes(map);
         if candidates.is_empty() {
@@ -260,6 +263,8 @@ impl Traffic {
         );
         self.order
             .sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+        self.poses.clear();
+        self.poses.extend(self.vehicles.iter().map(|v| v.pose(map)));
         let n = self.vehicles.len();
         let accels: Vec<f32> = (0..n)
             .map(|i| {
@@ -380,7 +385,7 @@ impl Traffic {
         let me = &self.vehicles[i];
         let lookahead = (me.speed * 4.0 + 15.0).max(35.0);
         let mut best = self.leader(map, i, lookahead);
-        let pose = me.pose(map);
+        let pose = self.poses[i];
         // Ego in the corridor ahead.
         let local = pose.to_local(ego.pose.pos);
         if local.x > 0.0
@@ -403,7 +408,7 @@ impl Traffic {
             if j == i {
                 continue;
             }
-            let op = o.pose(map);
+            let op = self.poses[j];
             if op.pos.distance_squared(pose.pos) > 15.0 * 15.0 {
                 continue;
             }

@@ -146,8 +146,8 @@ fn standing_still_ends_as_blocked_and_timeout_is_set_by_length() {
     let mut last = None;
     for _ in 0..100 {
         let r = env.step(Action::new(0.0, -1.0));
-        if r.termination.is_some() {
-            last = Some((r.termination.unwrap(), r.events));
+        if let Some(t) = r.termination {
+            last = Some((t, r.events));
             break;
         }
     }
@@ -234,4 +234,53 @@ fn reset_and_recreate_give_the_same_episode() {
     assert_eq!(first, recreated);
     let mut other = Env::new(map.clone(), scenario(&map, 12, 6));
     assert_ne!(first, run(&mut other), "another seed gives another episode");
+}
+
+#[test]
+fn driving_into_a_vehicle_gives_one_collision_event_naming_it() {
+    // One background vehicle on the ring; the ego chases it at 20 m/s, ignoring it, and keeps
+    // pushing once it has hit: the leaderboard's rules count that as one collision.
+    let map = Arc::new(ring());
+    // The first seed whose vehicle spawns 30–150 m ahead on the route.
+    let mut env = (0..200)
+        .map(|seed| Env::new(map.clone(), scenario(&map, 1, seed)))
+        .find(|env| {
+            let p = env.traffic().vehicles[0].pose(&map).pos;
+            let pr = env.scenario().route.line.project(p);
+            pr.distance < 3.0 && (30.0..150.0).contains(&pr.s)
+        })
+        .expect("some seed places the vehicle ahead");
+    let target = env.traffic().vehicles[0].id;
+    let fast = RouteFollower {
+        speed: 20.0,
+        ..Default::default()
+    };
+    let mut hits = Vec::new();
+    for _ in 0..1500 {
+        let a = fast.act(
+            &env.scenario().route,
+            env.monitor().route_index(),
+            &env.ego_state(),
+        );
+        let r = env.step(a);
+        hits.extend(
+            r.events
+                .into_iter()
+                .filter(|e| e.kind == InfractionKind::CollisionVehicle),
+        );
+        if r.termination.is_some() || env.time() > 60.0 {
+            break;
+        }
+    }
+    assert!(!hits.is_empty(), "the ego reaches the vehicle");
+    let first = hits[0];
+    assert_eq!(first.other, Some(sim::infractions::Party::Vehicle(target)));
+    // Any further event with the same vehicle is at least 5 s later (a new crash).
+    for w in hits.windows(2) {
+        assert!(
+            w[1].time - w[0].time >= 5.0,
+            "duplicate collision events: {hits:?}"
+        );
+    }
+    assert!(env.background_contacts().vehicle_vehicle == 0);
 }

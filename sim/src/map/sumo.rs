@@ -85,7 +85,7 @@ const PAD_LENGTH: f32 = 0.1;
 #[derive(Debug, thiserror::Error)]
 pub enum SumoError {
     /// The file could not be read.
-    #[error("{file}: cannot read the file: {source}")]
+    #[error("{file}: cannot read the file")]
     Io {
         /// The file.
         file: String,
