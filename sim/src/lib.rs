@@ -17,4 +17,5 @@ pub mod weather;
 
 pub use env::{Action, Env, Scenario, StepResult};
 pub mod pilot;
+pub mod policy;
 pub mod raster;
