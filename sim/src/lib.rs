@@ -11,6 +11,7 @@ pub mod infractions;
 pub mod map;
 pub mod physics;
 pub mod rng;
+pub mod score;
 pub mod traffic;
 pub mod walkers;
 pub mod weather;
