@@ -12,6 +12,7 @@ use std::sync::Arc;
 use glam::Vec2;
 use serde::{Deserialize, Serialize};
 
+use crate::bev::{BevConfig, Observation, Observer};
 use crate::geom::Pose;
 use crate::infractions::{Criteria, EgoSample, Infraction, Monitor, Progress, Termination};
 use crate::map::{LaneGraph, Route};
@@ -73,12 +74,15 @@ pub struct Scenario {
     pub max_steps: Option<u32>,
     /// Ego vehicle parameters.
     pub vehicle: VehicleParams,
+    /// Observations (BEV + measurements) to produce each step, at this BEV size; `None` (the
+    /// default) for pure simulation runs.
+    pub bev: Option<BevConfig>,
 }
 
 impl Scenario {
     /// A scenario with leaderboard defaults.
     pub fn new(route: Route, weather: Weather, vehicles: usize, walkers: usize, seed: u64) -> Self {
-        Self { route, weather, vehicles, walkers, seed, criteria: Criteria::default(), max_steps: None, vehicle: VehicleParams::default() }
+        Self { route, weather, vehicles, walkers, seed, criteria: Criteria::default(), max_steps: None, vehicle: VehicleParams::default(), bev: None }
     }
 }
 
@@ -110,6 +114,17 @@ pub struct StepResult {
     pub time: f32,
     /// Whether the action had to be clamped.
     pub action_clamped: bool,
+    /// The observation after the step, when the scenario asks for observations.
+    pub observation: Option<Observation>,
+}
+
+/// What a reset returns.
+#[derive(Clone, Debug)]
+pub struct ResetResult {
+    /// The ego at the start.
+    pub ego: EgoState,
+    /// The first observation, when the scenario asks for observations.
+    pub observation: Option<Observation>,
 }
 
 /// A running episode.
@@ -125,6 +140,7 @@ pub struct Env {
     clamped_actions: u32,
     last_control: Control,
     done: Option<Termination>,
+    observer: Option<Observer>,
 }
 
 impl Env {
@@ -132,6 +148,7 @@ impl Env {
     pub fn new(map: Arc<LaneGraph>, scenario: Scenario) -> Self {
         let monitor = Monitor::new(&scenario.route, scenario.criteria.clone());
         let traffic = Traffic::spawn(&map, 0, 0, &Weather::ClearNoon.effects(), Vec2::ZERO);
+        let observer = scenario.bev.map(|c| Observer::new(&map, c));
         let mut env = Env {
             map,
             physics: Physics::new(PhysicsParams::default()),
@@ -144,13 +161,15 @@ impl Env {
             clamped_actions: 0,
             last_control: Control::default(),
             done: None,
+            observer,
         };
         env.reset();
         env
     }
 
-    /// Rebuilds the episode from the scenario's seed and returns the ego's first state.
-    pub fn reset(&mut self) -> EgoState {
+    /// Rebuilds the episode from the scenario's seed and returns the ego's first state (and
+    /// the first observation, if the scenario asks for them).
+    pub fn reset(&mut self) -> ResetResult {
         let sc = &self.scenario;
         let fx = sc.weather.effects();
         let start = sc.route.line.pose_at(0.0);
@@ -171,7 +190,10 @@ impl Env {
         self.clamped_actions = 0;
         self.last_control = Control::default();
         self.done = None;
-        self.ego_state()
+        if let Some(o) = self.observer.as_mut() {
+            o.reset();
+        }
+        ResetResult { ego: self.ego_state(), observation: self.observe() }
     }
 
     /// Advances one control step (0.1 s).
@@ -219,7 +241,21 @@ impl Env {
         if termination.is_some() {
             self.done = termination;
         }
-        StepResult { ego: self.ego_state(), events, termination, progress: self.monitor.progress(), time: self.time, action_clamped: clamped }
+        let observation = self.observe();
+        StepResult { ego: self.ego_state(), events, termination, progress: self.monitor.progress(), time: self.time, action_clamped: clamped, observation }
+    }
+
+    /// Pushes the current world into the observer's history and renders the observation.
+    fn observe(&mut self) -> Option<Observation> {
+        let e = self.physics.ego().expect("reset always spawns the ego");
+        let o = self.observer.as_mut()?;
+        let (m, r) = (&self.map, &self.scenario.route);
+        Some(o.observe(m, self.time, e.pose, e.velocity, self.last_control, &self.traffic, &self.walkers, r, self.monitor.route_index(), self.monitor.pending_stop_sign()).clone())
+    }
+
+    /// The last observation, without a copy, when the scenario asks for observations.
+    pub fn observation(&self) -> Option<&Observation> {
+        self.observer.as_ref().map(|o| o.current())
     }
 
     /// The ego's current state.

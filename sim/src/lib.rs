@@ -8,6 +8,7 @@
 pub mod geom;
 pub mod map;
 pub mod physics;
+pub mod bev;
 pub mod env;
 pub mod infractions;
 pub mod rng;
@@ -15,6 +16,7 @@ pub mod traffic;
 pub mod walkers;
 pub mod weather;
 
-pub use env::{Action, Env, Scenario, StepResult};
+pub use bev::{Bev, BevConfig, Observation};
+pub use env::{Action, Env, ResetResult, Scenario, StepResult};
 pub mod pilot;
 pub mod raster;
