@@ -16,7 +16,7 @@ use crate::bev::{BevConfig, Observation, Observer};
 use crate::geom::Pose;
 use crate::infractions::{Criteria, EgoSample, Infraction, Monitor, Progress, Termination};
 use crate::map::{LaneGraph, Route};
-use crate::physics::{BodyKind, Control, Physics, PhysicsParams, VehicleParams};
+use crate::physics::{BodyKind, Contact, Control, Physics, PhysicsParams, VehicleParams};
 use crate::rng::Digest;
 use crate::traffic::{EgoView, Traffic};
 use crate::walkers::{Walkers, WALKER_HALF_EXTENT};
@@ -44,8 +44,12 @@ impl Action {
     /// 0, infinities and out-of-range values are clamped to [−1, 1].
     pub fn sanitised(self) -> (Action, bool) {
         let fix = |x: f32| if x.is_nan() { 0.0 } else { x.clamp(-1.0, 1.0) };
-        let a = Action { steer: fix(self.steer), accel: fix(self.accel) };
-        let changed = a.steer.to_bits() != self.steer.to_bits() || a.accel.to_bits() != self.accel.to_bits();
+        let a = Action {
+            steer: fix(self.steer),
+            accel: fix(self.accel),
+        };
+        let changed =
+            a.steer.to_bits() != self.steer.to_bits() || a.accel.to_bits() != self.accel.to_bits();
         (a, changed)
     }
 
@@ -82,7 +86,17 @@ pub struct Scenario {
 impl Scenario {
     /// A scenario with leaderboard defaults.
     pub fn new(route: Route, weather: Weather, vehicles: usize, walkers: usize, seed: u64) -> Self {
-        Self { route, weather, vehicles, walkers, seed, criteria: Criteria::default(), max_steps: None, vehicle: VehicleParams::default(), bev: None }
+        Self {
+            route,
+            weather,
+            vehicles,
+            walkers,
+            seed,
+            criteria: Criteria::default(),
+            max_steps: None,
+            vehicle: VehicleParams::default(),
+            bev: None,
+        }
     }
 }
 
@@ -141,6 +155,17 @@ pub struct Env {
     last_control: Control,
     done: Option<Termination>,
     observer: Option<Observer>,
+    background: BackgroundContacts,
+    last_contacts: Vec<Contact>,
+}
+
+/// Contacts among background actors since reset (the ego's are infractions instead).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BackgroundContacts {
+    /// Vehicle–vehicle contacts.
+    pub vehicle_vehicle: u32,
+    /// Vehicle–walker contacts.
+    pub vehicle_walker: u32,
 }
 
 impl Env {
@@ -162,6 +187,8 @@ impl Env {
             last_control: Control::default(),
             done: None,
             observer,
+            background: BackgroundContacts::default(),
+            last_contacts: Vec::new(),
         };
         env.reset();
         env
@@ -179,10 +206,16 @@ impl Env {
         self.walkers = Walkers::spawn(&self.map, sc.walkers, sc.seed, &fx);
         for v in &self.traffic.vehicles {
             let pose = v.pose(&self.map);
-            self.physics.add_kinematic(BodyKind::Vehicle(v.id), pose, v.half_length, v.half_width);
+            self.physics
+                .add_kinematic(BodyKind::Vehicle(v.id), pose, v.half_length, v.half_width);
         }
         for w in &self.walkers.walkers {
-            self.physics.add_kinematic(BodyKind::Walker(w.id), w.pose, WALKER_HALF_EXTENT, WALKER_HALF_EXTENT);
+            self.physics.add_kinematic(
+                BodyKind::Walker(w.id),
+                w.pose,
+                WALKER_HALF_EXTENT,
+                WALKER_HALF_EXTENT,
+            );
         }
         self.monitor = Monitor::new(&sc.route, sc.criteria.clone());
         self.time = 0.0;
@@ -190,10 +223,14 @@ impl Env {
         self.clamped_actions = 0;
         self.last_control = Control::default();
         self.done = None;
+        self.background = BackgroundContacts::default();
         if let Some(o) = self.observer.as_mut() {
             o.reset();
         }
-        ResetResult { ego: self.ego_state(), observation: self.observe() }
+        ResetResult {
+            ego: self.ego_state(),
+            observation: self.observe(),
+        }
     }
 
     /// Advances one control step (0.1 s).
@@ -203,27 +240,52 @@ impl Env {
             self.clamped_actions += 1;
         }
         // The physics steers counter-clockwise for positive input; actions use CARLA's sign.
-        let control = Control { throttle: action.accel.max(0.0), brake: (-action.accel).max(0.0), steer: -action.steer };
+        let control = Control {
+            throttle: action.accel.max(0.0),
+            brake: (-action.accel).max(0.0),
+            steer: -action.steer,
+        };
         let fx = self.scenario.weather.effects();
         let prev = self.physics_ego();
         let vp = self.scenario.vehicle;
-        let ego_view = EgoView { pose: prev.pose, speed: prev.velocity.length(), half_length: vp.length / 2.0, half_width: vp.width / 2.0 };
-        let t_next = self.time + DT;
+        let ego_view = EgoView {
+            pose: prev.pose,
+            speed: prev.velocity.length(),
+            half_length: vp.length / 2.0,
+            half_width: vp.width / 2.0,
+        };
+        // Time from the step count, so it never drifts by accumulated rounding.
+        let t_next = (self.steps + 1) as f32 * DT;
 
         self.walkers.step(&self.map, DT);
         let walker_pos = self.walkers.positions();
-        self.traffic.step(&self.map, DT, t_next, &ego_view, &walker_pos, &fx);
+        self.traffic
+            .step(&self.map, DT, t_next, &ego_view, &walker_pos, &fx);
         for v in &self.traffic.vehicles {
-            self.physics.set_kinematic_target(BodyKind::Vehicle(v.id), v.pose(&self.map));
+            self.physics
+                .set_kinematic_target(BodyKind::Vehicle(v.id), v.pose(&self.map));
         }
         for w in &self.walkers.walkers {
-            self.physics.set_kinematic_target(BodyKind::Walker(w.id), w.pose);
+            self.physics
+                .set_kinematic_target(BodyKind::Walker(w.id), w.pose);
         }
         let contacts = self.physics.step(DT, control, fx.friction);
         self.time = t_next;
         self.steps += 1;
         self.last_control = control;
 
+        for c in &contacts {
+            match (c.a, c.b) {
+                (BodyKind::Vehicle(_), BodyKind::Vehicle(_)) => {
+                    self.background.vehicle_vehicle += 1
+                }
+                (BodyKind::Vehicle(_), BodyKind::Walker(_))
+                | (BodyKind::Walker(_), BodyKind::Vehicle(_)) => {
+                    self.background.vehicle_walker += 1
+                }
+                _ => {}
+            }
+        }
         let ego_parties: Vec<BodyKind> = contacts
             .iter()
             .filter_map(|c| match (c.a, c.b) {
@@ -231,10 +293,25 @@ impl Env {
                 _ => None,
             })
             .collect();
+        self.last_contacts = contacts;
         let now = self.physics_ego();
-        let sample = EgoSample { pose: now.pose, prev_pose: prev.pose, speed: now.velocity.length(), half_length: vp.length / 2.0, half_width: vp.width / 2.0 };
+        let sample = EgoSample {
+            pose: now.pose,
+            prev_pose: prev.pose,
+            speed: now.velocity.length(),
+            half_length: vp.length / 2.0,
+            half_width: vp.width / 2.0,
+            time: self.time,
+            dt: DT,
+        };
         let mut events = Vec::new();
-        let mut termination = self.monitor.observe(&self.map, &self.scenario.route, &sample, &ego_parties, self.time, DT, &mut events);
+        let mut termination = self.monitor.observe(
+            &self.map,
+            &self.scenario.route,
+            &sample,
+            &ego_parties,
+            &mut events,
+        );
         if termination.is_none() && self.scenario.max_steps.is_some_and(|m| self.steps >= m) {
             termination = Some(Termination::StepLimit);
         }
@@ -242,15 +319,34 @@ impl Env {
             self.done = termination;
         }
         let observation = self.observe();
-        StepResult { ego: self.ego_state(), events, termination, progress: self.monitor.progress(), time: self.time, action_clamped: clamped, observation }
+        StepResult {
+            ego: self.ego_state(),
+            events,
+            termination,
+            progress: self.monitor.progress(),
+            time: self.time,
+            action_clamped: clamped,
+            observation,
+        }
     }
 
     /// Pushes the current world into the observer's history and renders the observation.
     fn observe(&mut self) -> Option<Observation> {
         let e = self.physics.ego().expect("reset always spawns the ego");
         let o = self.observer.as_mut()?;
-        let (m, r) = (&self.map, &self.scenario.route);
-        Some(o.observe(m, self.time, e.pose, e.velocity, self.last_control, &self.traffic, &self.walkers, r, self.monitor.route_index(), self.monitor.pending_stop_sign()).clone())
+        let obs = o.observe(
+            &self.map,
+            self.time,
+            e.pose,
+            e.velocity,
+            self.last_control,
+            &self.traffic,
+            &self.walkers,
+            &self.scenario.route,
+            self.monitor.route_index(),
+            self.monitor.pending_stop_sign(),
+        );
+        Some(obs.clone())
     }
 
     /// The last observation, without a copy, when the scenario asks for observations.
@@ -261,7 +357,12 @@ impl Env {
     /// The ego's current state.
     pub fn ego_state(&self) -> EgoState {
         let e = self.physics_ego();
-        EgoState { pose: e.pose, velocity: e.velocity, speed: e.velocity.length(), control: self.last_control }
+        EgoState {
+            pose: e.pose,
+            velocity: e.velocity,
+            speed: e.velocity.length(),
+            control: self.last_control,
+        }
     }
 
     fn physics_ego(&self) -> crate::physics::EgoState {
@@ -308,6 +409,16 @@ impl Env {
         self.clamped_actions
     }
 
+    /// Contacts among background actors since reset.
+    pub fn background_contacts(&self) -> BackgroundContacts {
+        self.background
+    }
+
+    /// Every physics contact that started in the last step, background ones included.
+    pub fn last_contacts(&self) -> &[Contact] {
+        &self.last_contacts
+    }
+
     /// Why the episode ended, once it has.
     pub fn termination(&self) -> Option<Termination> {
         self.done
@@ -317,7 +428,14 @@ impl Env {
     pub fn state_digest(&self) -> u64 {
         let mut d = Digest::default();
         let e = self.physics_ego();
-        for x in [e.pose.pos.x, e.pose.pos.y, e.pose.yaw, e.velocity.x, e.velocity.y, self.time] {
+        for x in [
+            e.pose.pos.x,
+            e.pose.pos.y,
+            e.pose.yaw,
+            e.velocity.x,
+            e.velocity.y,
+            self.time,
+        ] {
             d.f32(x);
         }
         self.traffic.digest(&mut d);

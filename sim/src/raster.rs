@@ -10,7 +10,12 @@ use glam::Vec2;
 
 /// Calls `span(row, x0, x1)` for every run of pixels whose centres lie inside `poly`
 /// (even-odd rule), clipped to a `width` × `height` grid.
-pub fn fill_polygon(poly: &[Vec2], width: usize, height: usize, mut span: impl FnMut(usize, usize, usize)) {
+pub fn fill_polygon(
+    poly: &[Vec2],
+    width: usize,
+    height: usize,
+    mut span: impl FnMut(usize, usize, usize),
+) {
     if poly.len() < 3 || width == 0 || height == 0 {
         return;
     }
@@ -81,7 +86,13 @@ pub fn thick_segment(a: Vec2, b: Vec2, thickness: f32) -> [Vec2; 4] {
 
 /// Fills a polyline drawn with `thickness`, segment by segment, with round-ish joints (each
 /// segment extended by half the thickness so that corners close).
-pub fn fill_polyline(points: &[Vec2], thickness: f32, width: usize, height: usize, mut span: impl FnMut(usize, usize, usize)) {
+pub fn fill_polyline(
+    points: &[Vec2],
+    thickness: f32,
+    width: usize,
+    height: usize,
+    mut span: impl FnMut(usize, usize, usize),
+) {
     for w in points.windows(2) {
         let d = (w[1] - w[0]).normalize_or(Vec2::X) * (thickness / 2.0);
         let quad = thick_segment(w[0] - d, w[1] + d, thickness);
@@ -117,8 +128,16 @@ pub fn fill_polyline_butt(
     };
     for k in 0..n.saturating_sub(1) {
         let d = dir(k);
-        let a = if k == 0 { points[0] } else { points[k] - d * ext(k) };
-        let b = if k + 2 == n { points[k + 1] } else { points[k + 1] + d * ext(k + 1) };
+        let a = if k == 0 {
+            points[0]
+        } else {
+            points[k] - d * ext(k)
+        };
+        let b = if k + 2 == n {
+            points[k + 1]
+        } else {
+            points[k + 1] + d * ext(k + 1)
+        };
         fill_polygon(&thick_segment(a, b, thickness), width, height, &mut span);
     }
 }
@@ -137,19 +156,27 @@ pub struct Mask {
 impl Mask {
     /// An all-zero mask.
     pub fn new(width: usize, height: usize) -> Self {
-        Self { width, height, data: vec![0; width * height] }
+        Self {
+            width,
+            height,
+            data: vec![0; width * height],
+        }
     }
     /// Sets the pixels inside `poly` to `value`.
     pub fn fill_polygon(&mut self, poly: &[Vec2], value: u8) {
         let w = self.width;
         let data = &mut self.data;
-        fill_polygon(poly, w, self.height, |r, c0, c1| data[r * w + c0..r * w + c1].fill(value));
+        fill_polygon(poly, w, self.height, |r, c0, c1| {
+            data[r * w + c0..r * w + c1].fill(value)
+        });
     }
     /// Sets the pixels under a thick polyline to `value`.
     pub fn fill_polyline(&mut self, points: &[Vec2], thickness: f32, value: u8) {
         let w = self.width;
         let data = &mut self.data;
-        fill_polyline(points, thickness, w, self.height, |r, c0, c1| data[r * w + c0..r * w + c1].fill(value));
+        fill_polyline(points, thickness, w, self.height, |r, c0, c1| {
+            data[r * w + c0..r * w + c1].fill(value)
+        });
     }
     /// The pixel at (column, row).
     pub fn get(&self, col: usize, row: usize) -> u8 {
@@ -164,7 +191,15 @@ mod tests {
     #[test]
     fn square_covers_exact_pixels() {
         let mut m = Mask::new(10, 10);
-        m.fill_polygon(&[Vec2::new(2.0, 2.0), Vec2::new(5.0, 2.0), Vec2::new(5.0, 4.0), Vec2::new(2.0, 4.0)], 9);
+        m.fill_polygon(
+            &[
+                Vec2::new(2.0, 2.0),
+                Vec2::new(5.0, 2.0),
+                Vec2::new(5.0, 4.0),
+                Vec2::new(2.0, 4.0),
+            ],
+            9,
+        );
         let count = m.data.iter().filter(|&&v| v == 9).count();
         assert_eq!(count, 6);
         assert_eq!(m.get(2, 2), 9);
@@ -176,8 +211,14 @@ mod tests {
     fn butt_polyline_stops_at_its_ends_and_closes_joints() {
         let mut m = Mask::new(20, 20);
         let w = m.width;
-        let pts = [Vec2::new(5.0, 10.0), Vec2::new(15.0, 10.0), Vec2::new(15.0, 2.0)];
-        fill_polyline_butt(&pts, 2.0, w, 20, |r, c0, c1| m.data[r * w + c0..r * w + c1].fill(1));
+        let pts = [
+            Vec2::new(5.0, 10.0),
+            Vec2::new(15.0, 10.0),
+            Vec2::new(15.0, 2.0),
+        ];
+        fill_polyline_butt(&pts, 2.0, w, 20, |r, c0, c1| {
+            m.data[r * w + c0..r * w + c1].fill(1)
+        });
         // Nothing left of the first point: the end is cut square there.
         for r in 0..20 {
             assert_eq!(m.get(4, r), 0, "row {r} left of the start");
@@ -202,13 +243,24 @@ mod tests {
         let mut m = Mask::new(20, 20);
         m.fill_polygon(&poly, 1);
         let count = m.data.iter().filter(|&&v| v == 1).count() as f32;
-        assert!((count - std::f32::consts::PI * 64.0).abs() < 10.0, "{count}");
+        assert!(
+            (count - std::f32::consts::PI * 64.0).abs() < 10.0,
+            "{count}"
+        );
     }
 
     #[test]
     fn shapes_outside_are_clipped() {
         let mut m = Mask::new(4, 4);
-        m.fill_polygon(&[Vec2::new(-5.0, -5.0), Vec2::new(20.0, -5.0), Vec2::new(20.0, 20.0), Vec2::new(-5.0, 20.0)], 1);
+        m.fill_polygon(
+            &[
+                Vec2::new(-5.0, -5.0),
+                Vec2::new(20.0, -5.0),
+                Vec2::new(20.0, 20.0),
+                Vec2::new(-5.0, 20.0),
+            ],
+            1,
+        );
         assert!(m.data.iter().all(|&v| v == 1));
         let mut m = Mask::new(4, 4);
         m.fill_polyline(&[Vec2::new(-10.0, -10.0), Vec2::new(-5.0, -10.0)], 2.0, 1);

@@ -91,14 +91,31 @@ pub struct Vehicle {
     pub reserved: bool,
     /// Respawn counter, feeding its random stream after a respawn.
     pub generation: u32,
+    /// Heading [rad], filtered so that a kinked lane does not swing the body.
+    pub yaw: f32,
     /// Its random stream.
     rng: ChaCha8Rng,
 }
 
 impl Vehicle {
-    /// World pose of the centre.
+    /// World pose of the centre: the lane point at `s` with the smoothed heading.
     pub fn pose(&self, map: &LaneGraph) -> Pose {
-        map.lane(self.lane).centre.pose_at(self.s)
+        Pose::new(map.lane(self.lane).centre.point_at(self.s), self.yaw)
+    }
+}
+
+/// Share of the heading error corrected each step (a first-order filter).
+const YAW_FILTER: f32 = 0.5;
+
+/// The lane's heading around `s`: the chord over ±1.5 m, which irons out the kinks that
+/// converted networks have in short connector lanes.
+fn chord_heading(map: &LaneGraph, lane: LaneId, s: f32) -> f32 {
+    let c = &map.lane(lane).centre;
+    let d = c.point_at(s + 1.5) - c.point_at(s - 1.5);
+    if d.length_squared() < 1e-6 {
+        c.heading_at(s)
+    } else {
+        d.y.atan2(d.x)
     }
 }
 
@@ -122,7 +139,7 @@ pub struct TrafficStats {
     pub respawned_stuck: u32,
     /// Vehicles respawned because their path ended.
     pub respawned_dead_end: u32,
-    /// Times a background vehicle entered a connector whose light was red.
+    /// Times a background vehicle's front crossed a stop line on red.
     pub red_light_runs: u32,
 }
 
@@ -160,7 +177,8 @@ pub fn idm_accel(d: &DriverParams, v: f32, v0: f32, obstacle: Option<(f32, f32)>
     let interaction = match obstacle {
         Some((gap, lead_speed)) => {
             let dv = v - lead_speed;
-            let s_star = d.min_gap + (v * d.time_gap + v * dv / (2.0 * (d.accel * d.decel).sqrt())).max(0.0);
+            let s_star =
+                d.min_gap + (v * d.time_gap + v * dv / (2.0 * (d.accel * d.decel).sqrt())).max(0.0);
             (s_star / gap.max(0.05)).powi(2)
         }
         None => 0.0,
@@ -171,7 +189,13 @@ pub fn idm_accel(d: &DriverParams, v: f32, v0: f32, obstacle: Option<(f32, f32)>
 impl Traffic {
     /// Spawns `count` vehicles on random lanes outside junctions, spaced apart and away from
     /// `keep_clear` (the ego's start) by at least 15 m.
-    pub fn spawn(map: &LaneGraph, count: usize, seed: u64, weather: &WeatherEffects, keep_clear: Vec2) -> Self {
+    pub fn spawn(
+        map: &LaneGraph,
+        count: usize,
+        seed: u64,
+        weather: &WeatherEffects,
+        keep_clear: Vec2,
+    ) -> Self {
         let mut spawn_rng = stream(seed, Purpose::VehicleSpawn, 0);
         let mut t = Traffic {
             vehicles: Vec::with_capacity(count),
@@ -189,10 +213,11 @@ impl Traffic {
             attempts += 1;
             let lane = candidates[spawn_rng.random_range(0..candidates.len())];
             let len = map.lane(lane).length();
-            if len < 8.0 {
+            if len < 16.0 {
                 continue;
             }
-            let s = spawn_rng.random_range(3.0..(len - 3.0));
+            // Not near the lane's end, where a light may already be red.
+            let s = spawn_rng.random_range(3.0..(len - 10.0));
             let p = map.lane(lane).centre.point_at(s);
             if p.distance(keep_clear) < 15.0 || !t.is_free(map, lane, s, p) {
                 continue;
@@ -217,25 +242,51 @@ impl Traffic {
 
     /// Advances every vehicle by `dt` [s] at simulation time `t` [s] (the time after the step).
     /// `walkers` are walker positions.
-    pub fn step(&mut self, map: &LaneGraph, dt: f32, t: f32, ego: &EgoView, walkers: &[Vec2], weather: &WeatherEffects) {
+    pub fn step(
+        &mut self,
+        map: &LaneGraph,
+        dt: f32,
+        t: f32,
+        ego: &EgoView,
+        walkers: &[Vec2],
+        weather: &WeatherEffects,
+    ) {
         self.order.clear();
-        self.order.extend(self.vehicles.iter().enumerate().map(|(i, v)| (v.lane, v.s, i as u32)));
-        self.order.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+        self.order.extend(
+            self.vehicles
+                .iter()
+                .enumerate()
+                .map(|(i, v)| (v.lane, v.s, i as u32)),
+        );
+        self.order
+            .sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
         let n = self.vehicles.len();
-        let mut accels = vec![0.0f32; n];
-        for i in 0..n {
-            let obstacle = self.obstacle_for(map, i, t, ego, walkers);
-            let v = &self.vehicles[i];
-            let v0 = map.lane(v.lane).speed_limit * v.driver.speed_factor;
-            let a = idm_accel(&v.driver, v.speed, v0, obstacle.map(|o| (o.gap, o.speed)));
-            accels[i] = a.max(-MAX_DECEL);
-        }
+        let accels: Vec<f32> = (0..n)
+            .map(|i| {
+                let obstacle = self.obstacle_for(map, i, t, ego, walkers);
+                let v = &self.vehicles[i];
+                let v0 = map.lane(v.lane).speed_limit * v.driver.speed_factor;
+                idm_accel(&v.driver, v.speed, v0, obstacle.map(|o| (o.gap, o.speed)))
+                    .max(-MAX_DECEL)
+            })
+            .collect();
         let mut respawn = Vec::new();
-        for i in 0..n {
-            let v = &mut self.vehicles[i];
-            v.speed = (v.speed + accels[i] * dt).max(0.0);
+        for (i, (v, a)) in self.vehicles.iter_mut().zip(&accels).enumerate() {
+            v.speed = (v.speed + a * dt).max(0.0);
             let before = v.lane;
+            let front_before = v.s + v.half_length;
             v.s += v.speed * dt;
+            // A red-light run: the front crosses the end of an approach lane on red.
+            let before_len = map.lane(before).length();
+            if map.lane(before).junction.is_none()
+                && front_before <= before_len
+                && v.s + v.half_length > before_len
+            {
+                let signal = v.path.first().and_then(|c| map.lane(*c).signal);
+                if signal.is_some_and(|sig| map.signal_state(sig, t) == LightState::Red) {
+                    self.stats.red_light_runs += 1;
+                }
+            }
             if v.speed < 0.1 {
                 v.stuck_for += dt;
                 if map.lane(v.lane).stop_sign.is_some() && map.lane(v.lane).length() - v.s < 8.0 {
@@ -252,11 +303,6 @@ impl Traffic {
                     break;
                 }
                 let next = v.path.remove(0);
-                if let Some(sig) = map.lane(next).signal {
-                    if map.signal_state(sig, t) == LightState::Red {
-                        self.stats.red_light_runs += 1;
-                    }
-                }
                 v.lane = next;
                 v.s = overflow;
                 v.reserved = false;
@@ -265,7 +311,13 @@ impl Traffic {
             if v.lane != before || v.path.len() < 3 {
                 extend_path(map, v);
             }
-            // Waiting at a red light is not being stuck.
+            if !dead_end {
+                let target = chord_heading(map, v.lane, v.s);
+                v.yaw = crate::geom::wrap_angle(
+                    v.yaw + YAW_FILTER * crate::geom::wrap_angle(target - v.yaw),
+                );
+            }
+            // STUCK_SECONDS is longer than any red phase, so a queue at a light is not stuck.
             if dead_end {
                 respawn.push((i, false));
             } else if v.stuck_for > STUCK_SECONDS {
@@ -288,16 +340,21 @@ impl Traffic {
         for _ in 0..200 {
             let lane = candidates[self.respawn_rng.random_range(0..candidates.len())];
             let len = map.lane(lane).length();
-            if len < 8.0 {
+            if len < 16.0 {
                 continue;
             }
-            let s = self.respawn_rng.random_range(3.0..(len - 3.0));
+            let s = self.respawn_rng.random_range(3.0..(len - 10.0));
             let p = map.lane(lane).centre.point_at(s);
             if p.distance(ego) < RESPAWN_MIN_DISTANCE {
                 continue;
             }
             let others_free = self.vehicles.iter().enumerate().all(|(j, v)| {
-                j == i || if v.lane == lane { (v.s - s).abs() > SPAWN_SPACING } else { v.pose(map).pos.distance(p) > SPAWN_SPACING * 0.6 }
+                j == i
+                    || if v.lane == lane {
+                        (v.s - s).abs() > SPAWN_SPACING
+                    } else {
+                        v.pose(map).pos.distance(p) > SPAWN_SPACING * 0.6
+                    }
             });
             if !others_free {
                 continue;
@@ -312,16 +369,56 @@ impl Traffic {
     }
 
     /// The nearest obstacle ahead of vehicle `i`: leaders, junction stops, the ego, walkers.
-    fn obstacle_for(&mut self, map: &LaneGraph, i: usize, t: f32, ego: &EgoView, walkers: &[Vec2]) -> Option<Obstacle> {
+    fn obstacle_for(
+        &mut self,
+        map: &LaneGraph,
+        i: usize,
+        t: f32,
+        ego: &EgoView,
+        walkers: &[Vec2],
+    ) -> Option<Obstacle> {
         let me = &self.vehicles[i];
         let lookahead = (me.speed * 4.0 + 15.0).max(35.0);
         let mut best = self.leader(map, i, lookahead);
         let pose = me.pose(map);
         // Ego in the corridor ahead.
         let local = pose.to_local(ego.pose.pos);
-        if local.x > 0.0 && local.x < lookahead && local.y.abs() < me.half_width + ego.half_width + 0.3 {
+        if local.x > 0.0
+            && local.x < lookahead
+            && local.y.abs() < me.half_width + ego.half_width + 0.3
+        {
             let ego_long = ego.speed * (ego.pose.yaw - pose.yaw).cos();
-            best = nearer(best, Some(Obstacle { gap: local.x - me.half_length - ego.half_length, speed: ego_long.max(0.0) }));
+            best = nearer(
+                best,
+                Some(Obstacle {
+                    gap: local.x - me.half_length - ego.half_length,
+                    speed: ego_long.max(0.0),
+                }),
+            );
+        }
+        // Any other vehicle close ahead in the corridor, heading roughly the same way: a
+        // safety net for lanes that overlap or converge where the map's topology does not
+        // say so (converted networks have some near junction corners).
+        for (j, o) in self.vehicles.iter().enumerate() {
+            if j == i {
+                continue;
+            }
+            let op = o.pose(map);
+            if op.pos.distance_squared(pose.pos) > 15.0 * 15.0 {
+                continue;
+            }
+            let l = pose.to_local(op.pos);
+            let aligned = crate::geom::wrap_angle(op.yaw - pose.yaw).abs() < 1.3;
+            if aligned && l.x > 0.0 && l.x < 12.0 && l.y.abs() < me.half_width + o.half_width + 0.2
+            {
+                best = nearer(
+                    best,
+                    Some(Obstacle {
+                        gap: l.x - me.half_length - o.half_length,
+                        speed: o.speed,
+                    }),
+                );
+            }
         }
         // Walkers in the corridor ahead.
         for w in walkers {
@@ -330,7 +427,13 @@ impl Traffic {
             }
             let l = pose.to_local(*w);
             if l.x > 0.0 && l.x < 25.0 && l.y.abs() < me.half_width + 1.2 {
-                best = nearer(best, Some(Obstacle { gap: l.x - me.half_length - 1.0, speed: 0.0 }));
+                best = nearer(
+                    best,
+                    Some(Obstacle {
+                        gap: l.x - me.half_length - 1.0,
+                        speed: 0.0,
+                    }),
+                );
             }
         }
         nearer(best, self.junction_stop(map, i, t, ego))
@@ -349,7 +452,13 @@ impl Traffic {
             let min_s = if k == 0 { me.s } else { f32::NEG_INFINITY };
             if let Some((s, j)) = self.first_on_lane(lane, min_s, i) {
                 let o = &self.vehicles[j];
-                best = nearer(best, Some(Obstacle { gap: base + s - me.half_length - o.half_length, speed: o.speed }));
+                best = nearer(
+                    best,
+                    Some(Obstacle {
+                        gap: base + s - me.half_length - o.half_length,
+                        speed: o.speed,
+                    }),
+                );
             }
             // Sibling connectors: bodies overlap near the shared start.
             if map.lane(lane).junction.is_some() && (k > 0 || me.s < 8.0) {
@@ -361,7 +470,13 @@ impl Traffic {
                         if let Some((s, j)) = self.first_on_lane(sib, min_s, i) {
                             if s < 8.0 {
                                 let o = &self.vehicles[j];
-                                best = nearer(best, Some(Obstacle { gap: base + s - me.half_length - o.half_length, speed: o.speed }));
+                                best = nearer(
+                                    best,
+                                    Some(Obstacle {
+                                        gap: base + s - me.half_length - o.half_length,
+                                        speed: o.speed,
+                                    }),
+                                );
                             }
                         }
                     }
@@ -377,82 +492,154 @@ impl Traffic {
 
     /// The first vehicle on `lane` with s > `min_s`, other than `skip`.
     fn first_on_lane(&self, lane: LaneId, min_s: f32, skip: usize) -> Option<(f32, usize)> {
-        let start = self.order.partition_point(|e| e.0 < lane || (e.0 == lane && e.1 <= min_s));
-        self.order[start..].iter().take_while(|e| e.0 == lane).find(|e| e.2 as usize != skip).map(|e| (e.1, e.2 as usize))
+        let start = self
+            .order
+            .partition_point(|e| e.0 < lane || (e.0 == lane && e.1 <= min_s));
+        self.order[start..]
+            .iter()
+            .take_while(|e| e.0 == lane)
+            .find(|e| e.2 as usize != skip)
+            .map(|e| (e.1, e.2 as usize))
     }
 
-    /// A stop point at the end of vehicle `i`'s lane when it may not enter the junction.
-    fn junction_stop(&mut self, map: &LaneGraph, i: usize, t: f32, ego: &EgoView) -> Option<Obstacle> {
+    /// A stop point at the end of the first approach lane (along vehicle `i`'s lane and path,
+    /// within its decision distance) whose junction it may not enter: a red or yellow light,
+    /// a stop sign not yet stopped at, or, for the nearest junction, no reservation. Every
+    /// junction entry within reach is checked, so a red light behind a short lane between two
+    /// junctions is seen before the first junction is entered.
+    fn junction_stop(
+        &mut self,
+        map: &LaneGraph,
+        i: usize,
+        t: f32,
+        ego: &EgoView,
+    ) -> Option<Obstacle> {
         let me = &self.vehicles[i];
-        let lane = map.lane(me.lane);
-        if lane.junction.is_some() || me.reserved {
-            return None;
-        }
-        let next = *me.path.first()?;
-        let connector = map.lane(next);
-        connector.junction?;
-        let to_line = lane.length() - me.s - me.half_length;
-        let decide_at = me.speed * me.speed / (2.0 * 4.0) + 8.0;
-        if to_line > decide_at.max(12.0) {
-            return None;
-        }
-        let stop = Some(Obstacle { gap: to_line + 0.3, speed: 0.0 });
-        if let Some(sig) = connector.signal {
-            match map.signal_state(sig, t) {
-                LightState::Red => return stop,
-                LightState::Yellow if to_line > me.speed * me.speed / (2.0 * YELLOW_STOP_DECEL) => return stop,
-                _ => {}
+        let (cur, speed, half_length, stopped_at_sign) =
+            (me.lane, me.speed, me.half_length, me.stopped_at_sign);
+        // The path is at most a few lanes: copy it so the vehicle can be updated in the loop.
+        let mut path = [0 as LaneId; 8];
+        let n = me.path.len().min(path.len());
+        path[..n].copy_from_slice(&me.path[..n]);
+        let decide_at = (speed * speed / (2.0 * 4.0) + 8.0).max(12.0);
+        let mut dist_to_end = map.lane(cur).length() - me.s;
+        let mut first_entry = true;
+        for idx in 0..n {
+            let lane_id = if idx == 0 { cur } else { path[idx - 1] };
+            if idx > 0 {
+                dist_to_end += map.lane(lane_id).length();
+            }
+            let to_line = dist_to_end - half_length;
+            if to_line > decide_at {
+                return None;
+            }
+            let lane = map.lane(lane_id);
+            let connector = map.lane(path[idx]);
+            if lane.junction.is_some() || connector.junction.is_none() {
+                continue;
+            }
+            let stop = Some(Obstacle {
+                gap: to_line + 0.3,
+                speed: 0.0,
+            });
+            // Signals override a reservation: a light that turns while the vehicle waits
+            // behind its leader stops it again. Past the line (front beyond it) it goes on.
+            if let Some(sig) = connector.signal {
+                let must_stop = match map.signal_state(sig, t) {
+                    LightState::Red => to_line > 0.0,
+                    LightState::Yellow => {
+                        // Stop if it can; also if a slow leader just past the line would keep
+                        // it from clearing the line before red.
+                        to_line > speed * speed / (2.0 * YELLOW_STOP_DECEL)
+                            || self
+                                .leader(map, i, to_line + 8.0)
+                                .is_some_and(|l| l.gap < to_line + 8.0 && l.speed < 0.5 * speed)
+                    }
+                    _ => false,
+                };
+                if must_stop {
+                    if first_entry {
+                        self.vehicles[i].reserved = false;
+                    }
+                    return stop;
+                }
+            }
+            if lane.stop_sign.is_some() && (idx > 0 || !stopped_at_sign) {
+                return stop;
+            }
+            if first_entry {
+                first_entry = false;
+                if !self.vehicles[i].reserved {
+                    if !self.may_enter(map, i, idx, t, ego) {
+                        return stop;
+                    }
+                    self.vehicles[i].reserved = true;
+                }
             }
         }
-        if lane.stop_sign.is_some() && !me.stopped_at_sign {
-            return stop;
-        }
-        if !self.may_enter(map, i, next, t, ego) {
-            return stop;
-        }
-        self.vehicles[i].reserved = true;
         None
     }
 
-    /// Whether vehicle `i` may enter connector `c` now.
-    fn may_enter(&self, map: &LaneGraph, i: usize, c: LaneId, t: f32, ego: &EgoView) -> bool {
-        let conn = map.lane(c);
+    /// Whether vehicle `i` may enter the junction whose first connector is `path[k]` now. SUMO
+    /// splits turns into chains of connectors, so the whole chain up to the exit lane is
+    /// checked: no conflicting connector of any link may be claimed by another vehicle.
+    fn may_enter(&self, map: &LaneGraph, i: usize, k: usize, t: f32, ego: &EgoView) -> bool {
         let me = &self.vehicles[i];
-        for &other in &conn.conflicts {
-            // Anyone on, or holding a reservation for, a conflicting connector.
-            let busy = self.vehicles.iter().enumerate().any(|(j, v)| {
-                j != i && (v.lane == other || (v.reserved && v.path.first() == Some(&other)))
-            });
-            if busy {
-                return false;
-            }
-            let oc = map.lane(other);
-            if conn.yields && !oc.yields && oc.signal.is_none_or(|s| !map.signal_state(s, t).must_stop()) {
-                // Priority traffic approaching the conflicting connector soon.
-                let approaching = self.vehicles.iter().enumerate().any(|(j, v)| {
-                    j != i && v.path.first() == Some(&other) && {
-                        let d = map.lane(v.lane).length() - v.s;
-                        d < 5.0 || d / v.speed.max(0.1) < YIELD_HORIZON
+        let chain: Vec<LaneId> = me.path[k..]
+            .iter()
+            .copied()
+            .take_while(|l| map.lane(*l).junction.is_some())
+            .collect();
+        for &link in &chain {
+            let conn = map.lane(link);
+            for &other in &conn.conflicts {
+                if chain.contains(&other) {
+                    continue;
+                }
+                let busy = self
+                    .vehicles
+                    .iter()
+                    .enumerate()
+                    .any(|(j, v)| j != i && claims(map, v, other));
+                if busy {
+                    return false;
+                }
+                let oc = map.lane(other);
+                let priority_may_go = oc
+                    .signal
+                    .is_none_or(|s| !map.signal_state(s, t).must_stop());
+                if conn.yields && !oc.yields && priority_may_go {
+                    // Priority traffic about to enter the conflicting connector.
+                    let approaching = self.vehicles.iter().enumerate().any(|(j, v)| {
+                        j != i
+                            && map.lane(v.lane).junction.is_none()
+                            && will_take(map, v, other)
+                            && {
+                                let d = map.lane(v.lane).length() - v.s;
+                                d < 5.0 || d / v.speed.max(0.1) < YIELD_HORIZON
+                            }
+                    });
+                    if approaching {
+                        return false;
                     }
-                });
-                if approaching {
+                }
+                // The ego on or next to a conflicting connector.
+                let hit = oc.centre.project(ego.pose.pos);
+                if hit.distance < oc.width / 2.0 + ego.half_width
+                    && hit.s > 0.5
+                    && hit.s < oc.length() - 0.5
+                {
                     return false;
                 }
             }
-            // The ego on or next to a conflicting connector.
-            let hit = oc.centre.project(ego.pose.pos);
-            if hit.distance < oc.width / 2.0 + ego.half_width && hit.s > 0.5 && hit.s < oc.length() - 0.5 {
+            // The ego on this vehicle's own connectors.
+            let own = conn.centre.project(ego.pose.pos);
+            if own.distance < conn.width / 2.0 + ego.half_width && own.s < conn.length() - 0.5 {
                 return false;
             }
         }
-        // Also the ego inside this connector's own path near its start.
-        let own = conn.centre.project(ego.pose.pos);
-        if own.distance < conn.width / 2.0 + ego.half_width && own.s < conn.length() - 0.5 {
-            return false;
-        }
         // Room on the exit lane.
-        if let Some(&exit) = conn.successors.first() {
-            let exit = me.path.get(1).copied().unwrap_or(exit);
+        if let Some(&exit) = me.path.get(k + chain.len()) {
             if let Some((s, j)) = self.first_on_lane(exit, f32::NEG_INFINITY, i) {
                 let o = &self.vehicles[j];
                 if s - o.half_length < me.half_length * 2.0 + 2.0 && o.speed < 1.0 {
@@ -474,17 +661,52 @@ impl Traffic {
             d.u64(((v.id as u64) << 32) | v.lane as u64);
             d.f32(v.s);
             d.f32(v.speed);
+            d.f32(v.yaw);
         }
     }
 }
 
-/// Lanes where vehicles may spawn: outside junctions, not ending at a dead end.
-fn spawn_lanes(map: &LaneGraph) -> Vec<LaneId> {
-    (0..map.lanes.len() as LaneId).filter(|&l| map.lane(l).junction.is_none() && !map.lane(l).successors.is_empty()).collect()
+/// Whether `v` holds junction connector `lane`: it drives on it, or it is inside the
+/// junction or holds a reservation and `lane` lies on the rest of its connector chain.
+fn claims(map: &LaneGraph, v: &Vehicle, lane: LaneId) -> bool {
+    if v.lane == lane {
+        return true;
+    }
+    if map.lane(v.lane).junction.is_none() && !v.reserved {
+        return false;
+    }
+    will_take(map, v, lane)
 }
 
-fn new_vehicle(map: &LaneGraph, id: u32, generation: u32, lane: LaneId, s: f32, seed: u64, weather: &WeatherEffects) -> Vehicle {
-    let mut rng = stream(seed, Purpose::Vehicle, ((generation as u64) << 32) | id as u64);
+/// Whether `lane` is on the connector chain at the head of `v`'s path.
+fn will_take(map: &LaneGraph, v: &Vehicle, lane: LaneId) -> bool {
+    v.path
+        .iter()
+        .take_while(|l| map.lane(**l).junction.is_some())
+        .any(|l| *l == lane)
+}
+
+/// Lanes where vehicles may spawn: outside junctions, not ending at a dead end.
+fn spawn_lanes(map: &LaneGraph) -> Vec<LaneId> {
+    (0..map.lanes.len() as LaneId)
+        .filter(|&l| map.lane(l).junction.is_none() && !map.lane(l).successors.is_empty())
+        .collect()
+}
+
+fn new_vehicle(
+    map: &LaneGraph,
+    id: u32,
+    generation: u32,
+    lane: LaneId,
+    s: f32,
+    seed: u64,
+    weather: &WeatherEffects,
+) -> Vehicle {
+    let mut rng = stream(
+        seed,
+        Purpose::Vehicle,
+        ((generation as u64) << 32) | id as u64,
+    );
     let driver = DriverParams {
         accel: rng.random_range(1.6..2.4),
         decel: 3.0,
@@ -507,6 +729,7 @@ fn new_vehicle(map: &LaneGraph, id: u32, generation: u32, lane: LaneId, s: f32, 
         stopped_at_sign: false,
         reserved: false,
         generation,
+        yaw: chord_heading(map, lane, s),
         rng,
     };
     v.speed = map.lane(lane).speed_limit * 0.5 * v.driver.speed_factor;
