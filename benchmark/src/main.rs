@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use benchmark::{mapdraw, perf, source};
+use benchmark::{mapdraw, perf, render, source};
 use clap::{Parser, Subcommand};
 use sim::map::town::EMBEDDED_TOWNS;
 
@@ -40,6 +40,37 @@ enum Command {
         #[arg(long, default_value_t = 0.0)]
         time: f32,
     },
+    /// Render the BEV observation of an episode (the route follower drives) to a PNG (last
+    /// frame) or an animated GIF (every frame, 10 per second), in Roach's debug palette.
+    Render {
+        /// An embedded town.
+        #[arg(long, default_value = "downtown")]
+        town: String,
+        /// Route index in the town.
+        #[arg(long, default_value_t = 0)]
+        route: usize,
+        /// Episode seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output file: .png (last frame) or .gif (the episode).
+        #[arg(long)]
+        out: PathBuf,
+        /// BEV side [px]; the field of view is 38.4 m at any size.
+        #[arg(long, default_value_t = 192)]
+        size: usize,
+        /// Steps to drive (the episode may end earlier).
+        #[arg(long, default_value_t = 300)]
+        steps: u32,
+        /// Upscaling factor of the picture (default: up to about 192 px).
+        #[arg(long)]
+        scale: Option<usize>,
+        /// Background vehicles (default: the town's).
+        #[arg(long)]
+        vehicles: Option<usize>,
+        /// Walkers (default: the town's).
+        #[arg(long)]
+        walkers: Option<usize>,
+    },
     /// Measure throughput.
     Perf {
         #[command(subcommand)]
@@ -49,6 +80,31 @@ enum Command {
 
 #[derive(Subcommand, Debug)]
 enum PerfCommand {
+    /// BEV frames per second at 192 and 64 px, and environment steps per second with 64 px
+    /// observations, one thread.
+    Bev {
+        /// Town to drive.
+        #[arg(long, default_value = "downtown")]
+        town: String,
+        /// Background vehicles.
+        #[arg(long, default_value_t = 50)]
+        vehicles: usize,
+        /// Walkers.
+        #[arg(long, default_value_t = 30)]
+        walkers: usize,
+        /// Frames to time per size.
+        #[arg(long, default_value_t = 5_000)]
+        frames: u64,
+        /// Environment steps to time, with and without observations.
+        #[arg(long, default_value_t = 5_000)]
+        steps: u64,
+        /// Seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Print one JSON object on stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Simulation steps per second, one thread, no observations.
     Sim {
         /// Town to drive.
@@ -117,6 +173,69 @@ fn run(cli: Cli) -> Result<()> {
                 img.height(),
                 opt.px_per_m
             );
+            Ok(())
+        }
+        Some(Command::Render {
+            town,
+            route,
+            seed,
+            out,
+            size,
+            steps,
+            scale,
+            vehicles,
+            walkers,
+        }) => {
+            anyhow::ensure!(size >= 16, "--size must be at least 16 px");
+            let t = source::embedded_town(&town)?;
+            let (dv, dw) = sim::map::town::default_traffic(&town);
+            let opt = render::RenderOptions {
+                route,
+                seed,
+                vehicles: vehicles.unwrap_or(dv),
+                walkers: walkers.unwrap_or(dw),
+                bev: sim::BevConfig::new(size),
+                steps,
+            };
+            let frames = render::episode_frames(&t, &opt)?;
+            let scale = scale.unwrap_or((192 / size).max(1));
+            let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("");
+            match ext.to_ascii_lowercase().as_str() {
+                "png" => render::write_png(&out, frames.last().expect("a frame"), size, scale)?,
+                "gif" => render::write_gif(&out, &frames, size, scale)?,
+                _ => anyhow::bail!("--out must end in .png or .gif"),
+            }
+            eprintln!(
+                "wrote {} ({} frame(s) of {size} px ×{scale}, {town} route {route}, seed {seed}, {} vehicles, {} walkers)",
+                out.display(),
+                if ext == "png" { 1 } else { frames.len() },
+                opt.vehicles,
+                opt.walkers
+            );
+            Ok(())
+        }
+        Some(Command::Perf {
+            what:
+                PerfCommand::Bev {
+                    town,
+                    vehicles,
+                    walkers,
+                    frames,
+                    steps,
+                    seed,
+                    json,
+                },
+        }) => {
+            let t = source::embedded_town(&town)?;
+            let r = perf::bev_throughput(&town, &t, vehicles, walkers, frames, steps, seed)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{}: BEV {:.0} frames/s at 192 px, {:.0} frames/s at 64 px; env {:.0} steps/s with 64 px observations, {:.0} without ({} vehicles, {} walkers, one thread)",
+                    r.town, r.frames_per_sec_192, r.frames_per_sec_64, r.env_steps_per_sec_64, r.env_steps_per_sec_off, r.vehicles, r.walkers
+                );
+            }
             Ok(())
         }
         Some(Command::Perf {

@@ -98,3 +98,154 @@ pub fn sim_throughput(
         seconds: secs,
     })
 }
+
+/// Result of `perf bev`.
+#[derive(Clone, Debug, Serialize)]
+pub struct BevPerf {
+    /// BEV frames per second at 15×192×192 (snapshot capture + render), one thread.
+    pub frames_per_sec_192: f64,
+    /// BEV frames per second at 15×64×64, one thread.
+    pub frames_per_sec_64: f64,
+    /// Environment steps per second with 64 px observations on (step + capture + render + the
+    /// copy into the step result), one thread.
+    pub env_steps_per_sec_64: f64,
+    /// Environment steps per second with observations off, same run length, for comparison.
+    pub env_steps_per_sec_off: f64,
+    /// Time to rasterise the town's static layers for 192 px BEVs, once per town [ms].
+    pub static_raster_ms_192: f64,
+    /// Time to rasterise the town's static layers for 64 px BEVs [ms].
+    pub static_raster_ms_64: f64,
+    /// Frames timed per size.
+    pub frames: u64,
+    /// Environment steps timed per setting.
+    pub steps: u64,
+    /// Town measured.
+    pub town: String,
+    /// Background vehicles.
+    pub vehicles: usize,
+    /// Walkers.
+    pub walkers: usize,
+}
+
+/// Measures the BEV: frames per second at 192 and 64 px on the states of an episode driven by
+/// the route follower (only the observation work is timed), and the environment's step rate
+/// with 64 px observations on and off.
+pub fn bev_throughput(
+    town_name: &str,
+    town: &Town,
+    vehicles: usize,
+    walkers: usize,
+    frames: u64,
+    steps: u64,
+    seed: u64,
+) -> Result<BevPerf> {
+    use sim::bev::{Bev, BevConfig, BevRenderer, StaticLayers};
+    let graph: Arc<LaneGraph> = Arc::new(town.graph.clone());
+    anyhow::ensure!(
+        !town.routes.is_empty(),
+        "town '{town_name}' has no routes to drive"
+    );
+    let time_ms = |cfg: BevConfig| {
+        let t0 = Instant::now();
+        let layers = StaticLayers::build(&graph, cfg);
+        std::hint::black_box(layers.size());
+        t0.elapsed().as_secs_f64() * 1e3
+    };
+    let (raster_192, raster_64) = (time_ms(BevConfig::PAPER), time_ms(BevConfig::CPU));
+    let follower = RouteFollower::default();
+    let make = |k: usize, bev: Option<BevConfig>| -> Result<Env> {
+        let route = town
+            .plan(k % town.routes.len())
+            .with_context(|| format!("route {k} of '{town_name}'"))?;
+        let mut sc = Scenario::new(
+            route,
+            Weather::ClearNoon,
+            vehicles,
+            walkers,
+            seed + k as u64,
+        );
+        sc.bev = bev;
+        Ok(Env::new(graph.clone(), sc))
+    };
+
+    // Frames: drive without observations, time only the BEV work at each state.
+    let sizes = [BevConfig::PAPER, BevConfig::CPU];
+    let mut renderers: Vec<BevRenderer> =
+        sizes.iter().map(|&c| BevRenderer::new(&graph, c)).collect();
+    let mut bevs: Vec<Bev> = sizes.iter().map(|&c| Bev::new(c)).collect();
+    let mut spent = [0f64; 2];
+    let mut episode = 0usize;
+    let mut env = make(episode, None)?;
+    for k in 0..frames + 20 {
+        let a = follower.act(
+            &env.scenario().route,
+            env.monitor().route_index(),
+            &env.ego_state(),
+        );
+        let r = env.step(a);
+        let ego = env.ego_state().pose;
+        for (i, (rd, bev)) in renderers.iter_mut().zip(bevs.iter_mut()).enumerate() {
+            let t0 = Instant::now();
+            rd.capture(
+                env.map(),
+                env.time(),
+                ego,
+                env.traffic(),
+                env.walkers(),
+                env.monitor().pending_stop_sign(),
+            );
+            rd.render(
+                ego,
+                &env.scenario().route.line,
+                env.monitor().route_index(),
+                bev,
+            );
+            std::hint::black_box(bev.data()[0]);
+            // The first 20 frames warm the history ring up and are not counted.
+            if k >= 20 {
+                spent[i] += t0.elapsed().as_secs_f64();
+            }
+        }
+        if r.termination.is_some() {
+            episode += 1;
+            env = make(episode, None)?;
+            renderers.iter_mut().for_each(|r| r.reset());
+        }
+    }
+
+    // Environment steps with observations on and off.
+    let env_rate = |bev: Option<BevConfig>| -> Result<f64> {
+        let mut episode = 100usize;
+        let mut env = make(episode, bev)?;
+        let t0 = Instant::now();
+        for _ in 0..steps {
+            let a = follower.act(
+                &env.scenario().route,
+                env.monitor().route_index(),
+                &env.ego_state(),
+            );
+            let r = env.step(a);
+            std::hint::black_box(r.observation.as_ref().map(|o| o.bev.data()[0]));
+            if r.termination.is_some() {
+                episode += 1;
+                env = make(episode, bev)?;
+            }
+        }
+        Ok(steps as f64 / t0.elapsed().as_secs_f64())
+    };
+    let on = env_rate(Some(BevConfig::CPU))?;
+    let off = env_rate(None)?;
+    Ok(BevPerf {
+        frames_per_sec_192: frames as f64 / spent[0],
+        frames_per_sec_64: frames as f64 / spent[1],
+        env_steps_per_sec_64: on,
+        env_steps_per_sec_off: off,
+        static_raster_ms_192: raster_192,
+        static_raster_ms_64: raster_64,
+        frames,
+        steps,
+        town: town_name.to_string(),
+        vehicles,
+        walkers,
+    })
+}

@@ -165,6 +165,9 @@ impl Default for BevConfig {
 pub struct Bev {
     config: BevConfig,
     data: Vec<u8>,
+    /// The stop-sign box of each history frame in pixel coordinates, kept beside the channels
+    /// only so that the RGB picture can tell a stop sign from a red light (both read 255).
+    stop_signs: [Option<[glam::Vec2; 4]>; 4],
 }
 
 impl Bev {
@@ -173,6 +176,7 @@ impl Bev {
         Self {
             config,
             data: vec![0; CHANNELS * config.pixels()],
+            stop_signs: [None; 4],
         }
     }
 
@@ -194,6 +198,17 @@ impl Bev {
     /// All pixels, CHW, mutable (the renderer writes here).
     pub fn data_mut(&mut self) -> &mut [u8] {
         &mut self.data
+    }
+
+    /// The stop-sign box drawn in history frame `frame` (0 oldest … 3 now), in continuous pixel
+    /// coordinates, if any (for pictures: the channels cannot tell it from a red light).
+    pub fn stop_sign(&self, frame: usize) -> Option<[glam::Vec2; 4]> {
+        self.stop_signs[frame]
+    }
+
+    /// Records the stop-sign box of history frame `frame` (the renderer does).
+    pub fn set_stop_sign(&mut self, frame: usize, zone: Option<[glam::Vec2; 4]>) {
+        self.stop_signs[frame] = zone;
     }
 
     /// One channel, row-major.

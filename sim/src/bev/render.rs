@@ -139,7 +139,8 @@ fn draw_boxes(ch: &mut [u8], n: usize, view: &View, boxes: &[ActorBox]) {
     }
 }
 
-fn draw_lights(ch: &mut [u8], n: usize, view: &View, snap: &Snapshot) {
+/// Draws the stop lines and the stop sign; returns the stop sign's pixel polygon.
+fn draw_lights(ch: &mut [u8], n: usize, view: &View, snap: &Snapshot) -> Option<[Vec2; 4]> {
     let t = STOP_LINE_THICKNESS * view.s;
     for m in &snap.lights {
         let mid = (m.a + m.b) / 2.0;
@@ -153,9 +154,11 @@ fn draw_lights(ch: &mut [u8], n: usize, view: &View, snap: &Snapshot) {
             m.value,
         );
     }
-    if let Some(zone) = &snap.stop_sign {
-        fill(ch, n, &zone.map(|p| view.px(p)), value::STOP);
+    let zone = snap.stop_sign.map(|z| z.map(|p| view.px(p)));
+    if let Some(z) = &zone {
+        fill(ch, n, z, value::STOP);
     }
+    zone
 }
 
 impl BevRenderer {
@@ -252,6 +255,7 @@ impl BevRenderer {
             route_ch[r * n + c0..r * n + c1].fill(value::ON)
         });
 
+        let mut stops = [None; 4];
         for (k, &pos) in HISTORY_INDICES.iter().enumerate() {
             let Some(snap) = self.history.at(pos) else {
                 break;
@@ -263,7 +267,10 @@ impl BevRenderer {
             );
             draw_boxes(&mut data[v * np..(v + 1) * np], n, &view, &snap.vehicles);
             draw_boxes(&mut data[w * np..(w + 1) * np], n, &view, &snap.walkers);
-            draw_lights(&mut data[l * np..(l + 1) * np], n, &view, snap);
+            stops[k] = draw_lights(&mut data[l * np..(l + 1) * np], n, &view, snap);
+        }
+        for (k, z) in stops.into_iter().enumerate() {
+            out.set_stop_sign(k, z);
         }
     }
 }

@@ -685,6 +685,13 @@ fn rgb_render_paints_the_palette_and_the_ego() {
     let bev = render_one(&map, cfg, ego, |s| {
         s.add_lights(&map, ego.pos, 0.0);
         s.add_vehicle(ego.pos, Pose::new(ego_point(ego, 8.0, -3.5), 0.0), 2.3, 1.0);
+        let zone = [5.0, 9.0].map(|f| ego_point(ego, f, 3.0));
+        s.stop_sign = Some(history::square_zone(&[
+            zone[0],
+            zone[1],
+            ego_point(ego, 9.0, 5.0),
+            ego_point(ego, 5.0, 5.0),
+        ]));
     });
     let img = to_rgb(&bev, Some(Vec2::new(2.45, 1.05)));
     let px = |f: f32, r: f32| {
@@ -700,6 +707,9 @@ fn rgb_render_paints_the_palette_and_the_ego() {
     );
     assert_eq!(px(15.0, -3.5), rgb::colour::RED);
     assert_eq!(px(8.0, -3.5), rgb::colour::VEHICLE);
+    // The stop sign reads 255 like the red light, but is painted in its own colour.
+    assert_eq!(bev.at(channel::LIGHTS + 3, 7.0, 4.0), Some(value::STOP));
+    assert_eq!(px(7.0, 4.0), rgb::colour::STOP);
     assert_eq!(px(5.0, 0.0), rgb::colour::ROAD);
     assert_eq!(px(5.0, 10.0), rgb::colour::BACKGROUND);
     assert_eq!(rgb::tint([0, 0, 255], 0.6), [153, 153, 255]);
