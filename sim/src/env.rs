@@ -12,6 +12,7 @@ use std::sync::Arc;
 use glam::Vec2;
 use serde::{Deserialize, Serialize};
 
+use crate::bev::{BevConfig, Observation, Observer};
 use crate::geom::Pose;
 use crate::infractions::{Criteria, EgoSample, Infraction, Monitor, Progress, Termination};
 use crate::map::{LaneGraph, Route};
@@ -77,6 +78,9 @@ pub struct Scenario {
     pub max_steps: Option<u32>,
     /// Ego vehicle parameters.
     pub vehicle: VehicleParams,
+    /// Observations (BEV + measurements) to produce each step, at this BEV size; `None` (the
+    /// default) for pure simulation runs.
+    pub bev: Option<BevConfig>,
 }
 
 impl Scenario {
@@ -91,6 +95,7 @@ impl Scenario {
             criteria: Criteria::default(),
             max_steps: None,
             vehicle: VehicleParams::default(),
+            bev: None,
         }
     }
 }
@@ -123,6 +128,17 @@ pub struct StepResult {
     pub time: f32,
     /// Whether the action had to be clamped.
     pub action_clamped: bool,
+    /// The observation after the step, when the scenario asks for observations.
+    pub observation: Option<Observation>,
+}
+
+/// What a reset returns.
+#[derive(Clone, Debug)]
+pub struct ResetResult {
+    /// The ego at the start.
+    pub ego: EgoState,
+    /// The first observation, when the scenario asks for observations.
+    pub observation: Option<Observation>,
 }
 
 /// A running episode.
@@ -138,6 +154,7 @@ pub struct Env {
     clamped_actions: u32,
     last_control: Control,
     done: Option<Termination>,
+    observer: Option<Observer>,
     background: BackgroundContacts,
     last_contacts: Vec<Contact>,
 }
@@ -167,6 +184,7 @@ impl Env {
     pub fn new(map: Arc<LaneGraph>, scenario: Scenario) -> Self {
         let monitor = Monitor::new(&scenario.route, scenario.criteria.clone());
         let traffic = Traffic::spawn(&map, 0, 0, &Weather::ClearNoon.effects(), Vec2::ZERO);
+        let observer = scenario.bev.map(|c| Observer::new(&map, c));
         let mut env = Env {
             map,
             physics: Physics::new(PhysicsParams::default()),
@@ -179,6 +197,7 @@ impl Env {
             clamped_actions: 0,
             last_control: Control::default(),
             done: None,
+            observer,
             background: BackgroundContacts::default(),
             last_contacts: Vec::new(),
         };
@@ -186,8 +205,9 @@ impl Env {
         env
     }
 
-    /// Rebuilds the episode from the scenario's seed and returns the ego's first state.
-    pub fn reset(&mut self) -> EgoState {
+    /// Rebuilds the episode from the scenario's seed and returns the ego's first state (and
+    /// the first observation, if the scenario asks for them).
+    pub fn reset(&mut self) -> ResetResult {
         let sc = &self.scenario;
         let fx = sc.weather.effects();
         let start = sc.route.line.pose_at(0.0);
@@ -215,7 +235,13 @@ impl Env {
         self.last_control = Control::default();
         self.done = None;
         self.background = BackgroundContacts::default();
-        self.ego_state()
+        if let Some(o) = self.observer.as_mut() {
+            o.reset();
+        }
+        ResetResult {
+            ego: self.ego_state(),
+            observation: self.observe(),
+        }
     }
 
     /// Advances one control step (0.1 s).
@@ -303,6 +329,7 @@ impl Env {
         if termination.is_some() {
             self.done = termination;
         }
+        let observation = self.observe();
         StepResult {
             ego: self.ego_state(),
             events,
@@ -310,7 +337,32 @@ impl Env {
             progress: self.monitor.progress(),
             time: self.time,
             action_clamped: clamped,
+            observation,
         }
+    }
+
+    /// Pushes the current world into the observer's history and renders the observation.
+    fn observe(&mut self) -> Option<Observation> {
+        let e = self.physics.ego().expect("reset always spawns the ego");
+        let o = self.observer.as_mut()?;
+        let obs = o.observe(
+            &self.map,
+            self.time,
+            e.pose,
+            e.velocity,
+            self.last_control,
+            &self.traffic,
+            &self.walkers,
+            &self.scenario.route,
+            self.monitor.route_index(),
+            self.monitor.pending_stop_sign(),
+        );
+        Some(obs.clone())
+    }
+
+    /// The last observation, without a copy, when the scenario asks for observations.
+    pub fn observation(&self) -> Option<&Observation> {
+        self.observer.as_ref().map(|o| o.current())
     }
 
     /// The ego's current state.

@@ -5,6 +5,7 @@
 //! and reports CARLA-leaderboard infraction events. It has no learning code: agents live in
 //! their own crates and talk to the simulator through [`env::Env`].
 
+pub mod bev;
 pub mod env;
 pub mod geom;
 pub mod infractions;
@@ -16,7 +17,8 @@ pub mod traffic;
 pub mod walkers;
 pub mod weather;
 
-pub use env::{Action, Env, Scenario, StepResult};
+pub use bev::{Bev, BevConfig, Observation};
+pub use env::{Action, Env, ResetResult, Scenario, StepResult};
 pub mod pilot;
 pub mod policy;
 pub mod raster;
