@@ -86,6 +86,9 @@ impl Default for Criteria {
     }
 }
 
+/// Route waypoints (1 m apart) searched ahead for a stop sign to target (Roach: 20).
+pub const STOP_LOOKAHEAD: usize = 20;
+
 /// Who the ego collided with.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -199,6 +202,9 @@ pub struct Monitor {
     last_red_lane: Option<u32>,
     pending_red: Option<PendingRed>,
     stop_affected: Option<(StopSignId, f32)>,
+    /// The stop sign ahead on the route (Roach's "targeted" sign) and whether the ego has
+    /// completed its stop there.
+    stop_targeted: Option<(StopSignId, bool)>,
     completed: bool,
 }
 
@@ -241,6 +247,7 @@ impl Monitor {
             last_red_lane: None,
             pending_red: None,
             stop_affected: None,
+            stop_targeted: None,
             completed: false,
         }
     }
@@ -330,6 +337,7 @@ impl Monitor {
 
         self.red_lights(map, ego, t, events);
         self.stop_signs(map, ego, t, events);
+        self.target_stop_sign(map, route, ego);
 
         // Route progress.
         let pts = route.line.points();
@@ -567,8 +575,36 @@ impl Monitor {
 impl Monitor {
     /// The stop sign whose zone the ego is in and where it has not stopped yet.
     pub fn pending_stop_sign(&self) -> Option<StopSignId> {
-        self.stop_affected
-            .filter(|(_, v)| *v >= self.criteria.stop_speed)
+        self.stop_targeted
+            .filter(|(_, done)| !done)
             .map(|(id, _)| id)
+    }
+
+    /// Roach's targeting: a sign is targeted while the ego, or one of the next
+    /// [`STOP_LOOKAHEAD`] route waypoints, lies in its zone (heading along its lane); it stays
+    /// targeted, and counts as obeyed once the ego has been below the stop speed inside the
+    /// zone, until another sign is targeted or none is in reach.
+    fn target_stop_sign(&mut self, map: &LaneGraph, route: &Route, ego: &EgoSample) {
+        let pts = route.line.points();
+        let ahead =
+            &pts[self.index.min(pts.len() - 1)..(self.index + STOP_LOOKAHEAD).min(pts.len())];
+        let found = map.stop_signs.iter().enumerate().find(|(_, s)| {
+            let lane = map.lane(s.lane);
+            let aligned = wrap_angle(lane.centre.heading_at(lane.length()) - ego.pose.yaw).abs()
+                < std::f32::consts::FRAC_PI_2;
+            aligned
+                && (point_in_polygon(ego.pose.pos, &s.zone)
+                    || ahead.iter().any(|p| point_in_polygon(*p, &s.zone)))
+        });
+        let Some((id, sign)) = found else {
+            self.stop_targeted = None;
+            return;
+        };
+        let id = id as StopSignId;
+        let mut done = matches!(self.stop_targeted, Some((t, true)) if t == id);
+        if point_in_polygon(ego.pose.pos, &sign.zone) && ego.speed < self.criteria.stop_speed {
+            done = true;
+        }
+        self.stop_targeted = Some((id, done));
     }
 }
