@@ -6,6 +6,7 @@
 //! their own crates and talk to the simulator through [`env::Env`].
 
 pub mod bev;
+pub mod dataset;
 pub mod env;
 pub mod geom;
 pub mod infractions;

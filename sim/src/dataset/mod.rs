@@ -1,0 +1,496 @@
+//! Driving datasets: episodes recorded as world snapshots, re-rendered into observations.
+//!
+//! **Why snapshots, not pixels.** The paper's data is 540k steps of 15×192×192 `u8` BEVs:
+//! 300 GB raw. The BEV is a deterministic function of a few hundred bytes per step (the ego's
+//! pose, the boxes near it, the light states, the route), so the file stores exactly those —
+//! the world-frame [`Snapshot`] the renderer itself consumes, in exact `f32` bits — and any
+//! frame is rendered again on demand at any size. A re-rendered frame is bit-identical to
+//! the observation the environment produced live (a test checks it), a step costs about
+//! 0.3–0.6 kB, so the paper's data fits in a few hundred MB, and loading is reading one file.
+//! Frames are rendered per batch (tens of thousands per second per core at 64 px) rather than
+//! held in memory: 540k frames at 64 px would need 33 GB.
+//!
+//! **File layout** (little-endian, see [`codec`]): magic `DRVSIMDS`, format version, the
+//! config that made the data (JSON text), the episodes, then the FNV-1a 64 checksum of all
+//! preceding bytes and the end magic `DSEND\0\0\0`. A file is written to a temporary name and
+//! renamed into place, so a killed run never leaves a file under the final name; a partial,
+//! corrupt or foreign file is refused with an error that says which of these it is.
+//!
+//! **Indexing.** Episode `e` has `states.len() = actions.len() + 1` states: state `k` is the
+//! world before action `k`, the last state the world after the last action. Transition `k`
+//! is (obs_k, action_k, reward_k, obs_{k+1}, terminal_k, timeout_k).
+
+pub mod codec;
+pub mod record;
+
+use std::path::Path;
+
+use glam::Vec2;
+use serde::{Deserialize, Serialize};
+
+use crate::bev::history::{ActorBox, LightMark, Snapshot};
+use crate::bev::{Bev, BevConfig, BevRenderer, Measurements, Observation};
+use crate::env::Action;
+use crate::geom::{Polyline, Pose};
+use crate::physics::Control;
+use crate::rng::Digest;
+use codec::{Reader, Truncated, Writer};
+
+/// Current file format version.
+pub const FORMAT_VERSION: u32 = 1;
+const MAGIC: &[u8; 8] = b"DRVSIMDS";
+const END_MAGIC: &[u8; 8] = b"DSEND\0\0\0";
+
+/// Why a dataset file was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    /// The file could not be read or written.
+    #[error("{file}: {what}")]
+    Io {
+        /// The file.
+        file: String,
+        /// What failed.
+        what: String,
+        /// The I/O error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Not a dataset file at all.
+    #[error("{file}: not a dataset file (it does not start with the dataset magic bytes)")]
+    NotADataset {
+        /// The file.
+        file: String,
+    },
+    /// Written by another format version.
+    #[error("{file}: dataset format version {found}, but this build reads version {expected}; collect the data again")]
+    Version {
+        /// The file.
+        file: String,
+        /// Version in the file.
+        found: u32,
+        /// Version this build reads.
+        expected: u32,
+    },
+    /// The file ends early (a killed or interrupted write, or a cut copy).
+    #[error("{file}: truncated: {size} bytes, it ends before {what}")]
+    Truncated {
+        /// The file.
+        file: String,
+        /// File size.
+        size: usize,
+        /// What is missing.
+        what: String,
+    },
+    /// The content does not match its checksum.
+    #[error("{file}: corrupt: checksum {found:016x} does not match the recorded {expected:016x}")]
+    Corrupt {
+        /// The file.
+        file: String,
+        /// Recorded checksum.
+        expected: u64,
+        /// Checksum of the content.
+        found: u64,
+    },
+    /// A well-formed file made by another configuration than the one asked for.
+    #[error("{file}: made by another configuration (config digest {found:016x}, expected {expected:016x})")]
+    ConfigMismatch {
+        /// The file.
+        file: String,
+        /// Digest of the expected config.
+        expected: u64,
+        /// Digest of the file's config.
+        found: u64,
+    },
+}
+
+/// The world before one action: what the observation is rendered from.
+#[derive(Clone, Debug, PartialEq)]
+pub struct State {
+    /// Ego pose.
+    pub ego: Pose,
+    /// Ego world velocity [m/s].
+    pub velocity: Vec2,
+    /// The control applied in the previous step (the measurement vector reads it back).
+    pub control: Control,
+    /// Furthest passed route waypoint.
+    pub route_index: u32,
+    /// The world-frame boxes, lights and stop sign the BEV draws.
+    pub snapshot: Snapshot,
+}
+
+/// One action and its outcome.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Step {
+    /// The expert's clean action: the training label.
+    pub label: Action,
+    /// The action executed (differs from the label where noise was injected).
+    pub executed: Action,
+    /// Reward of the step.
+    pub reward: f32,
+    /// The episode ended by a terminal condition after this step.
+    pub terminal: bool,
+    /// The episode was cut by a time limit after this step (not a terminal state).
+    pub timeout: bool,
+    /// Bit `k` set when an infraction of kind `k` (the order of
+    /// [`crate::infractions::InfractionKind`]) happened in this step.
+    pub infractions: u8,
+}
+
+/// Where an episode was driven.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeMeta {
+    /// Town name.
+    pub town: String,
+    /// Route label (the town route's name or index, or "random").
+    pub route: String,
+    /// Weather name.
+    pub weather: String,
+    /// Episode seed.
+    pub seed: u64,
+    /// Why it ended ("completed", "blocked", …).
+    pub termination: String,
+}
+
+/// One recorded episode.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Episode {
+    /// Where and how it was driven.
+    pub meta: EpisodeMeta,
+    /// The route's 1 m polyline (the route channel is drawn from it).
+    pub route: Vec<Vec2>,
+    /// `steps.len() + 1` states.
+    pub states: Vec<State>,
+    /// The actions and their outcomes.
+    pub steps: Vec<Step>,
+}
+
+/// A dataset: the config that made it and its episodes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dataset {
+    /// The collection config, as JSON text (kept verbatim, digested for cache checks).
+    pub config: String,
+    /// Episodes in collection order.
+    pub episodes: Vec<Episode>,
+}
+
+/// Digest of a config text (for matching datasets to the config that should have made them).
+pub fn config_digest(config: &str) -> u64 {
+    let mut d = Digest::default();
+    d.bytes(config.as_bytes());
+    d.0
+}
+
+impl Dataset {
+    /// Number of transitions.
+    pub fn transitions(&self) -> usize {
+        self.episodes.iter().map(|e| e.steps.len()).sum()
+    }
+
+    /// Encodes the dataset into the file format.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut w = Writer::default();
+        w.bytes(MAGIC);
+        w.u32(FORMAT_VERSION);
+        w.str(&self.config);
+        w.u32(self.episodes.len() as u32);
+        for e in &self.episodes {
+            write_episode(&mut w, e);
+        }
+        let mut d = Digest::default();
+        d.bytes(&w.buf);
+        w.u64(d.0);
+        w.bytes(END_MAGIC);
+        w.buf
+    }
+
+    /// Decodes a dataset, checking magic, version, completeness and checksum in that order.
+    pub fn from_bytes(data: &[u8], file: &str) -> Result<Self, DatasetError> {
+        let truncated = |what: &str| DatasetError::Truncated {
+            file: file.into(),
+            size: data.len(),
+            what: what.into(),
+        };
+        if data.len() < MAGIC.len() {
+            return Err(if MAGIC.starts_with(data) {
+                truncated("the header")
+            } else {
+                DatasetError::NotADataset { file: file.into() }
+            });
+        }
+        if &data[..8] != MAGIC {
+            return Err(DatasetError::NotADataset { file: file.into() });
+        }
+        if data.len() < 12 {
+            return Err(truncated("the version"));
+        }
+        let version = u32::from_le_bytes([data[8], data[9], data[10], data[11]]);
+        if version != FORMAT_VERSION {
+            return Err(DatasetError::Version {
+                file: file.into(),
+                found: version,
+                expected: FORMAT_VERSION,
+            });
+        }
+        if data.len() < 12 + 16 || &data[data.len() - 8..] != END_MAGIC {
+            return Err(truncated("its end marker (the write did not finish)"));
+        }
+        let body = &data[..data.len() - 16];
+        let expected = u64::from_le_bytes(
+            data[data.len() - 16..data.len() - 8]
+                .try_into()
+                .expect("8 bytes"),
+        );
+        let mut d = Digest::default();
+        d.bytes(body);
+        if d.0 != expected {
+            return Err(DatasetError::Corrupt {
+                file: file.into(),
+                expected,
+                found: d.0,
+            });
+        }
+        let mut r = Reader::new(&body[12..]);
+        let parse = |r: &mut Reader| -> Result<Dataset, Truncated> {
+            let config = r.str()?;
+            let n = r.count(16)?;
+            let mut episodes = Vec::with_capacity(n);
+            for _ in 0..n {
+                episodes.push(read_episode(r)?);
+            }
+            Ok(Dataset { config, episodes })
+        };
+        parse(&mut r).map_err(|t| {
+            truncated(&format!(
+                "the data at byte {} (needed {} more)",
+                t.offset + 12,
+                t.needed
+            ))
+        })
+    }
+
+    /// Writes the dataset atomically: to a temporary file beside `path`, then renamed.
+    pub fn save(&self, path: &Path) -> Result<(), DatasetError> {
+        let file = path.display().to_string();
+        let io = |what: &str| {
+            let what = what.to_string();
+            let file = file.clone();
+            move |source| DatasetError::Io { file, what, source }
+        };
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(io("cannot create its folder"))?;
+        }
+        let tmp = path.with_extension(format!("partial-{}", std::process::id()));
+        std::fs::write(&tmp, self.to_bytes()).map_err(io("cannot write the temporary file"))?;
+        std::fs::rename(&tmp, path).map_err(io("cannot move the finished file into place"))?;
+        Ok(())
+    }
+
+    /// Reads a dataset file.
+    pub fn load(path: &Path) -> Result<Self, DatasetError> {
+        let file = path.display().to_string();
+        let data = std::fs::read(path).map_err(|source| DatasetError::Io {
+            file: file.clone(),
+            what: "cannot read the file".into(),
+            source,
+        })?;
+        Self::from_bytes(&data, &file)
+    }
+
+    /// Reads a dataset file and checks it was made by `config`.
+    pub fn load_matching(path: &Path, config: &str) -> Result<Self, DatasetError> {
+        let d = Self::load(path)?;
+        let (expected, found) = (config_digest(config), config_digest(&d.config));
+        if expected != found {
+            return Err(DatasetError::ConfigMismatch {
+                file: path.display().to_string(),
+                expected,
+                found,
+            });
+        }
+        Ok(d)
+    }
+}
+
+impl Episode {
+    /// The observation of state `k`, rendered with `renderer` (whose town must be this
+    /// episode's): the state's snapshot and the ones at t−5, t−10, t−15 steps (the oldest
+    /// repeated near the episode start), as the environment rendered it live.
+    pub fn observation(&self, k: usize, renderer: &mut BevRenderer, out: &mut Bev) -> Measurements {
+        let s = &self.states[k];
+        renderer.reset();
+        for j in k.saturating_sub(15)..=k {
+            *renderer.push() = self.states[j].snapshot.clone();
+        }
+        let route =
+            Polyline::new(self.route.clone()).expect("a recorded route is a valid polyline");
+        renderer.render(s.ego, &route, s.route_index as usize, out);
+        Measurements::new(s.control, s.ego, s.velocity)
+    }
+
+    /// The observation of state `k` as a new [`Observation`] of size `config`.
+    pub fn render(&self, k: usize, renderer: &mut BevRenderer) -> Observation {
+        let mut bev = Bev::new(renderer.config());
+        let measurements = self.observation(k, renderer, &mut bev);
+        Observation { bev, measurements }
+    }
+}
+
+/// A renderer for datasets of `map` at `config`.
+pub fn renderer_for(map: &std::sync::Arc<crate::map::LaneGraph>, config: BevConfig) -> BevRenderer {
+    BevRenderer::new(map, config)
+}
+
+fn write_pose(w: &mut Writer, p: &Pose) {
+    w.vec2(p.pos);
+    w.f32(p.yaw);
+}
+
+fn read_pose(r: &mut Reader) -> Result<Pose, Truncated> {
+    Ok(Pose::new(r.vec2()?, r.f32()?))
+}
+
+fn write_boxes(w: &mut Writer, boxes: &[ActorBox]) {
+    w.u32(boxes.len() as u32);
+    for b in boxes {
+        write_pose(w, &b.pose);
+        w.f32(b.half_length);
+        w.f32(b.half_width);
+    }
+}
+
+fn read_boxes(r: &mut Reader) -> Result<Vec<ActorBox>, Truncated> {
+    let n = r.count(20)?;
+    (0..n)
+        .map(|_| {
+            Ok(ActorBox {
+                pose: read_pose(r)?,
+                half_length: r.f32()?,
+                half_width: r.f32()?,
+            })
+        })
+        .collect()
+}
+
+fn write_episode(w: &mut Writer, e: &Episode) {
+    let meta = serde_json::to_string(&e.meta).expect("episode metadata serialises");
+    w.str(&meta);
+    w.u32(e.route.len() as u32);
+    for p in &e.route {
+        w.vec2(*p);
+    }
+    w.u32(e.states.len() as u32);
+    for s in &e.states {
+        write_pose(w, &s.ego);
+        w.vec2(s.velocity);
+        w.f32(s.control.throttle);
+        w.f32(s.control.brake);
+        w.f32(s.control.steer);
+        w.u32(s.route_index);
+        write_boxes(w, &s.snapshot.vehicles);
+        write_boxes(w, &s.snapshot.walkers);
+        w.u32(s.snapshot.lights.len() as u32);
+        for l in &s.snapshot.lights {
+            w.vec2(l.a);
+            w.vec2(l.b);
+            w.u8(l.value);
+        }
+        match &s.snapshot.stop_sign {
+            Some(z) => {
+                w.u8(1);
+                for p in z {
+                    w.vec2(*p);
+                }
+            }
+            None => w.u8(0),
+        }
+    }
+    w.u32(e.steps.len() as u32);
+    for s in &e.steps {
+        for x in [
+            s.label.steer,
+            s.label.accel,
+            s.executed.steer,
+            s.executed.accel,
+            s.reward,
+        ] {
+            w.f32(x);
+        }
+        w.u8(u8::from(s.terminal) | (u8::from(s.timeout) << 1));
+        w.u8(s.infractions);
+    }
+}
+
+fn read_episode(r: &mut Reader) -> Result<Episode, Truncated> {
+    let at = r.offset();
+    let meta_text = r.str()?;
+    // The checksum already passed, so unparsable metadata means a writer bug; report it as
+    // data that ends early at this point rather than panic.
+    let meta: EpisodeMeta = serde_json::from_str(&meta_text).map_err(|_| Truncated {
+        offset: at,
+        needed: meta_text.len(),
+    })?;
+    let n = r.count(8)?;
+    let route = (0..n).map(|_| r.vec2()).collect::<Result<Vec<_>, _>>()?;
+    let n = r.count(45)?;
+    let mut states = Vec::with_capacity(n);
+    for _ in 0..n {
+        let ego = read_pose(r)?;
+        let velocity = r.vec2()?;
+        let control = Control {
+            throttle: r.f32()?,
+            brake: r.f32()?,
+            steer: r.f32()?,
+        };
+        let route_index = r.u32()?;
+        let vehicles = read_boxes(r)?;
+        let walkers = read_boxes(r)?;
+        let nl = r.count(17)?;
+        let lights = (0..nl)
+            .map(|_| {
+                Ok(LightMark {
+                    a: r.vec2()?,
+                    b: r.vec2()?,
+                    value: r.u8()?,
+                })
+            })
+            .collect::<Result<Vec<_>, Truncated>>()?;
+        let stop_sign = if r.u8()? == 1 {
+            Some([r.vec2()?, r.vec2()?, r.vec2()?, r.vec2()?])
+        } else {
+            None
+        };
+        states.push(State {
+            ego,
+            velocity,
+            control,
+            route_index,
+            snapshot: Snapshot {
+                vehicles,
+                walkers,
+                lights,
+                stop_sign,
+            },
+        });
+    }
+    let n = r.count(22)?;
+    let mut steps = Vec::with_capacity(n);
+    for _ in 0..n {
+        let (ls, la, es, ea, reward) = (r.f32()?, r.f32()?, r.f32()?, r.f32()?, r.f32()?);
+        let flags = r.u8()?;
+        let infractions = r.u8()?;
+        steps.push(Step {
+            label: Action::new(ls, la),
+            executed: Action::new(es, ea),
+            reward,
+            terminal: flags & 1 != 0,
+            timeout: flags & 2 != 0,
+            infractions,
+        });
+    }
+    Ok(Episode {
+        meta,
+        route,
+        states,
+        steps,
+    })
+}
