@@ -4,8 +4,8 @@
 use std::sync::Arc;
 
 use sim::bev::BevConfig;
-use sim::dataset::record::EpisodeRecorder;
-use sim::dataset::{Dataset, DatasetError, EpisodeMeta, FORMAT_VERSION};
+use sim::dataset::record::{infraction_bits, EpisodeRecorder};
+use sim::dataset::{Dataset, DatasetError, EpisodeMeta, Step, FORMAT_VERSION};
 use sim::map::town::load_embedded;
 use sim::pilot::RouteFollower;
 use sim::weather::Weather;
@@ -36,7 +36,17 @@ fn record(
             &env.ego_state(),
         );
         let r = env.step(a);
-        rec.step(&env, a, a, 0.0, r.termination.is_some(), false, &r.events);
+        rec.step(
+            &env,
+            Step {
+                label: a,
+                executed: a,
+                reward: 0.0,
+                terminal: r.termination.is_some(),
+                timeout: false,
+                infractions: infraction_bits(&r.events),
+            },
+        );
         live.push(live_of(&env));
         if r.termination.is_some() {
             break;

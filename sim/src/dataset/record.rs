@@ -2,7 +2,7 @@
 
 use super::{Episode, EpisodeMeta, State, Step};
 use crate::bev::history::Snapshot;
-use crate::env::{Action, Env};
+use crate::env::Env;
 use crate::infractions::Infraction;
 
 /// Collects the states and steps of one episode as it is driven.
@@ -23,26 +23,9 @@ impl EpisodeRecorder {
         r
     }
 
-    /// Records one step: the actions, its outcome, and the state after it.
-    pub fn step(
-        &mut self,
-        env: &Env,
-        label: Action,
-        executed: Action,
-        reward: f32,
-        terminal: bool,
-        timeout: bool,
-        events: &[Infraction],
-    ) {
-        let infractions = events.iter().fold(0u8, |m, e| m | (1 << (e.kind as u8)));
-        self.steps.push(Step {
-            label,
-            executed,
-            reward,
-            terminal,
-            timeout,
-            infractions,
-        });
+    /// Records one step (its actions and outcome) and the state after it.
+    pub fn step(&mut self, env: &Env, step: Step) {
+        self.steps.push(step);
         self.states.push(capture(env));
     }
 
@@ -65,6 +48,11 @@ impl EpisodeRecorder {
             steps: self.steps,
         }
     }
+}
+
+/// The infraction bit mask of [`Step::infractions`] for `events`.
+pub fn infraction_bits(events: &[Infraction]) -> u8 {
+    events.iter().fold(0u8, |m, e| m | (1 << (e.kind as u8)))
 }
 
 /// The state of `env` now, as the observation renderer sees it.
