@@ -11,6 +11,9 @@ use sim::pilot::RouteFollower;
 use sim::weather::Weather;
 use sim::{Env, Scenario};
 
+/// A live observation: BEV bytes and measurements.
+type LiveObservation = (Vec<u8>, [f32; 6]);
+
 /// Drives `steps` steps of downtown route 3 with observations on; returns the dataset and the
 /// live observations (BEV bytes, measurements) of every state.
 fn record(
