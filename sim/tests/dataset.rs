@@ -16,10 +16,7 @@ type LiveObservation = (Vec<u8>, [f32; 6]);
 
 /// Drives `steps` steps of downtown route 3 with observations on; returns the dataset and the
 /// live observations (BEV bytes, measurements) of every state.
-fn record(
-    steps: usize,
-    size: usize,
-) -> (Arc<sim::map::LaneGraph>, Dataset, Vec<(Vec<u8>, [f32; 6])>) {
+fn record(steps: usize, size: usize) -> (Arc<sim::map::LaneGraph>, Dataset, Vec<LiveObservation>) {
     let town = load_embedded("downtown").unwrap();
     let graph = Arc::new(town.graph.clone());
     let mut sc = Scenario::new(town.plan(3).unwrap(), Weather::WetNoon, 30, 20, 5);
