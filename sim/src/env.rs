@@ -16,6 +16,7 @@ use crate::geom::Pose;
 use crate::infractions::{Criteria, EgoSample, Infraction, Monitor, Progress, Termination};
 use crate::map::{LaneGraph, Route};
 use crate::physics::{BodyKind, Contact, Control, Physics, PhysicsParams, VehicleParams};
+use crate::reward::{Reward, TerminalReward};
 use crate::rng::Digest;
 use crate::traffic::{EgoView, Traffic};
 use crate::walkers::{Walkers, WALKER_HALF_EXTENT};
@@ -71,6 +72,8 @@ pub struct Scenario {
     pub walkers: usize,
     /// Episode seed.
     pub seed: u64,
+    /// The terminal term of the reward (Roach's RL terminal by default; evaluation uses none).
+    pub terminal_reward: TerminalReward,
     /// Leaderboard criteria.
     pub criteria: Criteria,
     /// Optional step limit (None: the criteria's timeout decides).
@@ -88,6 +91,7 @@ impl Scenario {
             vehicles,
             walkers,
             seed,
+            terminal_reward: TerminalReward::default(),
             criteria: Criteria::default(),
             max_steps: None,
             vehicle: VehicleParams::default(),
@@ -117,6 +121,8 @@ pub struct StepResult {
     pub events: Vec<Infraction>,
     /// Why the episode ended, if it did.
     pub termination: Option<Termination>,
+    /// Roach's reward of this step, term by term (see [`crate::reward`]).
+    pub reward: Reward,
     /// Route progress.
     pub progress: Progress,
     /// Simulation time after the step [s].
@@ -221,6 +227,7 @@ impl Env {
     /// Advances one control step (0.1 s).
     pub fn step(&mut self, action: Action) -> StepResult {
         let (action, clamped) = action.sanitised();
+        let prev_steer = -self.last_control.steer;
         if clamped {
             self.clamped_actions += 1;
         }
@@ -300,6 +307,8 @@ impl Env {
         if termination.is_none() && self.scenario.max_steps.is_some_and(|m| self.steps >= m) {
             termination = Some(Termination::StepLimit);
         }
+        let reward =
+            crate::reward::step_reward(self, prev_steer, action.steer, termination, &events);
         if termination.is_some() {
             self.done = termination;
         }
@@ -307,6 +316,7 @@ impl Env {
             ego: self.ego_state(),
             events,
             termination,
+            reward,
             progress: self.monitor.progress(),
             time: self.time,
             action_clamped: clamped,

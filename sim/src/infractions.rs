@@ -571,4 +571,11 @@ impl Monitor {
             .filter(|(_, v)| *v >= self.criteria.stop_speed)
             .map(|(id, _)| id)
     }
+
+    /// The stop sign whose zone the ego is in, and whether it has stopped there (below
+    /// [`Criteria::stop_speed`]) yet.
+    pub fn stop_sign_status(&self) -> Option<(StopSignId, bool)> {
+        self.stop_affected
+            .map(|(id, v)| (id, v < self.criteria.stop_speed))
+    }
 }

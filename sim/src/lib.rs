@@ -10,6 +10,7 @@ pub mod geom;
 pub mod infractions;
 pub mod map;
 pub mod physics;
+pub mod reward;
 pub mod rng;
 pub mod score;
 pub mod traffic;

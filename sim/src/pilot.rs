@@ -5,6 +5,7 @@
 use crate::env::{Action, EgoState};
 use crate::geom::wrap_angle;
 use crate::map::Route;
+use crate::policy::{Policy, PolicyInput};
 
 /// Pure-pursuit follower with a fixed cruise speed.
 #[derive(Clone, Copy, Debug)]
@@ -60,5 +61,31 @@ impl RouteFollower {
         };
         let accel = (0.5 * (v_target - ego.speed)).clamp(-1.0, 1.0);
         Action::new(steer, accel)
+    }
+}
+
+/// The route follower as a [`Policy`] (registered as `follower`): it reads the route, the
+/// monitor's route index and the ego state from the privileged input. It has no randomness,
+/// so `reset` does nothing. It stands in for the scripted expert in harness tests.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct RouteFollowerPolicy {
+    /// The follower's parameters.
+    pub follower: RouteFollower,
+}
+
+impl Policy for RouteFollowerPolicy {
+    fn name(&self) -> &str {
+        "follower"
+    }
+
+    fn reset(&mut self, _seed: u64) {}
+
+    fn act(&mut self, input: &PolicyInput<'_>) -> Action {
+        let env = input.privileged();
+        self.follower.act(
+            &env.scenario().route,
+            env.monitor().route_index(),
+            &env.ego_state(),
+        )
     }
 }
