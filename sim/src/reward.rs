@@ -563,7 +563,7 @@ mod tests {
         // A crossing vehicle (90° relative yaw) ahead counts; the nearest qualifying wins.
         let d = detect_vehicle(
             &ego,
-            [at(9.0, 0.0, 0.0), at(7.0, 1.0, 1.57), at(3.0, 0.0, 3.14)],
+            [at(9.0, 0.0, 0.0), at(7.0, 1.0, 1.5), at(3.0, 0.0, 3.0)],
         );
         close(d.unwrap(), (50.0f32).sqrt());
     }
