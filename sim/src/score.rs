@@ -284,4 +284,58 @@ mod tests {
         // Per-km: route a drove 1 km with one vehicle collision, route b 0.5 km with none.
         assert!((m.collisions_vehicle_per_km - 1.0).abs() < 1e-9);
     }
+
+    #[test]
+    fn infractions_per_km_sum_per_route_rates_and_skip_routes_not_started() {
+        // Route a: 0.5 km driven (50 % of 1 km), one vehicle collision and two red lights.
+        let a = RouteScore::new(
+            &progress(50.0, 1000.0, 0.0),
+            &[
+                ev(InfractionKind::CollisionVehicle),
+                ev(InfractionKind::RedLight),
+                ev(InfractionKind::RedLight),
+            ],
+            Some(Termination::Blocked),
+        );
+        // Route b: 2 km driven, one vehicle collision and one stop sign.
+        let b = RouteScore::new(
+            &progress(100.0, 2000.0, 0.0),
+            &[
+                ev(InfractionKind::CollisionVehicle),
+                ev(InfractionKind::StopSign),
+            ],
+            Some(Termination::Completed),
+        );
+        // Route c: never moved (RC = 0) yet hit a walker: skipped by the per-km rates.
+        let c = RouteScore::new(
+            &progress(0.0, 800.0, 0.0),
+            &[ev(InfractionKind::CollisionWalker)],
+            Some(Termination::Blocked),
+        );
+        assert_eq!(c.driven_m, 0.0);
+        let m = summarise(&[a, b, c]);
+        // 1/0.5 + 1/2 = 2.5 per km (the leaderboard 1.0 sum), not 2 / 2.5 km = 0.8.
+        assert!((m.collisions_vehicle_per_km - 2.5).abs() < 1e-9);
+        assert!((m.red_light_per_km - 4.0).abs() < 1e-9);
+        assert!((m.stop_sign_per_km - 0.5).abs() < 1e-9);
+        assert_eq!(m.collisions_walker_per_km, 0.0);
+        assert_eq!(m.collisions_layout_per_km, 0.0);
+        // c still counts in the means: DS = (50·0.6·0.49 + 100·0.6·0.8 + 0) / 3.
+        let ds = (50.0 * 0.6 * 0.49 + 100.0 * 0.6 * 0.8) / 3.0;
+        assert!((m.driving_score - ds).abs() < 1e-9);
+        assert!((m.success_rate - 0.0).abs() < 1e-9);
+        assert_eq!(m.routes, 3);
+    }
+
+    #[test]
+    fn empty_summary_and_completed_flag() {
+        assert_eq!(summarise(&[]), ScoreSummary::default());
+        // A completed route scores 100 even if the last waypoint index stopped short of it.
+        let mut p = progress(99.5, 500.0, 0.0);
+        p.completed = true;
+        let s = RouteScore::new(&p, &[], Some(Termination::Completed));
+        assert_eq!(s.route_completion, 100.0);
+        assert!(s.success);
+        assert!((s.driven_m - 500.0).abs() < 1e-9);
+    }
 }
