@@ -3,6 +3,8 @@
 //! The binary (`cargo run --release -p benchmark -- --help`) is the front door of the project;
 //! this library holds what its subcommands do, so that tests can call the same code.
 
+pub mod eval;
 pub mod mapdraw;
 pub mod perf;
+pub mod policies;
 pub mod source;

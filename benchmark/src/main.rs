@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use benchmark::{mapdraw, perf, source};
+use benchmark::{eval, mapdraw, perf, policies, source};
 use clap::{Parser, Subcommand};
 use sim::map::town::EMBEDDED_TOWNS;
 
@@ -40,11 +40,58 @@ enum Command {
         #[arg(long, default_value_t = 0.0)]
         time: f32,
     },
+    /// Evaluate a policy on a town's routes (or random routes of a SUMO network) over seeds,
+    /// with the CARLA leaderboard 1.0 metrics and the normalised reward.
+    Eval(EvalArgs),
     /// Measure throughput.
     Perf {
         #[command(subcommand)]
         what: PerfCommand,
     },
+}
+
+#[derive(clap::Args, Debug)]
+struct EvalArgs {
+    /// Policy to evaluate (see the registry in `benchmark::policies`).
+    #[arg(long)]
+    policy: String,
+    /// An embedded town.
+    #[arg(long, conflicts_with = "net")]
+    town: Option<String>,
+    /// A SUMO .net.xml file (N random routes of 300–1500 m are drawn).
+    #[arg(long)]
+    net: Option<PathBuf>,
+    /// Routes: the first N of the town's (default all), or N random ones (default 20).
+    #[arg(long)]
+    routes: Option<usize>,
+    /// Number of evaluation seeds (1 000 001, 1 000 002, ..).
+    #[arg(long, default_value_t = 3)]
+    seeds: usize,
+    /// Weather set: training, test or a comma-separated list of presets (default: test in
+    /// the test town, training elsewhere).
+    #[arg(long)]
+    weathers: Option<String>,
+    /// Run every route in every weather instead of cycling weathers over routes.
+    #[arg(long)]
+    cross_weathers: bool,
+    /// Worker threads (default: one per core).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Write one JSON row per episode to this file.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Print one JSON object (the report) on stdout instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Background vehicles (default: the town's).
+    #[arg(long)]
+    vehicles: Option<usize>,
+    /// Walkers (default: the town's).
+    #[arg(long)]
+    walkers: Option<usize>,
+    /// Step limit per episode (default: none; the leaderboard timeout ends routes).
+    #[arg(long)]
+    max_steps: Option<u32>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -85,6 +132,7 @@ fn run(cli: Cli) -> Result<()> {
             anyhow::bail!("the leaderboard pipeline is not built yet; see `benchmark --help` for the commands that exist")
         }
         Some(Command::Towns) => towns(),
+        Some(Command::Eval(args)) => run_eval(args),
         Some(Command::Map {
             town,
             net,
@@ -165,6 +213,80 @@ fn towns() -> Result<()> {
             g.stop_signs.len(),
             t.routes.len()
         );
+    }
+    Ok(())
+}
+
+fn run_eval(a: EvalArgs) -> Result<()> {
+    use std::io::IsTerminal;
+
+    policies::policy_factory(&a.policy)?;
+    anyhow::ensure!(a.seeds >= 1, "--seeds must be at least 1");
+    anyhow::ensure!(a.threads != Some(0), "--threads must be at least 1");
+    let weathers = a
+        .weathers
+        .as_deref()
+        .map(eval::parse_weathers)
+        .transpose()?;
+    let t = source::town_from(a.town.as_deref(), a.net.as_deref())?;
+    let town_name = match (&a.town, &a.net) {
+        (Some(n), _) => n.clone(),
+        (None, Some(p)) => p
+            .file_name()
+            .and_then(|f| f.to_str())
+            .map(|f| {
+                f.trim_end_matches(".xml")
+                    .trim_end_matches(".net")
+                    .to_string()
+            })
+            .unwrap_or_else(|| t.graph.name.clone()),
+        _ => unreachable!("town_from needs one of them"),
+    };
+    let mut cfg = eval::EvalConfig::new(&a.policy, &town_name, a.seeds);
+    if let Some(w) = weathers {
+        cfg.weathers = w;
+    }
+    if a.cross_weathers {
+        cfg.pairing = eval::WeatherPairing::Cross;
+    }
+    cfg.vehicles = a.vehicles.unwrap_or(cfg.vehicles);
+    cfg.walkers = a.walkers.unwrap_or(cfg.walkers);
+    cfg.max_steps = a.max_steps;
+    let routes = if a.net.is_some() {
+        eval::random_routes(&t.graph, a.routes.unwrap_or(20), cfg.seeds[0])?
+    } else {
+        eval::town_routes(&t, a.routes)?
+    };
+    let n = eval::grid(&cfg, routes.len()).len() as u64;
+    let bar = if a.json || !std::io::stderr().is_terminal() {
+        indicatif::ProgressBar::hidden()
+    } else {
+        let b = indicatif::ProgressBar::new(n);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{msg} [{bar:40}] {pos}/{len} episodes, {elapsed} (eta {eta})",
+            )
+            .expect("a valid template")
+            .progress_chars("=> "),
+        );
+        b.set_message(format!("{} in {}", cfg.policy, cfg.town));
+        b
+    };
+    let rows = eval::run_grid(source::shared_graph(&t), &routes, &cfg, a.threads, &bar)?;
+    bar.finish_and_clear();
+    if let Some(path) = &a.out {
+        let f = std::fs::File::create(path)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        eval::write_jsonl(&rows, std::io::BufWriter::new(f))?;
+    }
+    let report = eval::Report::new(&cfg, routes.len(), &rows);
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print!("{}", report.table());
+        if let Some(path) = &a.out {
+            println!("rows written to {}", path.display());
+        }
     }
     Ok(())
 }

@@ -65,3 +65,20 @@ impl Digest {
         self.bytes(&x.to_le_bytes());
     }
 }
+
+/// The largest seed data collection may use: data seeds are `1..=DATA_SEED_MAX`.
+pub const DATA_SEED_MAX: u64 = 1_000_000;
+
+/// The first evaluation seed. Evaluation seeds are `EVAL_SEED_BASE, EVAL_SEED_BASE + 1, ..`,
+/// disjoint from the data seeds, so that no evaluated episode's traffic was ever in a dataset.
+pub const EVAL_SEED_BASE: u64 = DATA_SEED_MAX + 1;
+
+/// The first `n` evaluation seeds.
+pub fn evaluation_seeds(n: usize) -> Vec<u64> {
+    (0..n as u64).map(|k| EVAL_SEED_BASE + k).collect()
+}
+
+/// Whether `seed` is reserved for evaluation (not a data seed).
+pub fn is_evaluation_seed(seed: u64) -> bool {
+    seed >= EVAL_SEED_BASE
+}

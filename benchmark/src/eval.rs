@@ -1,0 +1,626 @@
+//! The evaluation harness: a policy × town × weather set × route set × seeds grid, scored
+//! with the CARLA leaderboard 1.0 rules ([`sim::score`]) and Roach's normalised reward.
+//!
+//! Conventions (the paper reports mean ± std over 3 evaluation seeds):
+//! - **Seeds.** Grid seeds are evaluation seeds ([`sim::rng::evaluation_seeds`]: 1 000 001,
+//!   1 000 002, ..), disjoint from the data seeds 1..=1 000 000. Each episode's seed is
+//!   derived from (grid seed, route index, weather) by [`episode_seed`], so an episode's
+//!   traffic does not depend on which other episodes the grid holds.
+//! - **Weathers** are *cycled* over routes by default (route i gets weather i mod n), as the
+//!   leaderboard pairs each route with one weather; [`WeatherPairing::Cross`] runs every route
+//!   in every weather instead. The default set is the training weathers, or the test weathers
+//!   in the test town.
+//! - **Routes.** An embedded town's fixed routes (the first N with `--routes N`); on a SUMO
+//!   network, N random routes of 300–1500 m drawn from the *first* grid seed, so that every
+//!   seed drives the same route set and seeds vary only traffic, as in the embedded towns.
+//! - **Traffic** is the town's [`sim::map::town::default_traffic`] unless overridden.
+//! - **Reward.** Evaluation uses Roach's leaderboard terminal, which gives no terminal reward
+//!   ([`TerminalReward::None`]), as MILE's and HsO-VP's normalised reward (return / steps).
+//! - **Determinism.** One rayon task per episode, each with its own environment and a fresh
+//!   policy; the rows are collected in grid order (seed, route, weather) whatever the thread
+//!   count, and written as JSONL with serde's fixed key order and shortest round-trip floats,
+//!   so 1 and N threads give byte-identical files.
+//! - **Aggregates.** Per seed, the leaderboard means over that seed's routes
+//!   ([`sim::score::summarise`]) and the mean normalised reward; then the mean and the sample
+//!   standard deviation (n − 1; 0 for a single seed) of those per-seed values.
+
+use std::io::Write;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use indicatif::ProgressBar;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use sim::infractions::{Criteria, Termination};
+use sim::map::{LaneGraph, Route, Town};
+use sim::policy::PolicyInput;
+use sim::reward::TerminalReward;
+use sim::rng::{self, Purpose};
+use sim::score::{self, RouteScore};
+use sim::weather::Weather;
+use sim::{Env, Scenario};
+
+use crate::policies::policy_factory;
+
+/// Shortest random route on a SUMO network [m].
+pub const RANDOM_ROUTE_MIN_M: f32 = 300.0;
+/// Longest random route on a SUMO network [m].
+pub const RANDOM_ROUTE_MAX_M: f32 = 1500.0;
+/// Attempts per random route before giving up.
+const RANDOM_ROUTE_TRIES: usize = 500;
+/// Stream id of route sampling in the [`Purpose::External`] streams.
+const ROUTE_STREAM_ID: u64 = 0x5_0075;
+
+/// How weathers meet routes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WeatherPairing {
+    /// Route i runs in weather i mod n (the leaderboard's one weather per route).
+    #[default]
+    Cycle,
+    /// Every route runs in every weather.
+    Cross,
+}
+
+/// Parses a weather set: `training`, `test`, or a comma-separated list of preset names.
+pub fn parse_weathers(spec: &str) -> Result<Vec<Weather>> {
+    match spec.trim().to_ascii_lowercase().as_str() {
+        "training" | "train" => return Ok(Weather::TRAINING.to_vec()),
+        "test" => return Ok(Weather::TEST.to_vec()),
+        _ => {}
+    }
+    let mut out = Vec::new();
+    for name in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        let w = Weather::parse(name).ok_or_else(|| {
+            anyhow::anyhow!(
+                "unknown weather '{name}'; give training, test or a comma-separated list of: {}",
+                Weather::ALL.map(|w| format!("{w:?}")).join(", ")
+            )
+        })?;
+        out.push(w);
+    }
+    anyhow::ensure!(!out.is_empty(), "the weather set '{spec}' is empty");
+    Ok(out)
+}
+
+/// The default weather set of a town: the test weathers in the test town, else training.
+pub fn default_weathers(town: &str) -> Vec<Weather> {
+    if town == sim::map::town::TEST_TOWN {
+        Weather::TEST.to_vec()
+    } else {
+        Weather::TRAINING.to_vec()
+    }
+}
+
+/// One route of the route set.
+#[derive(Clone, Debug)]
+pub struct EvalRoute {
+    /// Its name (the town's, or `random_NN`).
+    pub name: String,
+    /// The planned route.
+    pub route: Route,
+}
+
+/// The first `n` (default all) fixed routes of an embedded town, planned.
+pub fn town_routes(town: &Town, n: Option<usize>) -> Result<Vec<EvalRoute>> {
+    let n = n.unwrap_or(town.routes.len());
+    anyhow::ensure!(
+        n <= town.routes.len(),
+        "--routes {n}: the town has only {} routes",
+        town.routes.len()
+    );
+    (0..n)
+        .map(|i| {
+            Ok(EvalRoute {
+                name: town.routes[i].name.clone(),
+                route: town
+                    .plan(i)
+                    .with_context(|| format!("planning route '{}'", town.routes[i].name))?,
+            })
+        })
+        .collect()
+}
+
+/// `n` random routes of 300–1500 m on `graph`, drawn from `seed`.
+pub fn random_routes(graph: &LaneGraph, n: usize, seed: u64) -> Result<Vec<EvalRoute>> {
+    let mut rng = rng::stream(seed, Purpose::External, ROUTE_STREAM_ID);
+    (0..n)
+        .map(|i| {
+            let route = graph
+                .random_route(
+                    &mut rng,
+                    RANDOM_ROUTE_MIN_M,
+                    RANDOM_ROUTE_MAX_M,
+                    RANDOM_ROUTE_TRIES,
+                )
+                .with_context(|| {
+                    format!(
+                        "no route of {RANDOM_ROUTE_MIN_M}–{RANDOM_ROUTE_MAX_M} m found on '{}' after {RANDOM_ROUTE_TRIES} tries",
+                        graph.name
+                    )
+                })?;
+            Ok(EvalRoute {
+                name: format!("random_{i:02}"),
+                route,
+            })
+        })
+        .collect()
+}
+
+/// What to evaluate, besides the map and its routes.
+#[derive(Clone, Debug)]
+pub struct EvalConfig {
+    /// Registered policy name (see [`crate::policies`]).
+    pub policy: String,
+    /// Town name (an embedded town, or a network's name) for the rows and the traffic.
+    pub town: String,
+    /// The weather set.
+    pub weathers: Vec<Weather>,
+    /// How weathers meet routes.
+    pub pairing: WeatherPairing,
+    /// Grid seeds (normally [`sim::rng::evaluation_seeds`]).
+    pub seeds: Vec<u64>,
+    /// Background vehicles per episode.
+    pub vehicles: usize,
+    /// Walkers per episode.
+    pub walkers: usize,
+    /// Optional step limit per episode (None: the leaderboard timeout ends routes).
+    pub max_steps: Option<u32>,
+    /// Leaderboard criteria.
+    pub criteria: Criteria,
+}
+
+impl EvalConfig {
+    /// A leaderboard configuration for `policy` in `town`: default weathers and traffic, the
+    /// first `seeds` evaluation seeds.
+    pub fn new(policy: &str, town: &str, seeds: usize) -> Self {
+        let (vehicles, walkers) = sim::map::town::default_traffic(town);
+        Self {
+            policy: policy.to_string(),
+            town: town.to_string(),
+            weathers: default_weathers(town),
+            pairing: WeatherPairing::Cycle,
+            seeds: rng::evaluation_seeds(seeds),
+            vehicles,
+            walkers,
+            max_steps: None,
+            criteria: Criteria::default(),
+        }
+    }
+}
+
+/// One cell of the grid.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EpisodeTask {
+    /// Grid seed.
+    pub seed: u64,
+    /// Route index in the route set.
+    pub route: usize,
+    /// Weather.
+    pub weather: Weather,
+}
+
+/// The grid in its fixed order: seeds, then routes, then (with [`WeatherPairing::Cross`])
+/// weathers.
+pub fn grid(cfg: &EvalConfig, routes: usize) -> Vec<EpisodeTask> {
+    let mut out = Vec::new();
+    for &seed in &cfg.seeds {
+        for route in 0..routes {
+            match cfg.pairing {
+                WeatherPairing::Cycle => out.push(EpisodeTask {
+                    seed,
+                    route,
+                    weather: cfg.weathers[route % cfg.weathers.len()],
+                }),
+                WeatherPairing::Cross => {
+                    out.extend(cfg.weathers.iter().map(|&weather| EpisodeTask {
+                        seed,
+                        route,
+                        weather,
+                    }))
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The episode seed of a grid cell: a mix of the grid seed, the route index and the weather.
+pub fn episode_seed(seed: u64, route: usize, weather: Weather) -> u64 {
+    rng::mix(rng::mix(seed) ^ rng::mix(((route as u64) << 8) | weather as u64))
+}
+
+/// One evaluated episode: the row kept for every route of every seed.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRow {
+    /// Policy name.
+    pub policy: String,
+    /// Town.
+    pub town: String,
+    /// Route index in the route set.
+    pub route: usize,
+    /// Route name.
+    pub route_name: String,
+    /// Weather.
+    pub weather: Weather,
+    /// Grid seed.
+    pub seed: u64,
+    /// The episode's own seed ([`episode_seed`]).
+    pub episode_seed: u64,
+    /// Route length [m].
+    pub route_length_m: f64,
+    /// The leaderboard metrics and infraction counts.
+    #[serde(flatten)]
+    pub score: RouteScore,
+    /// Why the episode ended.
+    pub termination: Termination,
+    /// Steps driven.
+    pub steps: u32,
+    /// Sum of Roach's per-step rewards (no terminal term).
+    #[serde(rename = "return")]
+    pub episode_return: f64,
+    /// Return / steps.
+    pub normalized_reward: f64,
+    /// Actions that had to be clamped.
+    pub clamped_actions: u32,
+}
+
+/// Runs one episode of the grid.
+pub fn run_episode(
+    graph: &Arc<LaneGraph>,
+    routes: &[EvalRoute],
+    cfg: &EvalConfig,
+    task: EpisodeTask,
+) -> Result<EpisodeRow> {
+    let factory = policy_factory(&cfg.policy)?;
+    let r = &routes[task.route];
+    let seed = episode_seed(task.seed, task.route, task.weather);
+    let mut sc = Scenario::new(
+        r.route.clone(),
+        task.weather,
+        cfg.vehicles,
+        cfg.walkers,
+        seed,
+    );
+    sc.terminal_reward = TerminalReward::None;
+    sc.max_steps = cfg.max_steps;
+    sc.criteria = cfg.criteria.clone();
+    let mut env = Env::new(graph.clone(), sc);
+    let mut policy = factory();
+    policy.reset(seed);
+    let mut events = Vec::new();
+    let (mut ret, mut steps) = (0.0f64, 0u32);
+    let (termination, progress) = loop {
+        let action = policy.act(&PolicyInput::new(&env));
+        let step = env.step(action);
+        ret += step.reward.total as f64;
+        steps += 1;
+        events.extend_from_slice(&step.events);
+        if let Some(t) = step.termination {
+            break (t, step.progress);
+        }
+    };
+    Ok(EpisodeRow {
+        policy: cfg.policy.clone(),
+        town: cfg.town.clone(),
+        route: task.route,
+        route_name: r.name.clone(),
+        weather: task.weather,
+        seed: task.seed,
+        episode_seed: seed,
+        route_length_m: progress.route_length as f64,
+        score: RouteScore::new(&progress, &events, Some(termination)),
+        termination,
+        steps,
+        episode_return: ret,
+        normalized_reward: ret / steps.max(1) as f64,
+        clamped_actions: env.clamped_actions(),
+    })
+}
+
+/// Runs the whole grid on `threads` threads (None: rayon's default), ticking `progress` once
+/// per episode. Rows come back in grid order.
+pub fn run_grid(
+    graph: Arc<LaneGraph>,
+    routes: &[EvalRoute],
+    cfg: &EvalConfig,
+    threads: Option<usize>,
+    progress: &ProgressBar,
+) -> Result<Vec<EpisodeRow>> {
+    policy_factory(&cfg.policy)?;
+    anyhow::ensure!(!routes.is_empty(), "the route set is empty");
+    anyhow::ensure!(!cfg.weathers.is_empty(), "the weather set is empty");
+    anyhow::ensure!(!cfg.seeds.is_empty(), "give at least one seed");
+    let tasks = grid(cfg, routes.len());
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.unwrap_or(0))
+        .build()
+        .context("building the thread pool")?;
+    let rows: Vec<Result<EpisodeRow>> = pool.install(|| {
+        tasks
+            .par_iter()
+            .map(|&t| {
+                let row = run_episode(&graph, routes, cfg, t);
+                progress.inc(1);
+                row
+            })
+            .collect()
+    });
+    let mut rows = rows.into_iter().collect::<Result<Vec<_>>>()?;
+    // `collect` on an indexed parallel iterator keeps grid order already; sorting by the grid
+    // key makes that explicit and independent of how the rows were gathered.
+    let key = |r: &EpisodeRow| {
+        (
+            cfg.seeds.iter().position(|&s| s == r.seed),
+            r.route,
+            cfg.weathers.iter().position(|&w| w == r.weather),
+        )
+    };
+    rows.sort_by_key(key);
+    Ok(rows)
+}
+
+/// Writes rows as JSONL: one JSON object per line, fixed key order.
+pub fn write_jsonl(rows: &[EpisodeRow], mut out: impl Write) -> Result<()> {
+    for r in rows {
+        serde_json::to_writer(&mut out, r)?;
+        out.write_all(b"\n")?;
+    }
+    out.flush()?;
+    Ok(())
+}
+
+/// Reads rows back from JSONL.
+pub fn read_jsonl(text: &str) -> Result<Vec<EpisodeRow>> {
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("JSONL line {}", i + 1)))
+        .collect()
+}
+
+/// The metrics the paper reports, plus the leaderboard's infractions per km.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    /// Mean driving score [%].
+    pub driving_score: f64,
+    /// Success rate (completed with no collision) [%].
+    pub success_rate: f64,
+    /// Mean route completion [%].
+    pub route_completion: f64,
+    /// Mean infraction penalty [%].
+    pub infraction_score: f64,
+    /// Mean normalised reward (return / steps) per episode.
+    pub normalized_reward: f64,
+    /// Collisions with walkers per km (sum of per-route rates).
+    pub collisions_walker_per_km: f64,
+    /// Collisions with vehicles per km.
+    pub collisions_vehicle_per_km: f64,
+    /// Collisions with the layout per km.
+    pub collisions_layout_per_km: f64,
+    /// Red lights per km.
+    pub red_light_per_km: f64,
+    /// Stop signs per km.
+    pub stop_sign_per_km: f64,
+}
+
+const METRIC_COUNT: usize = 10;
+
+impl Metrics {
+    fn to_array(self) -> [f64; METRIC_COUNT] {
+        [
+            self.driving_score,
+            self.success_rate,
+            self.route_completion,
+            self.infraction_score,
+            self.normalized_reward,
+            self.collisions_walker_per_km,
+            self.collisions_vehicle_per_km,
+            self.collisions_layout_per_km,
+            self.red_light_per_km,
+            self.stop_sign_per_km,
+        ]
+    }
+
+    fn from_array(a: [f64; METRIC_COUNT]) -> Self {
+        Self {
+            driving_score: a[0],
+            success_rate: a[1],
+            route_completion: a[2],
+            infraction_score: a[3],
+            normalized_reward: a[4],
+            collisions_walker_per_km: a[5],
+            collisions_vehicle_per_km: a[6],
+            collisions_layout_per_km: a[7],
+            red_light_per_km: a[8],
+            stop_sign_per_km: a[9],
+        }
+    }
+
+    /// The metrics of a set of rows (one seed's routes): leaderboard means and the mean
+    /// normalised reward.
+    pub fn of_rows(rows: &[&EpisodeRow]) -> Self {
+        let scores: Vec<RouteScore> = rows.iter().map(|r| r.score).collect();
+        let s = score::summarise(&scores);
+        let n = rows.len().max(1) as f64;
+        Self {
+            driving_score: s.driving_score,
+            success_rate: s.success_rate,
+            route_completion: s.route_completion,
+            infraction_score: s.infraction_score,
+            normalized_reward: rows.iter().map(|r| r.normalized_reward).sum::<f64>() / n,
+            collisions_walker_per_km: s.collisions_walker_per_km,
+            collisions_vehicle_per_km: s.collisions_vehicle_per_km,
+            collisions_layout_per_km: s.collisions_layout_per_km,
+            red_light_per_km: s.red_light_per_km,
+            stop_sign_per_km: s.stop_sign_per_km,
+        }
+    }
+}
+
+/// One seed's aggregate.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SeedSummary {
+    /// Grid seed.
+    pub seed: u64,
+    /// Episodes of this seed.
+    pub episodes: usize,
+    /// The metrics over them.
+    #[serde(flatten)]
+    pub metrics: Metrics,
+}
+
+/// The aggregate of a grid: per-seed metrics and their mean ± sample std.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Aggregate {
+    /// Per seed, in order of first appearance.
+    pub per_seed: Vec<SeedSummary>,
+    /// Mean over seeds.
+    pub mean: Metrics,
+    /// Sample standard deviation over seeds (n − 1; 0 for one seed).
+    pub std: Metrics,
+}
+
+/// Aggregates rows per seed, then over seeds.
+pub fn aggregate(rows: &[EpisodeRow]) -> Aggregate {
+    let mut seeds: Vec<u64> = Vec::new();
+    for r in rows {
+        if !seeds.contains(&r.seed) {
+            seeds.push(r.seed);
+        }
+    }
+    let per_seed: Vec<SeedSummary> = seeds
+        .iter()
+        .map(|&seed| {
+            let of: Vec<&EpisodeRow> = rows.iter().filter(|r| r.seed == seed).collect();
+            SeedSummary {
+                seed,
+                episodes: of.len(),
+                metrics: Metrics::of_rows(&of),
+            }
+        })
+        .collect();
+    let n = per_seed.len();
+    let values: Vec<[f64; METRIC_COUNT]> = per_seed.iter().map(|s| s.metrics.to_array()).collect();
+    let mut mean = [0.0; METRIC_COUNT];
+    let mut std = [0.0; METRIC_COUNT];
+    if n > 0 {
+        for k in 0..METRIC_COUNT {
+            mean[k] = values.iter().map(|v| v[k]).sum::<f64>() / n as f64;
+            if n > 1 {
+                let ss: f64 = values.iter().map(|v| (v[k] - mean[k]).powi(2)).sum();
+                std[k] = (ss / (n - 1) as f64).sqrt();
+            }
+        }
+    }
+    Aggregate {
+        per_seed,
+        mean: Metrics::from_array(mean),
+        std: Metrics::from_array(std),
+    }
+}
+
+/// The `eval --json` report.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// Policy name.
+    pub policy: String,
+    /// Town.
+    pub town: String,
+    /// Weather set.
+    pub weathers: Vec<Weather>,
+    /// Weather pairing.
+    pub pairing: WeatherPairing,
+    /// Grid seeds.
+    pub seeds: Vec<u64>,
+    /// Routes in the route set.
+    pub routes: usize,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Background vehicles per episode.
+    pub vehicles: usize,
+    /// Walkers per episode.
+    pub walkers: usize,
+    /// Per-seed metrics.
+    pub per_seed: Vec<SeedSummary>,
+    /// Mean over seeds.
+    pub mean: Metrics,
+    /// Sample std over seeds.
+    pub std: Metrics,
+}
+
+impl Report {
+    /// The report of a finished grid.
+    pub fn new(cfg: &EvalConfig, routes: usize, rows: &[EpisodeRow]) -> Self {
+        let a = aggregate(rows);
+        Self {
+            policy: cfg.policy.clone(),
+            town: cfg.town.clone(),
+            weathers: cfg.weathers.clone(),
+            pairing: cfg.pairing,
+            seeds: cfg.seeds.clone(),
+            routes,
+            episodes: rows.len(),
+            vehicles: cfg.vehicles,
+            walkers: cfg.walkers,
+            per_seed: a.per_seed,
+            mean: a.mean,
+            std: a.std,
+        }
+    }
+
+    /// A readable table: one line per seed, then mean ± std.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "{} in {}: {} routes × {} seeds = {} episodes, {} vehicles, {} walkers, weathers {}\n",
+            self.policy,
+            self.town,
+            self.routes,
+            self.seeds.len(),
+            self.episodes,
+            self.vehicles,
+            self.walkers,
+            self.weathers
+                .iter()
+                .map(|w| format!("{w:?}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        s += &format!(
+            "{:<16} {:>15} {:>15} {:>15} {:>15} {:>15}\n",
+            "seed", "driving score", "success rate", "route compl.", "infr. score", "norm. reward"
+        );
+        for p in &self.per_seed {
+            let m = &p.metrics;
+            s += &format!(
+                "{:<16} {:>15.1} {:>15.1} {:>15.1} {:>15.1} {:>15.3}\n",
+                p.seed,
+                m.driving_score,
+                m.success_rate,
+                m.route_completion,
+                m.infraction_score,
+                m.normalized_reward
+            );
+        }
+        let (m, d) = (&self.mean, &self.std);
+        let pm = |a: f64, b: f64, p: usize| format!("{a:.p$} ± {b:.p$}");
+        s += &format!(
+            "{:<16} {:>15} {:>15} {:>15} {:>15} {:>15}\n",
+            "mean ± std",
+            pm(m.driving_score, d.driving_score, 1),
+            pm(m.success_rate, d.success_rate, 1),
+            pm(m.route_completion, d.route_completion, 1),
+            pm(m.infraction_score, d.infraction_score, 1),
+            pm(m.normalized_reward, d.normalized_reward, 3)
+        );
+        s += &format!(
+            "per km (mean): walker {:.2}, vehicle {:.2}, layout {:.2}, red light {:.2}, stop sign {:.2}\n",
+            m.collisions_walker_per_km,
+            m.collisions_vehicle_per_km,
+            m.collisions_layout_per_km,
+            m.red_light_per_km,
+            m.stop_sign_per_km
+        );
+        s
+    }
+}
