@@ -336,8 +336,8 @@ impl Monitor {
         }
 
         self.red_lights(map, ego, t, events);
-        self.stop_signs(map, ego, t, events);
         self.target_stop_sign(map, route, ego);
+        self.stop_signs(map, ego, t, events);
 
         // Route progress.
         let pts = route.line.points();
@@ -551,13 +551,15 @@ impl Monitor {
                 && wrap_angle(lane.centre.heading_at(lane.length()) - ego.pose.yaw).abs()
                     < std::f32::consts::FRAC_PI_2
         });
-        match (self.stop_affected, inside) {
-            (None, Some((i, _))) => self.stop_affected = Some((i as StopSignId, ego.speed)),
-            (Some((id, min_speed)), Some((i, _))) if id == i as StopSignId => {
-                self.stop_affected = Some((id, min_speed.min(ego.speed)));
-            }
-            (Some((_, min_speed)), other) => {
-                if min_speed >= self.criteria.stop_speed {
+        let inside = inside.map(|(i, _)| i as StopSignId);
+        if let Some((id, _)) = self.stop_affected {
+            if inside != Some(id) {
+                // Left the zone of an affected sign: a run unless its stop was completed.
+                let completed = matches!(self.stop_targeted, Some((t, true)) if t == id)
+                    || self
+                        .stop_affected
+                        .is_some_and(|(_, v)| v < self.criteria.stop_speed);
+                if !completed {
                     events.push(Infraction {
                         kind: InfractionKind::StopSign,
                         time: t,
@@ -565,15 +567,21 @@ impl Monitor {
                         other: None,
                     });
                 }
-                self.stop_affected = other.map(|(i, _)| (i as StopSignId, ego.speed));
+                self.stop_affected = None;
             }
-            (None, None) => {}
+        }
+        if let Some(i) = inside {
+            let min_speed = match self.stop_affected {
+                Some((id, v)) if id == i => v.min(ego.speed),
+                _ => ego.speed,
+            };
+            self.stop_affected = Some((i, min_speed));
         }
     }
 }
 
 impl Monitor {
-    /// The stop sign whose zone the ego is in and where it has not stopped yet.
+    /// The targeted stop sign whose stop is not completed yet (the one the BEV draws).
     pub fn pending_stop_sign(&self) -> Option<StopSignId> {
         self.stop_targeted
             .filter(|(_, done)| !done)
@@ -581,9 +589,9 @@ impl Monitor {
     }
 
     /// Roach's targeting: a sign is targeted while the ego, or one of the next
-    /// [`STOP_LOOKAHEAD`] route waypoints, lies in its zone (heading along its lane); it stays
-    /// targeted, and counts as obeyed once the ego has been below the stop speed inside the
-    /// zone, until another sign is targeted or none is in reach.
+    /// [`STOP_LOOKAHEAD`] route waypoints, lies in its zone (heading along its lane). The stop
+    /// is completed once the ego is below the stop speed while the sign is targeted; it stays
+    /// completed until another sign is targeted or none is in reach.
     fn target_stop_sign(&mut self, map: &LaneGraph, route: &Route, ego: &EgoSample) {
         let pts = route.line.points();
         let ahead =
@@ -596,15 +604,18 @@ impl Monitor {
                 && (point_in_polygon(ego.pose.pos, &s.zone)
                     || ahead.iter().any(|p| point_in_polygon(*p, &s.zone)))
         });
-        let Some((id, sign)) = found else {
+        let Some((id, _)) = found else {
             self.stop_targeted = None;
             return;
         };
         let id = id as StopSignId;
-        let mut done = matches!(self.stop_targeted, Some((t, true)) if t == id);
-        if point_in_polygon(ego.pose.pos, &sign.zone) && ego.speed < self.criteria.stop_speed {
-            done = true;
-        }
+        let done = matches!(self.stop_targeted, Some((t, true)) if t == id)
+            || ego.speed < self.criteria.stop_speed;
         self.stop_targeted = Some((id, done));
+    }
+
+    /// The targeted stop sign and whether its stop has been completed.
+    pub fn stop_sign_status(&self) -> Option<(StopSignId, bool)> {
+        self.stop_targeted
     }
 }
