@@ -17,6 +17,7 @@ pub mod walkers;
 pub mod weather;
 
 pub use env::{Action, Env, Scenario, StepResult};
+pub mod expert;
 pub mod pilot;
 pub mod policy;
 pub mod raster;
