@@ -32,6 +32,12 @@ fn main() {
         .unwrap_or(usize::MAX);
     let only_route: Option<usize> = get("--route").and_then(|s| s.parse().ok());
     let show = args.iter().any(|a| a == "--events");
+    // `--trace T0,T1` with `--route R --seed S`: print every step between T0 and T1 [s].
+    let trace: Option<(f32, f32)> = get("--trace").map(|s| {
+        let v: Vec<f32> = s.split(',').map(|x| x.parse().expect("time")).collect();
+        (v[0], v[1])
+    });
+    let only_seed: Option<u64> = get("--seed").and_then(|s| s.parse().ok());
     println!(
         "{:<10} {:>6} {:>7} {:>7} {:>7} {:>7}  {:>4} {:>4} {:>4} {:>4} {:>4} {:>4} {:>4} {:>4}",
         "town",
@@ -65,6 +71,7 @@ fn main() {
         let jobs: Vec<(usize, u64)> = routes
             .iter()
             .flat_map(|&r| (0..seeds).map(move |s| (r, s)))
+            .filter(|&(_, s)| only_seed.is_none_or(|o| o == s))
             .collect();
         let results: Vec<(usize, u64, RouteScore, Vec<Infraction>, f32)> = jobs
             .par_iter()
@@ -78,6 +85,26 @@ fn main() {
                 let mut events = Vec::new();
                 loop {
                     let a = expert.act(&PolicyInput::new(&env));
+                    if let Some((t0, t1)) = trace {
+                        let t = env.time();
+                        if t >= t0 && t <= t1 {
+                            let e = env.ego_state();
+                            let st = expert.last_step().expect("acted");
+                            let line = &env.scenario().route.line;
+                            let pr = line.project(e.pose.pos);
+                            let he = sim::geom::wrap_angle(line.heading_at(pr.s) - e.pose.yaw);
+                            let off = sim::geom::box_corners(&e.pose, 2.45, 1.05)
+                                .iter()
+                                .filter(|p| !env.map().is_drivable(**p))
+                                .count();
+                            print!("he={he:.2} off={off} ");
+                            println!(
+                                "t={t:.1} pos=({:.1},{:.1}) yaw={:.2} v={:.2} vt={:.2} a=({:.2},{:.2}) {:?} ct={:.2} ri={}",
+                                e.pose.pos.x, e.pose.pos.y, e.pose.yaw, e.speed, st.target_speed,
+                                a.steer, a.accel, st.hazard, st.cross_track, env.monitor().route_index()
+                            );
+                        }
+                    }
                     let res = env.step(a);
                     events.extend(res.events.iter().copied());
                     if let Some(term) = res.termination {

@@ -12,6 +12,10 @@
 //!    with `W` the wheelbase, `α` the bearing of the target and `d` its distance. The route
 //!    polyline already blends lane changes over 12 m, so following it changes lanes; the
 //!    look-ahead grows with speed, which keeps the loop stable against the steering rate limit.
+//!    On a curve of radius `R` the box swept by a car whose rear axle follows the path spans
+//!    `[−w/2, w/2 + r²/(2R)]` around it (`r` the distance from the rear axle to the front
+//!    bumper), so the tracked path is shifted inwards by `r² κ / 4`: without it, the front
+//!    outer corner leaves a 3.5 m lane in tight junction turns.
 //! 3. **Target speed.** Over a horizon ahead, every waypoint caps the speed at the lane's limit
 //!    and at `sqrt(a_lat / κ)` (κ the route curvature, `a_lat` capped by a share of the
 //!    weather's friction); a cap `d` metres ahead allows `sqrt(v_cap² + 2 b d)` now, with `b`
@@ -82,6 +86,9 @@ pub struct ExpertConfig {
     pub lookahead_gain: f32,
     /// Longest look-ahead [m].
     pub lookahead_max: f32,
+    /// Share of the inward shift that centres the swept band of the box on the route in a
+    /// curve (1: fully centred; 0: the rear axle tracks the route) [-].
+    pub curve_shift: f32,
     /// Share of the speed limit the expert targets [-].
     pub speed_factor: f32,
     /// Lateral acceleration cap in curves on a dry road [m/s²].
@@ -134,9 +141,10 @@ pub struct ExpertConfig {
 impl Default for ExpertConfig {
     fn default() -> Self {
         Self {
-            lookahead_base: 3.5,
+            lookahead_base: 3.0,
             lookahead_gain: 0.35,
             lookahead_max: 12.0,
+            curve_shift: 1.0,
             speed_factor: 1.0,
             lateral_accel: 2.8,
             lateral_friction_share: 0.45,
@@ -194,6 +202,8 @@ pub struct ExpertStep {
     pub target_speed: f32,
     /// The binding hazard, if an obstacle limited the acceleration.
     pub hazard: Option<Hazard>,
+    /// Signed distance of the ego centre from the route, positive to the left [m].
+    pub cross_track: f32,
 }
 
 /// An obstacle ahead of the front bumper.
@@ -279,7 +289,7 @@ impl Expert {
     }
 
     /// The clean action for the current state of `env`, with its target speed and hazard.
-    fn plan_step(&mut self, env: &Env) -> (Action, f32, Option<Hazard>) {
+    fn plan_step(&mut self, env: &Env) -> (Action, f32, Option<Hazard>, f32) {
         let sc = env.scenario();
         let map = env.map();
         let key = route_key(&sc.route);
@@ -301,7 +311,7 @@ impl Expert {
         env: &Env,
         map: &LaneGraph,
         plan: &RoutePlan,
-    ) -> (Action, f32, Option<Hazard>) {
+    ) -> (Action, f32, Option<Hazard>, f32) {
         let cfg = self.cfg;
         let sc = env.scenario();
         let vp = sc.vehicle;
@@ -313,7 +323,12 @@ impl Expert {
 
         // 1. Localisation.
         let cur = self.ep.cursor;
-        let (s_c, _, seg) = plan.project(pose.pos, cur.saturating_sub(5), cur + 40);
+        let (s_c, dist, seg) = plan.project(pose.pos, cur.saturating_sub(5), cur + 40);
+        let route_left = {
+            let h = plan.heading_at(s_c);
+            Vec2::new(-h.sin(), h.cos())
+        };
+        let cross_track = dist * (pose.pos - plan.point_at(s_c)).dot(route_left).signum();
         self.ep.cursor = seg;
         let s_front = s_c + hl;
 
@@ -323,7 +338,14 @@ impl Expert {
         let look = (cfg.lookahead_base + cfg.lookahead_gain * v).min(cfg.lookahead_max);
         let s_target = s_c - rear_off + look;
         let target = if s_target <= plan.length() {
-            plan.point_at(s_target)
+            // In a curve the rear axle runs inside the box's swept band: shift the tracked
+            // path inwards so the band is centred on the route (see the module docs).
+            let h = plan.heading_at(s_target);
+            let left = Vec2::new(-h.sin(), h.cos());
+            let reach = rear_off + hl;
+            let shift =
+                (cfg.curve_shift * reach * reach / 4.0 * plan.kappa_at(s_target)).clamp(-0.8, 0.8);
+            plan.point_at(s_target) + left * shift
         } else {
             let h = plan.heading_at(plan.length());
             plan.point_at(plan.length()) + Vec2::new(h.cos(), h.sin()) * (s_target - plan.length())
@@ -440,7 +462,12 @@ impl Expert {
                 need * vp.mass / vp.max_brake_force.max(1.0)
             }
         };
-        (Action::new(steer, accel.clamp(-1.0, 1.0)), v_target, hazard)
+        (
+            Action::new(steer, accel.clamp(-1.0, 1.0)),
+            v_target,
+            hazard,
+            cross_track,
+        )
     }
 
     /// Vehicles whose box reaches into the corridor along the route ahead.
@@ -689,7 +716,7 @@ impl Policy for Expert {
 
     fn act(&mut self, input: &PolicyInput<'_>) -> Action {
         let env = input.privileged();
-        let (label, target_speed, hazard) = self.plan_step(env);
+        let (label, target_speed, hazard, cross_track) = self.plan_step(env);
         let speed = env.ego_state().speed;
         let (executed, perturbed) = match self.noise.as_mut() {
             Some(n) => n.apply(label, speed, DT, &mut self.rng),
@@ -701,6 +728,7 @@ impl Policy for Expert {
             perturbed,
             target_speed,
             hazard,
+            cross_track,
         });
         executed
     }

@@ -41,6 +41,8 @@ pub(crate) struct RoutePlan {
     pub cum: Vec<f32>,
     /// Unsigned curvature around each waypoint [1/m].
     pub kappa: Vec<f32>,
+    /// Signed curvature around each waypoint, positive turning left [1/m].
+    pub kappa_signed: Vec<f32>,
     /// Speed limit at each waypoint [m/s].
     pub limit: Vec<f32>,
     /// Junction entries in route order.
@@ -85,19 +87,20 @@ impl RoutePlan {
             let d = b - a;
             d.y.atan2(d.x)
         };
-        let mut kappa = vec![0.0; n];
+        let mut kappa_signed = vec![0.0; n];
         if n >= 3 {
-            for (i, k) in kappa.iter_mut().enumerate() {
+            for (i, k) in kappa_signed.iter_mut().enumerate() {
                 let i0 = i.saturating_sub(KAPPA_HALF_WINDOW);
                 let i1 = (i + KAPPA_HALF_WINDOW).min(n - 2);
                 if i1 <= i0 {
                     continue;
                 }
-                let dh = wrap_angle(heading(i1) - heading(i0)).abs();
+                let dh = wrap_angle(heading(i1) - heading(i0));
                 let ds = (cum[i1] - cum[i0]).max(0.5);
                 *k = dh / ds;
             }
         }
+        let kappa: Vec<f32> = kappa_signed.iter().map(|k| k.abs()).collect();
         // Where each step starts on the route: its entry point projected forward of the
         // previous step's start.
         let mut step_s = Vec::with_capacity(route.steps.len());
@@ -109,7 +112,8 @@ impl RoutePlan {
             }
             let lane = map.lane(st.lane);
             let p = lane.centre.point_at(st.s0);
-            let span = (lane.length() + 60.0) as usize;
+            let prev = &route.steps[k - 1];
+            let span = ((prev.s1 - prev.s0).max(0.0) + 30.0) as usize;
             let (s, i) = project_window(&pts, &cum, p, from, from + span);
             step_s.push(s);
             from = i;
@@ -162,6 +166,7 @@ impl RoutePlan {
             pts,
             cum,
             kappa,
+            kappa_signed,
             limit,
             entries,
         }
@@ -186,6 +191,11 @@ impl RoutePlan {
         let i = self.index_at(s).min(self.pts.len().saturating_sub(2));
         let seg = (self.cum[i + 1] - self.cum[i]).max(1e-6);
         self.pts[i].lerp(self.pts[i + 1], ((s - self.cum[i]) / seg).clamp(0.0, 1.0))
+    }
+
+    /// The signed curvature at arc position `s` [1/m].
+    pub fn kappa_at(&self, s: f32) -> f32 {
+        self.kappa_signed[self.index_at(s.clamp(0.0, self.length()))]
     }
 
     /// The route heading at arc position `s` [rad].
