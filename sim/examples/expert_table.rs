@@ -8,7 +8,7 @@
 use std::sync::Arc;
 
 use rayon::prelude::*;
-use sim::expert::Expert;
+use sim::expert::{Expert, ExpertConfig};
 use sim::infractions::Infraction;
 use sim::map::town::{default_traffic, is_training_town, load_embedded, EMBEDDED_TOWNS};
 use sim::policy::{Policy, PolicyInput};
@@ -37,6 +37,26 @@ fn main() {
         let v: Vec<f32> = s.split(',').map(|x| x.parse().expect("time")).collect();
         (v[0], v[1])
     });
+    let empty = args.iter().any(|a| a == "--empty");
+    // `--cfg a=1,b=2`: override expert config fields (a few tuning knobs).
+    let mut cfg = ExpertConfig::default();
+    if let Some(c) = get("--cfg") {
+        for kv in c.split(',') {
+            let (k, v) = kv.split_once('=').expect("key=value");
+            let v: f32 = v.parse().expect("number");
+            match k {
+                "lookahead_base" => cfg.lookahead_base = v,
+                "lookahead_gain" => cfg.lookahead_gain = v,
+                "curve_shift" => cfg.curve_shift = v,
+                "curve_shift_max" => cfg.curve_shift_max = v,
+                "right_turn_shift" => cfg.right_turn_shift = v,
+                "lateral_accel" => cfg.lateral_accel = v,
+                "corridor_margin" => cfg.corridor_margin = v,
+                "walker_margin" => cfg.walker_margin = v,
+                _ => panic!("unknown field {k}"),
+            }
+        }
+    }
     let only_seed: Option<u64> = get("--seed").and_then(|s| s.parse().ok());
     println!(
         "{:<10} {:>6} {:>7} {:>7} {:>7} {:>7}  {:>4} {:>4} {:>4} {:>4} {:>4} {:>4} {:>4} {:>4}",
@@ -58,7 +78,11 @@ fn main() {
     for town_name in &towns {
         let town = load_embedded(town_name).expect("town");
         let map = Arc::new(town.graph.clone());
-        let (nv, nw) = default_traffic(town_name);
+        let (nv, nw) = if empty {
+            (0, 0)
+        } else {
+            default_traffic(town_name)
+        };
         let weathers: Vec<Weather> = if is_training_town(town_name) {
             Weather::TRAINING.to_vec()
         } else {
@@ -80,7 +104,7 @@ fn main() {
                 let weather = weathers[(r + seed as usize) % weathers.len()];
                 let sc = Scenario::new(route, weather, nv, nw, seed);
                 let mut env = Env::new(map.clone(), sc);
-                let mut expert = Expert::default();
+                let mut expert = Expert::new(cfg);
                 expert.reset(seed);
                 let mut events = Vec::new();
                 loop {
@@ -98,6 +122,33 @@ fn main() {
                                 .filter(|p| !env.map().is_drivable(**p))
                                 .count();
                             print!("he={he:.2} off={off} ");
+                            let nw = env
+                                .walkers()
+                                .walkers
+                                .iter()
+                                .map(|w| (w.pose.pos.distance(e.pose.pos), w))
+                                .min_by(|a, b| a.0.total_cmp(&b.0));
+                            if let Some((d, w)) = nw {
+                                print!(
+                                    "[walker {} d={d:.1} ({:.1},{:.1}) yaw={:.2} {:?}] ",
+                                    w.id, w.pose.pos.x, w.pose.pos.y, w.pose.yaw,
+                                    matches!(w.mode, sim::walkers::WalkerMode::Jaywalking { .. })
+                                );
+                            }
+                            let near = env
+                                .traffic()
+                                .vehicles
+                                .iter()
+                                .map(|v| (v.pose(env.map()).pos.distance(e.pose.pos), v))
+                                .min_by(|a, b| a.0.total_cmp(&b.0));
+                            if let Some((d, v)) = near {
+                                let p = v.pose(env.map());
+                                print!(
+                                    "[veh {} d={d:.1} ({:.1},{:.1}) yaw={:.2} v={:.1} lane={} res={}] ",
+                                    v.id, p.pos.x, p.pos.y, p.yaw, v.speed,
+                                    env.map().lane(v.lane).name, v.reserved
+                                );
+                            }
                             println!(
                                 "t={t:.1} pos=({:.1},{:.1}) yaw={:.2} v={:.2} vt={:.2} a=({:.2},{:.2}) {:?} ct={:.2} ri={}",
                                 e.pose.pos.x, e.pose.pos.y, e.pose.yaw, e.speed, st.target_speed,

@@ -4,6 +4,27 @@ use sim::geom::box_corners;
 use sim::map::town::{load_embedded, EMBEDDED_TOWNS};
 
 fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    if args.len() == 4 {
+        let town = load_embedded(&args[1]).expect("town");
+        let p = glam::Vec2::new(args[2].parse().unwrap(), args[3].parse().unwrap());
+        for (i, w) in town.graph.walk_paths.iter().enumerate() {
+            let pr = w.line.project(p);
+            if pr.distance < 3.0 {
+                let pts = w.line.points();
+                println!(
+                    "path {i} crossing={} width={} d={:.2} from {:?} to {:?} len {:.1}",
+                    w.crossing,
+                    w.width,
+                    pr.distance,
+                    pts[0],
+                    pts[pts.len() - 1],
+                    w.line.length()
+                );
+            }
+        }
+        return;
+    }
     for name in EMBEDDED_TOWNS {
         let town = load_embedded(name).expect("town");
         let g = &town.graph;
@@ -28,3 +49,7 @@ fn main() {
         println!("{name}: {bad} off samples");
     }
 }
+
+/// Walk paths through a point (diagnostic): `layout_probe TOWN X Y`.
+#[allow(dead_code)]
+fn paths_at() {}

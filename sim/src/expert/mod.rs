@@ -89,6 +89,11 @@ pub struct ExpertConfig {
     /// Share of the inward shift that centres the swept band of the box on the route in a
     /// curve (1: fully centred; 0: the rear axle tracks the route) [-].
     pub curve_shift: f32,
+    /// The same share for right turns, where the kerb is on the inside and pure pursuit
+    /// already cuts the corner [-].
+    pub right_turn_shift: f32,
+    /// Largest shift [m].
+    pub curve_shift_max: f32,
     /// Share of the speed limit the expert targets [-].
     pub speed_factor: f32,
     /// Lateral acceleration cap in curves on a dry road [m/s²].
@@ -145,11 +150,13 @@ impl Default for ExpertConfig {
             lookahead_gain: 0.35,
             lookahead_max: 12.0,
             curve_shift: 1.0,
+            curve_shift_max: 0.45,
+            right_turn_shift: 0.5,
             speed_factor: 1.0,
             lateral_accel: 2.8,
             lateral_friction_share: 0.45,
             plan_decel: 2.0,
-            speed_gain: 1.0,
+            speed_gain: 1.5,
             max_accel: 2.0,
             comfort_decel: 3.0,
             max_decel: 8.0,
@@ -339,12 +346,19 @@ impl Expert {
         let s_target = s_c - rear_off + look;
         let target = if s_target <= plan.length() {
             // In a curve the rear axle runs inside the box's swept band: shift the tracked
-            // path inwards so the band is centred on the route (see the module docs).
+            // path inwards so the band is centred on the route. Traffic drives on the right:
+            // a right turn's kerb is on the inside, so it gets a smaller share.
             let h = plan.heading_at(s_target);
             let left = Vec2::new(-h.sin(), h.cos());
             let reach = rear_off + hl;
+            let k = plan.kappa_at(s_target);
+            let gain = if k >= 0.0 {
+                cfg.curve_shift
+            } else {
+                cfg.right_turn_shift
+            };
             let shift =
-                (cfg.curve_shift * reach * reach / 4.0 * plan.kappa_at(s_target)).clamp(-0.8, 0.8);
+                (gain * reach * reach / 4.0 * k).clamp(-cfg.curve_shift_max, cfg.curve_shift_max);
             plan.point_at(s_target) + left * shift
         } else {
             let h = plan.heading_at(plan.length());
@@ -364,6 +378,8 @@ impl Expert {
         let horizon = v * v / (2.0 * b_plan) + 30.0;
         let i0 = plan.index_at(s_c);
         let mut v_target = f32::INFINITY;
+        // The deceleration that reaches every cap ahead in time (feed-forward of the profile).
+        let mut a_profile = f32::INFINITY;
         for i in i0..plan.pts.len() {
             let ahead = plan.cum[i] - s_c;
             if ahead > horizon {
@@ -373,6 +389,10 @@ impl Expert {
                 (plan.limit[i] * cfg.speed_factor).min((a_lat / plan.kappa[i].max(1e-4)).sqrt());
             let allow = (cap * cap + 2.0 * b_plan * ahead.max(0.0)).sqrt();
             v_target = v_target.min(allow);
+            if cap < v {
+                let d = (ahead - hl).max(0.5);
+                a_profile = a_profile.min((cap * cap - v * v) / (2.0 * d));
+            }
         }
         let v_target = v_target.max(0.0);
 
@@ -409,7 +429,9 @@ impl Expert {
         );
 
         // 5. Longitudinal control.
-        let mut a_des = (cfg.speed_gain * (v_target - v)).clamp(-cfg.comfort_decel, cfg.max_accel);
+        let mut a_des = (cfg.speed_gain * (v_target - v))
+            .min(a_profile)
+            .clamp(-cfg.comfort_decel, cfg.max_accel);
         let mut hazard = None;
         let v0 = v_target.max(0.5);
         for o in &obstacles {

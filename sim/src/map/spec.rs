@@ -1314,8 +1314,13 @@ fn build_walks(
         if !r.spec.sidewalk {
             continue;
         }
-        let off = r.half_width() + SIDEWALK_GAP;
-        let (Some(right), Some(left)) = (trimmed[ri].offset(-off), trimmed[ri].offset(off)) else {
+        // Forward lanes lie right of the reference line, backward lanes left of it, so a
+        // one-way road's sidewalks sit at different distances on its two sides.
+        let off_right = r.nf as f32 * r.width + SIDEWALK_GAP;
+        let off_left = r.nb as f32 * r.width + SIDEWALK_GAP;
+        let (Some(right), Some(left)) =
+            (trimmed[ri].offset(-off_right), trimmed[ri].offset(off_left))
+        else {
             continue;
         };
         let (rp, lp) = (right.points(), left.points());
