@@ -135,6 +135,10 @@ fn main() {
                                     matches!(w.mode, sim::walkers::WalkerMode::Jaywalking { .. })
                                 );
                             }
+                            if let Some(id) = get("--walker").and_then(|x| x.parse::<usize>().ok()) {
+                                let w = &env.walkers().walkers[id];
+                                print!("[W{id} ({:.2},{:.2}) {:?}] ", w.pose.pos.x, w.pose.pos.y, w.mode);
+                            }
                             let near = env
                                 .traffic()
                                 .vehicles

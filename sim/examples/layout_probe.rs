@@ -10,7 +10,7 @@ fn main() {
         let p = glam::Vec2::new(args[2].parse().unwrap(), args[3].parse().unwrap());
         for (i, w) in town.graph.walk_paths.iter().enumerate() {
             let pr = w.line.project(p);
-            if pr.distance < 3.0 {
+            if pr.distance < 3.0 || i == 72 || i == 18 {
                 let pts = w.line.points();
                 println!(
                     "path {i} crossing={} width={} d={:.2} from {:?} to {:?} len {:.1}",

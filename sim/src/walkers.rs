@@ -193,7 +193,15 @@ fn step_walker(map: &LaneGraph, w: &mut Walker, dt: f32) {
                 } else {
                     wp.line.points()[0]
                 };
-                let links = &wp.links;
+                // Only paths with an end at the end reached: a path's links also hold those
+                // at its other end, and taking one of them made the walker jump the path's
+                // length (through whatever stood there).
+                let near_end = |q: &u32| {
+                    let l = &map.walk_paths[*q as usize].line;
+                    let pts = l.points();
+                    pts[0].distance(at_end).min(pts[pts.len() - 1].distance(at_end)) < 3.0
+                };
+                let links: Vec<u32> = wp.links.iter().copied().filter(near_end).collect();
                 if links.is_empty() {
                     w.mode = WalkerMode::OnPath {
                         path,
