@@ -199,7 +199,10 @@ fn step_walker(map: &LaneGraph, w: &mut Walker, dt: f32) {
                 let near_end = |q: &u32| {
                     let l = &map.walk_paths[*q as usize].line;
                     let pts = l.points();
-                    pts[0].distance(at_end).min(pts[pts.len() - 1].distance(at_end)) < 3.0
+                    pts[0]
+                        .distance(at_end)
+                        .min(pts[pts.len() - 1].distance(at_end))
+                        < 3.0
                 };
                 let links: Vec<u32> = wp.links.iter().copied().filter(near_end).collect();
                 if links.is_empty() {

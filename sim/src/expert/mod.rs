@@ -35,6 +35,9 @@
 //!   difference (not below zero).
 //! - *Walkers*: the walker's position now and predicted along its heading for the next few
 //!   seconds; if any of them falls in a wider corridor, the walker is a standing obstacle there.
+//!   A walker on a crossing of the route that is near the route or walking towards it makes
+//!   the ego stop *before* the crossing: walkers do not avoid cars, and one stopped on a
+//!   crossing gets walked into.
 //! - *Lights*: the stop line of each junction entry on the route (the end of the approach
 //!   lane) is a standing obstacle while the route's connector shows red, or yellow when the
 //!   ego can still stop at a comfortable deceleration.
@@ -71,6 +74,7 @@ use crate::map::{LaneGraph, LaneId, StopSignId};
 use crate::physics::GRAVITY;
 use crate::policy::{Policy, PolicyInput};
 use crate::rng::{stream, Purpose};
+use crate::walkers::WalkerMode;
 use noise::Noise;
 use plan::{first_crossing_on, route_key, Entry, RoutePlan};
 
@@ -128,6 +132,9 @@ pub struct ExpertConfig {
     pub walker_margin: f32,
     /// How far ahead a walker's path is predicted [s].
     pub walker_horizon_s: f32,
+    /// A walker on a crossing of the route, walking towards the route and closer than this
+    /// to it, makes the ego stop before the crossing [m].
+    pub crossing_watch: f32,
     /// Hazard look-ahead at standstill [m].
     pub hazard_range: f32,
     /// Extra hazard look-ahead per m/s of speed [s].
@@ -168,7 +175,8 @@ impl Default for ExpertConfig {
             jerk: 4.0,
             corridor_margin: 0.45,
             walker_margin: 1.2,
-            walker_horizon_s: 3.0,
+            walker_horizon_s: 4.0,
+            crossing_watch: 8.0,
             hazard_range: 25.0,
             hazard_time: 3.0,
             yellow_decel: 3.5,
@@ -565,6 +573,24 @@ impl Expert {
                 let (s, d, _) = plan.project(p, i0.saturating_sub(2), i1);
                 if d < hw + cfg.walker_margin && s > s_c && s < best {
                     best = s;
+                }
+            }
+            // A walker on a crossing of the route, near the crossing point: stop before the
+            // crossing rather than on it, where the walker would walk into the ego.
+            if let WalkerMode::OnPath { path, .. } = w.mode {
+                for &(cp, s_x, p_x) in &plan.crossings {
+                    if cp != path || s_x < s_c || s_x - s_c > look {
+                        continue;
+                    }
+                    let half = env.map().walk_paths[cp as usize].width / 2.0;
+                    let d = w.pose.pos.distance(p_x);
+                    let towards = (p_x - w.pose.pos).dot(w.pose.forward()) > 0.0;
+                    if d < hw + cfg.walker_margin || (towards && d < cfg.crossing_watch) {
+                        let entry = s_x - half - 1.0;
+                        if entry > s_front - 0.5 {
+                            best = best.min(entry);
+                        }
+                    }
                 }
             }
             if best.is_finite() {

@@ -47,6 +47,9 @@ pub(crate) struct RoutePlan {
     pub limit: Vec<f32>,
     /// Junction entries in route order.
     pub entries: Vec<Entry>,
+    /// Walker crossings over the route: (walk path, route arc position of the crossing point,
+    /// the point).
+    pub crossings: Vec<(u32, f32, Vec2)>,
 }
 
 /// Half the arc window over which curvature is measured [m]: wide enough that the straight
@@ -161,7 +164,17 @@ impl RoutePlan {
             });
             k = j;
         }
-        Self {
+        let mut crossings = Vec::new();
+        for (i, w) in map.walk_paths.iter().enumerate() {
+            if !w.crossing {
+                continue;
+            }
+            if let Some(s) = first_crossing_on(w.line.points(), &pts) {
+                crossings.push((i as u32, s, Vec2::ZERO));
+            }
+        }
+        crossings.sort_by(|a, b| a.1.total_cmp(&b.1));
+        let mut plan = Self {
             key: route_key(route),
             pts,
             cum,
@@ -169,7 +182,21 @@ impl RoutePlan {
             kappa_signed,
             limit,
             entries,
+            crossings,
+        };
+        for c in plan.crossings.iter_mut() {
+            c.2 = {
+                let s = c.1;
+                let i = plan
+                    .cum
+                    .partition_point(|x| *x <= s)
+                    .saturating_sub(1)
+                    .min(plan.pts.len() - 2);
+                let seg = (plan.cum[i + 1] - plan.cum[i]).max(1e-6);
+                plan.pts[i].lerp(plan.pts[i + 1], ((s - plan.cum[i]) / seg).clamp(0.0, 1.0))
+            };
         }
+        plan
     }
 
     /// Route length [m].
