@@ -1,0 +1,310 @@
+//! The scripted expert: clean routes in empty towns, lights, stop signs, the drivable area,
+//! a fast scored smoke run with default traffic, determinism and noise labels. The full
+//! measurement (every route, 3 seeds) is the ignored `expert_full_table` and the
+//! `expert_table` example.
+
+use std::sync::Arc;
+
+use sim::expert::{Expert, ExpertConfig, Hazard, NoiseConfig};
+use sim::infractions::{Infraction, InfractionKind, Termination};
+use sim::map::town::{default_traffic, is_training_town, load_embedded, Town, EMBEDDED_TOWNS};
+use sim::map::LaneGraph;
+use sim::policy::{Policy, PolicyInput};
+use sim::score::{summarise, RouteScore};
+use sim::weather::Weather;
+use sim::{Action, Env, Scenario};
+
+/// What one episode gave.
+struct Run {
+    events: Vec<Infraction>,
+    termination: Termination,
+    score: RouteScore,
+    actions: Vec<Action>,
+    /// Steps standing still (< 0.1 m/s) with a light as the binding hazard.
+    light_stops: usize,
+    /// Steps standing still with a stop sign as the binding hazard.
+    sign_stops: usize,
+    /// Steps whose executed action differs from the label.
+    perturbed: usize,
+}
+
+fn town(name: &str) -> (Town, Arc<LaneGraph>) {
+    let t = load_embedded(name).expect("embedded town loads");
+    let g = Arc::new(t.graph.clone());
+    (t, g)
+}
+
+fn weather_for(town: &str, route: usize, seed: u64) -> Weather {
+    let set: &[Weather] = if is_training_town(town) {
+        &Weather::TRAINING
+    } else {
+        &Weather::TEST
+    };
+    set[(route + seed as usize) % set.len()]
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run(
+    t: &Town,
+    g: &Arc<LaneGraph>,
+    route: usize,
+    traffic: (usize, usize),
+    seed: u64,
+    weather: Weather,
+    cfg: ExpertConfig,
+) -> Run {
+    let r = t.plan(route).expect("route plans");
+    let mut env = Env::new(
+        g.clone(),
+        Scenario::new(r, weather, traffic.0, traffic.1, seed),
+    );
+    let mut expert = Expert::new(cfg);
+    expert.reset(seed);
+    let mut out = Run {
+        events: Vec::new(),
+        termination: Termination::StepLimit,
+        score: RouteScore::new(&env.monitor().progress(), &[], None),
+        actions: Vec::new(),
+        light_stops: 0,
+        sign_stops: 0,
+        perturbed: 0,
+    };
+    loop {
+        let a = expert.act(&PolicyInput::new(&env));
+        let st = expert.last_step().expect("act records its step");
+        assert_eq!(st.executed, a);
+        assert_eq!(expert.label(), Some(st.label));
+        if st.executed != st.label {
+            out.perturbed += 1;
+        }
+        if env.ego_state().speed < 0.1 {
+            match st.hazard {
+                Some(Hazard::Light) => out.light_stops += 1,
+                Some(Hazard::StopSign) => out.sign_stops += 1,
+                _ => {}
+            }
+        }
+        out.actions.push(a);
+        let res = env.step(a);
+        out.events.extend(res.events.iter().copied());
+        if let Some(term) = res.termination {
+            out.termination = term;
+            out.score = RouteScore::new(&res.progress, &out.events, Some(term));
+            return out;
+        }
+    }
+}
+
+fn kinds(events: &[Infraction]) -> Vec<InfractionKind> {
+    events.iter().map(|e| e.kind).collect()
+}
+
+#[test]
+fn completes_a_route_in_an_empty_town_without_infractions() {
+    let (t, g) = town("downtown");
+    let r = run(
+        &t,
+        &g,
+        0,
+        (0, 0),
+        0,
+        Weather::ClearNoon,
+        ExpertConfig::default(),
+    );
+    assert_eq!(r.termination, Termination::Completed);
+    assert!(r.events.is_empty(), "events: {:?}", r.events);
+    assert_eq!(r.score.driving_score, 100.0);
+}
+
+#[test]
+fn stops_for_red_lights_and_never_runs_one() {
+    let (t, g) = town("downtown");
+    let mut light_stops = 0;
+    for route in 0..6 {
+        let r = run(
+            &t,
+            &g,
+            route,
+            (0, 0),
+            0,
+            Weather::ClearNoon,
+            ExpertConfig::default(),
+        );
+        assert_eq!(r.termination, Termination::Completed, "route {route}");
+        assert!(
+            !kinds(&r.events).contains(&InfractionKind::RedLight),
+            "route {route}: {:?}",
+            r.events
+        );
+        light_stops += r.light_stops;
+    }
+    assert!(light_stops > 0, "never stood still at a red light");
+}
+
+#[test]
+fn stops_at_stop_signs() {
+    let (t, g) = town("hamlet");
+    assert_eq!(g.stop_signs.len(), 6);
+    let mut sign_stops = 0;
+    for route in 0..8 {
+        let r = run(
+            &t,
+            &g,
+            route,
+            (0, 0),
+            0,
+            Weather::ClearNoon,
+            ExpertConfig::default(),
+        );
+        assert_eq!(r.termination, Termination::Completed, "route {route}");
+        assert!(
+            !kinds(&r.events).contains(&InfractionKind::StopSign),
+            "route {route}: {:?}",
+            r.events
+        );
+        sign_stops += r.sign_stops;
+    }
+    assert!(sign_stops > 0, "never stood still at a stop sign");
+}
+
+#[test]
+fn stays_on_the_drivable_area_on_every_route() {
+    for name in EMBEDDED_TOWNS {
+        let (t, g) = town(name);
+        for route in 0..t.routes.len() {
+            let w = weather_for(name, route, 0);
+            let r = run(&t, &g, route, (0, 0), 0, w, ExpertConfig::default());
+            assert!(
+                r.events.is_empty(),
+                "{name} route {route} ({w:?}): {:?}",
+                r.events
+            );
+            assert_eq!(
+                r.termination,
+                Termination::Completed,
+                "{name} route {route}"
+            );
+        }
+    }
+}
+
+#[test]
+fn drives_two_routes_per_town_in_default_traffic() {
+    for name in EMBEDDED_TOWNS {
+        let (t, g) = town(name);
+        for route in [2, 3] {
+            let w = weather_for(name, route, 0);
+            let r = run(
+                &t,
+                &g,
+                route,
+                default_traffic(name),
+                0,
+                w,
+                ExpertConfig::default(),
+            );
+            assert_eq!(
+                r.termination,
+                Termination::Completed,
+                "{name} route {route}: {:?}",
+                r.events
+            );
+            assert!(
+                r.score.driving_score >= 80.0,
+                "{name} route {route}: DS {:.1}, {:?}",
+                r.score.driving_score,
+                r.events
+            );
+        }
+    }
+}
+
+#[test]
+fn same_seed_same_actions_with_and_without_noise() {
+    let (t, g) = town("gridtown");
+    let noisy = ExpertConfig {
+        noise: Some(NoiseConfig {
+            steer_episode_share: 1.0,
+            accel_episode_share: 1.0,
+            ..NoiseConfig::default()
+        }),
+        ..ExpertConfig::default()
+    };
+    for cfg in [ExpertConfig::default(), noisy] {
+        let a = run(&t, &g, 2, (20, 10), 7, Weather::WetSunset, cfg);
+        let b = run(&t, &g, 2, (20, 10), 7, Weather::WetSunset, cfg);
+        assert_eq!(a.actions, b.actions);
+    }
+}
+
+#[test]
+fn noise_perturbs_the_executed_action_and_keeps_the_label_clean() {
+    let (t, g) = town("boulevard");
+    let clean = run(
+        &t,
+        &g,
+        0,
+        (0, 0),
+        3,
+        Weather::ClearNoon,
+        ExpertConfig::default(),
+    );
+    assert_eq!(clean.perturbed, 0);
+    let cfg = ExpertConfig {
+        noise: Some(NoiseConfig {
+            steer_episode_share: 1.0,
+            accel_episode_share: 1.0,
+            mean_interval_s: 4.0,
+            ..NoiseConfig::default()
+        }),
+        ..ExpertConfig::default()
+    };
+    let noisy = run(&t, &g, 0, (0, 0), 3, Weather::ClearNoon, cfg);
+    assert!(noisy.perturbed > 20, "{} perturbed steps", noisy.perturbed);
+    assert!(noisy.actions != clean.actions);
+    // The expert recovers from its perturbations.
+    assert_eq!(
+        noisy.termination,
+        Termination::Completed,
+        "{:?}",
+        noisy.events
+    );
+}
+
+/// The main measurement: every embedded town's 24 routes, default traffic, seeds 0–2,
+/// training weathers in the training towns and the test weathers in the test town. Run with
+/// `cargo test --release -p sim --test expert -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn expert_full_table() {
+    for name in EMBEDDED_TOWNS {
+        let (t, g) = town(name);
+        let mut scores = Vec::new();
+        for route in 0..t.routes.len() {
+            for seed in 0..3 {
+                let w = weather_for(name, route, seed);
+                let r = run(
+                    &t,
+                    &g,
+                    route,
+                    default_traffic(name),
+                    seed,
+                    w,
+                    ExpertConfig::default(),
+                );
+                scores.push(r.score);
+            }
+        }
+        let s = summarise(&scores);
+        println!(
+            "{name}: DS {:.1} SR {:.1} RC {:.1} IS {:.1}",
+            s.driving_score, s.success_rate, s.route_completion, s.infraction_score
+        );
+        assert!(s.driving_score >= 85.0, "{name}: DS {:.1}", s.driving_score);
+        assert!(
+            s.route_completion >= 95.0,
+            "{name}: RC {:.1}",
+            s.route_completion
+        );
+    }
+}
