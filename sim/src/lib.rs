@@ -8,6 +8,7 @@
 pub mod bev;
 pub mod dataset;
 pub mod env;
+pub mod expert;
 pub mod geom;
 pub mod infractions;
 pub mod map;
