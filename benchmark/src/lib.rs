@@ -5,4 +5,5 @@
 
 pub mod mapdraw;
 pub mod perf;
+pub mod perf_train;
 pub mod source;

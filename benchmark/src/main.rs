@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use benchmark::{mapdraw, perf, source};
+use benchmark::{mapdraw, perf, perf_train, source};
 use clap::{Parser, Subcommand};
 use sim::map::town::EMBEDDED_TOWNS;
 
@@ -70,6 +70,8 @@ enum PerfCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Training throughput: encoder images/s and updates/s per agent.
+    Train(perf_train::PerfTrainArgs),
 }
 
 fn main() {
@@ -142,6 +144,9 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Some(Command::Perf {
+            what: PerfCommand::Train(args),
+        }) => perf_train::run(&args),
     }
 }
 

@@ -1,0 +1,365 @@
+//! The state encoder: BEV raster + measurement vector → one feature vector f(s) ∈ R^256.
+//!
+//! # Architecture: a patch-merge network written as matmuls
+//!
+//! The BEV (C×S×S u8, 15×64×64 by default) is cut into non-overlapping P×P patches (P = 4:
+//! 16×16 tokens of C·P² = 240 values), and then
+//!
+//! | layer | op | rows (per image) × in → out (defaults) |
+//! |---|---|---|
+//! | stem | patch P×P, stride P (`Linear` on each token) + ReLU | 256 × 240 → 32 |
+//! | merge 1 | 2×2 patch-merge, stride 2 + ReLU | 64 × 128 → 64 |
+//! | merge 2 | 2×2 patch-merge, stride 2 + ReLU | 16 × 256 → 64 |
+//! | merge 3 | 2×2 patch-merge, stride 2 + ReLU | 4 × 256 → 64 |
+//! | flatten | G×G×w → image feature + ReLU | 1 × 256 → 256 |
+//! | measurements | MLP M → 64 → 64, ReLU | |
+//! | fusion | concat(256, 64) → 256 + ReLU | |
+//!
+//! Every layer is a convolution whose kernel equals its stride (a "patchify" / 2×2 stride-2
+//! conv with no overlap), i.e. the same receptive-field pyramid as a 4-layer stride-2 CNN,
+//! and each is **one `(B·rows, in) × (in, out)` matmul**. The trick that makes it fast is the
+//! token order: [`PatchLayout`] writes the tokens of each image in a hierarchical Z-order
+//! (Morton order inside each cell of the final G×G grid), so the four children of every 2×2
+//! merge are four *consecutive* rows. A merge is then a free `reshape((rows/4, 4·w))` of a
+//! contiguous tensor: the whole forward and backward pass has no `permute`, no `contiguous`
+//! copy, no im2col and no conv kernel, only matmuls, bias adds and ReLUs. The reordering of
+//! the input happens once, on the host, fused with the u8 → f32/255 conversion (one gathered
+//! pass over the batch), and the stem's input needs no gradient.
+//!
+//! Sizes other than 64 work when S = P · 2^L · G for L = `widths.len() − 1` merges and some
+//! final grid G (192 px with P = 4 and four widths gives G = 6).
+//!
+//! # Measured speed
+//!
+//! Training step = u8 batch → tokens, forward, MSE loss on a linear head to 2 actions,
+//! backward, Adam; 15×64×64, batch 64, this machine class (2 vCPUs), release build, from
+//! `perf train --json` and `cargo run --release -p agent-core --example encoder_alternatives`:
+//!
+//! MEASURED_TABLE
+//!
+//! # Threads
+//!
+//! candle's CPU matmul (the `gemm` crate) runs on rayon's global pool with
+//! `RAYON_NUM_THREADS` threads (else the physical core count); `CANDLE_NUM_THREADS` only sizes
+//! candle's separate barrier pool, used by quantised kernels, not by f32 training. Elementwise
+//! ops are single-threaded. The host-side token gather uses rayon too.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::{Device, Module, Result, Tensor};
+use candle_nn::VarMap;
+use rayon::prelude::*;
+
+use crate::nn::{Activation, Linear, Mlp, ParamBuilder};
+use crate::optim::{Adam, AdamConfig};
+use crate::rng::{agent_rng, AgentRng};
+
+/// The encoder's shape.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EncoderConfig {
+    /// BEV channels C (default: 15, Roach's layout).
+    pub channels: usize,
+    /// BEV side S [px] (default: 64, the CPU default; the paper's is 192).
+    pub size: usize,
+    /// Stem patch side P [px] (default: 4).
+    pub patch: usize,
+    /// Output widths of the stem and of each 2×2 merge (default: [32, 64, 64, 64]).
+    pub widths: Vec<usize>,
+    /// Width of the image feature after the flatten layer (default: 256).
+    pub image_feature: usize,
+    /// Length M of the measurement vector (default: 6, Roach's throttle, steer, brake, gear,
+    /// vx, vy); 0 disables the measurement branch.
+    pub measurement_dim: usize,
+    /// Hidden width of the measurement MLP (default: 64).
+    pub measurement_hidden: usize,
+    /// Width of the output feature f(s) (default: 256).
+    pub feature: usize,
+}
+
+impl Default for EncoderConfig {
+    fn default() -> Self {
+        Self {
+            channels: 15,
+            size: 64,
+            patch: 4,
+            widths: vec![32, 64, 64, 64],
+            image_feature: 256,
+            measurement_dim: 6,
+            measurement_hidden: 64,
+            feature: 256,
+        }
+    }
+}
+
+/// Where each input pixel goes in the token matrix: the hierarchical Z-order described in the
+/// module docs, plus the u8 → f32 conversion.
+#[derive(Clone, Debug)]
+pub struct PatchLayout {
+    channels: usize,
+    size: usize,
+    patch: usize,
+    levels: usize,
+    grid: usize,
+    /// For output element i of one image's token matrix, the offset of its source pixel in the
+    /// (C, S, S) raster.
+    index: Vec<u32>,
+}
+
+/// u8 → f32 / 255, exactly as `v as f32 / 255.0`.
+fn u8_lut() -> [f32; 256] {
+    let mut lut = [0f32; 256];
+    for (i, x) in lut.iter_mut().enumerate() {
+        *x = i as f32 / 255.0;
+    }
+    lut
+}
+
+impl PatchLayout {
+    /// The layout for C×S×S rasters, P×P patches and `levels` 2×2 merges.
+    pub fn new(channels: usize, size: usize, patch: usize, levels: usize) -> Result<Self> {
+        let cells = 1usize << levels;
+        if patch == 0 || size % (patch * cells) != 0 {
+            candle_core::bail!("BEV size {size} is not a multiple of patch {patch} × 2^{levels}");
+        }
+        let side = size / patch; // tokens per side
+        let grid = side / cells;
+        let k = channels * patch * patch;
+        let per_cell = cells * cells;
+        let mut index = Vec::with_capacity(side * side * k);
+        for r in 0..side * side {
+            let (g, m) = (r / per_cell, r % per_cell);
+            let (gy, gx) = (g / grid, g % grid);
+            let (mut ly, mut lx) = (0, 0);
+            for j in 0..levels {
+                ly |= ((m >> (2 * j + 1)) & 1) << j;
+                lx |= ((m >> (2 * j)) & 1) << j;
+            }
+            let (ty, tx) = (gy * cells + ly, gx * cells + lx);
+            for c in 0..channels {
+                for py in 0..patch {
+                    for px in 0..patch {
+                        let y = ty * patch + py;
+                        let x = tx * patch + px;
+                        index.push((c * size * size + y * size + x) as u32);
+                    }
+                }
+            }
+        }
+        Ok(Self { channels, size, patch, levels, grid, index })
+    }
+
+    /// The layout an encoder config implies.
+    pub fn for_config(cfg: &EncoderConfig) -> Result<Self> {
+        if cfg.widths.is_empty() {
+            candle_core::bail!("encoder needs at least the stem width");
+        }
+        Self::new(cfg.channels, cfg.size, cfg.patch, cfg.widths.len() - 1)
+    }
+
+    /// Values per raster, C·S·S.
+    pub fn image_len(&self) -> usize {
+        self.channels * self.size * self.size
+    }
+
+    /// Tokens per image, (S/P)².
+    pub fn tokens(&self) -> usize {
+        let s = self.size / self.patch;
+        s * s
+    }
+
+    /// Values per token, C·P².
+    pub fn token_dim(&self) -> usize {
+        self.channels * self.patch * self.patch
+    }
+
+    /// The side G of the grid left after all merges.
+    pub fn grid(&self) -> usize {
+        self.grid
+    }
+
+    /// Number of 2×2 merges.
+    pub fn levels(&self) -> usize {
+        self.levels
+    }
+
+    /// Writes one raster (C·S·S u8, channel-major) as tokens/255 into `out`.
+    pub fn write_image(&self, bev: &[u8], out: &mut [f32]) {
+        assert_eq!(bev.len(), self.image_len(), "raster length");
+        assert_eq!(out.len(), self.image_len(), "token buffer length");
+        let lut = u8_lut();
+        for (o, &i) in out.iter_mut().zip(&self.index) {
+            *o = lut[bev[i as usize] as usize];
+        }
+    }
+
+    /// A batch of rasters (n·C·S·S u8, image after image) as the stem's input tensor
+    /// (n·tokens, token_dim), images converted in parallel.
+    pub fn batch_tensor(&self, bevs: &[u8], device: &Device) -> Result<Tensor> {
+        let len = self.image_len();
+        if bevs.len() % len != 0 {
+            candle_core::bail!("batch of {} bytes is not a whole number of {len}-byte rasters", bevs.len());
+        }
+        let n = bevs.len() / len;
+        let mut out = vec![0f32; bevs.len()];
+        out.par_chunks_mut(len).zip(bevs.par_chunks(len)).for_each(|(o, b)| self.write_image(b, o));
+        Tensor::from_vec(out, (n * self.tokens(), self.token_dim()), device)
+    }
+}
+
+/// BEV encoder + measurement MLP → feature (see the module docs).
+#[derive(Clone, Debug)]
+pub struct StateEncoder {
+    config: EncoderConfig,
+    layout: Arc<PatchLayout>,
+    stem: Linear,
+    merges: Vec<Linear>,
+    flatten: Linear,
+    measurements: Option<Mlp>,
+    fusion: Linear,
+}
+
+impl StateEncoder {
+    /// Builds the encoder; variables are `stem`, `merge{i}`, `flatten`, `meas`, `fusion`.
+    pub fn new(pb: &ParamBuilder, config: &EncoderConfig) -> Result<Self> {
+        let layout = Arc::new(PatchLayout::for_config(config)?);
+        let w = &config.widths;
+        let stem = Linear::new(&pb.pp("stem"), layout.token_dim(), w[0])?;
+        let merges = (1..w.len())
+            .map(|i| Linear::new(&pb.pp(&format!("merge{i}")), 4 * w[i - 1], w[i]))
+            .collect::<Result<Vec<_>>>()?;
+        let g = layout.grid();
+        let flatten = Linear::new(&pb.pp("flatten"), g * g * w[w.len() - 1], config.image_feature)?;
+        let (measurements, fused_in) = if config.measurement_dim > 0 {
+            let h = config.measurement_hidden;
+            let mlp = Mlp::new(&pb.pp("meas"), config.measurement_dim, &[h], h, Activation::Relu)?;
+            (Some(mlp), config.image_feature + h)
+        } else {
+            (None, config.image_feature)
+        };
+        let fusion = Linear::new(&pb.pp("fusion"), fused_in, config.feature)?;
+        Ok(Self { config: config.clone(), layout, stem, merges, flatten, measurements, fusion })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &EncoderConfig {
+        &self.config
+    }
+
+    /// The token layout its input must have.
+    pub fn layout(&self) -> &PatchLayout {
+        &self.layout
+    }
+
+    /// Width of the output feature.
+    pub fn feature_dim(&self) -> usize {
+        self.config.feature
+    }
+
+    /// The image branch alone: tokens (B·tokens, token_dim) → (B, image_feature).
+    pub fn encode_image(&self, tokens: &Tensor) -> Result<Tensor> {
+        let mut h = self.stem.forward(tokens)?.relu()?;
+        for m in &self.merges {
+            let (rows, w) = h.dims2()?;
+            h = m.forward(&h.reshape((rows / 4, 4 * w))?)?.relu()?;
+        }
+        let (rows, w) = h.dims2()?;
+        let g2 = self.layout.grid() * self.layout.grid();
+        self.flatten.forward(&h.reshape((rows / g2, g2 * w))?)?.relu()
+    }
+
+    /// f(s): tokens (B·tokens, token_dim) from [`PatchLayout::batch_tensor`] and normalised
+    /// measurements (B, M) → (B, feature).
+    pub fn forward(&self, tokens: &Tensor, measurements: &Tensor) -> Result<Tensor> {
+        let img = self.encode_image(tokens)?;
+        let fused = match &self.measurements {
+            Some(mlp) => Tensor::cat(&[img, mlp.forward(measurements)?.relu()?], 1)?,
+            None => img,
+        };
+        self.fusion.forward(&fused)?.relu()
+    }
+
+    /// f(s) straight from u8 rasters (B·C·S·S) and measurements (B, M).
+    pub fn forward_u8(&self, bevs: &[u8], measurements: &Tensor) -> Result<Tensor> {
+        let tokens = self.layout.batch_tensor(bevs, measurements.device())?;
+        self.forward(&tokens, measurements)
+    }
+}
+
+/// The result of [`encoder_train_throughput`].
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Throughput {
+    /// Images per second over the timed steps.
+    pub images_per_sec: f64,
+    /// Mean milliseconds per step.
+    pub step_ms: f64,
+    /// Mean milliseconds in the u8 → token conversion.
+    pub convert_ms: f64,
+    /// Mean milliseconds in the forward pass (with the loss).
+    pub forward_ms: f64,
+    /// Mean milliseconds in `backward`.
+    pub backward_ms: f64,
+    /// Mean milliseconds in the Adam step.
+    pub adam_ms: f64,
+    /// Trainable parameters.
+    pub parameters: usize,
+}
+
+/// Times the encoder's training step: `warmup` untimed then `steps` timed steps of (u8 batch
+/// → tokens, forward, MSE on a linear head to 2 actions, backward, Adam) at batch `batch`,
+/// on random rasters and targets drawn from `seed`.
+pub fn encoder_train_throughput(config: &EncoderConfig, batch: usize, warmup: usize, steps: usize, seed: u64) -> Result<Throughput> {
+    let device = Device::Cpu;
+    let vm = VarMap::new();
+    let pb = ParamBuilder::new(&vm, agent_rng(seed), &device);
+    let enc = StateEncoder::new(&pb.pp("encoder"), config)?;
+    let head = Linear::new(&pb.pp("head"), config.feature, 2)?;
+    let mut adam = Adam::new(&vm, AdamConfig::default())?;
+    let parameters = vm.all_vars().iter().map(|v| v.elem_count()).sum();
+
+    let mut rng: AgentRng = agent_rng(seed ^ 1);
+    let pool = 4;
+    let image_len = enc.layout().image_len();
+    let bevs: Vec<Vec<u8>> = (0..pool)
+        .map(|_| {
+            use rand::Rng;
+            // Sparse rasters like real BEVs: mostly 0, some 255 / 120 / 80.
+            (0..batch * image_len).map(|_| [0u8, 0, 0, 0, 80, 120, 255, 255][rng.random_range(0..8)]).collect()
+        })
+        .collect();
+    let meas = crate::rng::normal_tensor(&mut rng, (batch, config.measurement_dim), &device)?;
+    let target = crate::rng::uniform_tensor(&mut rng, (batch, 2), -1.0, 1.0, &device)?;
+
+    let (mut convert, mut fwd, mut bwd, mut opt) = (0f64, 0f64, 0f64, 0f64);
+    let mut total = 0f64;
+    for i in 0..warmup + steps {
+        let t0 = Instant::now();
+        let tokens = enc.layout().batch_tensor(&bevs[i % pool], &device)?;
+        let t1 = Instant::now();
+        let pred = head.forward(&enc.forward(&tokens, &meas)?)?.tanh()?;
+        let loss = crate::dist::mse(&pred, &target)?;
+        let t2 = Instant::now();
+        let grads = loss.backward()?;
+        let t3 = Instant::now();
+        adam.step(&grads)?;
+        let t4 = Instant::now();
+        if i >= warmup {
+            convert += (t1 - t0).as_secs_f64();
+            fwd += (t2 - t1).as_secs_f64();
+            bwd += (t3 - t2).as_secs_f64();
+            opt += (t4 - t3).as_secs_f64();
+            total += (t4 - t0).as_secs_f64();
+        }
+    }
+    let n = steps.max(1) as f64;
+    Ok(Throughput {
+        images_per_sec: (steps * batch) as f64 / total.max(1e-12),
+        step_ms: 1e3 * total / n,
+        convert_ms: 1e3 * convert / n,
+        forward_ms: 1e3 * fwd / n,
+        backward_ms: 1e3 * bwd / n,
+        adam_ms: 1e3 * opt / n,
+        parameters,
+    })
+}

@@ -1,0 +1,44 @@
+//! `agent-core`: the learning machinery every planner (BC, MARWIL, CQL, IQL, IRIS, OPAL,
+//! HsO-VP) builds on, in candle.
+//!
+//! - [`algorithm`]: the [`Algorithm`] / [`LearnedPolicy`] traits, typed configs from TOML,
+//!   progress and metrics, and [`SimPolicy`] to drive the simulator;
+//! - [`data`]: what training reads, [`BatchSource`] (seeded batches of transitions and c-step
+//!   windows), with [`InMemoryDataset`];
+//! - [`obs`]: observation → tensor (u8 BEV → f32/255, measurement [`Normaliser`]);
+//! - [`encoder`]: the fast BEV encoder + measurement MLP → 256-d feature, and its throughput
+//!   benchmark;
+//! - [`nn`]: seeded parameter builder, linear / MLP / Gaussian / tanh-Gaussian heads,
+//!   GRU, bidirectional and stacked GRU;
+//! - [`dist`]: log-probs, KLs, expectile loss, Gumbel-softmax;
+//! - [`optim`]: Adam (weight decay 0 unless asked), gradient clipping, Polyak targets,
+//!   weight digests;
+//! - [`rng`]: the seeded generator and noise tensors (candle's CPU generator cannot be seeded);
+//! - [`checkpoint`]: safetensors + config JSON.
+//!
+//! Determinism contract: the same seed and the same data give bit-identical weights (tested).
+//! The thread-count finding is in the `thread_determinism` test's docs and in the README of
+//! this crate's module [`encoder`].
+#![warn(missing_docs)]
+
+pub mod algorithm;
+pub mod checkpoint;
+pub mod data;
+pub mod dist;
+pub mod encoder;
+pub mod nn;
+pub mod obs;
+pub mod optim;
+pub mod rng;
+
+pub use algorithm::{config_from_toml, config_from_toml_str, Algorithm, LearnedPolicy, Metrics, Progress, ProgressFn, SimPolicy, Trained};
+pub use data::{BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind, TransitionBatch, WindowBatch, ACTION_DIM};
+pub use encoder::{encoder_train_throughput, EncoderConfig, PatchLayout, StateEncoder, Throughput};
+pub use nn::{Activation, BiGru, GaussianHead, Gru, Init, Linear, Mlp, ParamBuilder, StackedGru, TanhGaussianHead};
+pub use obs::{Normaliser, Observation};
+pub use optim::{clip_grad_norm, grad_norm, polyak_update, target_copy, weight_digest, Adam, AdamConfig};
+pub use rng::{agent_rng, AgentRng};
+
+/// Re-exports of candle so agent crates use the same versions.
+pub use candle_core;
+pub use candle_nn;

@@ -1,0 +1,463 @@
+//! Layers with seeded initialisation: the parameter builder, linear layers, MLPs, Gaussian
+//! heads and GRUs.
+//!
+//! **Why our own builder.** candle's `VarBuilder::from_varmap` creates missing variables with
+//! candle's CPU generator, which cannot be seeded. [`ParamBuilder`] creates every variable
+//! from our [`AgentRng`] instead, in construction order, so the same seed gives bit-identical
+//! weights. It writes into a plain candle [`VarMap`], so checkpoints, optimisers and candle's
+//! own layers (built with [`ParamBuilder::candle_vb`] *after* their variables exist) all work.
+//!
+//! **Layouts.** [`Linear`] stores its weight as `(in, out)` so the forward pass is one
+//! `(rows, in) × (in, out)` matmul with no transpose; inputs of rank > 2 are flattened to
+//! rows (a free reshape) first. Initialisation follows PyTorch's `nn.Linear` defaults
+//! (weight and bias ~ U(±1/√in)), which is what CORL's networks start from.
+//!
+//! **GRUs.** candle's GRU is single-layer and forward-only, and its `states_to_tensor` returns
+//! (B, T·H), not (B, T, H). [`Gru`] is our own cell with PyTorch's gate layout and variable
+//! names (`weight_ih_l0`, …; r, z, n gates): it projects the whole input sequence with one
+//! matmul and runs only the recurrent matmul per step, which candle's per-step `GRU::step`
+//! does not. [`BiGru`] runs one forward and one time-reversed GRU and concatenates their
+//! per-step outputs (B, T, 2H); [`StackedGru`] feeds each layer's sequence to the next.
+
+use std::cell::RefCell;
+use std::rc::Rc;
+
+use candle_core::{DType, Device, Module, Result, Tensor, Var, D};
+use candle_nn::VarMap;
+use rand::Rng;
+
+use crate::rng::{standard_normal, AgentRng};
+
+/// How a variable is initialised.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Init {
+    /// Every element equal to the value.
+    Const(f32),
+    /// U(−bound, bound).
+    Uniform(f32),
+    /// N(0, std²).
+    Normal(f32),
+}
+
+/// Creates named variables in a [`VarMap`] from a seeded generator.
+///
+/// Cloning shares the map and the generator; [`ParamBuilder::pp`] extends the name prefix.
+#[derive(Clone)]
+pub struct ParamBuilder {
+    varmap: VarMap,
+    rng: Rc<RefCell<AgentRng>>,
+    prefix: String,
+    device: Device,
+}
+
+impl ParamBuilder {
+    /// A builder that writes into `varmap`, drawing initial values from `rng`.
+    pub fn new(varmap: &VarMap, rng: AgentRng, device: &Device) -> Self {
+        Self { varmap: varmap.clone(), rng: Rc::new(RefCell::new(rng)), prefix: String::new(), device: device.clone() }
+    }
+
+    /// The same builder with `name` appended to the prefix (`prefix.name`).
+    pub fn pp(&self, name: &str) -> Self {
+        let prefix = if self.prefix.is_empty() { name.to_string() } else { format!("{}.{name}", self.prefix) };
+        Self { prefix, ..self.clone() }
+    }
+
+    /// The full name of `name` under this prefix.
+    pub fn path(&self, name: &str) -> String {
+        if self.prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.prefix)
+        }
+    }
+
+    /// The device variables live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The map being written.
+    pub fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    /// The variable `name` of `shape`, created with `init` if it does not exist yet (an
+    /// existing one must have the same shape).
+    pub fn get(&self, shape: &[usize], name: &str, init: Init) -> Result<Tensor> {
+        let path = self.path(name);
+        let mut data = self.varmap.data().lock().unwrap();
+        if let Some(var) = data.get(&path) {
+            if var.dims() != shape {
+                candle_core::bail!("variable {path}: shape {:?} in the map, {shape:?} asked", var.dims());
+            }
+            return Ok(var.as_tensor().clone());
+        }
+        let n: usize = shape.iter().product();
+        let mut rng = self.rng.borrow_mut();
+        let values: Vec<f32> = match init {
+            Init::Const(v) => vec![v; n],
+            Init::Uniform(b) => (0..n).map(|_| rng.random_range(-b..=b)).collect(),
+            Init::Normal(s) => (0..n).map(|_| s * standard_normal(&mut rng)).collect(),
+        };
+        let var = Var::from_tensor(&Tensor::from_vec(values, shape, &self.device)?)?;
+        let tensor = var.as_tensor().clone();
+        data.insert(path, var);
+        Ok(tensor)
+    }
+
+    /// A candle `VarBuilder` on the same map and prefix, for candle's own layers. Create their
+    /// variables with [`ParamBuilder::get`] first: candle would otherwise use its unseeded
+    /// generator.
+    pub fn candle_vb(&self) -> candle_nn::VarBuilder<'static> {
+        let vb = candle_nn::VarBuilder::from_varmap(&self.varmap, DType::F32, &self.device);
+        if self.prefix.is_empty() {
+            vb
+        } else {
+            vb.pp(&self.prefix)
+        }
+    }
+}
+
+/// Applies `x → x·W + b` to the last dimension, with `W: (in, out)`.
+#[derive(Clone, Debug)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    /// A layer `in_dim → out_dim` initialised as PyTorch's `nn.Linear` (U(±1/√in)).
+    pub fn new(pb: &ParamBuilder, in_dim: usize, out_dim: usize) -> Result<Self> {
+        let bound = 1.0 / (in_dim as f32).sqrt();
+        Self::with_init(pb, in_dim, out_dim, Init::Uniform(bound), Some(Init::Uniform(bound)))
+    }
+
+    /// A layer with explicit weight and bias initialisations (`None`: no bias).
+    pub fn with_init(pb: &ParamBuilder, in_dim: usize, out_dim: usize, w: Init, b: Option<Init>) -> Result<Self> {
+        let weight = pb.get(&[in_dim, out_dim], "weight", w)?;
+        let bias = match b {
+            Some(b) => Some(pb.get(&[out_dim], "bias", b)?),
+            None => None,
+        };
+        Ok(Self { weight, bias })
+    }
+
+    /// The weight, `(in, out)`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let in_dim = *dims.last().expect("Linear on a scalar");
+        let rows = x.elem_count() / in_dim;
+        let y = x.reshape((rows, in_dim))?.matmul(&self.weight)?;
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out = dims;
+        *out.last_mut().unwrap() = self.weight.dim(1)?;
+        y.reshape(out)
+    }
+}
+
+/// The hidden-layer nonlinearity of an [`Mlp`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    /// max(x, 0).
+    Relu,
+    /// tanh(x).
+    Tanh,
+}
+
+impl Activation {
+    /// Applies the nonlinearity.
+    pub fn apply(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Activation::Relu => x.relu(),
+            Activation::Tanh => x.tanh(),
+        }
+    }
+}
+
+/// A multi-layer perceptron: `Linear → act → … → Linear` (no activation on the output).
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+    activation: Activation,
+}
+
+impl Mlp {
+    /// An MLP `in_dim → hidden[0] → … → out_dim`; layers are named `l0`, `l1`, ….
+    pub fn new(pb: &ParamBuilder, in_dim: usize, hidden: &[usize], out_dim: usize, activation: Activation) -> Result<Self> {
+        let mut dims = vec![in_dim];
+        dims.extend_from_slice(hidden);
+        dims.push(out_dim);
+        let layers = dims
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| Linear::new(&pb.pp(&format!("l{i}")), w[0], w[1]))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self { layers, activation })
+    }
+
+    /// Replaces the last layer's initialisation by U(±scale/√in) weights and zero bias, the
+    /// usual small-output trick for policy and value heads. Call right after [`Mlp::new`]
+    /// with the same builder.
+    pub fn small_output(mut self, pb: &ParamBuilder, scale: f32) -> Result<Self> {
+        let last = self.layers.len() - 1;
+        let (i, o) = self.layers[last].weight.dims2()?;
+        let name = format!("l{last}");
+        let bound = scale / (i as f32).sqrt();
+        let w = crate::rng::uniform_values(&mut pb.rng.borrow_mut(), i * o, bound);
+        set_var(pb.varmap(), &pb.pp(&name).path("weight"), &Tensor::from_vec(w, (i, o), pb.device())?)?;
+        set_var(pb.varmap(), &pb.pp(&name).path("bias"), &Tensor::zeros(o, DType::F32, pb.device())?)?;
+        self.layers[last] = Linear::new(&pb.pp(&name), i, o)?;
+        Ok(self)
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        for (i, layer) in self.layers.iter().enumerate() {
+            h = layer.forward(&h)?;
+            if i + 1 < self.layers.len() {
+                h = self.activation.apply(&h)?;
+            }
+        }
+        Ok(h)
+    }
+}
+
+/// Overwrites the variable `name` of `varmap` with `value` (same shape).
+pub fn set_var(varmap: &VarMap, name: &str, value: &Tensor) -> Result<()> {
+    let data = varmap.data().lock().unwrap();
+    match data.get(name) {
+        Some(var) => var.set(value),
+        None => candle_core::bail!("no variable {name}"),
+    }
+}
+
+/// The smallest and largest log σ a Gaussian head emits (CORL IQL's clamp, [−20, 2]).
+pub const LOG_STD_RANGE: (f32, f32) = (-20.0, 2.0);
+
+/// A diagonal-Gaussian head: features → (μ, log σ), with log σ clamped to [`LOG_STD_RANGE`].
+///
+/// With `state_dependent_std = false` log σ is one free vector (CORL IQL's `GaussianPolicy`);
+/// otherwise the MLP emits it beside μ (SAC / CQL).
+#[derive(Clone, Debug)]
+pub struct GaussianHead {
+    mlp: Mlp,
+    log_std: Option<Tensor>,
+    dim: usize,
+}
+
+impl GaussianHead {
+    /// A head `in_dim → hidden → (μ, log σ)` of action dimension `dim`.
+    pub fn new(pb: &ParamBuilder, in_dim: usize, hidden: &[usize], dim: usize, state_dependent_std: bool) -> Result<Self> {
+        let out = if state_dependent_std { 2 * dim } else { dim };
+        let mlp = Mlp::new(&pb.pp("mlp"), in_dim, hidden, out, Activation::Relu)?;
+        let log_std = if state_dependent_std { None } else { Some(pb.get(&[dim], "log_std", Init::Const(0.0))?) };
+        Ok(Self { mlp, log_std, dim })
+    }
+
+    /// (μ, log σ), both (B, dim).
+    pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let out = self.mlp.forward(x)?;
+        let (mean, log_std) = match &self.log_std {
+            Some(ls) => (out.clone(), ls.unsqueeze(0)?.broadcast_as(out.shape())?.contiguous()?),
+            None => (out.narrow(D::Minus1, 0, self.dim)?, out.narrow(D::Minus1, self.dim, self.dim)?),
+        };
+        Ok((mean, log_std.clamp(LOG_STD_RANGE.0, LOG_STD_RANGE.1)?))
+    }
+
+    /// log N(x; μ, σ) summed over the last dimension, (B,).
+    pub fn log_prob(&self, features: &Tensor, x: &Tensor) -> Result<Tensor> {
+        let (mean, log_std) = self.forward(features)?;
+        crate::dist::gaussian_log_prob(x, &mean, &log_std)
+    }
+}
+
+/// A tanh-squashed Gaussian head (SAC / CQL actor): a = tanh(μ + σ·ε).
+#[derive(Clone, Debug)]
+pub struct TanhGaussianHead {
+    inner: GaussianHead,
+}
+
+impl TanhGaussianHead {
+    /// A head with a state-dependent σ.
+    pub fn new(pb: &ParamBuilder, in_dim: usize, hidden: &[usize], dim: usize) -> Result<Self> {
+        Ok(Self { inner: GaussianHead::new(pb, in_dim, hidden, dim, true)? })
+    }
+
+    /// (μ, log σ) of the pre-squash Gaussian.
+    pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.inner.forward(x)
+    }
+
+    /// A reparameterised sample and its log-probability: (a = tanh u, log π(a)) with
+    /// u = μ + σ·ε for the given standard-normal `eps` (draw it with
+    /// [`crate::rng::normal_tensor`]).
+    pub fn sample(&self, x: &Tensor, eps: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (mean, log_std) = self.forward(x)?;
+        let u = (&mean + log_std.exp()?.mul(eps)?)?;
+        let log_prob = crate::dist::tanh_gaussian_log_prob_pre(&u, &mean, &log_std)?;
+        Ok((u.tanh()?, log_prob))
+    }
+
+    /// The deterministic action tanh(μ).
+    pub fn mode(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward(x)?.0.tanh()
+    }
+
+    /// log π(a) of dataset actions `a` ∈ [−1, 1] (atanh with a clamp, since recorded actions
+    /// often sit at exactly ±1).
+    pub fn log_prob(&self, x: &Tensor, a: &Tensor) -> Result<Tensor> {
+        let (mean, log_std) = self.forward(x)?;
+        crate::dist::tanh_gaussian_log_prob(a, &mean, &log_std)
+    }
+}
+
+/// A single-layer, forward-in-time GRU with PyTorch's gates and variable names.
+///
+/// r = σ(W_ir x + b_ir + W_hr h + b_hr), z = σ(W_iz x + b_iz + W_hz h + b_hz),
+/// n = tanh(W_in x + b_in + r ⊙ (W_hn h + b_hn)), h′ = (1 − z) ⊙ n + z ⊙ h.
+#[derive(Clone, Debug)]
+pub struct Gru {
+    w_ih: Tensor,
+    w_hh: Tensor,
+    b_ih: Tensor,
+    b_hh: Tensor,
+    hidden: usize,
+}
+
+impl Gru {
+    /// A GRU `in_dim → hidden`, initialised as PyTorch does (U(±1/√hidden)). Variables are
+    /// `weight_ih_l0` (3H, in), `weight_hh_l0` (3H, H), `bias_ih_l0`, `bias_hh_l0` (3H), the
+    /// layout candle's `rnn::gru` reads, so candle's GRU can be built on the same map.
+    pub fn new(pb: &ParamBuilder, in_dim: usize, hidden: usize) -> Result<Self> {
+        let k = Init::Uniform(1.0 / (hidden as f32).sqrt());
+        let w_ih = pb.get(&[3 * hidden, in_dim], "weight_ih_l0", k)?;
+        let w_hh = pb.get(&[3 * hidden, hidden], "weight_hh_l0", k)?;
+        let b_ih = pb.get(&[3 * hidden], "bias_ih_l0", k)?;
+        let b_hh = pb.get(&[3 * hidden], "bias_hh_l0", k)?;
+        Ok(Self { w_ih, w_hh, b_ih, b_hh, hidden })
+    }
+
+    /// The hidden size H.
+    pub fn hidden(&self) -> usize {
+        self.hidden
+    }
+
+    /// Runs over `x: (B, T, in)` from `h0: (B, H)` (zeros if `None`); returns all hidden
+    /// states (B, T, H).
+    pub fn seq(&self, x: &Tensor, h0: Option<&Tensor>) -> Result<Tensor> {
+        let (b, t, f) = x.dims3()?;
+        let h = self.hidden;
+        // Input projections of every step in one matmul: (B·T, in) × (in, 3H).
+        let gi = x.reshape((b * t, f))?.matmul(&self.w_ih.t()?)?.broadcast_add(&self.b_ih)?.reshape((b, t, 3 * h))?;
+        let w_hh_t = self.w_hh.t()?;
+        let mut state = match h0 {
+            Some(h0) => h0.clone(),
+            None => Tensor::zeros((b, h), x.dtype(), x.device())?,
+        };
+        let mut outs = Vec::with_capacity(t);
+        for step in 0..t {
+            let gi_t = gi.narrow(1, step, 1)?.squeeze(1)?;
+            let gh = state.matmul(&w_hh_t)?.broadcast_add(&self.b_hh)?;
+            let r = candle_nn::ops::sigmoid(&(gi_t.narrow(1, 0, h)? + gh.narrow(1, 0, h)?)?)?;
+            let z = candle_nn::ops::sigmoid(&(gi_t.narrow(1, h, h)? + gh.narrow(1, h, h)?)?)?;
+            let n = (gi_t.narrow(1, 2 * h, h)? + r.mul(&gh.narrow(1, 2 * h, h)?)?)?.tanh()?;
+            // h' = n + z ⊙ (h − n)
+            state = (&n + z.mul(&(&state - &n)?)?)?;
+            outs.push(state.clone());
+        }
+        Tensor::stack(&outs, 1)
+    }
+}
+
+/// Reverses a (B, T, …) tensor along time.
+pub fn reverse_time(x: &Tensor) -> Result<Tensor> {
+    x.flip(&[1])
+}
+
+/// A bidirectional GRU: per-step outputs `[forward_t, backward_t]`, (B, T, 2H).
+#[derive(Clone, Debug)]
+pub struct BiGru {
+    fwd: Gru,
+    bwd: Gru,
+}
+
+impl BiGru {
+    /// Two GRUs `in_dim → hidden`, named `fwd` and `bwd`.
+    pub fn new(pb: &ParamBuilder, in_dim: usize, hidden: usize) -> Result<Self> {
+        Ok(Self { fwd: Gru::new(&pb.pp("fwd"), in_dim, hidden)?, bwd: Gru::new(&pb.pp("bwd"), in_dim, hidden)? })
+    }
+
+    /// All steps, (B, T, 2H): at step t the forward half has read x_0..x_t, the backward half
+    /// x_t..x_{T−1}.
+    pub fn seq(&self, x: &Tensor) -> Result<Tensor> {
+        let f = self.fwd.seq(x, None)?;
+        let b = reverse_time(&self.bwd.seq(&reverse_time(x)?, None)?)?;
+        Tensor::cat(&[f, b], 2)
+    }
+
+    /// The summary of a whole sequence, (B, 2H): the forward GRU's last state and the backward
+    /// GRU's last state (the one that has read x_0), as PyTorch's `h_n` gives.
+    pub fn summary(&self, x: &Tensor) -> Result<Tensor> {
+        let t = x.dim(1)?;
+        let f = self.fwd.seq(x, None)?.narrow(1, t - 1, 1)?.squeeze(1)?;
+        let b = self.bwd.seq(&reverse_time(x)?, None)?.narrow(1, t - 1, 1)?.squeeze(1)?;
+        Tensor::cat(&[f, b], 1)
+    }
+}
+
+/// Stacked GRU layers (optionally bidirectional): layer `i + 1` reads layer `i`'s sequence.
+#[derive(Clone, Debug)]
+pub enum StackedGru {
+    /// Forward-only layers.
+    Uni(Vec<Gru>),
+    /// Bidirectional layers.
+    Bi(Vec<BiGru>),
+}
+
+impl StackedGru {
+    /// `layers` layers of `hidden` units, named `layer0`, `layer1`, ….
+    pub fn new(pb: &ParamBuilder, in_dim: usize, hidden: usize, layers: usize, bidirectional: bool) -> Result<Self> {
+        let width = if bidirectional { 2 * hidden } else { hidden };
+        if bidirectional {
+            (0..layers)
+                .map(|i| BiGru::new(&pb.pp(&format!("layer{i}")), if i == 0 { in_dim } else { width }, hidden))
+                .collect::<Result<Vec<_>>>()
+                .map(StackedGru::Bi)
+        } else {
+            (0..layers)
+                .map(|i| Gru::new(&pb.pp(&format!("layer{i}")), if i == 0 { in_dim } else { width }, hidden))
+                .collect::<Result<Vec<_>>>()
+                .map(StackedGru::Uni)
+        }
+    }
+
+    /// The last layer's per-step outputs, (B, T, H) or (B, T, 2H).
+    pub fn seq(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        match self {
+            StackedGru::Uni(layers) => {
+                for l in layers {
+                    h = l.seq(&h, None)?;
+                }
+            }
+            StackedGru::Bi(layers) => {
+                for l in layers {
+                    h = l.seq(&h)?;
+                }
+            }
+        }
+        Ok(h)
+    }
+}

@@ -1,0 +1,245 @@
+//! Optimisation: Adam, global-norm gradient clipping, Polyak target networks.
+//!
+//! **Adam.** candle-nn's `AdamW` defaults to `weight_decay = 0.01` (and `AdamW::new_lr` keeps
+//! it), so "Adam, lr 1e-4" written with candle's defaults silently decays every weight.
+//! [`Adam`] is our own implementation of torch's `Adam` (β₁ 0.9, β₂ 0.999, ε 1e-8, bias
+//! correction), with weight decay 0 unless a config asks for it (then decoupled, as AdamW).
+//! Its moments live in a [`VarMap`] keyed by the parameter names, so the optimiser state is
+//! saved and restored with the checkpoint (candle's AdamW keeps them private). A test checks
+//! one step against candle's `AdamW` with `weight_decay: 0.0` and against the hand-computed
+//! update.
+//!
+//! **Polyak targets.** `Tensor::detach` shares storage with the online weights and
+//! `Var::set` writes in place, so a "detached copy" target would alias the live network.
+//! [`target_copy`] makes a separate [`VarMap`] of real copies, and [`polyak_update`] writes
+//! θ′ ← τθ + (1 − τ)θ′ into it.
+
+use std::collections::BTreeMap;
+
+use candle_core::{backprop::GradStore, DType, Result, Tensor, Var};
+use candle_nn::VarMap;
+
+/// Adam's hyperparameters (torch defaults; weight decay 0).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AdamConfig {
+    /// Learning rate (default: 1e-4, the paper's).
+    pub lr: f64,
+    /// First-moment decay β₁ (default: 0.9).
+    pub beta1: f64,
+    /// Second-moment decay β₂ (default: 0.999).
+    pub beta2: f64,
+    /// Denominator term ε (default: 1e-8).
+    pub eps: f64,
+    /// Decoupled weight decay (default: 0.0, i.e. plain Adam).
+    pub weight_decay: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        Self { lr: 1e-4, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0 }
+    }
+}
+
+/// Adam over a fixed, named set of variables.
+pub struct Adam {
+    config: AdamConfig,
+    params: Vec<(String, Var)>,
+    /// Moments `m.<name>` and `v.<name>` plus the scalar step count `step`.
+    state: VarMap,
+    step: usize,
+}
+
+impl Adam {
+    /// Adam over every variable of `varmap` (sorted by name so the order is fixed).
+    pub fn new(varmap: &VarMap, config: AdamConfig) -> Result<Self> {
+        let data = varmap.data().lock().unwrap();
+        let mut params: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        drop(data);
+        Self::from_vars(params, config)
+    }
+
+    /// Adam over several maps at once (e.g. an encoder and a head); names are prefixed by the
+    /// map's index to stay unique.
+    pub fn over(varmaps: &[&VarMap], config: AdamConfig) -> Result<Self> {
+        let mut params = Vec::new();
+        for (i, vm) in varmaps.iter().enumerate() {
+            let data = vm.data().lock().unwrap();
+            let mut p: Vec<(String, Var)> = data.iter().map(|(k, v)| (format!("{i}/{k}"), v.clone())).collect();
+            p.sort_by(|a, b| a.0.cmp(&b.0));
+            params.extend(p);
+        }
+        Self::from_vars(params, config)
+    }
+
+    /// Adam over explicit named variables.
+    pub fn from_vars(params: Vec<(String, Var)>, config: AdamConfig) -> Result<Self> {
+        let state = VarMap::new();
+        {
+            let mut data = state.data().lock().unwrap();
+            for (name, var) in &params {
+                data.insert(format!("m.{name}"), Var::zeros(var.shape(), DType::F32, var.device())?);
+                data.insert(format!("v.{name}"), Var::zeros(var.shape(), DType::F32, var.device())?);
+            }
+            if let Some((_, v)) = params.first() {
+                data.insert("step".into(), Var::zeros(1, DType::F32, v.device())?);
+            }
+        }
+        Ok(Self { config, params, state, step: 0 })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &AdamConfig {
+        &self.config
+    }
+
+    /// Changes the learning rate (schedules).
+    pub fn set_lr(&mut self, lr: f64) {
+        self.config.lr = lr;
+    }
+
+    /// Steps taken.
+    pub fn steps(&self) -> usize {
+        self.step
+    }
+
+    /// The variables being optimised.
+    pub fn vars(&self) -> impl Iterator<Item = &Var> + Clone {
+        self.params.iter().map(|(_, v)| v)
+    }
+
+    /// The optimiser state (moments and step count), for checkpoints.
+    pub fn state(&self) -> &VarMap {
+        &self.state
+    }
+
+    /// Re-reads the step count after [`Adam::state`] was loaded from a checkpoint.
+    pub fn sync_step_from_state(&mut self) -> Result<()> {
+        if let Some(v) = self.state.data().lock().unwrap().get("step") {
+            self.step = v.as_tensor().to_vec1::<f32>()?[0] as usize;
+        }
+        Ok(())
+    }
+
+    /// One update from `grads`; variables without a gradient are left alone.
+    pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.step += 1;
+        let c = self.config;
+        let t = self.step as i32;
+        let bc1 = 1.0 - c.beta1.powi(t);
+        let bc2 = 1.0 - c.beta2.powi(t);
+        let data = self.state.data().lock().unwrap();
+        for (name, var) in &self.params {
+            let Some(g) = grads.get(var) else { continue };
+            let m = &data[&format!("m.{name}")];
+            let v = &data[&format!("v.{name}")];
+            let m_new = ((m.as_tensor() * c.beta1)? + (g * (1.0 - c.beta1))?)?;
+            let v_new = ((v.as_tensor() * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
+            // θ ← θ − lr · m̂ / (√v̂ + ε), m̂ = m / bc1, v̂ = v / bc2.
+            let denom = ((v_new.clone() / bc2)?.sqrt()? + c.eps)?;
+            let update = ((m_new.clone() / bc1)? / denom)?;
+            let mut theta = var.as_tensor().clone();
+            if c.weight_decay != 0.0 {
+                theta = (theta * (1.0 - c.lr * c.weight_decay))?;
+            }
+            var.set(&(theta - (update * c.lr)?)?)?;
+            m.set(&m_new)?;
+            v.set(&v_new)?;
+        }
+        if let Some(s) = data.get("step") {
+            s.set(&Tensor::new(&[self.step as f32], s.device())?)?;
+        }
+        Ok(())
+    }
+
+    /// `loss.backward()` then [`Adam::step`]; returns the gradients' global norm (before any
+    /// clipping). With `max_norm`, gradients are clipped to that global norm first.
+    pub fn backward_step(&mut self, loss: &Tensor, max_norm: Option<f64>) -> Result<f64> {
+        let mut grads = loss.backward()?;
+        let norm = match max_norm {
+            Some(max) => clip_grad_norm(&mut grads, self.vars(), max)?,
+            None => grad_norm(&grads, self.vars())?,
+        };
+        self.step(&grads)?;
+        Ok(norm)
+    }
+}
+
+/// The global L2 norm √(Σ_vars ‖g‖²) of the gradients of `vars`.
+pub fn grad_norm<'a>(grads: &GradStore, vars: impl IntoIterator<Item = &'a Var>) -> Result<f64> {
+    let mut total = 0f64;
+    for var in vars {
+        if let Some(g) = grads.get(var) {
+            total += g.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        }
+    }
+    Ok(total.sqrt())
+}
+
+/// Global-norm clipping: if the norm n of the gradients of `vars` exceeds `max_norm`, scales
+/// every gradient by `max_norm / n` in `grads`. Returns n (before clipping), as torch's
+/// `clip_grad_norm_` does.
+pub fn clip_grad_norm<'a>(grads: &mut GradStore, vars: impl IntoIterator<Item = &'a Var> + Clone, max_norm: f64) -> Result<f64> {
+    let norm = grad_norm(grads, vars.clone())?;
+    if norm > max_norm {
+        let scale = max_norm / (norm + 1e-12);
+        for var in vars {
+            if let Some(g) = grads.remove(var) {
+                grads.insert(var, (g * scale)?);
+            }
+        }
+    }
+    Ok(norm)
+}
+
+/// A target network: a separate [`VarMap`] holding real copies of every variable of
+/// `online` (never `detach`, which would alias the live weights).
+pub fn target_copy(online: &VarMap) -> Result<VarMap> {
+    let target = VarMap::new();
+    {
+        let src = online.data().lock().unwrap();
+        let mut dst = target.data().lock().unwrap();
+        for (name, var) in src.iter() {
+            dst.insert(name.clone(), Var::from_tensor(&var.as_tensor().copy()?)?);
+        }
+    }
+    Ok(target)
+}
+
+/// Polyak averaging θ′ ← τ·θ + (1 − τ)·θ′ for every variable of `target`, matched by name in
+/// `online` (both maps must have the same names and shapes).
+pub fn polyak_update(online: &VarMap, target: &VarMap, tau: f64) -> Result<()> {
+    let src = online.data().lock().unwrap();
+    let dst = target.data().lock().unwrap();
+    for (name, t) in dst.iter() {
+        let Some(o) = src.get(name) else { candle_core::bail!("polyak: {name} missing from the online map") };
+        let new = ((o.as_tensor() * tau)? + (t.as_tensor() * (1.0 - tau))?)?;
+        t.set(&new)?;
+    }
+    Ok(())
+}
+
+/// The variables of a map by name (sorted), for digests and comparisons.
+pub fn named_tensors(varmap: &VarMap) -> BTreeMap<String, Tensor> {
+    varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect()
+}
+
+/// A digest of every weight of `varmap` (FNV-1a over sorted names and the f32 bit patterns):
+/// equal digests mean bit-identical weights.
+pub fn weight_digest(varmap: &VarMap) -> Result<u64> {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for b in bytes {
+            h ^= *b as u64;
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    };
+    for (name, t) in named_tensors(varmap) {
+        eat(name.as_bytes());
+        for x in t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()? {
+            eat(&x.to_bits().to_le_bytes());
+        }
+    }
+    Ok(h)
+}

@@ -1,0 +1,83 @@
+//! Seeded randomness for training.
+//!
+//! candle's CPU generator cannot be seeded (`Device::Cpu.set_seed` bails and `Tensor::randn`
+//! draws from `rand::rng()`), so nothing in this workspace may call `Tensor::rand*` on CPU.
+//! Every weight initialisation, mini-batch index, exploration sample and Gumbel draw comes
+//! from one [`AgentRng`] (ChaCha8, fixed algorithm and stream, so a seed means the same
+//! numbers on every platform) and reaches candle through `Tensor::from_vec`.
+
+use candle_core::{Device, Result, Shape, Tensor};
+use rand::{Rng, SeedableRng};
+
+/// The generator every agent uses: ChaCha8 seeded from a `u64`.
+pub type AgentRng = rand_chacha::ChaCha8Rng;
+
+/// A generator for `seed`.
+pub fn agent_rng(seed: u64) -> AgentRng {
+    AgentRng::seed_from_u64(seed)
+}
+
+/// A child seed: lets one run seed independent streams (init, batches, noise) from one seed
+/// without them overlapping. `stream` names the purpose (e.g. 0 = init, 1 = batches).
+pub fn derive_seed(seed: u64, stream: u64) -> u64 {
+    // SplitMix64 finaliser of (seed, stream): cheap, well mixed, stable.
+    let mut z = seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// One standard-normal draw (Box–Muller on two uniforms in (0, 1]).
+pub fn standard_normal(rng: &mut AgentRng) -> f32 {
+    let u1: f64 = 1.0 - rng.random::<f64>(); // (0, 1]
+    let u2: f64 = rng.random::<f64>();
+    ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+}
+
+/// A tensor of i.i.d. N(0, 1) draws.
+pub fn normal_tensor(rng: &mut AgentRng, shape: impl Into<Shape>, device: &Device) -> Result<Tensor> {
+    let shape = shape.into();
+    let data: Vec<f32> = (0..shape.elem_count()).map(|_| standard_normal(rng)).collect();
+    Tensor::from_vec(data, shape, device)
+}
+
+/// A tensor of i.i.d. U(lo, hi) draws.
+pub fn uniform_tensor(
+    rng: &mut AgentRng,
+    shape: impl Into<Shape>,
+    lo: f32,
+    hi: f32,
+    device: &Device,
+) -> Result<Tensor> {
+    let shape = shape.into();
+    let data: Vec<f32> = (0..shape.elem_count()).map(|_| lo + (hi - lo) * rng.random::<f32>()).collect();
+    Tensor::from_vec(data, shape, device)
+}
+
+/// The smallest uniform used for Gumbel noise: u ∈ [ε, 1 − ε] keeps −log(−log u) finite.
+pub const GUMBEL_EPS: f64 = 1e-10;
+
+/// A tensor of i.i.d. standard Gumbel draws g = −log(−log u), u ~ U(ε, 1 − ε).
+pub fn gumbel_tensor(rng: &mut AgentRng, shape: impl Into<Shape>, device: &Device) -> Result<Tensor> {
+    let shape = shape.into();
+    let data: Vec<f32> = (0..shape.elem_count())
+        .map(|_| {
+            let u = rng.random::<f64>().clamp(GUMBEL_EPS, 1.0 - GUMBEL_EPS);
+            (-(-u.ln()).ln()) as f32
+        })
+        .collect();
+    Tensor::from_vec(data, shape, device)
+}
+
+/// `k` indices drawn uniformly with replacement from `0..n` (mini-batch sampling, as CORL's
+/// replay buffer does).
+pub fn sample_indices(rng: &mut AgentRng, n: usize, k: usize) -> Vec<usize> {
+    assert!(n > 0, "cannot sample from an empty set");
+    (0..k).map(|_| rng.random_range(0..n)).collect()
+}
+
+/// `n` draws from U(−bound, bound).
+pub fn uniform_values(rng: &mut AgentRng, n: usize, bound: f32) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-bound..=bound)).collect()
+}

@@ -1,0 +1,158 @@
+//! Optimiser, clipping, Polyak, seeded init and checkpoint tests.
+
+use agent_core::candle_core::{Device, Module, Tensor, Var};
+use agent_core::candle_nn::{self, Optimizer, VarMap};
+use agent_core::checkpoint::{load_config, load_parts, save_checkpoint};
+use agent_core::optim::named_tensors;
+use agent_core::*;
+
+fn scalar_var(vm: &VarMap, name: &str, value: &[f32]) -> Var {
+    let v = Var::from_tensor(&Tensor::new(value, &Device::Cpu).unwrap()).unwrap();
+    vm.data().lock().unwrap().insert(name.into(), v.clone());
+    v
+}
+
+fn values(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
+#[test]
+fn adam_two_steps_match_hand_computation_and_candle() {
+    // loss = θ², θ₀ = 1, lr 0.1: step 1 θ = 1 − 0.1·ĝ/√ĝ² = 0.9;
+    // step 2 g = 1.8, m = 0.36, v = 0.007236, m̂ = 1.894737, v̂ = 3.619810 → θ = 0.8004122.
+    let vm = VarMap::new();
+    let theta = scalar_var(&vm, "theta", &[1.0]);
+    let mut adam = Adam::new(&vm, AdamConfig { lr: 0.1, ..Default::default() }).unwrap();
+    assert_eq!(adam.config().weight_decay, 0.0);
+    let mut ours = vec![];
+    for _ in 0..2 {
+        let loss = theta.as_tensor().sqr().unwrap().sum_all().unwrap();
+        adam.backward_step(&loss, None).unwrap();
+        ours.push(values(theta.as_tensor())[0]);
+    }
+    assert!((ours[0] - 0.9).abs() < 1e-6, "{ours:?}");
+    assert!((ours[1] - 0.800_412_2).abs() < 1e-6, "{ours:?}");
+
+    // candle's AdamW with weight_decay 0.0 explicitly gives the same; its default decays.
+    assert_eq!(candle_nn::ParamsAdamW::default().weight_decay, 0.01, "candle's trap is still there");
+    let w = Var::new(&[1.0f32], &Device::Cpu).unwrap();
+    let params = candle_nn::ParamsAdamW { lr: 0.1, weight_decay: 0.0, ..Default::default() };
+    let mut opt = candle_nn::AdamW::new(vec![w.clone()], params).unwrap();
+    for &expect in &ours {
+        opt.backward_step(&w.as_tensor().sqr().unwrap().sum_all().unwrap()).unwrap();
+        assert!((values(w.as_tensor())[0] - expect).abs() < 1e-6);
+    }
+}
+
+#[test]
+fn adam_state_is_checkpointable() {
+    let vm = VarMap::new();
+    let theta = scalar_var(&vm, "theta", &[1.0, -2.0]);
+    let mut adam = Adam::new(&vm, AdamConfig::default()).unwrap();
+    let loss = theta.as_tensor().sqr().unwrap().sum_all().unwrap();
+    adam.backward_step(&loss, None).unwrap();
+    let names: Vec<String> = named_tensors(adam.state()).into_keys().collect();
+    assert_eq!(names, ["m.theta", "step", "v.theta"]);
+    adam.sync_step_from_state().unwrap();
+    assert_eq!(adam.steps(), 1);
+}
+
+#[test]
+fn gradient_clipping_scales_to_max_norm_only_above_it() {
+    let vm = VarMap::new();
+    let a = scalar_var(&vm, "a", &[0.0, 0.0]);
+    let b = scalar_var(&vm, "b", &[0.0]);
+    // loss = 3a₀ + 4a₁ + 12b → gradient (3, 4, 12), global norm 13.
+    let loss = || {
+        let la = (a.as_tensor() * &Tensor::new(&[3f32, 4.0], &Device::Cpu).unwrap()).unwrap().sum_all().unwrap();
+        (la + (b.as_tensor() * 12.0).unwrap().sum_all().unwrap()).unwrap()
+    };
+    let vars = [a.clone(), b.clone()];
+    let mut grads = loss().backward().unwrap();
+    let n = clip_grad_norm(&mut grads, vars.iter(), 1.0).unwrap();
+    assert!((n - 13.0).abs() < 1e-5);
+    assert!((grad_norm(&grads, vars.iter()).unwrap() - 1.0).abs() < 1e-6);
+    let ga = values(grads.get(a.as_tensor()).unwrap());
+    assert!((ga[0] - 3.0 / 13.0).abs() < 1e-6 && (ga[1] - 4.0 / 13.0).abs() < 1e-6);
+    let mut grads = loss().backward().unwrap();
+    clip_grad_norm(&mut grads, vars.iter(), 100.0).unwrap();
+    assert_eq!(values(grads.get(a.as_tensor()).unwrap()), [3.0, 4.0]);
+    assert_eq!(values(grads.get(b.as_tensor()).unwrap()), [12.0]);
+}
+
+#[test]
+fn polyak_target_is_a_real_copy() {
+    let online = VarMap::new();
+    let w = scalar_var(&online, "w", &[1.0, 2.0]);
+    let target = target_copy(&online).unwrap();
+    // Changing the online weights does not touch the copy.
+    w.set(&Tensor::new(&[5f32, 10.0], &Device::Cpu).unwrap()).unwrap();
+    let tw = named_tensors(&target)["w"].clone();
+    assert_eq!(values(&tw), [1.0, 2.0]);
+    // θ′ ← τθ + (1 − τ)θ′ with τ = 0.1: (0.5 + 0.9, 1 + 1.8).
+    polyak_update(&online, &target, 0.1).unwrap();
+    let got = values(&named_tensors(&target)["w"]);
+    assert!((got[0] - 1.4).abs() < 1e-6 && (got[1] - 2.8).abs() < 1e-6, "{got:?}");
+    // …and it stays a separate copy afterwards.
+    w.set(&Tensor::new(&[-7f32, -7.0], &Device::Cpu).unwrap()).unwrap();
+    let again = values(&named_tensors(&target)["w"]);
+    assert_eq!(got, again);
+}
+
+fn small_encoder() -> EncoderConfig {
+    EncoderConfig { size: 32, patch: 4, widths: vec![8, 16, 16], image_feature: 32, measurement_dim: 3, measurement_hidden: 8, feature: 32, ..Default::default() }
+}
+
+fn build(seed: u64) -> (VarMap, StateEncoder, Mlp) {
+    let vm = VarMap::new();
+    let pb = ParamBuilder::new(&vm, agent_rng(seed), &Device::Cpu);
+    let enc = StateEncoder::new(&pb.pp("encoder"), &small_encoder()).unwrap();
+    let head = Mlp::new(&pb.pp("head"), 32, &[16], 2, Activation::Relu).unwrap();
+    (vm, enc, head)
+}
+
+#[test]
+fn seeded_init_is_reproducible() {
+    let d1 = weight_digest(&build(1).0).unwrap();
+    let d1b = weight_digest(&build(1).0).unwrap();
+    let d2 = weight_digest(&build(2).0).unwrap();
+    assert_eq!(d1, d1b);
+    assert_ne!(d1, d2);
+    // The values follow the documented init: U(±1/√in).
+    let t = named_tensors(&build(1).0);
+    let stem = values(&t["encoder.stem.weight"]);
+    let bound = 1.0 / ((15 * 16) as f32).sqrt();
+    assert!(stem.iter().all(|x| x.abs() <= bound));
+    assert!(stem.iter().any(|x| x.abs() > 0.5 * bound));
+}
+
+#[test]
+fn checkpoint_round_trip() {
+    let dir = std::env::temp_dir().join(format!("agent-core-ckpt-{}", std::process::id()));
+    let (vm, ..) = build(1);
+    let cfg = small_encoder();
+    save_checkpoint(&dir, &cfg, &[("model", &vm)]).unwrap();
+    let loaded: EncoderConfig = load_config(&dir).unwrap();
+    assert_eq!(loaded, cfg);
+    let (mut other, enc, head) = build(2);
+    assert_ne!(weight_digest(&other).unwrap(), weight_digest(&vm).unwrap());
+    load_parts(&dir, &mut [("model", &mut other)]).unwrap();
+    let (a, b) = (named_tensors(&vm), named_tensors(&other));
+    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+    for (k, t) in &a {
+        assert_eq!(values(t), values(&b[k]), "{k}");
+    }
+    // The layers built before loading see the loaded weights (loading writes in place).
+    let (_, enc1, head1) = build(1);
+    let bev = vec![255u8; 15 * 32 * 32];
+    let m = Tensor::zeros((1, 3), agent_core::candle_core::DType::F32, &Device::Cpu).unwrap();
+    let out = |e: &StateEncoder, h: &Mlp| values(&h.forward(&e.forward_u8(&bev, &m).unwrap()).unwrap());
+    assert_eq!(out(&enc, &head), out(&enc1, &head1));
+    // A checkpoint of another architecture is refused.
+    let vm3 = VarMap::new();
+    let pb = ParamBuilder::new(&vm3, agent_rng(0), &Device::Cpu);
+    Linear::new(&pb.pp("not_there"), 3, 3).unwrap();
+    let mut vm3 = vm3;
+    assert!(load_parts(&dir, &mut [("model", &mut vm3)]).is_err());
+    std::fs::remove_dir_all(&dir).ok();
+}

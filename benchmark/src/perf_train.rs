@@ -1,0 +1,114 @@
+//! `perf train`: training throughput of the learning stack.
+//!
+//! Prints the BEV encoder's training step rate (u8 batch → tokens, forward, backward, Adam;
+//! see `agent_core::encoder`) and, per agent, updates per second. Until the agent crates are
+//! registered, `updates_per_sec` holds one generic entry, `mlp_head_on_features`: a 256 → 256
+//! → 256 → 2 tanh MLP trained with MSE + Adam on cached 256-d features at the same batch size
+//! (the cost floor of a flat agent's actor update in the `default` preset).
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use agent_core::candle_core::{Device, Module};
+use agent_core::candle_nn::VarMap;
+use agent_core::{
+    agent_rng, encoder_train_throughput, rng, Activation, Adam, AdamConfig, EncoderConfig, Mlp,
+    ParamBuilder, Throughput,
+};
+use anyhow::Result;
+use serde::Serialize;
+
+/// Arguments of `perf train`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct PerfTrainArgs {
+    /// Batch size.
+    #[arg(long, default_value_t = 64)]
+    pub batch: usize,
+    /// BEV side [px].
+    #[arg(long, default_value_t = 64)]
+    pub size: usize,
+    /// Timed encoder steps (after 5 warm-up steps).
+    #[arg(long, default_value_t = 40)]
+    pub steps: usize,
+    /// Seed of the random weights and inputs.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// What `perf train` reports.
+#[derive(Serialize, Debug)]
+pub struct PerfTrainReport {
+    /// Encoder training images per second (forward, backward, Adam).
+    pub encoder_images_per_sec: f64,
+    /// The encoder measurement in detail.
+    pub encoder: Throughput,
+    /// The encoder config measured.
+    pub encoder_config: EncoderConfig,
+    /// Batch size.
+    pub batch: usize,
+    /// Threads candle's matmul uses (`RAYON_NUM_THREADS`, else the physical cores).
+    pub threads: usize,
+    /// Updates per second, per agent (a generic MLP update until agents are registered).
+    pub updates_per_sec: BTreeMap<String, f64>,
+}
+
+/// Updates per second of a 256 → 256 → 256 → 2 MLP on cached features (MSE, Adam).
+pub fn mlp_head_updates_per_sec(batch: usize, steps: usize, seed: u64) -> Result<f64> {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let pb = ParamBuilder::new(&vm, agent_rng(seed), &dev);
+    let mlp = Mlp::new(&pb, 256, &[256, 256], 2, Activation::Relu)?;
+    let mut adam = Adam::new(&vm, AdamConfig::default())?;
+    let mut r = agent_rng(seed ^ 2);
+    let x = rng::normal_tensor(&mut r, (batch, 256), &dev)?;
+    let y = rng::uniform_tensor(&mut r, (batch, 2), -1.0, 1.0, &dev)?;
+    let mut t0 = Instant::now();
+    for i in 0..steps + 10 {
+        if i == 10 {
+            t0 = Instant::now();
+        }
+        let loss = agent_core::dist::mse(&mlp.forward(&x)?.tanh()?, &y)?;
+        adam.backward_step(&loss, None)?;
+    }
+    Ok(steps as f64 / t0.elapsed().as_secs_f64())
+}
+
+/// Runs the measurements.
+pub fn perf_train(args: &PerfTrainArgs) -> Result<PerfTrainReport> {
+    let config = EncoderConfig { size: args.size, ..Default::default() };
+    let encoder = encoder_train_throughput(&config, args.batch, 5, args.steps, args.seed)?;
+    let mut updates_per_sec = BTreeMap::new();
+    updates_per_sec.insert(
+        "mlp_head_on_features".to_string(),
+        mlp_head_updates_per_sec(args.batch, 300, args.seed)?,
+    );
+    Ok(PerfTrainReport {
+        encoder_images_per_sec: encoder.images_per_sec,
+        encoder,
+        encoder_config: config,
+        batch: args.batch,
+        threads: agent_core::candle_core::utils::get_num_threads(),
+        updates_per_sec,
+    })
+}
+
+/// Runs `perf train` and prints the report (JSON with `json`).
+pub fn run(args: &PerfTrainArgs) -> Result<()> {
+    let r = perf_train(args)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        let e = &r.encoder;
+        println!(
+            "encoder: {:.0} images/s at batch {} ({:.1} ms a step: convert {:.1}, forward {:.1}, backward {:.1}, adam {:.1}; {} parameters, {} threads)",
+            r.encoder_images_per_sec, r.batch, e.step_ms, e.convert_ms, e.forward_ms, e.backward_ms, e.adam_ms, e.parameters, r.threads
+        );
+        for (k, v) in &r.updates_per_sec {
+            println!("{k}: {v:.0} updates/s");
+        }
+    }
+    Ok(())
+}
