@@ -3,6 +3,7 @@
 //! Conventions: the action / latent dimension is the last one and is summed over; batch
 //! dimensions are kept (log-probs and KLs of a (B, D) input are (B,)). Losses return scalars.
 //! candle has no softplus or atanh; they are written here in their numerically stable forms.
+//! Trap: `candle_nn::ops::softmax_last_dim` has no backward pass; use `ops::softmax`.
 
 use candle_core::{Result, Tensor, D};
 
@@ -85,7 +86,10 @@ pub fn expectile_loss(u: &Tensor, tau: f64) -> Result<Tensor> {
 /// straight-through variant: the forward value is exactly one-hot(argmax), the gradient is
 /// that of the soft sample (onehot − sg(y_soft) + y_soft).
 pub fn gumbel_softmax(logits: &Tensor, gumbel: &Tensor, temperature: f64, hard: bool) -> Result<Tensor> {
-    let soft = candle_nn::ops::softmax_last_dim(&((logits + gumbel)? / temperature)?)?;
+    // Not `candle_nn::ops::softmax_last_dim`: that fused kernel has no backward (it is applied
+    // with `apply_op1_no_bwd`) and would silently cut the gradient. `ops::softmax` is
+    // max-subtracted and differentiable.
+    let soft = candle_nn::ops::softmax(&((logits + gumbel)? / temperature)?, D::Minus1)?;
     if !hard {
         return Ok(soft);
     }

@@ -259,14 +259,15 @@ impl StateEncoder {
 
     /// The image branch alone: tokens (B·tokens, token_dim) → (B, image_feature).
     pub fn encode_image(&self, tokens: &Tensor) -> Result<Tensor> {
-        let mut h = self.stem.forward(tokens)?.relu()?;
+        // The tokens are data: no gradient for the stem's input.
+        let mut h = self.stem.forward_relu(tokens, false)?;
         for m in &self.merges {
             let (rows, w) = h.dims2()?;
-            h = m.forward(&h.reshape((rows / 4, 4 * w))?)?.relu()?;
+            h = m.forward_relu(&h.reshape((rows / 4, 4 * w))?, true)?;
         }
         let (rows, w) = h.dims2()?;
         let g2 = self.layout.grid() * self.layout.grid();
-        self.flatten.forward(&h.reshape((rows / g2, g2 * w))?)?.relu()
+        self.flatten.forward_relu(&h.reshape((rows / g2, g2 * w))?, true)
     }
 
     /// f(s): tokens (B·tokens, token_dim) from [`PatchLayout::batch_tensor`] and normalised
@@ -277,7 +278,7 @@ impl StateEncoder {
             Some(mlp) => Tensor::cat(&[img, mlp.forward(measurements)?.relu()?], 1)?,
             None => img,
         };
-        self.fusion.forward(&fused)?.relu()
+        self.fusion.forward_relu(&fused, true)
     }
 
     /// f(s) straight from u8 rasters (B·C·S·S) and measurements (B, M).

@@ -26,6 +26,7 @@ pub mod checkpoint;
 pub mod data;
 pub mod dist;
 pub mod encoder;
+pub mod fused;
 pub mod nn;
 pub mod obs;
 pub mod optim;

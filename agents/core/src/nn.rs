@@ -146,6 +146,20 @@ impl Linear {
     pub fn weight(&self) -> &Tensor {
         &self.weight
     }
+
+    /// The bias, `(out,)`.
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+
+    /// relu(x·W + b) for rows x: (rows, in) through the fused op ([`crate::fused`]);
+    /// `input_grad = false` skips ∂x (x is data).
+    pub fn forward_relu(&self, x: &Tensor, input_grad: bool) -> Result<Tensor> {
+        match &self.bias {
+            Some(b) => crate::fused::dense_relu(x, &self.weight, b, input_grad),
+            None => x.matmul(&self.weight)?.relu(),
+        }
+    }
 }
 
 impl Module for Linear {

@@ -134,6 +134,29 @@ impl Adam {
             let Some(g) = grads.get(var) else { continue };
             let m = &data[&format!("m.{name}")];
             let v = &data[&format!("v.{name}")];
+            if var.device().is_cpu() {
+                // One host pass per variable: no per-op tensor allocation, no thread hand-off.
+                let mut th = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+                let mut mv = m.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+                let mut vv = v.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+                let gv = g.flatten_all()?.to_vec1::<f32>()?;
+                let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
+                let (one_m_b1, one_m_b2) = ((1.0 - c.beta1) as f32, (1.0 - c.beta2) as f32);
+                let (lr, eps, decay) = (c.lr as f32, c.eps as f32, (1.0 - c.lr * c.weight_decay) as f32);
+                let (bc1, bc2) = (bc1 as f32, bc2 as f32);
+                for i in 0..th.len() {
+                    mv[i] = b1 * mv[i] + one_m_b1 * gv[i];
+                    vv[i] = b2 * vv[i] + one_m_b2 * gv[i] * gv[i];
+                    let update = (mv[i] / bc1) / ((vv[i] / bc2).sqrt() + eps);
+                    let decayed = if c.weight_decay != 0.0 { th[i] * decay } else { th[i] };
+                    th[i] = decayed - lr * update;
+                }
+                let shape = var.shape().clone();
+                var.set(&Tensor::from_vec(th, shape.clone(), var.device())?)?;
+                m.set(&Tensor::from_vec(mv, shape.clone(), var.device())?)?;
+                v.set(&Tensor::from_vec(vv, shape, var.device())?)?;
+                continue;
+            }
             let m_new = ((m.as_tensor() * c.beta1)? + (g * (1.0 - c.beta1))?)?;
             let v_new = ((v.as_tensor() * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
             // θ ← θ − lr · m̂ / (√v̂ + ε), m̂ = m / bc1, v̂ = v / bc2.

@@ -81,3 +81,15 @@ pub fn sample_indices(rng: &mut AgentRng, n: usize, k: usize) -> Vec<usize> {
 pub fn uniform_values(rng: &mut AgentRng, n: usize, bound: f32) -> Vec<f32> {
     (0..n).map(|_| rng.random_range(-bound..=bound)).collect()
 }
+
+/// Sets `CANDLE_NUM_THREADS=1` unless the user set it: candle's elementwise ops then run on
+/// the calling thread instead of candle's spinning barrier pool, while matmuls keep rayon's
+/// threads (`RAYON_NUM_THREADS`). On 2 shared cores the barrier pool halved the encoder's
+/// training speed (see [`crate::encoder`]). Call at the start of `main`, before any candle
+/// op and before other threads exist (it writes the process environment).
+pub fn configure_cpu_threads() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY-equivalent note: `set_var` is safe in edition 2021; called before threads start.
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}

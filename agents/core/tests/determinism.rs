@@ -51,8 +51,9 @@ fn digest_with_threads(n: usize) -> u64 {
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
-    let line = text.lines().find(|l| l.starts_with("DIGEST=")).unwrap_or_else(|| panic!("no digest in {text}"));
-    line["DIGEST=".len()..].trim().parse().unwrap()
+    let at = text.find("DIGEST=").unwrap_or_else(|| panic!("no digest in {text}"));
+    let rest = &text[at + "DIGEST=".len()..];
+    rest.split_whitespace().next().unwrap().parse().unwrap()
 }
 
 #[test]

@@ -126,7 +126,7 @@ fn tiny_regression_through_the_encoder_learns() {
     let mut r = agent_rng(8);
     let n = 32;
     let len = 15 * 32 * 32;
-    let mut batch = |r: &mut AgentRng| {
+    let batch = |r: &mut AgentRng| {
         use rand::Rng;
         let mut bev = vec![0u8; n * len];
         let mut y = vec![0f32; n * 2];
@@ -161,4 +161,33 @@ fn tiny_regression_through_the_encoder_learns() {
     }
     let after = eval(&enc, &head);
     assert!(after < 0.2 * before && after < 0.05, "held-out loss {before} → {after}");
+}
+
+#[test]
+fn fused_dense_relu_matches_composed_ops() {
+    // Values and all three gradients of relu(x·W + b) against candle's own ops.
+    let d = &Device::Cpu;
+    let mut r = agent_rng(21);
+    let x = agent_core::candle_core::Var::from_tensor(&rng::normal_tensor(&mut r, (37, 9), d).unwrap()).unwrap();
+    let w = agent_core::candle_core::Var::from_tensor(&rng::normal_tensor(&mut r, (9, 5), d).unwrap()).unwrap();
+    let b = agent_core::candle_core::Var::from_tensor(&rng::normal_tensor(&mut r, 5, d).unwrap()).unwrap();
+    let up = rng::normal_tensor(&mut r, (37, 5), d).unwrap();
+    let fused = fused::dense_relu(x.as_tensor(), w.as_tensor(), b.as_tensor(), true).unwrap();
+    let plain = x.as_tensor().matmul(w.as_tensor()).unwrap().broadcast_add(b.as_tensor()).unwrap().relu().unwrap();
+    let close = |a: &Tensor, c: &Tensor| {
+        for (p, q) in values(a).iter().zip(values(c)) {
+            assert!((p - q).abs() < 1e-5, "{p} vs {q}");
+        }
+    };
+    close(&fused, &plain);
+    let gf = (&fused * &up).unwrap().sum_all().unwrap().backward().unwrap();
+    let gp = (&plain * &up).unwrap().sum_all().unwrap().backward().unwrap();
+    for v in [&x, &w, &b] {
+        close(gf.get(v.as_tensor()).unwrap(), gp.get(v.as_tensor()).unwrap());
+    }
+    // Without input_grad, x gets no gradient.
+    let nf = fused::dense_relu(x.as_tensor(), w.as_tensor(), b.as_tensor(), false).unwrap();
+    let g = nf.sum_all().unwrap().backward().unwrap();
+    assert!(g.get(x.as_tensor()).is_none());
+    assert!(g.get(w.as_tensor()).is_some());
 }

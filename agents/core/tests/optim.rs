@@ -30,8 +30,9 @@ fn adam_two_steps_match_hand_computation_and_candle() {
         adam.backward_step(&loss, None).unwrap();
         ours.push(values(theta.as_tensor())[0]);
     }
-    assert!((ours[0] - 0.9).abs() < 1e-6, "{ours:?}");
-    assert!((ours[1] - 0.800_412_2).abs() < 1e-6, "{ours:?}");
+    // f32 arithmetic, as torch's: agreement to a few ulps of θ.
+    assert!((ours[0] - 0.9).abs() < 2e-6, "{ours:?}");
+    assert!((ours[1] - 0.800_412_2).abs() < 2e-6, "{ours:?}");
 
     // candle's AdamW with weight_decay 0.0 explicitly gives the same; its default decays.
     assert_eq!(candle_nn::ParamsAdamW::default().weight_decay, 0.01, "candle's trap is still there");
@@ -40,7 +41,7 @@ fn adam_two_steps_match_hand_computation_and_candle() {
     let mut opt = candle_nn::AdamW::new(vec![w.clone()], params).unwrap();
     for &expect in &ours {
         opt.backward_step(&w.as_tensor().sqr().unwrap().sum_all().unwrap()).unwrap();
-        assert!((values(w.as_tensor())[0] - expect).abs() < 1e-6);
+        assert!((values(w.as_tensor())[0] - expect).abs() < 2e-6);
     }
 }
 
