@@ -51,6 +51,8 @@ pub struct PerfTrainReport {
     pub batch: usize,
     /// Threads candle's matmul uses (`RAYON_NUM_THREADS`, else the physical cores).
     pub threads: usize,
+    /// `CANDLE_NUM_THREADS` (candle's elementwise barrier pool).
+    pub candle_num_threads: String,
     /// Updates per second, per agent (a generic MLP update until agents are registered).
     pub updates_per_sec: BTreeMap<String, f64>,
 }
@@ -91,12 +93,15 @@ pub fn perf_train(args: &PerfTrainArgs) -> Result<PerfTrainReport> {
         encoder_config: config,
         batch: args.batch,
         threads: agent_core::candle_core::utils::get_num_threads(),
+        candle_num_threads: std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(),
         updates_per_sec,
     })
 }
 
-/// Runs `perf train` and prints the report (JSON with `json`).
+/// Runs `perf train` and prints the report (JSON with `json`). Sets `CANDLE_NUM_THREADS=1`
+/// unless given (see `agent_core::rng::configure_cpu_threads`).
 pub fn run(args: &PerfTrainArgs) -> Result<()> {
+    rng::configure_cpu_threads();
     let r = perf_train(args)?;
     if args.json {
         println!("{}", serde_json::to_string(&r)?);

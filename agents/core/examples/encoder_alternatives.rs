@@ -95,6 +95,9 @@ fn permute_patch(steps: usize) -> Result<f64> {
 }
 
 fn main() -> Result<()> {
+    if std::env::var_os("KEEP_CANDLE_POOL").is_none() {
+        agent_core::rng::configure_cpu_threads();
+    }
     let steps: usize = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(10);
     println!("threads (RAYON_NUM_THREADS or cores): {}", agent_core::candle_core::utils::get_num_threads());
     println!("stock conv2d (k3 s2 p1) 32-64-64-64 -> 256: {:.0} images/s", stock_conv(steps.min(5))?);
