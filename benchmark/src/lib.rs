@@ -6,6 +6,7 @@
 pub mod eval;
 pub mod mapdraw;
 pub mod perf;
+pub mod perf_train;
 pub mod policies;
 pub mod render;
 pub mod source;

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use benchmark::{eval, mapdraw, perf, policies, render, source};
+use benchmark::{eval, mapdraw, perf, perf_train, policies, render, source};
 use clap::{Parser, Subcommand};
 use sim::map::town::EMBEDDED_TOWNS;
 
@@ -173,6 +173,8 @@ enum PerfCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Training throughput: encoder images/s and updates/s per agent.
+    Train(perf_train::PerfTrainArgs),
 }
 
 fn main() {
@@ -309,6 +311,9 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Some(Command::Perf {
+            what: PerfCommand::Train(args),
+        }) => perf_train::run(&args),
     }
 }
 
