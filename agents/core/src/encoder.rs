@@ -147,7 +147,14 @@ impl PatchLayout {
                 }
             }
         }
-        Ok(Self { channels, size, patch, levels, grid, index })
+        Ok(Self {
+            channels,
+            size,
+            patch,
+            levels,
+            grid,
+            index,
+        })
     }
 
     /// The layout an encoder config implies.
@@ -199,11 +206,16 @@ impl PatchLayout {
     pub fn batch_tensor(&self, bevs: &[u8], device: &Device) -> Result<Tensor> {
         let len = self.image_len();
         if bevs.len() % len != 0 {
-            candle_core::bail!("batch of {} bytes is not a whole number of {len}-byte rasters", bevs.len());
+            candle_core::bail!(
+                "batch of {} bytes is not a whole number of {len}-byte rasters",
+                bevs.len()
+            );
         }
         let n = bevs.len() / len;
         let mut out = vec![0f32; bevs.len()];
-        out.par_chunks_mut(len).zip(bevs.par_chunks(len)).for_each(|(o, b)| self.write_image(b, o));
+        out.par_chunks_mut(len)
+            .zip(bevs.par_chunks(len))
+            .for_each(|(o, b)| self.write_image(b, o));
         Tensor::from_vec(out, (n * self.tokens(), self.token_dim()), device)
     }
 }
@@ -230,16 +242,34 @@ impl StateEncoder {
             .map(|i| Linear::new(&pb.pp(&format!("merge{i}")), 4 * w[i - 1], w[i]))
             .collect::<Result<Vec<_>>>()?;
         let g = layout.grid();
-        let flatten = Linear::new(&pb.pp("flatten"), g * g * w[w.len() - 1], config.image_feature)?;
+        let flatten = Linear::new(
+            &pb.pp("flatten"),
+            g * g * w[w.len() - 1],
+            config.image_feature,
+        )?;
         let (measurements, fused_in) = if config.measurement_dim > 0 {
             let h = config.measurement_hidden;
-            let mlp = Mlp::new(&pb.pp("meas"), config.measurement_dim, &[h], h, Activation::Relu)?;
+            let mlp = Mlp::new(
+                &pb.pp("meas"),
+                config.measurement_dim,
+                &[h],
+                h,
+                Activation::Relu,
+            )?;
             (Some(mlp), config.image_feature + h)
         } else {
             (None, config.image_feature)
         };
         let fusion = Linear::new(&pb.pp("fusion"), fused_in, config.feature)?;
-        Ok(Self { config: config.clone(), layout, stem, merges, flatten, measurements, fusion })
+        Ok(Self {
+            config: config.clone(),
+            layout,
+            stem,
+            merges,
+            flatten,
+            measurements,
+            fusion,
+        })
     }
 
     /// The configuration.
@@ -267,7 +297,8 @@ impl StateEncoder {
         }
         let (rows, w) = h.dims2()?;
         let g2 = self.layout.grid() * self.layout.grid();
-        self.flatten.forward_relu(&h.reshape((rows / g2, g2 * w))?, true)
+        self.flatten
+            .forward_relu(&h.reshape((rows / g2, g2 * w))?, true)
     }
 
     /// f(s): tokens (B·tokens, token_dim) from [`PatchLayout::batch_tensor`] and normalised
@@ -310,7 +341,13 @@ pub struct Throughput {
 /// Times the encoder's training step: `warmup` untimed then `steps` timed steps of (u8 batch
 /// → tokens, forward, MSE on a linear head to 2 actions, backward, Adam) at batch `batch`,
 /// on random rasters and targets drawn from `seed`.
-pub fn encoder_train_throughput(config: &EncoderConfig, batch: usize, warmup: usize, steps: usize, seed: u64) -> Result<Throughput> {
+pub fn encoder_train_throughput(
+    config: &EncoderConfig,
+    batch: usize,
+    warmup: usize,
+    steps: usize,
+    seed: u64,
+) -> Result<Throughput> {
     let device = Device::Cpu;
     let vm = VarMap::new();
     let pb = ParamBuilder::new(&vm, agent_rng(seed), &device);
@@ -326,7 +363,9 @@ pub fn encoder_train_throughput(config: &EncoderConfig, batch: usize, warmup: us
         .map(|_| {
             use rand::Rng;
             // Sparse rasters like real BEVs: mostly 0, some 255 / 120 / 80.
-            (0..batch * image_len).map(|_| [0u8, 0, 0, 0, 80, 120, 255, 255][rng.random_range(0..8)]).collect()
+            (0..batch * image_len)
+                .map(|_| [0u8, 0, 0, 0, 80, 120, 255, 255][rng.random_range(0..8)])
+                .collect()
         })
         .collect();
     let meas = crate::rng::normal_tensor(&mut rng, (batch, config.measurement_dim), &device)?;

@@ -32,12 +32,23 @@ pub mod obs;
 pub mod optim;
 pub mod rng;
 
-pub use algorithm::{config_from_toml, config_from_toml_str, Algorithm, LearnedPolicy, Metrics, Progress, ProgressFn, SimPolicy, Trained};
-pub use data::{BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind, TransitionBatch, WindowBatch, ACTION_DIM};
+pub use algorithm::{
+    config_from_toml, config_from_toml_str, Algorithm, LearnedPolicy, Metrics, Progress,
+    ProgressFn, SimPolicy, Trained,
+};
+pub use data::{
+    BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind, TransitionBatch,
+    WindowBatch, ACTION_DIM,
+};
 pub use encoder::{encoder_train_throughput, EncoderConfig, PatchLayout, StateEncoder, Throughput};
-pub use nn::{Activation, BiGru, GaussianHead, Gru, Init, Linear, Mlp, ParamBuilder, StackedGru, TanhGaussianHead};
+pub use nn::{
+    Activation, BiGru, GaussianHead, Gru, Init, Linear, Mlp, ParamBuilder, StackedGru,
+    TanhGaussianHead,
+};
 pub use obs::{Normaliser, Observation};
-pub use optim::{clip_grad_norm, grad_norm, polyak_update, target_copy, weight_digest, Adam, AdamConfig};
+pub use optim::{
+    clip_grad_norm, grad_norm, polyak_update, target_copy, weight_digest, Adam, AdamConfig,
+};
 pub use rng::{agent_rng, AgentRng};
 
 /// Re-exports of candle so agent crates use the same versions.
