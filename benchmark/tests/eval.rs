@@ -11,10 +11,11 @@ use sim::score::RouteScore;
 use sim::weather::Weather;
 
 fn jsonl(threads: usize) -> Vec<u8> {
-    let town = load_embedded("hamlet").expect("town");
+    // The expert in downtown's traffic: lights, junction yielding and walkers all take part.
+    let town = load_embedded("downtown").expect("town");
     let routes = eval::town_routes(&town, Some(3)).expect("routes");
-    let mut cfg = EvalConfig::new("follower", "hamlet", 2);
-    cfg.max_steps = Some(150);
+    let mut cfg = EvalConfig::new("expert", "downtown", 2);
+    cfg.max_steps = Some(300);
     let rows = eval::run_grid(
         std::sync::Arc::new(town.graph.clone()),
         &routes,
@@ -53,7 +54,7 @@ fn same_grid_gives_byte_identical_jsonl_with_one_and_two_threads() {
         ]
     );
     assert_eq!(rows[1].weather, Weather::TRAINING[1]);
-    assert!(rows.iter().all(|r| r.steps <= 150 && r.steps > 0));
+    assert!(rows.iter().all(|r| r.steps <= 300 && r.steps > 0));
     // Different grid seeds give different episodes of the same route.
     assert_ne!(rows[0].episode_seed, rows[3].episode_seed);
 }
