@@ -168,6 +168,9 @@ pub struct EvalConfig {
     pub max_steps: Option<u32>,
     /// Leaderboard criteria.
     pub criteria: Criteria,
+    /// Observations for learned policies (BEV at this size + measurements); None for
+    /// policies that read the privileged state only.
+    pub bev: Option<sim::BevConfig>,
 }
 
 impl EvalConfig {
@@ -185,6 +188,7 @@ impl EvalConfig {
             walkers,
             max_steps: None,
             criteria: Criteria::default(),
+            bev: None,
         }
     }
 }
@@ -265,7 +269,11 @@ pub struct EpisodeRow {
     pub clamped_actions: u32,
 }
 
-/// Runs one episode of the grid.
+/// Makes a fresh policy for one episode (registry policies, or a learned agent's checkpoint
+/// wrapped in `agent_core::SimPolicy`).
+pub type DynPolicyFactory<'a> = dyn Fn() -> Result<Box<dyn sim::policy::Policy>> + Sync + 'a;
+
+/// Runs one episode of the grid with the registered policy `cfg.policy`.
 pub fn run_episode(
     graph: &Arc<LaneGraph>,
     routes: &[EvalRoute],
@@ -273,6 +281,17 @@ pub fn run_episode(
     task: EpisodeTask,
 ) -> Result<EpisodeRow> {
     let factory = policy_factory(&cfg.policy)?;
+    run_episode_with(graph, routes, cfg, task, &|| Ok(factory()))
+}
+
+/// Runs one episode of the grid with a policy from `factory` (rows are named `cfg.policy`).
+pub fn run_episode_with(
+    graph: &Arc<LaneGraph>,
+    routes: &[EvalRoute],
+    cfg: &EvalConfig,
+    task: EpisodeTask,
+    factory: &DynPolicyFactory<'_>,
+) -> Result<EpisodeRow> {
     let r = &routes[task.route];
     let seed = episode_seed(task.seed, task.route, task.weather);
     let mut sc = Scenario::new(
@@ -285,8 +304,9 @@ pub fn run_episode(
     sc.terminal_reward = TerminalReward::None;
     sc.max_steps = cfg.max_steps;
     sc.criteria = cfg.criteria.clone();
+    sc.bev = cfg.bev;
     let mut env = Env::new(graph.clone(), sc);
-    let mut policy = factory();
+    let mut policy = factory()?;
     policy.reset(seed);
     let mut events = Vec::new();
     let (mut ret, mut steps) = (0.0f64, 0u32);
@@ -327,7 +347,19 @@ pub fn run_grid(
     threads: Option<usize>,
     progress: &ProgressBar,
 ) -> Result<Vec<EpisodeRow>> {
-    policy_factory(&cfg.policy)?;
+    let factory = policy_factory(&cfg.policy)?;
+    run_grid_with(graph, routes, cfg, threads, progress, &|| Ok(factory()))
+}
+
+/// [`run_grid`] with a policy from `factory` (one per episode; rows are named `cfg.policy`).
+pub fn run_grid_with(
+    graph: Arc<LaneGraph>,
+    routes: &[EvalRoute],
+    cfg: &EvalConfig,
+    threads: Option<usize>,
+    progress: &ProgressBar,
+    factory: &DynPolicyFactory<'_>,
+) -> Result<Vec<EpisodeRow>> {
     anyhow::ensure!(!routes.is_empty(), "the route set is empty");
     anyhow::ensure!(!cfg.weathers.is_empty(), "the weather set is empty");
     anyhow::ensure!(!cfg.seeds.is_empty(), "give at least one seed");
@@ -340,7 +372,7 @@ pub fn run_grid(
         tasks
             .par_iter()
             .map(|&t| {
-                let row = run_episode(&graph, routes, cfg, t);
+                let row = run_episode_with(&graph, routes, cfg, t, factory);
                 progress.inc(1);
                 row
             })

@@ -1,12 +1,25 @@
-//! The benchmark: the command line, map pictures and performance measurements.
+//! The benchmark: the command line, the leaderboard pipeline, map pictures and performance
+//! measurements.
 //!
 //! The binary (`cargo run --release -p benchmark -- --help`) is the front door of the project;
-//! this library holds what its subcommands do, so that tests can call the same code.
+//! this library holds what its subcommands do, so that tests can call the same code. The
+//! pipeline's modules, one job each: [`preset`] (the run's TOML), [`collect`] (expert data),
+//! [`datasource`] (batches for training), [`export`] (arrays for Python), [`agents`] (the
+//! registry), [`cache`] (keys, atomic writes), [`leaderboard`] (the stages, shards, merge),
+//! [`tables`] (the paper's tables from rows).
 
+pub mod agents;
+pub mod cache;
+pub mod collect;
+pub mod datasource;
 pub mod eval;
+pub mod export;
+pub mod leaderboard;
 pub mod mapdraw;
 pub mod perf;
 pub mod perf_train;
 pub mod policies;
+pub mod preset;
 pub mod render;
 pub mod source;
+pub mod tables;

@@ -3,20 +3,92 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use benchmark::{eval, mapdraw, perf, perf_train, policies, render, source};
+use benchmark::cache::Cache;
+use benchmark::leaderboard::{self, KillAt, Shard};
+use benchmark::preset::Preset;
+use benchmark::{eval, export, mapdraw, perf, perf_train, policies, render, source};
 use clap::{Parser, Subcommand};
 use sim::map::town::EMBEDDED_TOWNS;
 
 /// Deterministic 2D urban driving simulator and offline-RL leaderboard.
+///
+/// With no subcommand: the leaderboard of `--preset` (default `default`): collect or reuse the
+/// expert data, train every registered agent, evaluate each and the Expert on Table I and
+/// Table II, write `results/<preset>/`.
 #[derive(Parser, Debug)]
 #[command(version, about, long_about = None)]
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+/// The leaderboard's options (also taken by `export`).
+#[derive(clap::Args, Debug, Clone)]
+struct RunArgs {
+    /// A compiled-in preset: smoke, default or paper.
+    #[arg(long, global = true, conflicts_with = "preset_file")]
+    preset: Option<String>,
+    /// A preset TOML file (same keys as benchmark/presets/default.toml).
+    #[arg(long, global = true)]
+    preset_file: Option<PathBuf>,
+    /// Cache folder (datasets, trained policies, evaluation jobs).
+    #[arg(long, global = true, default_value = "cache")]
+    cache_dir: PathBuf,
+    /// Reuse nothing from the cache (results are still written to it).
+    #[arg(long, global = true)]
+    no_cache: bool,
+    /// Run only the I-th of N parts of the job list (agent × seed × table), e.g. 2/4.
+    #[arg(long)]
+    shard: Option<String>,
+    /// Output folder (default: results/<preset>/, or results/<preset>/shard-I-of-N/).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// No progress bars.
+    #[arg(long, global = true)]
+    quiet: bool,
+}
+
+impl RunArgs {
+    fn preset(&self) -> Result<Preset> {
+        match (&self.preset, &self.preset_file) {
+            (_, Some(f)) => Preset::from_file(f),
+            (Some(n), None) => Preset::named(n),
+            (None, None) => Preset::named("default"),
+        }
+    }
+    fn cache(&self) -> Cache {
+        Cache::new(&self.cache_dir, !self.no_cache)
+    }
+    fn progress(&self) -> bool {
+        use std::io::IsTerminal;
+        !self.quiet && std::io::stderr().is_terminal()
+    }
 }
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Write a preset's data (collected or reused) as rendered arrays in safetensors files,
+    /// one per town (see the README for the Python that reads them).
+    Export {
+        /// BEV side [px]: 64 or 192.
+        #[arg(long, default_value_t = 64)]
+        size: usize,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Build the leaderboard from the output folders of `--shard` runs (errors on duplicate
+    /// or missing rows).
+    Merge {
+        /// The shards' output folders.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Where to write the merged results (default: results/<preset>/).
+        #[arg(long)]
+        into: Option<PathBuf>,
+    },
     /// List the embedded towns with their size, lanes, junctions, signals and routes.
     Towns,
     /// Draw a town or a SUMO network (lanes, boundaries, signals, stop signs, routes) to a PNG.
@@ -184,10 +256,66 @@ fn main() {
     }
 }
 
+fn run_leaderboard(a: &RunArgs) -> Result<()> {
+    let preset = a.preset()?;
+    let shard: Option<Shard> = a.shard.as_deref().map(str::parse).transpose()?;
+    let kill_at: Option<KillAt> = match std::env::var("BENCHMARK_KILL_AT") {
+        Ok(v) if !v.is_empty() => Some(v.parse()?),
+        _ => None,
+    };
+    let out = a.out.clone().unwrap_or_else(|| {
+        let base = PathBuf::from("results").join(&preset.name);
+        match shard {
+            Some(s) => base.join(format!("shard-{}-of-{}", s.index, s.count)),
+            None => base,
+        }
+    });
+    let opts = leaderboard::Options {
+        preset,
+        out,
+        cache: a.cache(),
+        shard,
+        kill_at,
+        progress: a.progress(),
+    };
+    leaderboard::run(&opts)?;
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        None => {
-            anyhow::bail!("the leaderboard pipeline is not built yet; see `benchmark --help` for the commands that exist")
+        None => run_leaderboard(&cli.run),
+        Some(Command::Export { size, out }) => {
+            let preset = cli.run.preset()?;
+            let t0 = std::time::Instant::now();
+            let files = export::export(&preset, size, &out, &cli.run.cache(), cli.run.progress())?;
+            for f in &files {
+                eprintln!(
+                    "wrote {} ({} episodes, {} steps, {:.1} MB)",
+                    f.path.display(),
+                    f.episodes,
+                    f.steps,
+                    f.bytes as f64 / 1e6
+                );
+            }
+            eprintln!("export took {:.1} s", t0.elapsed().as_secs_f64());
+            Ok(())
+        }
+        Some(Command::Merge { dirs, into }) => {
+            let out = match into {
+                Some(o) => o,
+                None => {
+                    let info: leaderboard::PartInfo = serde_json::from_str(
+                        &std::fs::read_to_string(dirs[0].join("part.json"))
+                            .with_context(|| format!("{} has no part.json", dirs[0].display()))?,
+                    )?;
+                    let p = Preset::parse(&info.preset, "part.json")?;
+                    PathBuf::from("results").join(p.name)
+                }
+            };
+            let rows = leaderboard::merge(&dirs, &out)?;
+            eprintln!("merged {} rows from {} part(s) into {}", rows.len(), dirs.len(), out.display());
+            Ok(())
         }
         Some(Command::Towns) => towns(),
         Some(Command::Eval(args)) => run_eval(args),

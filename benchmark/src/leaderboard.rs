@@ -1,0 +1,777 @@
+//! The leaderboard pipeline: collect (or reuse) expert data → train every registered agent →
+//! evaluate each agent and the Expert on Table I and Table II over the evaluation seeds →
+//! write `results/<preset>/`.
+//!
+//! **Jobs.** The unit of evaluation is a job (agent × evaluation seed × table); the job list
+//! is in a fixed order (registry order with the Expert last, then seed, then table), and
+//! `--shard I/N` keeps jobs `I−1, I−1+N, …` so that N machines split the list. A shard
+//! collects the data (cached, so a shared cache folder collects once), trains only the
+//! agents and seeds its jobs need, and writes its rows and job list to its own folder;
+//! [`merge`] checks the parts against the full job list (no row twice, none missing) and
+//! builds the tables. Rows are ordered by agent, table, seed and route, whatever the order
+//! in which jobs ran, so a merged run equals a single one byte for byte.
+//!
+//! **Caching and recovery.** Every dataset chunk, training run and evaluation job is a
+//! [`crate::cache`] entry keyed by its inputs and the code version, written atomically; a
+//! restarted run reuses each finished entry and redoes only unfinished ones, so a run killed
+//! at any moment resumes to the same `runs.jsonl`. To test that, the binary honours
+//! `BENCHMARK_KILL_AT=<stage>:<n>` (stage `collect`, `train` or `eval`): the process exits
+//! abruptly (status 137, as a SIGKILL'd process) after the n-th unit of that stage that it
+//! computed itself (reused entries do not count). A cached dataset chunk that is corrupt,
+//! truncated or of another format version is an error naming the file and the reason, not
+//! silently recollected: that is disk damage or a tool mismatch someone should see.
+//!
+//! **Policies.** Learned agents are evaluated through [`agent_core::SimPolicy`]: each episode
+//! loads the trained checkpoint and acts on the observation the environment renders
+//! (`Scenario::bev` at the preset's size), never on the privileged state. The Expert is the
+//! registry's noise-free `expert`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use sim::dataset::Dataset;
+use sim::map::LaneGraph;
+use sim::BevConfig;
+
+use crate::agents::AGENTS;
+use crate::cache::{self, Cache};
+use crate::collect::{self, ChunkConfig};
+use crate::datasource::DatasetSource;
+use crate::eval::{self, EpisodeRow, EvalConfig};
+use crate::preset::{EvalTown, Preset, Role};
+use crate::tables::{self, TableSpec};
+
+/// The Expert's policy name (the registry's noise-free expert).
+pub const EXPERT: &str = "expert";
+
+/// A pipeline stage, for the kill hook.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage {
+    /// Data collection (unit: a dataset chunk).
+    Collect,
+    /// Training (unit: a training run).
+    Train,
+    /// Evaluation (unit: a job).
+    Eval,
+}
+
+/// `BENCHMARK_KILL_AT=<stage>:<n>`: exit abruptly after the n-th computed unit of a stage.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct KillAt {
+    /// The stage.
+    pub stage: Stage,
+    /// After this many computed units.
+    pub after: usize,
+}
+
+impl std::str::FromStr for KillAt {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let (st, n) = s
+            .split_once(':')
+            .with_context(|| format!("BENCHMARK_KILL_AT='{s}': expected <collect|train|eval>:<n>"))?;
+        let stage = match st {
+            "collect" => Stage::Collect,
+            "train" => Stage::Train,
+            "eval" => Stage::Eval,
+            _ => anyhow::bail!("BENCHMARK_KILL_AT='{s}': unknown stage '{st}' (collect, train or eval)"),
+        };
+        let after = n.parse().with_context(|| format!("BENCHMARK_KILL_AT='{s}': '{n}' is not a count"))?;
+        Ok(Self { stage, after })
+    }
+}
+
+/// `--shard I/N`: the I-th (1-based) of N parts of the job list.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Shard {
+    /// I, 1-based.
+    pub index: usize,
+    /// N.
+    pub count: usize,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let (i, n) = s.split_once('/').with_context(|| format!("--shard '{s}': expected I/N, e.g. 1/4"))?;
+        let index: usize = i.trim().parse().with_context(|| format!("--shard '{s}': I is not a number"))?;
+        let count: usize = n.trim().parse().with_context(|| format!("--shard '{s}': N is not a number"))?;
+        anyhow::ensure!(count >= 1, "--shard '{s}': N must be at least 1");
+        anyhow::ensure!(
+            index >= 1 && index <= count,
+            "--shard '{s}': I must be in 1..={count} (shards are numbered from 1)"
+        );
+        Ok(Self { index, count })
+    }
+}
+
+/// Which evaluation table.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+pub enum Table {
+    /// Table I: the training town, training weathers.
+    I,
+    /// Table II: the unseen town, unseen weathers.
+    II,
+}
+
+/// One evaluation job.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Job {
+    /// Agent id (or [`EXPERT`]).
+    pub agent: String,
+    /// Evaluation seed index k (seed `EVAL_SEED_BASE + k`).
+    pub seed: usize,
+    /// Table.
+    pub table: Table,
+}
+
+/// The full job list of a preset with `agents` registered, in its fixed order.
+pub fn job_list(preset: &Preset, agents: &[&str]) -> Vec<Job> {
+    let mut jobs = Vec::new();
+    for agent in agents.iter().copied().chain([EXPERT]) {
+        for seed in 0..preset.eval.seeds {
+            for table in [Table::I, Table::II] {
+                jobs.push(Job {
+                    agent: agent.to_string(),
+                    seed,
+                    table,
+                });
+            }
+        }
+    }
+    jobs
+}
+
+/// The jobs of shard `s`.
+pub fn shard_jobs(jobs: &[Job], s: Option<Shard>) -> Vec<Job> {
+    match s {
+        None => jobs.to_vec(),
+        Some(s) => jobs.iter().enumerate().filter(|(i, _)| i % s.count == s.index - 1).map(|(_, j)| j.clone()).collect(),
+    }
+}
+
+/// What a run is asked to do.
+#[derive(Clone, Debug)]
+pub struct Options {
+    /// The preset.
+    pub preset: Preset,
+    /// Output folder (`results/<preset>/`, or a shard's folder).
+    pub out: PathBuf,
+    /// The cache.
+    pub cache: Cache,
+    /// Only this part of the job list.
+    pub shard: Option<Shard>,
+    /// The kill hook (the binary sets it from `BENCHMARK_KILL_AT`).
+    pub kill_at: Option<KillAt>,
+    /// Draw progress bars.
+    pub progress: bool,
+}
+
+/// What a part writes beside its rows, so [`merge`] can check completeness.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PartInfo {
+    /// The shard (None: the whole run).
+    pub shard: Option<Shard>,
+    /// The full job list.
+    pub jobs: Vec<Job>,
+    /// Routes per table (I, II).
+    pub routes: (usize, usize),
+    /// The resolved preset, as TOML.
+    pub preset: String,
+}
+
+/// Counts computed units and fires the kill hook.
+struct Killer {
+    at: Option<KillAt>,
+    done: [usize; 3],
+}
+
+impl Killer {
+    fn finished(&mut self, stage: Stage) {
+        let i = stage as usize;
+        self.done[i] += 1;
+        if let Some(k) = self.at {
+            if k.stage == stage && self.done[i] == k.after {
+                eprintln!("BENCHMARK_KILL_AT: exiting abruptly after {} computed {stage:?} unit(s)", k.after);
+                std::process::exit(137);
+            }
+        }
+    }
+}
+
+/// Progress display: an overall bar over all units and one bar for the current stage.
+struct Bars {
+    multi: MultiProgress,
+    overall: ProgressBar,
+}
+
+impl Bars {
+    fn new(enabled: bool, units: u64) -> Self {
+        let multi = MultiProgress::with_draw_target(if enabled {
+            ProgressDrawTarget::stderr()
+        } else {
+            ProgressDrawTarget::hidden()
+        });
+        let overall = multi.add(ProgressBar::new(units));
+        overall.set_style(
+            ProgressStyle::with_template("overall [{bar:30}] {pos}/{len} units, {elapsed} (eta {eta})")
+                .expect("a valid template")
+                .progress_chars("=> "),
+        );
+        Self { multi, overall }
+    }
+
+    fn stage(&self, msg: String, len: u64, unit: &str) -> ProgressBar {
+        let b = self.multi.add(ProgressBar::new(len));
+        b.set_style(
+            ProgressStyle::with_template(&format!("{{msg}} [{{bar:30}}] {{pos}}/{{len}} {unit} ({{per_sec}}, eta {{eta}})"))
+                .expect("a valid template")
+                .progress_chars("=> "),
+        );
+        b.set_message(msg);
+        b
+    }
+
+    fn log(&self, line: String) {
+        if self.multi.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            self.multi.println(line).ok();
+        }
+    }
+}
+
+/// A town's collected data, cut to the preset's amount, with the keys of its chunks.
+pub struct TownData {
+    /// Town name.
+    pub town: String,
+    /// Its role.
+    pub role: Role,
+    /// Its lane graph.
+    pub graph: Arc<LaneGraph>,
+    /// All episodes (the chunks joined, cut to the amount).
+    pub dataset: Dataset,
+    /// Cache keys of the chunks used and the episodes kept (part of training keys).
+    pub chunk_keys: Vec<String>,
+}
+
+/// Collects (or loads) every data town of the preset.
+fn collect_all(preset: &Preset, cache: &Cache, killer: &mut Killer, bars: &Bars) -> Result<Vec<TownData>> {
+    let data = &preset.data;
+    let dir = cache.root().join("data");
+    cache::clean_partials(&dir);
+    let mut out = Vec::new();
+    for town in &data.towns {
+        let t0 = Instant::now();
+        let graph = Arc::new(sim::map::town::load_embedded(&town.name)?.graph);
+        let target = collect::step_target(town);
+        let bar = match target {
+            Some(t) => bars.stage(format!("collect {}", town.name), t, "steps"),
+            None => bars.stage(format!("collect {}", town.name), town.episodes.unwrap_or(0) as u64, "episodes"),
+        };
+        let mut chunks: Vec<Dataset> = Vec::new();
+        let mut keys = Vec::new();
+        let (mut reused, mut made) = (0usize, 0usize);
+        let mut made_steps = 0u64;
+        let mut j = 0usize;
+        loop {
+            let cfg = ChunkConfig::new(data, town, j)?;
+            let key = cache::key("data", &cfg);
+            let path = cache.path("data", &format!("{}-{j:04}-{key}.drvsimds", town.name));
+            let ds = if cache.hit(&path) {
+                reused += 1;
+                Dataset::load_matching(&path, &cfg.json()).map_err(|e| {
+                    anyhow::anyhow!("cached dataset chunk refused: {e}\n(delete the file to collect it again, or run with --no-cache)")
+                })?
+            } else {
+                let tick = |steps: u64| {
+                    if target.is_some() {
+                        bar.inc(steps)
+                    } else {
+                        bar.inc(1)
+                    }
+                };
+                let ds = collect::collect_chunk(&graph, &cfg, &tick)?;
+                ds.save(&path)?;
+                made += 1;
+                made_steps += ds.transitions() as u64;
+                killer.finished(Stage::Collect);
+                ds
+            };
+            chunks.push(ds);
+            keys.push(key);
+            j += 1;
+            bars.overall.inc(1);
+            if j >= collect::min_chunks(data, town) {
+                let mut cut = chunks.clone();
+                if collect::cut_to_amount(town, &mut cut) {
+                    chunks = cut;
+                    break;
+                }
+                bars.overall.inc_length(1);
+            }
+        }
+        keys.truncate(chunks.len());
+        let kept = chunks.last().map(|c| c.episodes.len()).unwrap_or(0);
+        keys.push(format!("last-chunk-episodes:{kept}"));
+        let mut dataset = Dataset {
+            config: String::new(),
+            episodes: Vec::new(),
+        };
+        for c in chunks {
+            dataset.episodes.extend(c.episodes);
+        }
+        dataset.config = serde_json::json!({ "town": town.name, "chunks": keys }).to_string();
+        bar.finish_and_clear();
+        let secs = t0.elapsed().as_secs_f64();
+        bars.log(format!(
+            "data {}: {} episodes, {} steps ({:.2} h); {} chunk(s) reused, {} collected{}",
+            town.name,
+            dataset.episodes.len(),
+            dataset.transitions(),
+            dataset.transitions() as f64 / collect::STEPS_PER_HOUR,
+            reused,
+            made,
+            if made > 0 {
+                format!(" ({made_steps} steps in {secs:.1} s, {:.0} steps/s)", made_steps as f64 / secs)
+            } else {
+                String::new()
+            }
+        ));
+        out.push(TownData {
+            town: town.name.clone(),
+            role: town.role,
+            graph,
+            dataset,
+            chunk_keys: keys,
+        });
+    }
+    Ok(out)
+}
+
+/// The data (and their keys) a preset collects, without training: also used by `export`.
+pub fn collect_data(preset: &Preset, cache: &Cache, kill_at: Option<KillAt>, progress: bool) -> Result<Vec<TownData>> {
+    let mut killer = Killer { at: kill_at, done: [0; 3] };
+    let bars = Bars::new(progress, preset.data.towns.len() as u64);
+    collect_all(preset, cache, &mut killer, &bars)
+}
+
+fn eval_town(preset: &Preset, table: Table) -> &EvalTown {
+    match table {
+        Table::I => &preset.eval.train_town,
+        Table::II => &preset.eval.test_town,
+    }
+}
+
+fn eval_config(preset: &Preset, agent: &str, table: Table, seed: usize) -> Result<EvalConfig> {
+    let t = eval_town(preset, table);
+    let mut cfg = EvalConfig::new(agent, &t.town, 1);
+    cfg.seeds = vec![sim::rng::EVAL_SEED_BASE + seed as u64];
+    cfg.weathers = eval::parse_weathers(&t.weathers)?;
+    let (v, w) = sim::map::town::default_traffic(&t.town);
+    cfg.vehicles = t.vehicles.unwrap_or(v);
+    cfg.walkers = t.walkers.unwrap_or(w);
+    cfg.max_steps = t.max_steps;
+    if agent != EXPERT {
+        cfg.bev = Some(BevConfig::new(preset.bev_size));
+    }
+    Ok(cfg)
+}
+
+/// Forwards [`agent_core::LearnedPolicy`] through a box (so a loaded checkpoint fits
+/// [`agent_core::SimPolicy`]).
+struct Boxed(Box<dyn agent_core::LearnedPolicy>);
+
+impl agent_core::LearnedPolicy for Boxed {
+    fn name(&self) -> &str {
+        self.0.name()
+    }
+    fn reset(&mut self, seed: u64) {
+        self.0.reset(seed)
+    }
+    fn act(&mut self, obs: &agent_core::Observation) -> Result<sim::Action> {
+        self.0.act(obs)
+    }
+    fn act_batch(&mut self, obs: &[agent_core::Observation]) -> Result<Vec<sim::Action>> {
+        self.0.act_batch(obs)
+    }
+    fn save(&self, dir: &Path) -> Result<()> {
+        self.0.save(dir)
+    }
+}
+
+/// The observation a learned agent gets: the env's rendered BEV and measurements.
+fn observe(env: &sim::Env) -> agent_core::Observation {
+    let o = env.observation().expect("learned agents are evaluated with Scenario::bev set");
+    agent_core::Observation {
+        bev: o.bev.data().to_vec(),
+        measurements: o.measurements.to_array().to_vec(),
+    }
+}
+
+/// Sorts rows into the output order: agent (job-list order), table, seed, route.
+fn sort_rows(rows: &mut [EpisodeRow], jobs: &[Job], preset: &Preset) {
+    let agents: Vec<&str> = {
+        let mut a: Vec<&str> = Vec::new();
+        for j in jobs {
+            if !a.contains(&j.agent.as_str()) {
+                a.push(&j.agent);
+            }
+        }
+        a
+    };
+    let table_of = |town: &str| if town == preset.eval.train_town.town { 0 } else { 1 };
+    rows.sort_by_key(|r| {
+        (
+            agents.iter().position(|a| *a == r.policy).unwrap_or(usize::MAX),
+            table_of(&r.town),
+            r.seed,
+            r.route,
+        )
+    });
+}
+
+/// Runs the pipeline; returns the rows written.
+pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
+    let t_start = Instant::now();
+    let preset = &opts.preset;
+    let agents: Vec<&str> = AGENTS.iter().map(|(n, _)| *n).collect();
+    let jobs = job_list(preset, &agents);
+    let mine = shard_jobs(&jobs, opts.shard);
+    let mut killer = Killer { at: opts.kill_at, done: [0; 3] };
+    // Training runs needed: (agent, training seed index).
+    let mut trainings: Vec<(String, usize)> = Vec::new();
+    for j in mine.iter().filter(|j| j.agent != EXPERT) {
+        let s = if preset.training.seeds == 1 { 0 } else { j.seed };
+        if !trainings.contains(&(j.agent.clone(), s)) {
+            trainings.push((j.agent.clone(), s));
+        }
+    }
+    let units = preset.data.towns.iter().map(|t| collect::min_chunks(&preset.data, t)).sum::<usize>() + trainings.len() + mine.len();
+    let bars = Bars::new(opts.progress, units as u64);
+    bars.log(format!(
+        "preset {}: {}; {} agent(s) registered{}, {} job(s){}",
+        preset.name,
+        preset.description,
+        agents.len(),
+        if agents.is_empty() { " (only the Expert row)".to_string() } else { format!(" ({})", agents.join(", ")) },
+        mine.len(),
+        opts.shard.map(|s| format!(" of {} (shard {}/{})", jobs.len(), s.index, s.count)).unwrap_or_default()
+    ));
+
+    // 1. Data.
+    let data = collect_all(preset, &opts.cache, &mut killer, &bars)?;
+    let train_keys: Vec<(&str, &Vec<String>)> =
+        data.iter().filter(|d| d.role == Role::Train).map(|d| (d.town.as_str(), &d.chunk_keys)).collect();
+
+    // 2. Training.
+    let train_dir = opts.cache.root().join("train");
+    cache::clean_partials(&train_dir);
+    let mut source: Option<DatasetSource> = None;
+    let mut trained: Vec<((String, usize), PathBuf, String)> = Vec::new();
+    for (agent, s) in &trainings {
+        let (_, factory) = AGENTS.iter().find(|(n, _)| n == agent).expect("a registered agent");
+        let table = preset.agent_table(agent);
+        let algo = factory(&table).with_context(|| format!("configuring agent '{agent}'"))?;
+        let key = cache::key(
+            "train",
+            &serde_json::json!({
+                "agent": agent, "config": algo.config_json(), "seed": s,
+                "bev_size": preset.bev_size, "data": train_keys,
+            }),
+        );
+        let dir = opts.cache.path("train", &format!("{agent}-s{s}-{key}"));
+        if opts.cache.hit(&dir) {
+            bars.log(format!("train {agent} seed {s}: reused {}", dir.display()));
+        } else {
+            let src = source.get_or_insert_with(|| {
+                let parts = data
+                    .iter()
+                    .filter(|d| d.role == Role::Train)
+                    .map(|d| (d.graph.clone(), d.dataset.clone()))
+                    .collect();
+                DatasetSource::new(parts, BevConfig::new(preset.bev_size))
+            });
+            let bar = bars.stage(format!("train {agent} seed {s}"), 1, "updates");
+            let t0 = Instant::now();
+            let mut progress = |p: &agent_core::Progress| {
+                bar.set_length(p.total as u64);
+                bar.set_position(p.step as u64);
+                bar.set_message(format!("train {agent} seed {s} ({})", p.phase));
+            };
+            let out = algo
+                .train(src, *s as u64, &mut progress)
+                .with_context(|| format!("training agent '{agent}' (seed {s})"))?;
+            cache::write_dir_atomic(&dir, |tmp| {
+                out.policy.save(tmp)?;
+                std::fs::write(tmp.join("metrics.json"), serde_json::to_string_pretty(&out.metrics)?)?;
+                let mut h = String::new();
+                for (step, m) in &out.history {
+                    h += &serde_json::to_string(&serde_json::json!({ "step": step, "metrics": m }))?;
+                    h.push('\n');
+                }
+                std::fs::write(tmp.join("history.jsonl"), h)?;
+                Ok(())
+            })?;
+            bar.finish_and_clear();
+            bars.log(format!("train {agent} seed {s}: {:.1} s", t0.elapsed().as_secs_f64()));
+            killer.finished(Stage::Train);
+        }
+        bars.overall.inc(1);
+        trained.push(((agent.clone(), *s), dir, key));
+    }
+    drop(source);
+
+    // 3. Evaluation.
+    let eval_dir = opts.cache.root().join("eval");
+    cache::clean_partials(&eval_dir);
+    let towns = [
+        sim::map::town::load_embedded(&preset.eval.train_town.town)?,
+        sim::map::town::load_embedded(&preset.eval.test_town.town)?,
+    ];
+    let routes = [
+        eval::town_routes(&towns[0], Some(preset.eval.train_town.routes))?,
+        eval::town_routes(&towns[1], Some(preset.eval.test_town.routes))?,
+    ];
+    let graphs = [Arc::new(towns[0].graph.clone()), Arc::new(towns[1].graph.clone())];
+    let threads = (preset.eval.threads > 0).then_some(preset.eval.threads);
+    let mut rows = Vec::new();
+    for job in &mine {
+        let ti = job.table as usize;
+        let cfg = eval_config(preset, &job.agent, job.table, job.seed)?;
+        let (train_key, train_dir) = if job.agent == EXPERT {
+            ("expert".to_string(), None)
+        } else {
+            let s = if preset.training.seeds == 1 { 0 } else { job.seed };
+            let t = trained.iter().find(|t| t.0 == (job.agent.clone(), s)).expect("trained above");
+            (t.2.clone(), Some(t.1.clone()))
+        };
+        let key = cache::key(
+            "eval",
+            &serde_json::json!({
+                "agent": job.agent, "train": train_key, "table": job.table,
+                "town": eval_town(preset, job.table), "seed": job.seed, "bev_size": preset.bev_size,
+            }),
+        );
+        let path = opts.cache.path("eval", &format!("{}-{:?}-s{}-{key}.jsonl", job.agent, job.table, job.seed));
+        let job_rows = if opts.cache.hit(&path) {
+            let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+            eval::read_jsonl(&text).with_context(|| format!("cached evaluation {}", path.display()))?
+        } else {
+            let bar = bars.stage(
+                format!("eval {} table {:?} seed {}", job.agent, job.table, job.seed),
+                routes[ti].len() as u64,
+                "episodes",
+            );
+            let rows = match &train_dir {
+                None => eval::run_grid(graphs[ti].clone(), &routes[ti], &cfg, threads, &bar)?,
+                Some(dir) => {
+                    let (_, factory) = AGENTS.iter().find(|(n, _)| *n == job.agent).expect("registered");
+                    let algo = factory(&preset.agent_table(&job.agent))?;
+                    // `Algorithm` is not `Sync`, so the checkpoints (one fresh copy per
+                    // episode, as registry policies are made fresh) are loaded here and
+                    // handed out to the episode threads.
+                    let loaded = (0..routes[ti].len())
+                        .map(|_| algo.load(dir).with_context(|| format!("loading {}", dir.display())))
+                        .collect::<Result<Vec<_>>>()?;
+                    let pool = std::sync::Mutex::new(loaded);
+                    let make = || -> Result<Box<dyn sim::policy::Policy>> {
+                        let p = pool.lock().expect("not poisoned").pop().context("one checkpoint per episode")?;
+                        Ok(Box::new(agent_core::SimPolicy::new(Boxed(p), observe)))
+                    };
+                    eval::run_grid_with(graphs[ti].clone(), &routes[ti], &cfg, threads, &bar, &make)?
+                }
+            };
+            let mut buf = Vec::new();
+            eval::write_jsonl(&rows, &mut buf)?;
+            cache::write_atomic(&path, &buf)?;
+            bar.finish_and_clear();
+            killer.finished(Stage::Eval);
+            rows
+        };
+        bars.overall.inc(1);
+        rows.extend(job_rows);
+    }
+    bars.overall.finish_and_clear();
+    sort_rows(&mut rows, &jobs, preset);
+    let info = PartInfo {
+        shard: opts.shard,
+        jobs: jobs.clone(),
+        routes: (routes[0].len(), routes[1].len()),
+        preset: preset.to_toml(),
+    };
+    write_results(&opts.out, preset, &rows, &info, opts.shard.is_none())?;
+    bars.log(format!(
+        "wrote {} ({} rows) in {:.1} s; computed {} chunk(s), {} training run(s), {} evaluation job(s)",
+        opts.out.display(),
+        rows.len(),
+        t_start.elapsed().as_secs_f64(),
+        killer.done[0],
+        killer.done[1],
+        killer.done[2]
+    ));
+    Ok(rows)
+}
+
+/// The git revision of the working tree (`-dirty` when it has changes), or "unknown".
+pub fn git_revision() -> String {
+    let run = |args: &[&str]| {
+        std::process::Command::new("git")
+            .args(args)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    match run(&["rev-parse", "HEAD"]) {
+        Some(rev) => {
+            let dirty = run(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+            format!("{rev}{}", if dirty { "-dirty" } else { "" })
+        }
+        None => "unknown".into(),
+    }
+}
+
+/// Writes rows as CSV (fixed leading columns, then the rest in key order).
+pub fn rows_csv(rows: &[EpisodeRow]) -> Result<String> {
+    let lead = ["policy", "town", "route", "route_name", "weather", "seed", "episode_seed"];
+    let mut cols: Vec<String> = lead.iter().map(|s| s.to_string()).collect();
+    let values: Vec<serde_json::Map<String, serde_json::Value>> = rows
+        .iter()
+        .map(|r| match serde_json::to_value(r) {
+            Ok(serde_json::Value::Object(m)) => Ok(m),
+            _ => anyhow::bail!("a row is not an object"),
+        })
+        .collect::<Result<_>>()?;
+    if let Some(first) = values.first() {
+        for k in first.keys() {
+            if !cols.contains(k) {
+                cols.push(k.clone());
+            }
+        }
+    }
+    let mut s = cols.join(",") + "\n";
+    for v in &values {
+        let cells: Vec<String> = cols
+            .iter()
+            .map(|c| match v.get(c) {
+                Some(serde_json::Value::String(x)) => x.clone(),
+                Some(x) => x.to_string(),
+                None => String::new(),
+            })
+            .collect();
+        s += &cells.join(",");
+        s.push('\n');
+    }
+    Ok(s)
+}
+
+/// The leaderboard markdown of a complete set of rows.
+pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job]) -> String {
+    let mut policies: Vec<String> = Vec::new();
+    for j in jobs {
+        if !policies.contains(&j.agent) {
+            policies.push(j.agent.clone());
+        }
+    }
+    let t1 = &preset.eval.train_town;
+    let t2 = &preset.eval.test_town;
+    let spec = |title: &str, t: &EvalTown, paper_table: usize, what: &str| TableSpec {
+        title: title.into(),
+        subtitle: format!(
+            "{what}: `{}`, {} weathers, {} route(s){} × {} seed(s) (paper: CARLA {})",
+            t.town,
+            t.weathers,
+            t.routes,
+            t.max_steps.map(|m| format!(" capped at {m} steps")).unwrap_or_default(),
+            preset.eval.seeds,
+            if paper_table == 0 { "Town03" } else { "Town05" }
+        ),
+        town: t.town.clone(),
+        paper_table,
+    };
+    let mut s = format!(
+        "# Leaderboard: preset `{}`\n\n{}. BEV {} px. Metrics in % except the normalised reward; mean ± std over evaluation seeds; \
+         \"(paper)\" columns are HsO-VP's Tables I and II.\n\n",
+        preset.name, preset.description, preset.bev_size
+    );
+    s += &tables::markdown_table(&spec("Table I", t1, 0, "training town, training weathers"), rows, &policies);
+    s.push('\n');
+    s += &tables::markdown_table(&spec("Table II", t2, 1, "unseen town, unseen weathers"), rows, &policies);
+    s.push('\n');
+    s += tables::NOTE;
+    s
+}
+
+fn write_results(out: &Path, preset: &Preset, rows: &[EpisodeRow], info: &PartInfo, tables: bool) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut buf = Vec::new();
+    eval::write_jsonl(rows, &mut buf)?;
+    cache::write_atomic(&out.join("runs.jsonl"), &buf)?;
+    cache::write_atomic(&out.join("runs.csv"), rows_csv(rows)?.as_bytes())?;
+    cache::write_atomic(&out.join("config.toml"), preset.to_toml().as_bytes())?;
+    cache::write_atomic(&out.join("revision.txt"), format!("{}\n", git_revision()).as_bytes())?;
+    cache::write_atomic(&out.join("part.json"), serde_json::to_string_pretty(info)?.as_bytes())?;
+    if tables {
+        cache::write_atomic(&out.join("leaderboard.md"), leaderboard_md(preset, rows, &info.jobs).as_bytes())?;
+    }
+    Ok(())
+}
+
+/// `merge DIR...`: joins the rows of shard folders, checks them against the job list (an error
+/// on a duplicate or a missing row), and writes the full results to `out`.
+pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
+    anyhow::ensure!(!parts.is_empty(), "merge: give at least one folder");
+    let mut info: Option<PartInfo> = None;
+    let mut rows: Vec<EpisodeRow> = Vec::new();
+    for dir in parts {
+        let p: PartInfo = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("part.json")).with_context(|| format!("merge: {} has no part.json (not a benchmark output folder)", dir.display()))?,
+        )
+        .with_context(|| format!("merge: {}/part.json", dir.display()))?;
+        if let Some(first) = &info {
+            anyhow::ensure!(
+                first.jobs == p.jobs && first.preset == p.preset && first.routes == p.routes,
+                "merge: {} was made by another preset or agent list than {}",
+                dir.display(),
+                parts[0].display()
+            );
+        }
+        let text = std::fs::read_to_string(dir.join("runs.jsonl")).with_context(|| format!("merge: reading {}/runs.jsonl", dir.display()))?;
+        rows.extend(eval::read_jsonl(&text).with_context(|| format!("merge: {}/runs.jsonl", dir.display()))?);
+        info.get_or_insert(p);
+    }
+    let info = info.expect("at least one part");
+    let preset = Preset::parse(&info.preset, "part.json preset")?;
+    // Expected rows: every job × route.
+    let mut expected: Vec<(String, String, u64, usize)> = Vec::new();
+    for j in &info.jobs {
+        let t = eval_town(&preset, j.table);
+        let n = if j.table == Table::I { info.routes.0 } else { info.routes.1 };
+        for r in 0..n {
+            expected.push((j.agent.clone(), t.town.clone(), sim::rng::EVAL_SEED_BASE + j.seed as u64, r));
+        }
+    }
+    let mut seen: Vec<(String, String, u64, usize)> = Vec::new();
+    for r in &rows {
+        let k = (r.policy.clone(), r.town.clone(), r.seed, r.route);
+        anyhow::ensure!(expected.contains(&k), "merge: unexpected row {k:?} (not in the job list)");
+        anyhow::ensure!(!seen.contains(&k), "merge: duplicate row {k:?} (a shard given twice?)");
+        seen.push(k);
+    }
+    let missing: Vec<_> = expected.iter().filter(|k| !seen.contains(k)).collect();
+    anyhow::ensure!(
+        missing.is_empty(),
+        "merge: {} row(s) missing, e.g. {:?} (a shard not given or not finished?)",
+        missing.len(),
+        missing[0]
+    );
+    sort_rows(&mut rows, &info.jobs, &preset);
+    let merged = PartInfo { shard: None, ..info };
+    write_results(out, &preset, &rows, &merged, true)?;
+    Ok(rows)
+}

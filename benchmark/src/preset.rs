@@ -1,0 +1,329 @@
+//! Presets: the whole leaderboard run (data, BEV size, training, evaluation) as one TOML file.
+//!
+//! The three presets live in `benchmark/presets/` and are compiled into the binary
+//! ([`include_str!`]), so `benchmark --preset default` works from any folder; a custom file is
+//! read with `--preset-file PATH`. `default.toml` documents every key. Parsing is strict: every
+//! struct here is `deny_unknown_fields`, so a misspelt key is an error that names the key and
+//! the file instead of a silently ignored setting. The resolved preset is written beside the
+//! results as `config.toml`, and its parts key the caches (see [`crate::cache`]).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+use sim::expert::NoiseConfig;
+use sim::weather::Weather;
+
+/// The compiled-in presets: (name, TOML text).
+pub const PRESETS: &[(&str, &str)] = &[
+    ("smoke", include_str!("../presets/smoke.toml")),
+    ("default", include_str!("../presets/default.toml")),
+    ("paper", include_str!("../presets/paper.toml")),
+];
+
+/// A whole leaderboard run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Preset {
+    /// Name; results go to `results/<name>/`.
+    pub name: String,
+    /// One line for logs and the leaderboard.
+    pub description: String,
+    /// BEV side [px] for training and evaluation.
+    pub bev_size: usize,
+    /// Data collection.
+    pub data: DataPreset,
+    /// Training.
+    pub training: TrainingPreset,
+    /// Evaluation.
+    pub eval: EvalPreset,
+    /// Per-agent config tables, by agent name.
+    #[serde(default)]
+    pub agents: BTreeMap<String, toml::Table>,
+}
+
+/// How the expert data is collected.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataPreset {
+    /// Base of the data seeds (see `default.toml`).
+    pub seed_base: u64,
+    /// Step cap of a data episode.
+    pub max_episode_steps: u32,
+    /// Episodes per dataset file (the unit of caching).
+    pub episodes_per_chunk: usize,
+    /// Shortest random route [m].
+    pub route_min_m: f32,
+    /// Longest random route [m].
+    pub route_max_m: f32,
+    /// Expert action noise.
+    pub noise: NoisePreset,
+    /// The towns driven.
+    pub towns: Vec<DataTown>,
+}
+
+/// [`NoiseConfig`] in TOML form (the simulator's type has no serde on purpose: `sim` keeps
+/// its config types plain).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NoisePreset {
+    /// Share of episodes with steer perturbations.
+    pub steer_episode_share: f32,
+    /// Share of episodes with longitudinal perturbations.
+    pub accel_episode_share: f32,
+    /// Mean time between windows [s].
+    pub mean_interval_s: f32,
+    /// Shortest window [s].
+    pub window_min_s: f32,
+    /// Longest window [s].
+    pub window_max_s: f32,
+    /// Steer peak range.
+    pub steer_amplitude: (f32, f32),
+    /// Accel peak range.
+    pub accel_amplitude: (f32, f32),
+    /// No window starts below this speed [m/s].
+    pub min_speed: f32,
+}
+
+impl NoisePreset {
+    /// The simulator's noise config.
+    pub fn config(&self) -> NoiseConfig {
+        NoiseConfig {
+            steer_episode_share: self.steer_episode_share,
+            accel_episode_share: self.accel_episode_share,
+            mean_interval_s: self.mean_interval_s,
+            window_min_s: self.window_min_s,
+            window_max_s: self.window_max_s,
+            steer_amplitude: self.steer_amplitude,
+            accel_amplitude: self.accel_amplitude,
+            min_speed: self.min_speed,
+        }
+    }
+}
+
+/// What a town's data is for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// The agents' training data (Tables I and II).
+    Train,
+    /// The test town's data for the transfer rows (OPAL Tran., HsO-VP Tran.).
+    Transfer,
+}
+
+/// One town of the data.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataTown {
+    /// Embedded town name.
+    pub name: String,
+    /// Weather set ("training", "test" or a list).
+    pub weathers: String,
+    /// Hours of driving (steps = hours · 36 000); exclusive with `episodes`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hours: Option<f64>,
+    /// Number of episodes; exclusive with `hours`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episodes: Option<usize>,
+    /// What the data is for.
+    pub role: Role,
+    /// Background vehicles (default: the town's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicles: Option<usize>,
+    /// Walkers (default: the town's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub walkers: Option<usize>,
+}
+
+impl DataTown {
+    /// The weather set.
+    pub fn weather_set(&self) -> Result<Vec<Weather>> {
+        crate::eval::parse_weathers(&self.weathers)
+    }
+    /// (vehicles, walkers) with the town's defaults filled in.
+    pub fn traffic(&self) -> (usize, usize) {
+        let (v, w) = sim::map::town::default_traffic(&self.name);
+        (self.vehicles.unwrap_or(v), self.walkers.unwrap_or(w))
+    }
+}
+
+/// Training settings shared by all agents.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingPreset {
+    /// Training runs (seeds) per agent: 1, or the number of evaluation seeds.
+    pub seeds: usize,
+    /// Keys merged into every agent's table (the agent's own keys win).
+    #[serde(default)]
+    pub common: toml::Table,
+}
+
+/// Evaluation settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalPreset {
+    /// Evaluation seeds.
+    pub seeds: usize,
+    /// Worker threads per job (0: one per core).
+    #[serde(default)]
+    pub threads: usize,
+    /// Table I: the training town.
+    pub train_town: EvalTown,
+    /// Table II: the unseen town.
+    pub test_town: EvalTown,
+}
+
+/// One evaluation table's town.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalTown {
+    /// Embedded town name.
+    pub town: String,
+    /// Weather set.
+    pub weathers: String,
+    /// The first N of the town's fixed routes.
+    pub routes: usize,
+    /// Step cap per episode (none: the route timeout).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_steps: Option<u32>,
+    /// Background vehicles (default: the town's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicles: Option<usize>,
+    /// Walkers (default: the town's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub walkers: Option<usize>,
+}
+
+impl Preset {
+    /// Parses preset text; `file` names it in errors (an unknown key names the key and file).
+    pub fn parse(text: &str, file: &str) -> Result<Self> {
+        let p: Preset = toml::from_str(text).map_err(|e| anyhow::anyhow!("{file}: {e}"))?;
+        p.validate().with_context(|| format!("{file}: invalid preset"))?;
+        Ok(p)
+    }
+
+    /// A compiled-in preset by name.
+    pub fn named(name: &str) -> Result<Self> {
+        let (_, text) = PRESETS.iter().find(|(n, _)| *n == name).ok_or_else(|| {
+            anyhow::anyhow!(
+                "unknown preset '{name}'; the presets are: {} (or give --preset-file PATH)",
+                PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+            )
+        })?;
+        Self::parse(text, &format!("benchmark/presets/{name}.toml"))
+    }
+
+    /// A preset file.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read preset file {}", path.display()))?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// The resolved preset as TOML (written as `config.toml`).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a preset serialises")
+    }
+
+    /// The table given to agent `name`: `[training.common]` overlaid with `[agents.<name>]`.
+    pub fn agent_table(&self, name: &str) -> toml::Table {
+        let mut t = self.training.common.clone();
+        if let Some(own) = self.agents.get(name) {
+            for (k, v) in own {
+                t.insert(k.clone(), v.clone());
+            }
+        }
+        t
+    }
+
+    /// Checks what serde cannot: ranges, names and exclusive keys.
+    pub fn validate(&self) -> Result<()> {
+        anyhow::ensure!(self.bev_size >= 16, "bev_size must be at least 16 px");
+        let d = &self.data;
+        anyhow::ensure!(d.episodes_per_chunk >= 1, "data.episodes_per_chunk must be ≥ 1");
+        anyhow::ensure!(d.max_episode_steps >= 1, "data.max_episode_steps must be ≥ 1");
+        anyhow::ensure!(
+            d.route_min_m > 0.0 && d.route_min_m < d.route_max_m,
+            "data.route_min_m must be positive and below data.route_max_m"
+        );
+        anyhow::ensure!(d.seed_base >= 1, "data.seed_base must be ≥ 1 (data seeds are 1..=DATA_SEED_MAX)");
+        let mut seen = Vec::new();
+        for t in &d.towns {
+            anyhow::ensure!(
+                sim::map::town::EMBEDDED_TOWNS.contains(&t.name.as_str()),
+                "data.towns: unknown town '{}'; the embedded towns are: {}",
+                t.name,
+                sim::map::town::EMBEDDED_TOWNS.join(", ")
+            );
+            anyhow::ensure!(!seen.contains(&&t.name), "data.towns: town '{}' twice", t.name);
+            seen.push(&t.name);
+            t.weather_set().with_context(|| format!("data.towns '{}'", t.name))?;
+            match (t.hours, t.episodes) {
+                (Some(h), None) => anyhow::ensure!(h > 0.0, "data.towns '{}': hours must be positive", t.name),
+                (None, Some(n)) => anyhow::ensure!(n > 0, "data.towns '{}': episodes must be positive", t.name),
+                _ => anyhow::bail!("data.towns '{}': give exactly one of `hours` or `episodes`", t.name),
+            }
+        }
+        anyhow::ensure!(
+            d.towns.iter().any(|t| t.role == Role::Train),
+            "data.towns: no town has role = \"train\""
+        );
+        anyhow::ensure!(self.eval.seeds >= 1, "eval.seeds must be ≥ 1");
+        anyhow::ensure!(
+            self.training.seeds == 1 || self.training.seeds == self.eval.seeds,
+            "training.seeds must be 1 or eval.seeds ({})",
+            self.eval.seeds
+        );
+        for (key, e) in [("eval.train_town", &self.eval.train_town), ("eval.test_town", &self.eval.test_town)] {
+            let town = sim::map::town::load_embedded(&e.town).with_context(|| format!("{key}"))?;
+            anyhow::ensure!(
+                e.routes >= 1 && e.routes <= town.routes.len(),
+                "{key}: routes must be 1..={} for '{}'",
+                town.routes.len(),
+                e.town
+            );
+            crate::eval::parse_weathers(&e.weathers).with_context(|| key.to_string())?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn compiled_presets_parse() {
+        for (name, _) in PRESETS {
+            let p = Preset::named(name).unwrap();
+            assert_eq!(&p.name, name);
+            // The resolved form parses back to the same preset.
+            assert_eq!(Preset::parse(&p.to_toml(), "resolved").unwrap(), p);
+        }
+    }
+
+    #[test]
+    fn unknown_keys_are_rejected_with_key_and_file() {
+        let text = include_str!("../presets/smoke.toml").replace("[data.noise]", "[data.noise]\nsteer_share = 0.1");
+        let e = format!("{:#}", Preset::parse(&text, "my.toml").unwrap_err());
+        assert!(e.contains("my.toml") && e.contains("steer_share"), "{e}");
+        let text = include_str!("../presets/smoke.toml").replace("bev_size = 64", "bev_size = 64\nbev_sise = 3");
+        let e = format!("{:#}", Preset::parse(&text, "other.toml").unwrap_err());
+        assert!(e.contains("other.toml") && e.contains("bev_sise"), "{e}");
+    }
+
+    #[test]
+    fn agent_tables_overlay_the_common_keys() {
+        let mut p = Preset::named("smoke").unwrap();
+        let mut own = toml::Table::new();
+        own.insert("lr".into(), toml::Value::Float(3e-4));
+        own.insert("expectile".into(), toml::Value::Float(0.7));
+        p.agents.insert("iql".into(), own);
+        let t = p.agent_table("iql");
+        assert_eq!(t["lr"].as_float(), Some(3e-4));
+        assert_eq!(t["batch_size"].as_integer(), Some(64));
+        assert_eq!(t["expectile"].as_float(), Some(0.7));
+        assert_eq!(p.agent_table("bc")["lr"].as_float(), Some(1e-4));
+    }
+}
