@@ -113,12 +113,12 @@ fn killed_runs_resume_to_the_same_rows() {
     let o = smoke(&cache, &out, &[], Some("eval:2"));
     assert_eq!(o.status.code(), Some(137), "{}", String::from_utf8_lossy(&o.stderr));
     let err = ok(&smoke(&cache, &out, &[], None));
-    assert!(err.contains("4 chunk(s) reused") || err.contains("chunk(s) reused, 0 collected"), "{err}");
+    assert!(err.contains("computed 0 chunk(s)"), "{err}");
     assert!(!stale.exists(), "the stale partial file is cleaned up");
     assert_eq!(read(&out.join("runs.jsonl")), read(&reference_out.join("runs.jsonl")));
-    // The last run only evaluated what the killed ones had not finished.
+    // The last run only evaluated what the killed ones had not finished (1, then 2 more).
     let jobs = 2 * 3 * (1 + benchmark::agents::AGENTS.len());
-    assert!(err.contains(&format!("{} evaluation job(s)", jobs - 2)), "{err}");
+    assert!(err.contains(&format!("{} evaluation job(s)", jobs - 3)), "{err}");
 }
 
 #[test]
