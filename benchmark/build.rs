@@ -30,7 +30,10 @@ fn files(dir: &Path, out: &mut Vec<PathBuf>) {
 
 fn main() {
     let manifest = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it"));
-    let root = manifest.parent().expect("benchmark lies in the workspace").to_path_buf();
+    let root = manifest
+        .parent()
+        .expect("benchmark lies in the workspace")
+        .to_path_buf();
     let roots = [
         root.join("sim"),
         root.join("maps"),

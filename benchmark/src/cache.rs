@@ -76,7 +76,10 @@ impl Cache {
 }
 
 fn partial_name(path: &Path) -> PathBuf {
-    let mut name = path.file_name().expect("an entry has a name").to_os_string();
+    let mut name = path
+        .file_name()
+        .expect("an entry has a name")
+        .to_os_string();
     name.push(format!(".partial-{}", std::process::id()));
     path.with_file_name(name)
 }
@@ -88,7 +91,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     }
     let tmp = partial_name(path);
     std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} into place", path.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("cannot move {} into place", path.display()))?;
     Ok(())
 }
 
@@ -105,9 +109,11 @@ pub fn write_dir_atomic(path: &Path, fill: impl FnOnce(&Path) -> Result<()>) -> 
     std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
     fill(&tmp)?;
     if path.exists() {
-        std::fs::remove_dir_all(path).with_context(|| format!("cannot replace {}", path.display()))?;
+        std::fs::remove_dir_all(path)
+            .with_context(|| format!("cannot replace {}", path.display()))?;
     }
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} into place", path.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("cannot move {} into place", path.display()))?;
     Ok(())
 }
 
@@ -122,7 +128,9 @@ pub fn clean_partials(dir: &Path) {
         let Some(pid) = name.rsplit_once(".partial-").map(|(_, p)| p.to_string()) else {
             continue;
         };
-        let alive = pid.parse::<u32>().is_ok_and(|p| Path::new(&format!("/proc/{p}")).exists());
+        let alive = pid
+            .parse::<u32>()
+            .is_ok_and(|p| Path::new(&format!("/proc/{p}")).exists());
         if !alive {
             let p = e.path();
             if p.is_dir() {

@@ -83,7 +83,8 @@ impl ChunkConfig {
             .iter()
             .position(|t| *t == town.name)
             .with_context(|| format!("unknown town '{}'", town.name))? as u64;
-        let first_seed = data.seed_base + idx * SEEDS_PER_TOWN + (chunk * data.episodes_per_chunk) as u64;
+        let first_seed =
+            data.seed_base + idx * SEEDS_PER_TOWN + (chunk * data.episodes_per_chunk) as u64;
         anyhow::ensure!(
             first_seed + data.episodes_per_chunk as u64 - 1 <= DATA_SEED_MAX
                 && (chunk + 1) as u64 * data.episodes_per_chunk as u64 <= SEEDS_PER_TOWN,
@@ -126,7 +127,12 @@ pub fn collect_episode(graph: &Arc<LaneGraph>, cfg: &ChunkConfig, k: usize) -> R
     let mut rng = rng::stream(seed, Purpose::External, DATA_ROUTE_STREAM_ID);
     let route = graph
         .random_route(&mut rng, cfg.route_m.0, cfg.route_m.1, ROUTE_TRIES)
-        .with_context(|| format!("no data route of {:?} m in '{}' (seed {seed})", cfg.route_m, cfg.town))?;
+        .with_context(|| {
+            format!(
+                "no data route of {:?} m in '{}' (seed {seed})",
+                cfg.route_m, cfg.town
+            )
+        })?;
     let weather = cfg.weathers[index % cfg.weathers.len()];
     let mut sc = Scenario::new(route, weather, cfg.vehicles, cfg.walkers, seed);
     sc.max_steps = Some(cfg.max_episode_steps);
@@ -174,7 +180,11 @@ pub fn collect_episode(graph: &Arc<LaneGraph>, cfg: &ChunkConfig, k: usize) -> R
 }
 
 /// Collects a whole chunk, episodes in parallel, calling `tick(steps)` after each episode.
-pub fn collect_chunk(graph: &Arc<LaneGraph>, cfg: &ChunkConfig, tick: &(dyn Fn(u64) + Sync)) -> Result<Dataset> {
+pub fn collect_chunk(
+    graph: &Arc<LaneGraph>,
+    cfg: &ChunkConfig,
+    tick: &(dyn Fn(u64) + Sync),
+) -> Result<Dataset> {
     let episodes = (0..cfg.episodes)
         .into_par_iter()
         .map(|k| {
@@ -288,7 +298,10 @@ mod tests {
         // 36 steps = 0.001 h; episodes of 10: four are needed (40 ≥ 36).
         let mut c = vec![ds(&[10, 10, 10]), ds(&[10, 10, 10])];
         assert!(cut_to_amount(&town(Some(0.001), None), &mut c));
-        assert_eq!(c.iter().map(|d| d.episodes.len()).collect::<Vec<_>>(), vec![3, 1]);
+        assert_eq!(
+            c.iter().map(|d| d.episodes.len()).collect::<Vec<_>>(),
+            vec![3, 1]
+        );
         // Exactly a chunk boundary: the second chunk is dropped, not kept empty.
         let mut c = vec![ds(&[10, 10, 10]), ds(&[10, 10, 10])];
         assert!(cut_to_amount(&town(None, Some(3)), &mut c));

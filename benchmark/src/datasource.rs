@@ -19,7 +19,9 @@
 use std::ops::Range;
 use std::sync::{Arc, Mutex};
 
-use agent_core::{BatchSource, DataSpec, StateBatch, StateKind, TransitionBatch, WindowBatch, ACTION_DIM};
+use agent_core::{
+    BatchSource, DataSpec, StateBatch, StateKind, TransitionBatch, WindowBatch, ACTION_DIM,
+};
 use rayon::prelude::*;
 use sim::bev::{Bev, BevConfig, BevRenderer, Measurements, CHANNELS};
 use sim::dataset::{Dataset, Episode};
@@ -59,7 +61,11 @@ impl DatasetSource {
         }
         let mut starts = vec![0];
         for (_, e) in &episodes {
-            debug_assert_eq!(e.states.len(), e.steps.len() + 1, "an episode has T + 1 states");
+            debug_assert_eq!(
+                e.states.len(),
+                e.steps.len() + 1,
+                "an episode has T + 1 states"
+            );
             starts.push(starts.last().unwrap() + e.steps.len());
         }
         Self {
@@ -88,7 +94,11 @@ impl DatasetSource {
 
     /// (episode, step) of transition `i`.
     pub fn locate(&self, i: usize) -> (usize, usize) {
-        assert!(i < self.len(), "transition {i} out of range (len {})", self.len());
+        assert!(
+            i < self.len(),
+            "transition {i} out of range (len {})",
+            self.len()
+        );
         let e = self.starts.partition_point(|&s| s <= i) - 1;
         (e, i - self.starts[e])
     }
@@ -116,7 +126,13 @@ impl DatasetSource {
     }
 
     /// Renders state `k` of episode `e` into `bev` and returns its measurements.
-    pub fn render_state(&self, renderer: &mut BevRenderer, e: usize, k: usize, bev: &mut Bev) -> [f32; MEASUREMENT_DIM] {
+    pub fn render_state(
+        &self,
+        renderer: &mut BevRenderer,
+        e: usize,
+        k: usize,
+        bev: &mut Bev,
+    ) -> [f32; MEASUREMENT_DIM] {
         self.episodes[e].1.observation(k, renderer, bev).to_array()
     }
 
@@ -129,7 +145,15 @@ impl DatasetSource {
             .zip(measurements.par_chunks_mut(MEASUREMENT_DIM))
             .zip(states.par_iter())
             .for_each_init(
-                || (self.parts.iter().map(|p| p.renderer.clone()).collect::<Vec<_>>(), Bev::new(self.config)),
+                || {
+                    (
+                        self.parts
+                            .iter()
+                            .map(|p| p.renderer.clone())
+                            .collect::<Vec<_>>(),
+                        Bev::new(self.config),
+                    )
+                },
                 |(renderers, frame), ((out, m), &(e, k))| {
                     let part = self.episodes[e].0;
                     m.copy_from_slice(&self.render_state(&mut renderers[part], e, k, frame));
@@ -190,7 +214,10 @@ impl BatchSource for DatasetSource {
 
     fn windows(&self, indices: &[usize], c: usize) -> WindowBatch {
         let at: Vec<(usize, usize)> = indices.iter().map(|&j| self.window_at(j, c)).collect();
-        let states: Vec<(usize, usize)> = at.iter().flat_map(|&(e, t)| (t..t + c).map(move |k| (e, k))).collect();
+        let states: Vec<(usize, usize)> = at
+            .iter()
+            .flat_map(|&(e, t)| (t..t + c).map(move |k| (e, k)))
+            .collect();
         let next: Vec<(usize, usize)> = at.iter().map(|&(e, t)| (e, t + c)).collect();
         let mut b = WindowBatch {
             len: indices.len(),

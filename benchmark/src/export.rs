@@ -58,7 +58,10 @@ fn i64_bytes(v: &[i64]) -> Vec<u8> {
 
 /// Writes one town's arrays.
 pub fn export_town(td: &TownData, size: usize, out: &Path) -> Result<Exported> {
-    let src = DatasetSource::new(vec![(td.graph.clone(), td.dataset.clone())], BevConfig::new(size));
+    let src = DatasetSource::new(
+        vec![(td.graph.clone(), td.dataset.clone())],
+        BevConfig::new(size),
+    );
     let mut states = Vec::new();
     let (mut actions, mut executed, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
     let (mut terminals, mut timeouts) = (Vec::new(), Vec::new());
@@ -86,15 +89,33 @@ pub fn export_town(td: &TownData, size: usize, out: &Path) -> Result<Exported> {
     let es = i64_bytes(&ep_starts);
     let ss = i64_bytes(&st_starts);
     let views = vec![
-        ("bev", TensorView::new(Dtype::U8, vec![s, CHANNELS, size, size], &rendered.bev)?),
-        ("measurements", TensorView::new(Dtype::F32, vec![s, MEASUREMENT_DIM], &m)?),
+        (
+            "bev",
+            TensorView::new(Dtype::U8, vec![s, CHANNELS, size, size], &rendered.bev)?,
+        ),
+        (
+            "measurements",
+            TensorView::new(Dtype::F32, vec![s, MEASUREMENT_DIM], &m)?,
+        ),
         ("actions", TensorView::new(Dtype::F32, vec![n, 2], &a)?),
-        ("executed_actions", TensorView::new(Dtype::F32, vec![n, 2], &x)?),
+        (
+            "executed_actions",
+            TensorView::new(Dtype::F32, vec![n, 2], &x)?,
+        ),
         ("rewards", TensorView::new(Dtype::F32, vec![n], &r)?),
-        ("terminals", TensorView::new(Dtype::U8, vec![n], &terminals)?),
+        (
+            "terminals",
+            TensorView::new(Dtype::U8, vec![n], &terminals)?,
+        ),
         ("timeouts", TensorView::new(Dtype::U8, vec![n], &timeouts)?),
-        ("episode_starts", TensorView::new(Dtype::I64, vec![e + 1], &es)?),
-        ("state_starts", TensorView::new(Dtype::I64, vec![e + 1], &ss)?),
+        (
+            "episode_starts",
+            TensorView::new(Dtype::I64, vec![e + 1], &es)?,
+        ),
+        (
+            "state_starts",
+            TensorView::new(Dtype::I64, vec![e + 1], &ss)?,
+        ),
     ];
     let mut meta = HashMap::new();
     meta.insert("config".to_string(), td.dataset.config.clone());
@@ -102,7 +123,8 @@ pub fn export_town(td: &TownData, size: usize, out: &Path) -> Result<Exported> {
     meta.insert("bev_size".to_string(), size.to_string());
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let path = out.join(format!("{}.safetensors", td.town));
-    safetensors::serialize_to_file(views, Some(meta), &path).with_context(|| format!("writing {}", path.display()))?;
+    safetensors::serialize_to_file(views, Some(meta), &path)
+        .with_context(|| format!("writing {}", path.display()))?;
     let bytes = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
     Ok(Exported {
         path,
@@ -114,8 +136,17 @@ pub fn export_town(td: &TownData, size: usize, out: &Path) -> Result<Exported> {
 }
 
 /// Collects (or reuses) the preset's data and writes every town's arrays at `size` px.
-pub fn export(preset: &Preset, size: usize, out: &Path, cache: &Cache, progress: bool) -> Result<Vec<Exported>> {
-    anyhow::ensure!(size == 64 || size == 192, "--size must be 64 or 192 (got {size})");
+pub fn export(
+    preset: &Preset,
+    size: usize,
+    out: &Path,
+    cache: &Cache,
+    progress: bool,
+) -> Result<Vec<Exported>> {
+    anyhow::ensure!(
+        size == 64 || size == 192,
+        "--size must be 64 or 192 (got {size})"
+    );
     let data = collect_data(preset, cache, None, progress)?;
     data.iter().map(|td| export_town(td, size, out)).collect()
 }

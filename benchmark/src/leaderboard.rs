@@ -71,16 +71,20 @@ pub struct KillAt {
 impl std::str::FromStr for KillAt {
     type Err = anyhow::Error;
     fn from_str(s: &str) -> Result<Self> {
-        let (st, n) = s
-            .split_once(':')
-            .with_context(|| format!("BENCHMARK_KILL_AT='{s}': expected <collect|train|eval>:<n>"))?;
+        let (st, n) = s.split_once(':').with_context(|| {
+            format!("BENCHMARK_KILL_AT='{s}': expected <collect|train|eval>:<n>")
+        })?;
         let stage = match st {
             "collect" => Stage::Collect,
             "train" => Stage::Train,
             "eval" => Stage::Eval,
-            _ => anyhow::bail!("BENCHMARK_KILL_AT='{s}': unknown stage '{st}' (collect, train or eval)"),
+            _ => anyhow::bail!(
+                "BENCHMARK_KILL_AT='{s}': unknown stage '{st}' (collect, train or eval)"
+            ),
         };
-        let after = n.parse().with_context(|| format!("BENCHMARK_KILL_AT='{s}': '{n}' is not a count"))?;
+        let after = n
+            .parse()
+            .with_context(|| format!("BENCHMARK_KILL_AT='{s}': '{n}' is not a count"))?;
         Ok(Self { stage, after })
     }
 }
@@ -97,9 +101,17 @@ pub struct Shard {
 impl std::str::FromStr for Shard {
     type Err = anyhow::Error;
     fn from_str(s: &str) -> Result<Self> {
-        let (i, n) = s.split_once('/').with_context(|| format!("--shard '{s}': expected I/N, e.g. 1/4"))?;
-        let index: usize = i.trim().parse().with_context(|| format!("--shard '{s}': I is not a number"))?;
-        let count: usize = n.trim().parse().with_context(|| format!("--shard '{s}': N is not a number"))?;
+        let (i, n) = s
+            .split_once('/')
+            .with_context(|| format!("--shard '{s}': expected I/N, e.g. 1/4"))?;
+        let index: usize = i
+            .trim()
+            .parse()
+            .with_context(|| format!("--shard '{s}': I is not a number"))?;
+        let count: usize = n
+            .trim()
+            .parse()
+            .with_context(|| format!("--shard '{s}': N is not a number"))?;
         anyhow::ensure!(count >= 1, "--shard '{s}': N must be at least 1");
         anyhow::ensure!(
             index >= 1 && index <= count,
@@ -150,7 +162,12 @@ pub fn job_list(preset: &Preset, agents: &[&str]) -> Vec<Job> {
 pub fn shard_jobs(jobs: &[Job], s: Option<Shard>) -> Vec<Job> {
     match s {
         None => jobs.to_vec(),
-        Some(s) => jobs.iter().enumerate().filter(|(i, _)| i % s.count == s.index - 1).map(|(_, j)| j.clone()).collect(),
+        Some(s) => jobs
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| i % s.count == s.index - 1)
+            .map(|(_, j)| j.clone())
+            .collect(),
     }
 }
 
@@ -196,7 +213,10 @@ impl Killer {
         self.done[i] += 1;
         if let Some(k) = self.at {
             if k.stage == stage && self.done[i] == k.after {
-                eprintln!("BENCHMARK_KILL_AT: exiting abruptly after {} computed {stage:?} unit(s)", k.after);
+                eprintln!(
+                    "BENCHMARK_KILL_AT: exiting abruptly after {} computed {stage:?} unit(s)",
+                    k.after
+                );
                 std::process::exit(137);
             }
         }
@@ -218,9 +238,11 @@ impl Bars {
         });
         let overall = multi.add(ProgressBar::new(units));
         overall.set_style(
-            ProgressStyle::with_template("overall [{bar:30}] {pos}/{len} units, {elapsed} (eta {eta})")
-                .expect("a valid template")
-                .progress_chars("=> "),
+            ProgressStyle::with_template(
+                "overall [{bar:30}] {pos}/{len} units, {elapsed} (eta {eta})",
+            )
+            .expect("a valid template")
+            .progress_chars("=> "),
         );
         Self { multi, overall }
     }
@@ -228,9 +250,11 @@ impl Bars {
     fn stage(&self, msg: String, len: u64, unit: &str) -> ProgressBar {
         let b = self.multi.add(ProgressBar::new(len));
         b.set_style(
-            ProgressStyle::with_template(&format!("{{msg}} [{{bar:30}}] {{pos}}/{{len}} {unit} ({{per_sec}}, eta {{eta}})"))
-                .expect("a valid template")
-                .progress_chars("=> "),
+            ProgressStyle::with_template(&format!(
+                "{{msg}} [{{bar:30}}] {{pos}}/{{len}} {unit} ({{per_sec}}, eta {{eta}})"
+            ))
+            .expect("a valid template")
+            .progress_chars("=> "),
         );
         b.set_message(msg);
         b
@@ -260,7 +284,12 @@ pub struct TownData {
 }
 
 /// Collects (or loads) every data town of the preset.
-fn collect_all(preset: &Preset, cache: &Cache, killer: &mut Killer, bars: &Bars) -> Result<Vec<TownData>> {
+fn collect_all(
+    preset: &Preset,
+    cache: &Cache,
+    killer: &mut Killer,
+    bars: &Bars,
+) -> Result<Vec<TownData>> {
     let data = &preset.data;
     let dir = cache.root().join("data");
     cache::clean_partials(&dir);
@@ -271,7 +300,11 @@ fn collect_all(preset: &Preset, cache: &Cache, killer: &mut Killer, bars: &Bars)
         let target = collect::step_target(town);
         let bar = match target {
             Some(t) => bars.stage(format!("collect {}", town.name), t, "steps"),
-            None => bars.stage(format!("collect {}", town.name), town.episodes.unwrap_or(0) as u64, "episodes"),
+            None => bars.stage(
+                format!("collect {}", town.name),
+                town.episodes.unwrap_or(0) as u64,
+                "episodes",
+            ),
         };
         let mut chunks: Vec<Dataset> = Vec::new();
         let mut keys = Vec::new();
@@ -337,7 +370,10 @@ fn collect_all(preset: &Preset, cache: &Cache, killer: &mut Killer, bars: &Bars)
             reused,
             made,
             if made > 0 {
-                format!(" ({made_steps} steps in {secs:.1} s, {:.0} steps/s)", made_steps as f64 / secs)
+                format!(
+                    " ({made_steps} steps in {secs:.1} s, {:.0} steps/s)",
+                    made_steps as f64 / secs
+                )
             } else {
                 String::new()
             }
@@ -354,8 +390,16 @@ fn collect_all(preset: &Preset, cache: &Cache, killer: &mut Killer, bars: &Bars)
 }
 
 /// The data (and their keys) a preset collects, without training: also used by `export`.
-pub fn collect_data(preset: &Preset, cache: &Cache, kill_at: Option<KillAt>, progress: bool) -> Result<Vec<TownData>> {
-    let mut killer = Killer { at: kill_at, done: [0; 3] };
+pub fn collect_data(
+    preset: &Preset,
+    cache: &Cache,
+    kill_at: Option<KillAt>,
+    progress: bool,
+) -> Result<Vec<TownData>> {
+    let mut killer = Killer {
+        at: kill_at,
+        done: [0; 3],
+    };
     let bars = Bars::new(progress, preset.data.towns.len() as u64);
     collect_all(preset, cache, &mut killer, &bars)
 }
@@ -406,7 +450,9 @@ impl agent_core::LearnedPolicy for Boxed {
 
 /// The observation a learned agent gets: the env's rendered BEV and measurements.
 fn observe(env: &sim::Env) -> agent_core::Observation {
-    let o = env.observation().expect("learned agents are evaluated with Scenario::bev set");
+    let o = env
+        .observation()
+        .expect("learned agents are evaluated with Scenario::bev set");
     agent_core::Observation {
         bev: o.bev.data().to_vec(),
         measurements: o.measurements.to_array().to_vec(),
@@ -424,10 +470,19 @@ fn sort_rows(rows: &mut [EpisodeRow], jobs: &[Job], preset: &Preset) {
         }
         a
     };
-    let table_of = |town: &str| if town == preset.eval.train_town.town { 0 } else { 1 };
+    let table_of = |town: &str| {
+        if town == preset.eval.train_town.town {
+            0
+        } else {
+            1
+        }
+    };
     rows.sort_by_key(|r| {
         (
-            agents.iter().position(|a| *a == r.policy).unwrap_or(usize::MAX),
+            agents
+                .iter()
+                .position(|a| *a == r.policy)
+                .unwrap_or(usize::MAX),
             table_of(&r.town),
             r.seed,
             r.route,
@@ -442,31 +497,54 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
     let agents: Vec<&str> = AGENTS.iter().map(|(n, _)| *n).collect();
     let jobs = job_list(preset, &agents);
     let mine = shard_jobs(&jobs, opts.shard);
-    let mut killer = Killer { at: opts.kill_at, done: [0; 3] };
+    let mut killer = Killer {
+        at: opts.kill_at,
+        done: [0; 3],
+    };
     // Training runs needed: (agent, training seed index).
     let mut trainings: Vec<(String, usize)> = Vec::new();
     for j in mine.iter().filter(|j| j.agent != EXPERT) {
-        let s = if preset.training.seeds == 1 { 0 } else { j.seed };
+        let s = if preset.training.seeds == 1 {
+            0
+        } else {
+            j.seed
+        };
         if !trainings.contains(&(j.agent.clone(), s)) {
             trainings.push((j.agent.clone(), s));
         }
     }
-    let units = preset.data.towns.iter().map(|t| collect::min_chunks(&preset.data, t)).sum::<usize>() + trainings.len() + mine.len();
+    let units = preset
+        .data
+        .towns
+        .iter()
+        .map(|t| collect::min_chunks(&preset.data, t))
+        .sum::<usize>()
+        + trainings.len()
+        + mine.len();
     let bars = Bars::new(opts.progress, units as u64);
     bars.log(format!(
         "preset {}: {}; {} agent(s) registered{}, {} job(s){}",
         preset.name,
         preset.description,
         agents.len(),
-        if agents.is_empty() { " (only the Expert row)".to_string() } else { format!(" ({})", agents.join(", ")) },
+        if agents.is_empty() {
+            " (only the Expert row)".to_string()
+        } else {
+            format!(" ({})", agents.join(", "))
+        },
         mine.len(),
-        opts.shard.map(|s| format!(" of {} (shard {}/{})", jobs.len(), s.index, s.count)).unwrap_or_default()
+        opts.shard
+            .map(|s| format!(" of {} (shard {}/{})", jobs.len(), s.index, s.count))
+            .unwrap_or_default()
     ));
 
     // 1. Data.
     let data = collect_all(preset, &opts.cache, &mut killer, &bars)?;
-    let train_keys: Vec<(&str, &Vec<String>)> =
-        data.iter().filter(|d| d.role == Role::Train).map(|d| (d.town.as_str(), &d.chunk_keys)).collect();
+    let train_keys: Vec<(&str, &Vec<String>)> = data
+        .iter()
+        .filter(|d| d.role == Role::Train)
+        .map(|d| (d.town.as_str(), &d.chunk_keys))
+        .collect();
 
     // 2. Training.
     let train_dir = opts.cache.root().join("train");
@@ -474,7 +552,10 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
     let mut source: Option<DatasetSource> = None;
     let mut trained: Vec<((String, usize), PathBuf, String)> = Vec::new();
     for (agent, s) in &trainings {
-        let (_, factory) = AGENTS.iter().find(|(n, _)| n == agent).expect("a registered agent");
+        let (_, factory) = AGENTS
+            .iter()
+            .find(|(n, _)| n == agent)
+            .expect("a registered agent");
         let table = preset.agent_table(agent);
         let algo = factory(&table).with_context(|| format!("configuring agent '{agent}'"))?;
         let key = cache::key(
@@ -508,17 +589,24 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
                 .with_context(|| format!("training agent '{agent}' (seed {s})"))?;
             cache::write_dir_atomic(&dir, |tmp| {
                 out.policy.save(tmp)?;
-                std::fs::write(tmp.join("metrics.json"), serde_json::to_string_pretty(&out.metrics)?)?;
+                std::fs::write(
+                    tmp.join("metrics.json"),
+                    serde_json::to_string_pretty(&out.metrics)?,
+                )?;
                 let mut h = String::new();
                 for (step, m) in &out.history {
-                    h += &serde_json::to_string(&serde_json::json!({ "step": step, "metrics": m }))?;
+                    h +=
+                        &serde_json::to_string(&serde_json::json!({ "step": step, "metrics": m }))?;
                     h.push('\n');
                 }
                 std::fs::write(tmp.join("history.jsonl"), h)?;
                 Ok(())
             })?;
             bar.finish_and_clear();
-            bars.log(format!("train {agent} seed {s}: {:.1} s", t0.elapsed().as_secs_f64()));
+            bars.log(format!(
+                "train {agent} seed {s}: {:.1} s",
+                t0.elapsed().as_secs_f64()
+            ));
             killer.finished(Stage::Train);
         }
         bars.overall.inc(1);
@@ -537,7 +625,10 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         eval::town_routes(&towns[0], Some(preset.eval.train_town.routes))?,
         eval::town_routes(&towns[1], Some(preset.eval.test_town.routes))?,
     ];
-    let graphs = [Arc::new(towns[0].graph.clone()), Arc::new(towns[1].graph.clone())];
+    let graphs = [
+        Arc::new(towns[0].graph.clone()),
+        Arc::new(towns[1].graph.clone()),
+    ];
     let threads = (preset.eval.threads > 0).then_some(preset.eval.threads);
     let mut rows = Vec::new();
     for job in &mine {
@@ -546,8 +637,15 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         let (train_key, train_dir) = if job.agent == EXPERT {
             ("expert".to_string(), None)
         } else {
-            let s = if preset.training.seeds == 1 { 0 } else { job.seed };
-            let t = trained.iter().find(|t| t.0 == (job.agent.clone(), s)).expect("trained above");
+            let s = if preset.training.seeds == 1 {
+                0
+            } else {
+                job.seed
+            };
+            let t = trained
+                .iter()
+                .find(|t| t.0 == (job.agent.clone(), s))
+                .expect("trained above");
             (t.2.clone(), Some(t.1.clone()))
         };
         let key = cache::key(
@@ -557,10 +655,15 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
                 "town": eval_town(preset, job.table), "seed": job.seed, "bev_size": preset.bev_size,
             }),
         );
-        let path = opts.cache.path("eval", &format!("{}-{:?}-s{}-{key}.jsonl", job.agent, job.table, job.seed));
+        let path = opts.cache.path(
+            "eval",
+            &format!("{}-{:?}-s{}-{key}.jsonl", job.agent, job.table, job.seed),
+        );
         let job_rows = if opts.cache.hit(&path) {
-            let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-            eval::read_jsonl(&text).with_context(|| format!("cached evaluation {}", path.display()))?
+            let text = std::fs::read_to_string(&path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            eval::read_jsonl(&text)
+                .with_context(|| format!("cached evaluation {}", path.display()))?
         } else {
             let bar = bars.stage(
                 format!("eval {} table {:?} seed {}", job.agent, job.table, job.seed),
@@ -570,20 +673,37 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
             let rows = match &train_dir {
                 None => eval::run_grid(graphs[ti].clone(), &routes[ti], &cfg, threads, &bar)?,
                 Some(dir) => {
-                    let (_, factory) = AGENTS.iter().find(|(n, _)| *n == job.agent).expect("registered");
+                    let (_, factory) = AGENTS
+                        .iter()
+                        .find(|(n, _)| *n == job.agent)
+                        .expect("registered");
                     let algo = factory(&preset.agent_table(&job.agent))?;
                     // `Algorithm` is not `Sync`, so the checkpoints (one fresh copy per
                     // episode, as registry policies are made fresh) are loaded here and
                     // handed out to the episode threads.
                     let loaded = (0..routes[ti].len())
-                        .map(|_| algo.load(dir).with_context(|| format!("loading {}", dir.display())))
+                        .map(|_| {
+                            algo.load(dir)
+                                .with_context(|| format!("loading {}", dir.display()))
+                        })
                         .collect::<Result<Vec<_>>>()?;
                     let pool = std::sync::Mutex::new(loaded);
                     let make = || -> Result<Box<dyn sim::policy::Policy>> {
-                        let p = pool.lock().expect("not poisoned").pop().context("one checkpoint per episode")?;
+                        let p = pool
+                            .lock()
+                            .expect("not poisoned")
+                            .pop()
+                            .context("one checkpoint per episode")?;
                         Ok(Box::new(agent_core::SimPolicy::new(Boxed(p), observe)))
                     };
-                    eval::run_grid_with(graphs[ti].clone(), &routes[ti], &cfg, threads, &bar, &make)?
+                    eval::run_grid_with(
+                        graphs[ti].clone(),
+                        &routes[ti],
+                        &cfg,
+                        threads,
+                        &bar,
+                        &make,
+                    )?
                 }
             };
             let mut buf = Vec::new();
@@ -629,7 +749,8 @@ pub fn git_revision() -> String {
     };
     match run(&["rev-parse", "HEAD"]) {
         Some(rev) => {
-            let dirty = run(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+            let dirty = run(&["status", "--porcelain", "--untracked-files=no"])
+                .is_some_and(|s| !s.is_empty());
             format!("{rev}{}", if dirty { "-dirty" } else { "" })
         }
         None => "unknown".into(),
@@ -638,7 +759,15 @@ pub fn git_revision() -> String {
 
 /// Writes rows as CSV (fixed leading columns, then the rest in key order).
 pub fn rows_csv(rows: &[EpisodeRow]) -> Result<String> {
-    let lead = ["policy", "town", "route", "route_name", "weather", "seed", "episode_seed"];
+    let lead = [
+        "policy",
+        "town",
+        "route",
+        "route_name",
+        "weather",
+        "seed",
+        "episode_seed",
+    ];
     let mut cols: Vec<String> = lead.iter().map(|s| s.to_string()).collect();
     let values: Vec<serde_json::Map<String, serde_json::Value>> = rows
         .iter()
@@ -687,7 +816,9 @@ pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job]) -> Str
             t.town,
             t.weathers,
             t.routes,
-            t.max_steps.map(|m| format!(" capped at {m} steps")).unwrap_or_default(),
+            t.max_steps
+                .map(|m| format!(" capped at {m} steps"))
+                .unwrap_or_default(),
             preset.eval.seeds,
             if paper_table == 0 { "Town03" } else { "Town05" }
         ),
@@ -699,25 +830,48 @@ pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job]) -> Str
          \"(paper)\" columns are HsO-VP's Tables I and II.\n\n",
         preset.name, preset.description, preset.bev_size
     );
-    s += &tables::markdown_table(&spec("Table I", t1, 0, "training town, training weathers"), rows, &policies);
+    s += &tables::markdown_table(
+        &spec("Table I", t1, 0, "training town, training weathers"),
+        rows,
+        &policies,
+    );
     s.push('\n');
-    s += &tables::markdown_table(&spec("Table II", t2, 1, "unseen town, unseen weathers"), rows, &policies);
+    s += &tables::markdown_table(
+        &spec("Table II", t2, 1, "unseen town, unseen weathers"),
+        rows,
+        &policies,
+    );
     s.push('\n');
     s += tables::NOTE;
     s
 }
 
-fn write_results(out: &Path, preset: &Preset, rows: &[EpisodeRow], info: &PartInfo, tables: bool) -> Result<()> {
+fn write_results(
+    out: &Path,
+    preset: &Preset,
+    rows: &[EpisodeRow],
+    info: &PartInfo,
+    tables: bool,
+) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let mut buf = Vec::new();
     eval::write_jsonl(rows, &mut buf)?;
     cache::write_atomic(&out.join("runs.jsonl"), &buf)?;
     cache::write_atomic(&out.join("runs.csv"), rows_csv(rows)?.as_bytes())?;
     cache::write_atomic(&out.join("config.toml"), preset.to_toml().as_bytes())?;
-    cache::write_atomic(&out.join("revision.txt"), format!("{}\n", git_revision()).as_bytes())?;
-    cache::write_atomic(&out.join("part.json"), serde_json::to_string_pretty(info)?.as_bytes())?;
+    cache::write_atomic(
+        &out.join("revision.txt"),
+        format!("{}\n", git_revision()).as_bytes(),
+    )?;
+    cache::write_atomic(
+        &out.join("part.json"),
+        serde_json::to_string_pretty(info)?.as_bytes(),
+    )?;
     if tables {
-        cache::write_atomic(&out.join("leaderboard.md"), leaderboard_md(preset, rows, &info.jobs).as_bytes())?;
+        cache::write_atomic(
+            &out.join("leaderboard.md"),
+            leaderboard_md(preset, rows, &info.jobs).as_bytes(),
+        )?;
     }
     Ok(())
 }
@@ -730,7 +884,12 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
     let mut rows: Vec<EpisodeRow> = Vec::new();
     for dir in parts {
         let p: PartInfo = serde_json::from_str(
-            &std::fs::read_to_string(dir.join("part.json")).with_context(|| format!("merge: {} has no part.json (not a benchmark output folder)", dir.display()))?,
+            &std::fs::read_to_string(dir.join("part.json")).with_context(|| {
+                format!(
+                    "merge: {} has no part.json (not a benchmark output folder)",
+                    dir.display()
+                )
+            })?,
         )
         .with_context(|| format!("merge: {}/part.json", dir.display()))?;
         if let Some(first) = &info {
@@ -741,8 +900,12 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
                 parts[0].display()
             );
         }
-        let text = std::fs::read_to_string(dir.join("runs.jsonl")).with_context(|| format!("merge: reading {}/runs.jsonl", dir.display()))?;
-        rows.extend(eval::read_jsonl(&text).with_context(|| format!("merge: {}/runs.jsonl", dir.display()))?);
+        let text = std::fs::read_to_string(dir.join("runs.jsonl"))
+            .with_context(|| format!("merge: reading {}/runs.jsonl", dir.display()))?;
+        rows.extend(
+            eval::read_jsonl(&text)
+                .with_context(|| format!("merge: {}/runs.jsonl", dir.display()))?,
+        );
         info.get_or_insert(p);
     }
     let info = info.expect("at least one part");
@@ -751,16 +914,31 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
     let mut expected: Vec<(String, String, u64, usize)> = Vec::new();
     for j in &info.jobs {
         let t = eval_town(&preset, j.table);
-        let n = if j.table == Table::I { info.routes.0 } else { info.routes.1 };
+        let n = if j.table == Table::I {
+            info.routes.0
+        } else {
+            info.routes.1
+        };
         for r in 0..n {
-            expected.push((j.agent.clone(), t.town.clone(), sim::rng::EVAL_SEED_BASE + j.seed as u64, r));
+            expected.push((
+                j.agent.clone(),
+                t.town.clone(),
+                sim::rng::EVAL_SEED_BASE + j.seed as u64,
+                r,
+            ));
         }
     }
     let mut seen: Vec<(String, String, u64, usize)> = Vec::new();
     for r in &rows {
         let k = (r.policy.clone(), r.town.clone(), r.seed, r.route);
-        anyhow::ensure!(expected.contains(&k), "merge: unexpected row {k:?} (not in the job list)");
-        anyhow::ensure!(!seen.contains(&k), "merge: duplicate row {k:?} (a shard given twice?)");
+        anyhow::ensure!(
+            expected.contains(&k),
+            "merge: unexpected row {k:?} (not in the job list)"
+        );
+        anyhow::ensure!(
+            !seen.contains(&k),
+            "merge: duplicate row {k:?} (a shard given twice?)"
+        );
         seen.push(k);
     }
     let missing: Vec<_> = expected.iter().filter(|k| !seen.contains(k)).collect();
@@ -771,7 +949,10 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
         missing[0]
     );
     sort_rows(&mut rows, &info.jobs, &preset);
-    let merged = PartInfo { shard: None, ..info };
+    let merged = PartInfo {
+        shard: None,
+        ..info
+    };
     write_results(out, &preset, &rows, &merged, true)?;
     Ok(rows)
 }

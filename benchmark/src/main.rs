@@ -314,7 +314,12 @@ fn run(cli: Cli) -> Result<()> {
                 }
             };
             let rows = leaderboard::merge(&dirs, &out)?;
-            eprintln!("merged {} rows from {} part(s) into {}", rows.len(), dirs.len(), out.display());
+            eprintln!(
+                "merged {} rows from {} part(s) into {}",
+                rows.len(),
+                dirs.len(),
+                out.display()
+            );
             Ok(())
         }
         Some(Command::Towns) => towns(),

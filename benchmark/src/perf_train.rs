@@ -80,7 +80,10 @@ pub fn mlp_head_updates_per_sec(batch: usize, steps: usize, seed: u64) -> Result
 
 /// Runs the measurements.
 pub fn perf_train(args: &PerfTrainArgs) -> Result<PerfTrainReport> {
-    let config = EncoderConfig { size: args.size, ..Default::default() };
+    let config = EncoderConfig {
+        size: args.size,
+        ..Default::default()
+    };
     let encoder = encoder_train_throughput(&config, args.batch, 5, args.steps, args.seed)?;
     let mut updates_per_sec = BTreeMap::new();
     updates_per_sec.insert(

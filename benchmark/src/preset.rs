@@ -199,7 +199,8 @@ impl Preset {
     /// Parses preset text; `file` names it in errors (an unknown key names the key and file).
     pub fn parse(text: &str, file: &str) -> Result<Self> {
         let p: Preset = toml::from_str(text).map_err(|e| anyhow::anyhow!("{file}: {e}"))?;
-        p.validate().with_context(|| format!("{file}: invalid preset"))?;
+        p.validate()
+            .with_context(|| format!("{file}: invalid preset"))?;
         Ok(p)
     }
 
@@ -208,7 +209,11 @@ impl Preset {
         let (_, text) = PRESETS.iter().find(|(n, _)| *n == name).ok_or_else(|| {
             anyhow::anyhow!(
                 "unknown preset '{name}'; the presets are: {} (or give --preset-file PATH)",
-                PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+                PRESETS
+                    .iter()
+                    .map(|(n, _)| *n)
+                    .collect::<Vec<_>>()
+                    .join(", ")
             )
         })?;
         Self::parse(text, &format!("benchmark/presets/{name}.toml"))
@@ -241,13 +246,22 @@ impl Preset {
     pub fn validate(&self) -> Result<()> {
         anyhow::ensure!(self.bev_size >= 16, "bev_size must be at least 16 px");
         let d = &self.data;
-        anyhow::ensure!(d.episodes_per_chunk >= 1, "data.episodes_per_chunk must be ≥ 1");
-        anyhow::ensure!(d.max_episode_steps >= 1, "data.max_episode_steps must be ≥ 1");
+        anyhow::ensure!(
+            d.episodes_per_chunk >= 1,
+            "data.episodes_per_chunk must be ≥ 1"
+        );
+        anyhow::ensure!(
+            d.max_episode_steps >= 1,
+            "data.max_episode_steps must be ≥ 1"
+        );
         anyhow::ensure!(
             d.route_min_m > 0.0 && d.route_min_m < d.route_max_m,
             "data.route_min_m must be positive and below data.route_max_m"
         );
-        anyhow::ensure!(d.seed_base >= 1, "data.seed_base must be ≥ 1 (data seeds are 1..=DATA_SEED_MAX)");
+        anyhow::ensure!(
+            d.seed_base >= 1,
+            "data.seed_base must be ≥ 1 (data seeds are 1..=DATA_SEED_MAX)"
+        );
         let mut seen = Vec::new();
         for t in &d.towns {
             anyhow::ensure!(
@@ -256,13 +270,25 @@ impl Preset {
                 t.name,
                 sim::map::town::EMBEDDED_TOWNS.join(", ")
             );
-            anyhow::ensure!(!seen.contains(&&t.name), "data.towns: town '{}' twice", t.name);
+            anyhow::ensure!(
+                !seen.contains(&&t.name),
+                "data.towns: town '{}' twice",
+                t.name
+            );
             seen.push(&t.name);
-            t.weather_set().with_context(|| format!("data.towns '{}'", t.name))?;
+            t.weather_set()
+                .with_context(|| format!("data.towns '{}'", t.name))?;
             match (t.hours, t.episodes) {
-                (Some(h), None) => anyhow::ensure!(h > 0.0, "data.towns '{}': hours must be positive", t.name),
-                (None, Some(n)) => anyhow::ensure!(n > 0, "data.towns '{}': episodes must be positive", t.name),
-                _ => anyhow::bail!("data.towns '{}': give exactly one of `hours` or `episodes`", t.name),
+                (Some(h), None) => {
+                    anyhow::ensure!(h > 0.0, "data.towns '{}': hours must be positive", t.name)
+                }
+                (None, Some(n)) => {
+                    anyhow::ensure!(n > 0, "data.towns '{}': episodes must be positive", t.name)
+                }
+                _ => anyhow::bail!(
+                    "data.towns '{}': give exactly one of `hours` or `episodes`",
+                    t.name
+                ),
             }
         }
         anyhow::ensure!(
@@ -275,8 +301,11 @@ impl Preset {
             "training.seeds must be 1 or eval.seeds ({})",
             self.eval.seeds
         );
-        for (key, e) in [("eval.train_town", &self.eval.train_town), ("eval.test_town", &self.eval.test_town)] {
-            let town = sim::map::town::load_embedded(&e.town).with_context(|| format!("{key}"))?;
+        for (key, e) in [
+            ("eval.train_town", &self.eval.train_town),
+            ("eval.test_town", &self.eval.test_town),
+        ] {
+            let town = sim::map::town::load_embedded(&e.town).with_context(|| key.to_string())?;
             anyhow::ensure!(
                 e.routes >= 1 && e.routes <= town.routes.len(),
                 "{key}: routes must be 1..={} for '{}'",
@@ -305,10 +334,12 @@ mod tests {
 
     #[test]
     fn unknown_keys_are_rejected_with_key_and_file() {
-        let text = include_str!("../presets/smoke.toml").replace("[data.noise]", "[data.noise]\nsteer_share = 0.1");
+        let text = include_str!("../presets/smoke.toml")
+            .replace("[data.noise]", "[data.noise]\nsteer_share = 0.1");
         let e = format!("{:#}", Preset::parse(&text, "my.toml").unwrap_err());
         assert!(e.contains("my.toml") && e.contains("steer_share"), "{e}");
-        let text = include_str!("../presets/smoke.toml").replace("bev_size = 64", "bev_size = 64\nbev_sise = 3");
+        let text = include_str!("../presets/smoke.toml")
+            .replace("bev_size = 64", "bev_size = 64\nbev_sise = 3");
         let e = format!("{:#}", Preset::parse(&text, "other.toml").unwrap_err());
         assert!(e.contains("other.toml") && e.contains("bev_sise"), "{e}");
     }

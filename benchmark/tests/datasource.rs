@@ -39,15 +39,29 @@ fn windows_and_transitions_follow_the_contract() {
     let b = collect_episode(&graph, &cfg, 1).unwrap();
     assert_eq!(a.states.len(), a.steps.len() + 1);
     // Lengths 25 (terminal), 10 (= c: one window), 7 (< c: none), 12 (timeout).
-    let eps = vec![cut(&a, 25, true), cut(&b, 10, false), cut(&a, 7, false), cut(&b, 12, false)];
+    let eps = vec![
+        cut(&a, 25, true),
+        cut(&b, 10, false),
+        cut(&a, 7, false),
+        cut(&b, 12, false),
+    ];
     let size = 32;
     let src = DatasetSource::new(
-        vec![(graph.clone(), Dataset { config: "{}".into(), episodes: eps.clone() })],
+        vec![(
+            graph.clone(),
+            Dataset {
+                config: "{}".into(),
+                episodes: eps.clone(),
+            },
+        )],
         BevConfig::new(size),
     );
     // The reference: every state rendered up front into an InMemoryDataset.
     let spec = DataSpec {
-        state: StateKind::Bev { channels: CHANNELS, size },
+        state: StateKind::Bev {
+            channels: CHANNELS,
+            size,
+        },
         measurement_dim: MEASUREMENT_DIM,
     };
     assert_eq!(src.spec(), spec);
@@ -59,7 +73,8 @@ fn windows_and_transitions_follow_the_contract() {
             for k in 0..e.states.len() {
                 let o = e.render(k, &mut renderer);
                 obs.bev.extend_from_slice(o.bev.data());
-                obs.measurements.extend_from_slice(&o.measurements.to_array());
+                obs.measurements
+                    .extend_from_slice(&o.measurements.to_array());
             }
             let last = e.steps.last().unwrap();
             agent_core::Episode {
@@ -87,7 +102,10 @@ fn windows_and_transitions_follow_the_contract() {
 
     for c in [1, 3, 10, 12] {
         // Windows per episode: max(0, T − c + 1).
-        let expect: usize = [25usize, 10, 7, 12].iter().map(|&n| (n + 1).saturating_sub(c)).sum();
+        let expect: usize = [25usize, 10, 7, 12]
+            .iter()
+            .map(|&n| (n + 1).saturating_sub(c))
+            .sum();
         assert_eq!(src.num_windows(c), expect, "c = {c}");
         assert_eq!(src.num_windows(c), mem.num_windows(c), "c = {c}");
         let idx: Vec<usize> = (0..src.num_windows(c)).collect();
@@ -95,7 +113,10 @@ fn windows_and_transitions_follow_the_contract() {
         // No window crosses an episode end.
         for &j in &idx {
             let (e, t0) = src.window_at(j, c);
-            assert!(t0 + c <= src.episode(e).steps.len(), "window {j} of c = {c} crosses the end of episode {e}");
+            assert!(
+                t0 + c <= src.episode(e).steps.len(),
+                "window {j} of c = {c} crosses the end of episode {e}"
+            );
         }
     }
     // c = 10: episode 1 (10 steps) gives exactly one window, episode 2 (7 steps) none.

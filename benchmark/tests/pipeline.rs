@@ -76,13 +76,21 @@ fn smoke_equals_the_committed_rows_and_writes_every_output() {
     assert!(ours.lines().count() >= 12);
     assert!(!ours.contains("/tmp") && !ours.contains("secs"));
     let md = read(&out.join("leaderboard.md"));
-    for s in ["Table I", "Table II", "| Expert |", "78.7 ± 1.1", "85.5 ± 2.6", "What differs from CARLA"] {
+    for s in [
+        "Table I",
+        "Table II",
+        "| Expert |",
+        "78.7 ± 1.1",
+        "85.5 ± 2.6",
+        "What differs from CARLA",
+    ] {
         assert!(md.contains(s), "leaderboard.md lacks '{s}'");
     }
     let csv = read(&out.join("runs.csv"));
     assert!(csv.starts_with("policy,town,route,route_name,weather,seed,episode_seed,"));
     assert_eq!(csv.lines().count(), ours.lines().count() + 1);
-    let cfg = benchmark::preset::Preset::parse(&read(&out.join("config.toml")), "config.toml").unwrap();
+    let cfg =
+        benchmark::preset::Preset::parse(&read(&out.join("config.toml")), "config.toml").unwrap();
     assert_eq!(cfg, benchmark::preset::Preset::named("smoke").unwrap());
     assert!(!read(&out.join("revision.txt")).trim().is_empty());
 }
@@ -94,31 +102,62 @@ fn killed_runs_resume_to_the_same_rows() {
     let (cache, out) = (d.join("cache"), d.join("out"));
     // Killed after the first dataset chunk.
     let o = smoke(&cache, &out, &[], Some("collect:1"));
-    assert_eq!(o.status.code(), Some(137), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        o.status.code(),
+        Some(137),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     // A partial file of a killed writer beside the finished chunk is never read as data.
     let data = cache.join("data");
-    let chunk = std::fs::read_dir(&data).unwrap().flatten().next().unwrap().path();
+    let chunk = std::fs::read_dir(&data)
+        .unwrap()
+        .flatten()
+        .next()
+        .unwrap()
+        .path();
     let bytes = std::fs::read(&chunk).unwrap();
     let stale = data.join("hamlet-0001-0000000000000000.drvsimds.partial-4000000000");
     std::fs::write(&stale, &bytes[..bytes.len() / 2]).unwrap();
     if !benchmark::agents::AGENTS.is_empty() {
         let o = smoke(&cache, &out, &[], Some("train:1"));
-        assert_eq!(o.status.code(), Some(137), "{}", String::from_utf8_lossy(&o.stderr));
+        assert_eq!(
+            o.status.code(),
+            Some(137),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
     } else {
         eprintln!("no agent registered: the kill-during-training case is skipped");
     }
     // Killed after the first, then the second, evaluation job.
     let o = smoke(&cache, &out, &[], Some("eval:1"));
-    assert_eq!(o.status.code(), Some(137), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        o.status.code(),
+        Some(137),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let o = smoke(&cache, &out, &[], Some("eval:2"));
-    assert_eq!(o.status.code(), Some(137), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        o.status.code(),
+        Some(137),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let err = ok(&smoke(&cache, &out, &[], None));
     assert!(err.contains("computed 0 chunk(s)"), "{err}");
     assert!(!stale.exists(), "the stale partial file is cleaned up");
-    assert_eq!(read(&out.join("runs.jsonl")), read(&reference_out.join("runs.jsonl")));
+    assert_eq!(
+        read(&out.join("runs.jsonl")),
+        read(&reference_out.join("runs.jsonl"))
+    );
     // The last run only evaluated what the killed ones had not finished (1, then 2 more).
     let jobs = 2 * 3 * (1 + benchmark::agents::AGENTS.len());
-    assert!(err.contains(&format!("{} evaluation job(s)", jobs - 3)), "{err}");
+    assert!(
+        err.contains(&format!("{} evaluation job(s)", jobs - 3)),
+        "{err}"
+    );
 }
 
 #[test]
@@ -127,15 +166,36 @@ fn shards_merge_to_the_single_run() {
     let d = tmp("shard");
     let parts: Vec<PathBuf> = (1..=2).map(|i| d.join(format!("part{i}"))).collect();
     for (i, p) in parts.iter().enumerate() {
-        ok(&smoke(cache, p, &["--shard", &format!("{}/2", i + 1)], None));
-        assert!(!p.join("leaderboard.md").exists(), "a shard writes rows, not tables");
+        ok(&smoke(
+            cache,
+            p,
+            &["--shard", &format!("{}/2", i + 1)],
+            None,
+        ));
+        assert!(
+            !p.join("leaderboard.md").exists(),
+            "a shard writes rows, not tables"
+        );
     }
     let merged = d.join("merged");
-    let (p1, p2, m) = (parts[0].to_str().unwrap(), parts[1].to_str().unwrap(), merged.to_str().unwrap());
+    let (p1, p2, m) = (
+        parts[0].to_str().unwrap(),
+        parts[1].to_str().unwrap(),
+        merged.to_str().unwrap(),
+    );
     ok(&bench(&["merge", p1, p2, "--into", m], None));
-    assert_eq!(read(&merged.join("runs.jsonl")), read(&reference_out.join("runs.jsonl")));
-    assert_eq!(read(&merged.join("leaderboard.md")), read(&reference_out.join("leaderboard.md")));
-    assert_eq!(read(&merged.join("runs.csv")), read(&reference_out.join("runs.csv")));
+    assert_eq!(
+        read(&merged.join("runs.jsonl")),
+        read(&reference_out.join("runs.jsonl"))
+    );
+    assert_eq!(
+        read(&merged.join("leaderboard.md")),
+        read(&reference_out.join("leaderboard.md"))
+    );
+    assert_eq!(
+        read(&merged.join("runs.csv")),
+        read(&reference_out.join("runs.csv"))
+    );
     let e = failed(&bench(&["merge", p1, p1, p2, "--into", m], None));
     assert!(e.contains("duplicate row"), "{e}");
     let e = failed(&bench(&["merge", p1, "--into", m], None));
@@ -152,12 +212,20 @@ fn shards_merge_to_the_single_run() {
 fn damaged_dataset_files_get_their_own_errors() {
     let (cache, _) = reference();
     let cases: [(&str, fn(&mut Vec<u8>), &str); 3] = [
-        ("corrupt", |b| {
-            let m = b.len() / 2;
-            b[m] ^= 0x40
-        }, "corrupt: checksum"),
+        (
+            "corrupt",
+            |b| {
+                let m = b.len() / 2;
+                b[m] ^= 0x40
+            },
+            "corrupt: checksum",
+        ),
         ("truncated", |b| b.truncate(b.len() * 2 / 3), "truncated"),
-        ("version", |b| b[8..12].copy_from_slice(&(sim::dataset::FORMAT_VERSION + 1).to_le_bytes()), "format version"),
+        (
+            "version",
+            |b| b[8..12].copy_from_slice(&(sim::dataset::FORMAT_VERSION + 1).to_le_bytes()),
+            "format version",
+        ),
     ];
     for (name, damage, expect) in cases {
         let d = tmp(&format!("damaged-{name}"));
@@ -177,7 +245,10 @@ fn damaged_dataset_files_get_their_own_errors() {
         std::fs::write(&victim, bytes).unwrap();
         let e = failed(&smoke(&d.join("cache"), &d.join("out"), &[], None));
         assert!(e.contains(expect), "{name}: {e}");
-        assert!(e.contains(&victim.file_name().unwrap().to_string_lossy().to_string()), "{name}: the file is named: {e}");
+        assert!(
+            e.contains(&victim.file_name().unwrap().to_string_lossy().to_string()),
+            "{name}: the file is named: {e}"
+        );
         assert!(e.contains("delete the file"), "{name}: {e}");
     }
 }
@@ -188,10 +259,21 @@ fn bad_presets_are_refused() {
     let text = include_str!("../presets/smoke.toml").replace("[eval]", "[eval]\nseedz = 3");
     let f = d.join("mine.toml");
     std::fs::write(&f, text).unwrap();
-    let e = failed(&bench(&["--preset-file", f.to_str().unwrap(), "--cache-dir", d.to_str().unwrap()], None));
+    let e = failed(&bench(
+        &[
+            "--preset-file",
+            f.to_str().unwrap(),
+            "--cache-dir",
+            d.to_str().unwrap(),
+        ],
+        None,
+    ));
     assert!(e.contains("seedz") && e.contains("mine.toml"), "{e}");
     let e = failed(&bench(&["--preset", "nope"], None));
-    assert!(e.contains("unknown preset 'nope'") && e.contains("smoke"), "{e}");
+    assert!(
+        e.contains("unknown preset 'nope'") && e.contains("smoke"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -199,13 +281,30 @@ fn export_writes_arrays_python_can_read() {
     let (cache, _) = reference();
     let d = tmp("export");
     let (c, o) = (cache.to_str().unwrap(), d.join("arrays"));
-    ok(&bench(&["export", "--preset", "smoke", "--size", "64", "--out", o.to_str().unwrap(), "--cache-dir", c], None));
+    ok(&bench(
+        &[
+            "export",
+            "--preset",
+            "smoke",
+            "--size",
+            "64",
+            "--out",
+            o.to_str().unwrap(),
+            "--cache-dir",
+            c,
+        ],
+        None,
+    ));
     for town in ["hamlet", "downtown"] {
         let bytes = std::fs::read(o.join(format!("{town}.safetensors"))).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
         let shape = |n: &str| st.tensor(n).unwrap().shape().to_vec();
         let starts = st.tensor("episode_starts").unwrap();
-        let starts: Vec<i64> = starts.data().chunks(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect();
+        let starts: Vec<i64> = starts
+            .data()
+            .chunks(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+            .collect();
         let (e, n) = (starts.len() - 1, *starts.last().unwrap() as usize);
         assert_eq!(e, 4, "{town}: the smoke preset's 4 episodes");
         assert_eq!(shape("bev"), vec![n + e, 15, 64, 64]);
@@ -216,6 +315,31 @@ fn export_writes_arrays_python_can_read() {
         assert_eq!(shape("timeouts"), vec![n]);
         assert_eq!(shape("state_starts"), vec![e + 1]);
     }
-    let e = failed(&bench(&["export", "--preset", "smoke", "--size", "100", "--out", "x", "--cache-dir", c], None));
+    let e = failed(&bench(
+        &[
+            "export",
+            "--preset",
+            "smoke",
+            "--size",
+            "100",
+            "--out",
+            "x",
+            "--cache-dir",
+            c,
+        ],
+        None,
+    ));
     assert!(e.contains("64 or 192"), "{e}");
+}
+
+#[test]
+fn the_readme_shows_the_python_that_ci_runs() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let readme = read(&root.join("README.md"));
+    let snippet = read(&root.join("benchmark/python/read_export.py"));
+    assert!(
+        readme.contains(&snippet),
+        "README.md must quote benchmark/python/read_export.py verbatim"
+    );
+    assert!(read(&root.join(".ci/run")).contains("benchmark/python/read_export.py"));
 }
