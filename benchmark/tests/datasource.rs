@@ -120,7 +120,8 @@ fn windows_and_transitions_follow_the_contract() {
         }
     }
     // c = 10: episode 1 (10 steps) gives exactly one window, episode 2 (7 steps) none.
-    assert_eq!(src.num_windows(10), 16 + 1 + 0 + 3);
+    // 16 + 1 + 0 + 3 windows.
+    assert_eq!(src.num_windows(10), 20);
     assert_eq!(src.window_at(16, 10), (1, 0));
     assert_eq!(src.window_at(17, 10), (3, 0));
     // Window 15 ends with the terminal step of episode 0: its flag is set, its next state is

@@ -211,7 +211,8 @@ fn shards_merge_to_the_single_run() {
 #[test]
 fn damaged_dataset_files_get_their_own_errors() {
     let (cache, _) = reference();
-    let cases: [(&str, fn(&mut Vec<u8>), &str); 3] = [
+    type Damage = fn(&mut Vec<u8>);
+    let cases: [(&str, Damage, &str); 3] = [
         (
             "corrupt",
             |b| {
