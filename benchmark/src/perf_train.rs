@@ -1,10 +1,11 @@
 //! `perf train`: training throughput of the learning stack.
 //!
 //! Prints the BEV encoder's training step rate (u8 batch → tokens, forward, backward, Adam;
-//! see `agent_core::encoder`) and, per agent, updates per second. Until the agent crates are
-//! registered, `updates_per_sec` holds one generic entry, `mlp_head_on_features`: a 256 → 256
-//! → 256 → 2 tanh MLP trained with MSE + Adam on cached 256-d features at the same batch size
-//! (the cost floor of a flat agent's actor update in the `default` preset).
+//! see `agent_core::encoder`) and, per agent (`bc`, `marwil`, `cql`, `iql`), updates per
+//! second: the agent's own `update` with its default config (networks, losses, every
+//! optimiser and target update) on batches of `--batch` cached 256-d features, batch sampling
+//! included, the `default` preset's setting. `mlp_head_on_features` (a 256 → 256 → 256 → 2
+//! tanh MLP with MSE + Adam) stays as the cost floor of one actor update.
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -53,7 +54,7 @@ pub struct PerfTrainReport {
     pub threads: usize,
     /// `CANDLE_NUM_THREADS` (candle's elementwise barrier pool).
     pub candle_num_threads: String,
-    /// Updates per second, per agent (a generic MLP update until agents are registered).
+    /// Updates per second, per agent, on cached features (plus the MLP floor).
     pub updates_per_sec: BTreeMap<String, f64>,
 }
 
@@ -78,11 +79,32 @@ pub fn mlp_head_updates_per_sec(batch: usize, steps: usize, seed: u64) -> Result
     Ok(steps as f64 / t0.elapsed().as_secs_f64())
 }
 
+/// Updates per second of each flat agent (default config) on a synthetic 256-d feature set.
+pub fn agent_updates_per_sec(batch: usize, steps: usize, seed: u64) -> Result<BTreeMap<String, f64>> {
+    let data = agent_core::testing::features_task(256).dataset(seed, 8, 500);
+    let mut out = BTreeMap::new();
+    let mut time = |name: &str, learner: &mut dyn agent_core::Learner| -> Result<()> {
+        let mut r = agent_rng(seed ^ 3);
+        let ups = agent_core::updates_per_sec(learner, &data, &mut r, batch, 10, steps)?;
+        out.insert(name.to_string(), ups);
+        Ok(())
+    };
+    let bc = agent_bc::BcConfig { batch, ..Default::default() };
+    time("bc", &mut agent_bc::BcLearner::new(&bc, &data, seed)?)?;
+    let marwil = agent_marwil::MarwilConfig { batch, ..Default::default() };
+    time("marwil", &mut agent_marwil::MarwilLearner::new(&marwil, &data, seed)?)?;
+    let cql = agent_cql::CqlConfig { batch, ..Default::default() };
+    time("cql", &mut agent_cql::CqlLearner::new(&cql, &data, seed)?)?;
+    let iql = agent_iql::IqlConfig { batch, ..Default::default() };
+    time("iql", &mut agent_iql::IqlLearner::new(&iql, &data, seed)?)?;
+    Ok(out)
+}
+
 /// Runs the measurements.
 pub fn perf_train(args: &PerfTrainArgs) -> Result<PerfTrainReport> {
     let config = EncoderConfig { size: args.size, ..Default::default() };
     let encoder = encoder_train_throughput(&config, args.batch, 5, args.steps, args.seed)?;
-    let mut updates_per_sec = BTreeMap::new();
+    let mut updates_per_sec = agent_updates_per_sec(args.batch, 200, args.seed)?;
     updates_per_sec.insert(
         "mlp_head_on_features".to_string(),
         mlp_head_updates_per_sec(args.batch, 300, args.seed)?,

@@ -189,6 +189,11 @@ pub trait BatchSource: Sync {
     fn measurement_normaliser(&self) -> Normaliser {
         Normaliser::fit(&self.all_measurements(), self.spec().measurement_dim)
     }
+    /// For a feature source: the frozen encoder that made the features (a policy trained on
+    /// them runs it at evaluation). `None` for raster sources and bare feature sets.
+    fn frozen_encoder(&self) -> Option<&crate::features::Featuriser> {
+        None
+    }
 }
 
 /// One episode for [`InMemoryDataset`]: T steps and T + 1 observations (the last is the

@@ -14,7 +14,11 @@
 //! - [`optim`]: Adam (weight decay 0 unless asked), gradient clipping, Polyak targets,
 //!   weight digests;
 //! - [`rng`]: the seeded generator and noise tensors (candle's CPU generator cannot be seeded);
-//! - [`checkpoint`]: safetensors + config JSON.
+//! - [`checkpoint`]: safetensors + config JSON;
+//! - [`features`]: the planners' state input (own encoder end to end, or the `default`
+//!   preset's pre-trained frozen encoder and its cached features);
+//! - [`train`]: the shared [`Learner`] loop; [`policy`]: [`FlatPolicy`] (encoder → head);
+//! - [`testing`]: small synthetic datasets with a learnable signal, for agents' tests.
 //!
 //! Determinism contract: the same seed and the same data give bit-identical weights (tested).
 //! The thread-count finding is in the `thread_determinism` test's docs and in the README of
@@ -26,14 +30,23 @@ pub mod checkpoint;
 pub mod data;
 pub mod dist;
 pub mod encoder;
+pub mod features;
 pub mod fused;
 pub mod nn;
 pub mod obs;
 pub mod optim;
+pub mod policy;
 pub mod rng;
+pub mod testing;
+pub mod train;
 
 pub use algorithm::{config_from_toml, config_from_toml_str, Algorithm, LearnedPolicy, Metrics, Progress, ProgressFn, SimPolicy, Trained};
 pub use data::{BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind, TransitionBatch, WindowBatch, ACTION_DIM};
+pub use features::{
+    pretrain_featuriser, CachedFeatures, Featuriser, PretrainConfig, StateInput,
+};
+pub use policy::{load_flat_policy, FlatPolicy, HeadFn};
+pub use train::{fit, learner_digest, updates_per_sec, Learner};
 pub use encoder::{encoder_train_throughput, EncoderConfig, PatchLayout, StateEncoder, Throughput};
 pub use nn::{Activation, BiGru, GaussianHead, Gru, Init, Linear, Mlp, ParamBuilder, StackedGru, TanhGaussianHead};
 pub use obs::{Normaliser, Observation};

@@ -1,0 +1,214 @@
+//! # BC: behaviour cloning
+//!
+//! The "vanilla Behavior Cloning" baseline of HsO-VP (paper §V-A), after CORL's any-percent BC
+//! with `frac = 1.0` (`tinkoff-ai/CORL:algorithms/offline/any_percent_bc.py@6afec90`): a
+//! deterministic actor f(s) → MLP (256, 256, ReLU) → tanh, trained with the mean squared error
+//! to the dataset action over batch and action dimensions, one Adam step per batch, no target
+//! networks. Evaluation acts with π(s), clipped to [−1, 1] (algorithms.md §3).
+//!
+//! Logged metrics: `loss` (the MSE), `grad_norm` (global norm before any clipping).
+//!
+//! Implementation details:
+//! 1. The dataset action is the expert's noise-free label (the data contract), so BC imitates
+//!    the label, not the noisy executed action.
+//! 2. Full dataset (no top-fraction filter): the paper does not say it filtered (§3, [U]).
+//! 3. Adam lr 1e-4, batch 64 (the paper's, §1.2) instead of CORL's 3e-4 / 256.
+//! 4. State input: cached frozen features (`default` preset) or the agent's own encoder
+//!    trained end to end by the BC loss (`paper` preset); see `agent_core::features`.
+
+use std::path::Path;
+
+use agent_core::candle_core::{Device, Module};
+use agent_core::candle_nn::VarMap;
+use agent_core::rng::derive_seed;
+use agent_core::train::scalar;
+use agent_core::{
+    agent_rng, config_from_toml, fit, load_flat_policy, Activation, Adam, AdamConfig,
+    Algorithm, BatchSource, EncoderConfig, FlatPolicy, HeadFn, LearnedPolicy, Learner, Metrics,
+    Mlp, ParamBuilder, ProgressFn, StateBatch, StateInput, Trained, TransitionBatch,
+};
+use anyhow::Result;
+use serde::{Deserialize, Serialize};
+
+/// The algorithm's id.
+pub const NAME: &str = "bc";
+
+/// BC's hyperparameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BcConfig {
+    /// Adam learning rate (default: 1e-4, paper §V-A; CORL uses 3e-4).
+    pub lr: f64,
+    /// Transitions per update (default: 64, paper §V-A; CORL uses 256).
+    pub batch: usize,
+    /// Gradient updates (default: 20000).
+    pub steps: usize,
+    /// Hidden widths of the actor MLP (default: [256, 256], CORL's).
+    pub hidden: Vec<usize>,
+    /// Global-norm gradient clip (default: none, as CORL).
+    pub grad_clip: Option<f64>,
+    /// Metrics are averaged and reported every this many updates (default: 500).
+    pub log_every: usize,
+    /// The encoder trained end to end when the data are BEV rasters (default:
+    /// `EncoderConfig::default()`; channels, size and measurement length come from the data).
+    pub encoder: EncoderConfig,
+}
+
+impl Default for BcConfig {
+    fn default() -> Self {
+        Self {
+            lr: 1e-4,
+            batch: 64,
+            steps: 20_000,
+            hidden: vec![256, 256],
+            grad_clip: None,
+            log_every: 500,
+            encoder: EncoderConfig::default(),
+        }
+    }
+}
+
+// ALGO LOGIC: networks.
+
+/// The actor f → MLP → (tanh outside), variables `actor.l{i}`.
+fn build_actor(pb: &ParamBuilder, feature_dim: usize, cfg: &BcConfig) -> Result<Mlp> {
+    Ok(Mlp::new(
+        &pb.pp("actor"),
+        feature_dim,
+        &cfg.hidden,
+        2,
+        Activation::Relu,
+    )?)
+}
+
+fn head(actor: Mlp) -> HeadFn {
+    Box::new(move |f| actor.forward(f)?.tanh())
+}
+
+/// BC's networks and optimiser.
+pub struct BcLearner {
+    config: BcConfig,
+    input: StateInput,
+    actor_vm: VarMap,
+    actor: Mlp,
+    adam: Adam,
+}
+
+impl BcLearner {
+    /// Networks for `data`, weights from `seed`.
+    pub fn new(config: &BcConfig, data: &dyn BatchSource, seed: u64) -> Result<Self> {
+        let input = StateInput::for_source(data, &config.encoder, derive_seed(seed, 0))?;
+        let actor_vm = VarMap::new();
+        let pb = ParamBuilder::new(&actor_vm, agent_rng(derive_seed(seed, 1)), &Device::Cpu);
+        let actor = build_actor(&pb, input.dim(), config)?;
+        let mut maps = vec![&actor_vm];
+        maps.extend(input.trainable());
+        let adam = Adam::over(
+            &maps,
+            AdamConfig {
+                lr: config.lr,
+                ..Default::default()
+            },
+        )?;
+        Ok(Self {
+            config: config.clone(),
+            input,
+            actor_vm,
+            actor,
+            adam,
+        })
+    }
+
+    /// The evaluation policy.
+    pub fn policy(&self) -> Result<FlatPolicy> {
+        Ok(FlatPolicy::new(
+            NAME,
+            self.input.featuriser()?,
+            self.actor_vm.clone(),
+            head(self.actor.clone()),
+            serde_json::to_value(&self.config)?,
+        ))
+    }
+}
+
+impl Learner for BcLearner {
+    // ALGO LOGIC: the update.
+    fn update(&mut self, b: &TransitionBatch, _indices: &[usize]) -> Result<Metrics> {
+        let f = self.input.features(&b.obs, b.len)?;
+        let pred = self.actor.forward(&f)?.tanh()?;
+        let loss = agent_core::dist::mse(&pred, &b.actions_tensor(&Device::Cpu)?)?;
+        let grad_norm = self.adam.backward_step(&loss, self.config.grad_clip)?;
+        Ok(Metrics::from([
+            ("loss".to_string(), scalar(&loss)?),
+            ("grad_norm".to_string(), grad_norm),
+        ]))
+    }
+
+    fn act(&self, states: &StateBatch, n: usize) -> Result<agent_core::candle_core::Tensor> {
+        let f = self.input.features(states, n)?.detach();
+        Ok(self.actor.forward(&f)?.tanh()?)
+    }
+
+    fn varmaps(&self) -> Vec<(&str, &VarMap)> {
+        let mut v = vec![("actor", &self.actor_vm)];
+        v.extend(self.input.trainable().map(|m| ("encoder", m)));
+        v
+    }
+}
+
+/// BC as an [`Algorithm`].
+#[derive(Clone, Debug, Default)]
+pub struct Bc {
+    /// The config.
+    pub config: BcConfig,
+}
+
+impl Algorithm for Bc {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn config_json(&self) -> serde_json::Value {
+        serde_json::to_value(&self.config).expect("config serialises")
+    }
+
+    fn train(
+        &self,
+        data: &dyn BatchSource,
+        seed: u64,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<Trained> {
+        let mut learner = BcLearner::new(&self.config, data, seed)?;
+        let mut rng = agent_rng(derive_seed(seed, 2));
+        let c = &self.config;
+        let (metrics, history) = fit(
+            &mut learner,
+            data,
+            &mut rng,
+            c.steps,
+            c.batch,
+            c.log_every,
+            NAME,
+            progress,
+        )?;
+        Ok(Trained {
+            policy: Box::new(learner.policy()?),
+            metrics,
+            history,
+        })
+    }
+
+    fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>> {
+        let p = load_flat_policy::<BcConfig>(NAME, dir, |cfg, pb, fdim| {
+            Ok(head(build_actor(pb, fdim, cfg)?))
+        })?;
+        Ok(Box::new(p))
+    }
+}
+
+/// The registry entry: BC with `cfg` (a partial TOML table; unknown keys are an error).
+pub fn algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
+    Ok(Box::new(Bc {
+        config: config_from_toml(cfg)?,
+    }))
+}

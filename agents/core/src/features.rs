@@ -1,0 +1,460 @@
+//! The planners' state input: a [`Featuriser`] (BEV encoder + measurement MLP with its
+//! measurement [`Normaliser`]), its pre-training for the `default` preset, the
+//! [`CachedFeatures`] source that serves its frozen features, and [`StateInput`], which every
+//! flat agent uses to turn a batch of states into features.
+//!
+//! # The two presets (DESIGN §9)
+//!
+//! - **`paper`**: the source serves BEV rasters ([`StateKind::Bev`]); the agent builds its own
+//!   [`Featuriser`] and trains it end to end ([`StateInput::EndToEnd`]).
+//! - **`default`**: [`pretrain_featuriser`] trains one encoder per dataset, it is frozen, and
+//!   [`CachedFeatures::build`] encodes every state once; every planner then trains on the same
+//!   cached features ([`StateInput::Cached`]) and its policy runs the frozen encoder, then its
+//!   head, at evaluation ([`crate::policy::FlatPolicy`]).
+//!
+//! # Pre-training objective
+//!
+//! L = MSE(tanh(h_a(f(s))), a_label) + `reward_weight` · MSE(h_r([f(s), a]), r̃), where
+//! a_label is the expert's noise-free action, r̃ the reward standardised by its dataset mean
+//! and std (fitted on a seeded sample of transitions), and h_a, h_r small MLP heads that are
+//! thrown away afterwards.
+//!
+//! Why: behaviour cloning of the label makes the feature keep exactly what drives the expert
+//! (route geometry, lights, signs, the vehicles and walkers ahead, speed), and it is the
+//! cheapest supervised signal the dataset has. A feature trained on the action alone could
+//! drop what value-based planners (CQL, IQL, the hierarchical agents) need but the expert's
+//! action does not show, so the reward of (s, a) is predicted as well: Roach's reward depends
+//! on speed against the target speed, lateral offset and hazards, which the feature must then
+//! encode. Pixel reconstruction was rejected (the BEV is mostly static layout, and an image
+//! decoder costs more than the encoder); contrastive objectives need augmentations that a
+//! metric ego-centric raster does not have. The bias this gives (the features favour
+//! imitation) is shared by every planner, as the paper's "same state input for all" asks.
+
+use std::path::Path;
+
+use anyhow::Context;
+use candle_core::{Device, Module, Result, Tensor};
+use candle_nn::VarMap;
+
+use crate::algorithm::{Metrics, ProgressFn};
+use crate::data::{BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind};
+use crate::encoder::{EncoderConfig, StateEncoder};
+use crate::nn::{Activation, Mlp, ParamBuilder};
+use crate::obs::{Normaliser, Observation};
+use crate::optim::{Adam, AdamConfig};
+use crate::rng::{agent_rng, derive_seed};
+use crate::train::{fit, Learner};
+
+/// A BEV encoder + measurement MLP with the normaliser of its measurement input: states →
+/// features f(s). Its weights live in their own [`VarMap`].
+#[derive(Clone)]
+pub struct Featuriser {
+    config: EncoderConfig,
+    normaliser: Normaliser,
+    varmap: VarMap,
+    net: StateEncoder,
+}
+
+/// What `encoder.json` holds beside `encoder.safetensors`.
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FeaturiserFile {
+    config: EncoderConfig,
+    normaliser: Normaliser,
+}
+
+impl Featuriser {
+    /// A new encoder of `config`, weights drawn from `seed`.
+    pub fn new(config: &EncoderConfig, normaliser: Normaliser, seed: u64) -> Result<Self> {
+        if normaliser.dim() != config.measurement_dim {
+            candle_core::bail!(
+                "normaliser of {} dims for an encoder reading {} measurements",
+                normaliser.dim(),
+                config.measurement_dim
+            );
+        }
+        let varmap = VarMap::new();
+        let pb = ParamBuilder::new(&varmap, agent_rng(seed), &Device::Cpu);
+        let net = StateEncoder::new(&pb.pp("encoder"), config)?;
+        Ok(Self {
+            config: config.clone(),
+            normaliser,
+            varmap,
+            net,
+        })
+    }
+
+    /// A new encoder for the BEV source `data`: `base` with the source's channels, size and
+    /// measurement length, and the source's measurement normaliser.
+    pub fn for_source(base: &EncoderConfig, data: &dyn BatchSource, seed: u64) -> Result<Self> {
+        let spec = data.spec();
+        let StateKind::Bev { channels, size } = spec.state else {
+            candle_core::bail!("an encoder needs a BEV source, this one serves features");
+        };
+        let config = EncoderConfig {
+            channels,
+            size,
+            measurement_dim: spec.measurement_dim,
+            ..base.clone()
+        };
+        Self::new(&config, data.measurement_normaliser(), seed)
+    }
+
+    /// The encoder's shape.
+    pub fn config(&self) -> &EncoderConfig {
+        &self.config
+    }
+
+    /// The measurement normaliser.
+    pub fn normaliser(&self) -> &Normaliser {
+        &self.normaliser
+    }
+
+    /// The weights.
+    pub fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    /// Width F of f(s).
+    pub fn feature_dim(&self) -> usize {
+        self.config.feature
+    }
+
+    /// f(s) of `n` states, (n, F), differentiable in the encoder's weights.
+    pub fn forward(&self, states: &StateBatch, n: usize) -> Result<Tensor> {
+        let meas = self
+            .normaliser
+            .tensor(&states.measurements, n, &Device::Cpu)?;
+        self.net.forward_u8(&states.bev, &meas)
+    }
+
+    /// f(s) of `n` states with no gradient (a frozen encoder).
+    pub fn encode(&self, states: &StateBatch, n: usize) -> Result<Tensor> {
+        Ok(self.forward(states, n)?.detach())
+    }
+
+    /// f(s) of observations, one row each (evaluation batches episodes run in lockstep).
+    pub fn encode_observations(&self, obs: &[Observation]) -> Result<Tensor> {
+        let mut s = StateBatch::default();
+        for o in obs {
+            s.bev.extend_from_slice(&o.bev);
+            s.measurements.extend_from_slice(&o.measurements);
+        }
+        self.encode(&s, obs.len())
+    }
+
+    /// Writes `encoder.json` (config + normaliser) and `encoder.safetensors` into `dir`.
+    pub fn save(&self, dir: &Path) -> anyhow::Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let file = FeaturiserFile {
+            config: self.config.clone(),
+            normaliser: self.normaliser.clone(),
+        };
+        std::fs::write(
+            dir.join("encoder.json"),
+            serde_json::to_string_pretty(&file)? + "\n",
+        )?;
+        self.varmap.save(dir.join("encoder.safetensors"))?;
+        Ok(())
+    }
+
+    /// Reads a featuriser written by [`Featuriser::save`].
+    pub fn load(dir: &Path) -> anyhow::Result<Self> {
+        let path = dir.join("encoder.json");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let file: FeaturiserFile =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        let mut f = Self::new(&file.config, file.normaliser, 0)?;
+        f.varmap
+            .load(dir.join("encoder.safetensors"))
+            .with_context(|| format!("loading the encoder in {}", dir.display()))?;
+        Ok(f)
+    }
+}
+
+/// How [`pretrain_featuriser`] trains the shared encoder (see the module docs).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PretrainConfig {
+    /// The encoder's shape (channels, size and measurement length come from the data).
+    pub encoder: EncoderConfig,
+    /// Gradient steps (default: 4000).
+    pub steps: usize,
+    /// Batch size (default: 64, the paper's).
+    pub batch: usize,
+    /// Adam learning rate (default: 3e-4; our choice for this auxiliary stage, the planners
+    /// keep the paper's 1e-4).
+    pub lr: f64,
+    /// Hidden width of the two throw-away heads (default: 256).
+    pub head_hidden: usize,
+    /// Weight of the reward-prediction term (default: 1.0; 0 gives pure behaviour cloning).
+    pub reward_weight: f64,
+    /// Transitions sampled to fit the reward's mean and std (default: 2048).
+    pub reward_fit_samples: usize,
+    /// Metrics are averaged and reported every this many steps (default: 200).
+    pub log_every: usize,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        Self {
+            encoder: EncoderConfig::default(),
+            steps: 4000,
+            batch: 64,
+            lr: 3e-4,
+            head_hidden: 256,
+            reward_weight: 1.0,
+            reward_fit_samples: 2048,
+            log_every: 200,
+        }
+    }
+}
+
+/// The pre-training learner: encoder + action head + reward head.
+struct Pretrainer {
+    featuriser: Featuriser,
+    action_head: Mlp,
+    reward_head: Mlp,
+    heads: VarMap,
+    adam: Adam,
+    reward_mean: f32,
+    reward_std: f32,
+    reward_weight: f64,
+}
+
+impl Learner for Pretrainer {
+    fn update(
+        &mut self,
+        b: &crate::data::TransitionBatch,
+        _indices: &[usize],
+    ) -> anyhow::Result<Metrics> {
+        let dev = Device::Cpu;
+        let f = self.featuriser.forward(&b.obs, b.len)?;
+        let a = b.actions_tensor(&dev)?;
+        let bc = crate::dist::mse(&self.action_head.forward(&f)?.tanh()?, &a)?;
+        let r = ((b.rewards_tensor(&dev)? - self.reward_mean as f64)? / self.reward_std as f64)?;
+        let r_pred = self.reward_head.forward(&Tensor::cat(&[&f, &a], 1)?)?;
+        let rw = crate::dist::mse(&r_pred, &r)?;
+        let loss = (&bc + (&rw * self.reward_weight)?)?;
+        self.adam.backward_step(&loss, None)?;
+        let mut m = Metrics::new();
+        m.insert("bc_mse".into(), bc.to_scalar::<f32>()? as f64);
+        m.insert("reward_mse".into(), rw.to_scalar::<f32>()? as f64);
+        m.insert("loss".into(), loss.to_scalar::<f32>()? as f64);
+        Ok(m)
+    }
+
+    fn act(&self, states: &StateBatch, n: usize) -> anyhow::Result<Tensor> {
+        let f = self.featuriser.encode(states, n)?;
+        Ok(self.action_head.forward(&f)?.tanh()?)
+    }
+
+    fn varmaps(&self) -> Vec<(&str, &VarMap)> {
+        vec![("encoder", self.featuriser.varmap()), ("heads", &self.heads)]
+    }
+}
+
+/// Pre-trains one encoder on the BEV source `data` (objective in the module docs) and returns
+/// it, to be frozen, with the final metrics.
+pub fn pretrain_featuriser(
+    data: &dyn BatchSource,
+    config: &PretrainConfig,
+    seed: u64,
+    progress: &mut ProgressFn<'_>,
+) -> anyhow::Result<(Featuriser, Metrics)> {
+    let featuriser = Featuriser::for_source(&config.encoder, data, derive_seed(seed, 0))?;
+    let heads = VarMap::new();
+    let pb = ParamBuilder::new(&heads, agent_rng(derive_seed(seed, 1)), &Device::Cpu);
+    let fdim = featuriser.feature_dim();
+    let h = config.head_hidden;
+    let action_head = Mlp::new(&pb.pp("action"), fdim, &[h], 2, Activation::Relu)?;
+    let reward_head = Mlp::new(&pb.pp("reward"), fdim + 2, &[h], 1, Activation::Relu)?;
+    let adam = Adam::over(
+        &[featuriser.varmap(), &heads],
+        AdamConfig {
+            lr: config.lr,
+            ..Default::default()
+        },
+    )?;
+    let mut rng = agent_rng(derive_seed(seed, 2));
+    let sample = data.sample_transitions(&mut rng, config.reward_fit_samples.max(2));
+    let rn = Normaliser::fit(&sample.rewards, 1);
+    let mut learner = Pretrainer {
+        featuriser,
+        action_head,
+        reward_head,
+        heads,
+        adam,
+        reward_mean: rn.mean[0],
+        reward_std: rn.std[0],
+        reward_weight: config.reward_weight,
+    };
+    let (metrics, _) = fit(
+        &mut learner,
+        data,
+        &mut rng,
+        config.steps,
+        config.batch,
+        config.log_every,
+        "encoder",
+        progress,
+    )?;
+    Ok((learner.featuriser, metrics))
+}
+
+/// A feature source: every state of a BEV source encoded once by a frozen [`Featuriser`]
+/// (raw measurements kept beside the features), in the source's order. It hands its encoder
+/// to the agents ([`BatchSource::frozen_encoder`]) so their policies run it at evaluation.
+pub struct CachedFeatures {
+    featuriser: Featuriser,
+    data: InMemoryDataset,
+}
+
+impl CachedFeatures {
+    /// Encodes every state of `source` with `featuriser`, `chunk` states a forward pass.
+    pub fn build(
+        source: &dyn BatchSource,
+        featuriser: Featuriser,
+        chunk: usize,
+    ) -> anyhow::Result<Self> {
+        let chunk = chunk.max(1);
+        let spec = DataSpec {
+            state: StateKind::Features {
+                dim: featuriser.feature_dim(),
+            },
+            measurement_dim: source.spec().measurement_dim,
+        };
+        let mut episodes = Vec::new();
+        for range in source.episodes() {
+            let mut ep = Episode::default();
+            let idx: Vec<usize> = range.clone().collect();
+            for (k, part) in idx.chunks(chunk).enumerate() {
+                let b = source.transitions(part);
+                let f = featuriser.encode(&b.obs, b.len)?;
+                ep.obs.features.extend(f.flatten_all()?.to_vec1::<f32>()?);
+                ep.obs.measurements.extend_from_slice(&b.obs.measurements);
+                ep.actions.extend_from_slice(&b.actions);
+                ep.rewards.extend_from_slice(&b.rewards);
+                if (k + 1) * chunk >= idx.len() {
+                    // The observation after the final step.
+                    let last = b.len - 1;
+                    let m = spec.measurement_dim;
+                    let next = StateBatch {
+                        bev: b.next_obs.bev[last * source.spec().state_len()..].to_vec(),
+                        features: Vec::new(),
+                        measurements: b.next_obs.measurements[last * m..].to_vec(),
+                    };
+                    let f = featuriser.encode(&next, 1)?;
+                    ep.obs.features.extend(f.flatten_all()?.to_vec1::<f32>()?);
+                    ep.obs.measurements.extend_from_slice(&next.measurements);
+                    ep.terminal = b.terminals[last] > 0.5;
+                    ep.timeout = b.timeouts[last] > 0.5;
+                }
+            }
+            episodes.push(ep);
+        }
+        Ok(Self {
+            featuriser,
+            data: InMemoryDataset::new(spec, episodes),
+        })
+    }
+
+    /// The frozen encoder.
+    pub fn featuriser(&self) -> &Featuriser {
+        &self.featuriser
+    }
+}
+
+impl BatchSource for CachedFeatures {
+    fn spec(&self) -> DataSpec {
+        self.data.spec()
+    }
+    fn len(&self) -> usize {
+        self.data.len()
+    }
+    fn episodes(&self) -> Vec<std::ops::Range<usize>> {
+        self.data.episodes()
+    }
+    fn transitions(&self, indices: &[usize]) -> crate::data::TransitionBatch {
+        self.data.transitions(indices)
+    }
+    fn num_windows(&self, c: usize) -> usize {
+        self.data.num_windows(c)
+    }
+    fn windows(&self, indices: &[usize], c: usize) -> crate::data::WindowBatch {
+        self.data.windows(indices, c)
+    }
+    fn all_measurements(&self) -> Vec<f32> {
+        self.data.all_measurements()
+    }
+    fn frozen_encoder(&self) -> Option<&Featuriser> {
+        Some(&self.featuriser)
+    }
+}
+
+/// How an agent turns a batch of states into features during training.
+#[derive(Clone)]
+pub enum StateInput {
+    /// Cached features (`default` preset), with the frozen encoder that made them when the
+    /// source has one (a policy needs it to act on observations).
+    Cached {
+        /// Feature width F.
+        dim: usize,
+        /// The source's frozen encoder.
+        featuriser: Option<Featuriser>,
+    },
+    /// The agent's own encoder, trained end to end (`paper` preset).
+    EndToEnd(Featuriser),
+}
+
+impl StateInput {
+    /// The input for `data`: cached features as they are, or a new encoder (`encoder` with the
+    /// source's shapes, weights from `seed`) for a BEV source.
+    pub fn for_source(data: &dyn BatchSource, encoder: &EncoderConfig, seed: u64) -> Result<Self> {
+        match data.spec().state {
+            StateKind::Features { dim } => Ok(StateInput::Cached {
+                dim,
+                featuriser: data.frozen_encoder().cloned(),
+            }),
+            StateKind::Bev { .. } => Ok(StateInput::EndToEnd(Featuriser::for_source(
+                encoder, data, seed,
+            )?)),
+        }
+    }
+
+    /// Feature width F.
+    pub fn dim(&self) -> usize {
+        match self {
+            StateInput::Cached { dim, .. } => *dim,
+            StateInput::EndToEnd(f) => f.feature_dim(),
+        }
+    }
+
+    /// f(s) of `n` states, (n, F): differentiable in the encoder when it is trained end to end.
+    pub fn features(&self, states: &StateBatch, n: usize) -> Result<Tensor> {
+        match self {
+            StateInput::Cached { .. } => states.features_tensor(n, &Device::Cpu),
+            StateInput::EndToEnd(f) => f.forward(states, n),
+        }
+    }
+
+    /// The encoder's weights when they are trained (end to end), else `None`.
+    pub fn trainable(&self) -> Option<&VarMap> {
+        match self {
+            StateInput::Cached { .. } => None,
+            StateInput::EndToEnd(f) => Some(f.varmap()),
+        }
+    }
+
+    /// The encoder a policy runs at evaluation.
+    pub fn featuriser(&self) -> anyhow::Result<Featuriser> {
+        match self {
+            StateInput::Cached { featuriser, .. } => featuriser.clone().context(
+                "this feature source has no frozen encoder: train on BEV rasters or on \
+                 CachedFeatures so the policy can act on observations",
+            ),
+            StateInput::EndToEnd(f) => Ok(f.clone()),
+        }
+    }
+}

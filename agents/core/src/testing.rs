@@ -1,0 +1,282 @@
+//! Small synthetic datasets with a real, learnable signal, for the agents' tests (seconds on
+//! 2 cores).
+//!
+//! Each state has a hidden target action a*(s) that the state determines; the recorded action
+//! is a* plus N(0, 0.3²) noise, clipped to [−1, 1], and the reward is 1 − ‖a − a*‖², so
+//! imitation and offline RL both recover a*. Episodes end in a timeout except every third,
+//! which ends terminal.
+//!
+//! - **BEV** ([`bev_task`]): 3×16×16 rasters; channel 0 holds a bright vertical bar at column
+//!   x, channels 1–2 sparse noise; measurements (speed v ∈ [0, 1], noise).
+//!   a* = (0.8·(2x/15 − 1), 0.8 − 1.6·v).
+//! - **Features** ([`features_task`]): F-dim standard-normal features; a* = tanh(W f) for a
+//!   fixed random W (0.5/√F scale).
+
+use rand::Rng;
+
+use crate::data::{DataSpec, Episode, InMemoryDataset, StateBatch, StateKind};
+use crate::encoder::EncoderConfig;
+use crate::obs::Observation;
+use crate::rng::{agent_rng, standard_normal, AgentRng};
+
+/// A synthetic task (see the module docs).
+#[derive(Clone, Debug)]
+pub struct Task {
+    spec: DataSpec,
+    weights: Vec<f32>,
+}
+
+/// BEV side of [`bev_task`] [px].
+pub const BEV_SIZE: usize = 16;
+/// BEV channels of [`bev_task`].
+pub const BEV_CHANNELS: usize = 3;
+
+/// The raster task.
+pub fn bev_task() -> Task {
+    Task {
+        spec: DataSpec {
+            state: StateKind::Bev {
+                channels: BEV_CHANNELS,
+                size: BEV_SIZE,
+            },
+            measurement_dim: 2,
+        },
+        weights: Vec::new(),
+    }
+}
+
+/// The feature task with `dim`-wide features.
+pub fn features_task(dim: usize) -> Task {
+    let mut rng = agent_rng(0xfea7);
+    let scale = 0.5 * (3.0 / dim as f32).sqrt();
+    Task {
+        spec: DataSpec {
+            state: StateKind::Features { dim },
+            measurement_dim: 1,
+        },
+        weights: (0..2 * dim)
+            .map(|_| scale * 2.0 * (rng.random::<f32>() - 0.5) * 3f32.sqrt())
+            .collect(),
+    }
+}
+
+/// An encoder small enough for the raster task (16 px, 4 px patches, one merge).
+pub fn tiny_encoder() -> EncoderConfig {
+    EncoderConfig {
+        channels: BEV_CHANNELS,
+        size: BEV_SIZE,
+        patch: 4,
+        widths: vec![16, 16],
+        image_feature: 32,
+        measurement_dim: 2,
+        measurement_hidden: 16,
+        feature: 32,
+    }
+}
+
+impl Task {
+    /// What the task's datasets serve.
+    pub fn spec(&self) -> &DataSpec {
+        &self.spec
+    }
+
+    /// One state into `out`; returns a*.
+    fn state(&self, rng: &mut AgentRng, out: &mut StateBatch) -> [f32; 2] {
+        match self.spec.state {
+            StateKind::Bev { channels, size } => {
+                let x = rng.random_range(0..size);
+                let v: f32 = rng.random();
+                let mut bev = vec![0u8; channels * size * size];
+                for y in 0..size {
+                    bev[y * size + x] = 255;
+                }
+                for p in bev[size * size..].iter_mut() {
+                    if rng.random::<f32>() < 0.1 {
+                        *p = 120;
+                    }
+                }
+                out.bev.extend(bev);
+                out.measurements.extend([v, standard_normal(rng)]);
+                [
+                    0.8 * (2.0 * x as f32 / (size - 1) as f32 - 1.0),
+                    0.8 - 1.6 * v,
+                ]
+            }
+            StateKind::Features { dim } => {
+                let f: Vec<f32> = (0..dim).map(|_| standard_normal(rng)).collect();
+                let mut a = [0f32; 2];
+                for (k, ak) in a.iter_mut().enumerate() {
+                    let w = &self.weights[k * dim..(k + 1) * dim];
+                    *ak = w.iter().zip(&f).map(|(w, x)| w * x).sum::<f32>().tanh();
+                }
+                out.features.extend(f);
+                out.measurements.push(standard_normal(rng));
+                a
+            }
+        }
+    }
+
+    /// `episodes` episodes of `steps` steps from `seed`.
+    pub fn dataset(&self, seed: u64, episodes: usize, steps: usize) -> InMemoryDataset {
+        let mut rng = agent_rng(seed);
+        let eps = (0..episodes)
+            .map(|e| {
+                let mut ep = Episode::default();
+                for t in 0..=steps {
+                    let target = self.state(&mut rng, &mut ep.obs);
+                    if t < steps {
+                        let a: Vec<f32> = target
+                            .iter()
+                            .map(|&x| (x + 0.3 * standard_normal(&mut rng)).clamp(-1.0, 1.0))
+                            .collect();
+                        let err: f32 = a.iter().zip(&target).map(|(a, b)| (a - b).powi(2)).sum();
+                        ep.actions.extend(a);
+                        ep.rewards.push(1.0 - err);
+                    }
+                }
+                ep.terminal = e % 3 == 2;
+                ep.timeout = !ep.terminal;
+                ep
+            })
+            .collect();
+        InMemoryDataset::new(self.spec.clone(), eps)
+    }
+
+    /// `n` fresh states from `seed` and their a* (n·2).
+    pub fn probe(&self, seed: u64, n: usize) -> (StateBatch, Vec<f32>) {
+        let mut rng = agent_rng(seed);
+        let mut s = StateBatch::default();
+        let mut targets = Vec::with_capacity(2 * n);
+        for _ in 0..n {
+            targets.extend(self.state(&mut rng, &mut s));
+        }
+        (s, targets)
+    }
+
+    /// The probe states as observations (raster task only).
+    pub fn observations(&self, states: &StateBatch, n: usize) -> Vec<Observation> {
+        let l = self.spec.state_len();
+        let m = self.spec.measurement_dim;
+        (0..n)
+            .map(|i| Observation {
+                bev: states.bev[i * l..(i + 1) * l].to_vec(),
+                measurements: states.measurements[i * m..(i + 1) * m].to_vec(),
+            })
+            .collect()
+    }
+}
+
+/// Mean squared error between actions (n, 2) and targets (n·2).
+pub fn action_error(actions: &candle_core::Tensor, targets: &[f32]) -> f64 {
+    let a = actions
+        .flatten_all()
+        .and_then(|t| t.to_vec1::<f32>())
+        .expect("actions tensor");
+    a.iter()
+        .zip(targets)
+        .map(|(a, b)| ((a - b) as f64).powi(2))
+        .sum::<f64>()
+        / a.len().max(1) as f64
+}
+
+/// Builds a learner for a dataset from a seed.
+pub type MakeLearner<'a> =
+    &'a dyn Fn(&dyn crate::BatchSource, u64) -> anyhow::Result<Box<dyn crate::Learner>>;
+
+/// What [`learn_check`] measured.
+#[derive(Clone, Debug)]
+pub struct LearnCheck {
+    /// Policy error (MSE to a*) on fresh states before training.
+    pub error_before: f64,
+    /// The same after training.
+    pub error_after: f64,
+    /// Metrics averaged over the first tenth of the updates.
+    pub first: crate::Metrics,
+    /// Metrics averaged over the last tenth.
+    pub last: crate::Metrics,
+    /// The learner's weight digest at the end.
+    pub digest: u64,
+}
+
+/// Trains a learner from `make` for `steps` updates of `batch` on `data` (seed `seed`) and
+/// measures the policy's error on 256 fresh states of `task`, before and after.
+pub fn learn_check(
+    make: MakeLearner<'_>,
+    task: &Task,
+    data: &dyn crate::BatchSource,
+    steps: usize,
+    batch: usize,
+    seed: u64,
+) -> anyhow::Result<LearnCheck> {
+    let mut learner = make(data, seed)?;
+    let (probe, targets) = task.probe(seed ^ 0x9e37, 256);
+    let error_before = action_error(&learner.act(&probe, 256)?, &targets);
+    let mut rng = agent_rng(seed ^ 0x5eed);
+    let tenth = (steps / 10).max(1);
+    let (_, history) = crate::fit(
+        learner.as_mut(),
+        data,
+        &mut rng,
+        steps,
+        batch,
+        tenth,
+        "test",
+        &mut |_| {},
+    )?;
+    let error_after = action_error(&learner.act(&probe, 256)?, &targets);
+    Ok(LearnCheck {
+        error_before,
+        error_after,
+        first: history.first().map(|h| h.1.clone()).unwrap_or_default(),
+        last: history.last().map(|h| h.1.clone()).unwrap_or_default(),
+        digest: crate::learner_digest(learner.as_ref())?,
+    })
+}
+
+/// Trains `alg` on `data`, saves the policy to a temporary directory, loads it back and
+/// returns both policies' actions on `obs` (they must be identical), with the trained policy's
+/// single-observation actions (they must equal the batched ones).
+pub fn save_load_actions(
+    alg: &dyn crate::Algorithm,
+    data: &dyn crate::BatchSource,
+    obs: &[Observation],
+    seed: u64,
+) -> anyhow::Result<(Vec<sim::env::Action>, Vec<sim::env::Action>, Vec<sim::env::Action>)> {
+    let mut trained = alg.train(data, seed, &mut |_| {})?;
+    let dir = std::env::temp_dir().join(format!(
+        "agent-test-{}-{}-{seed}",
+        alg.name(),
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    trained.policy.save(&dir)?;
+    let mut loaded = alg.load(&dir)?;
+    let a = trained.policy.act_batch(obs)?;
+    let single = obs
+        .iter()
+        .map(|o| trained.policy.act(o))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let b = loaded.act_batch(obs)?;
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok((a, b, single))
+}
+
+/// A default-preset feature source for the raster task: `episodes`×`steps` rasters, an encoder
+/// pre-trained for `pretrain_steps`, its cached features.
+pub fn cached_bev_features(
+    seed: u64,
+    episodes: usize,
+    steps: usize,
+    pretrain_steps: usize,
+) -> anyhow::Result<crate::CachedFeatures> {
+    let raw = bev_task().dataset(seed, episodes, steps);
+    let cfg = crate::PretrainConfig {
+        encoder: tiny_encoder(),
+        steps: pretrain_steps,
+        head_hidden: 32,
+        reward_fit_samples: 256,
+        ..Default::default()
+    };
+    let (f, _) = crate::pretrain_featuriser(&raw, &cfg, seed, &mut |_| {})?;
+    crate::CachedFeatures::build(&raw, f, 128)
+}

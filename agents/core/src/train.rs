@@ -1,0 +1,118 @@
+//! The training loop every flat agent shares: a [`Learner`] with one `update(batch) ->
+//! Metrics`, [`fit`] (seeded batches, progress, averaged learning curves), the weight digest
+//! of a learner, and [`updates_per_sec`] for `perf train`.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use candle_core::Tensor;
+use candle_nn::VarMap;
+
+use crate::algorithm::{Metrics, Progress, ProgressFn};
+use crate::data::{BatchSource, StateBatch, TransitionBatch};
+use crate::rng::{sample_indices, AgentRng};
+
+/// An agent's networks and optimisers, one gradient update at a time.
+pub trait Learner {
+    /// One update on a batch of transitions (drawn at transition `indices` of the source, for
+    /// learners that precompute per-transition quantities such as returns); returns the losses
+    /// and diagnostics.
+    fn update(&mut self, batch: &TransitionBatch, indices: &[usize]) -> Result<Metrics>;
+    /// The deterministic action of `n` states, (n, 2), as the policy will act.
+    fn act(&self, states: &StateBatch, n: usize) -> Result<Tensor>;
+    /// Every weight map, named (online networks, targets, learned scalars).
+    fn varmaps(&self) -> Vec<(&str, &VarMap)>;
+}
+
+/// One digest over all of a learner's maps (names and bit patterns, see
+/// [`crate::weight_digest`]): equal digests mean bit-identical weights.
+pub fn learner_digest(learner: &dyn Learner) -> Result<u64> {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for (name, vm) in learner.varmaps() {
+        for b in name.bytes() {
+            h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        h = (h ^ crate::weight_digest(vm)?).wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    Ok(h)
+}
+
+/// Runs `steps` updates on batches of `batch` transitions drawn uniformly with replacement
+/// from `rng` (the same draws as [`BatchSource::sample_transitions`]). Every `log_every`
+/// updates the metrics averaged over them go to `progress` and into the history; returns the
+/// last averaged metrics (plus `updates` and `train_seconds`) and the history.
+#[allow(clippy::too_many_arguments)]
+pub fn fit(
+    learner: &mut dyn Learner,
+    data: &dyn BatchSource,
+    rng: &mut AgentRng,
+    steps: usize,
+    batch: usize,
+    log_every: usize,
+    phase: &str,
+    progress: &mut ProgressFn<'_>,
+) -> Result<(Metrics, Vec<(usize, Metrics)>)> {
+    let log_every = log_every.max(1);
+    let start = Instant::now();
+    let mut history = Vec::new();
+    let mut sum = Metrics::new();
+    let mut count = 0usize;
+    let mut last = Metrics::new();
+    for step in 1..=steps {
+        let idx = sample_indices(rng, data.len(), batch);
+        let m = learner.update(&data.transitions(&idx), &idx)?;
+        for (k, v) in m {
+            *sum.entry(k).or_insert(0.0) += v;
+        }
+        count += 1;
+        if step % log_every == 0 || step == steps {
+            let avg: Metrics = sum
+                .iter()
+                .map(|(k, v)| (k.clone(), v / count as f64))
+                .collect();
+            progress(&Progress {
+                phase: phase.to_string(),
+                step,
+                total: steps,
+                metrics: avg.clone(),
+            });
+            history.push((step, avg.clone()));
+            last = avg;
+            sum.clear();
+            count = 0;
+        }
+    }
+    last.insert("updates".into(), steps as f64);
+    last.insert("train_seconds".into(), start.elapsed().as_secs_f64());
+    Ok((last, history))
+}
+
+/// Updates per second of `learner` on batches of `batch` from `data` (sampling included),
+/// over `steps` timed updates after `warmup` untimed ones.
+pub fn updates_per_sec(
+    learner: &mut dyn Learner,
+    data: &dyn BatchSource,
+    rng: &mut AgentRng,
+    batch: usize,
+    warmup: usize,
+    steps: usize,
+) -> Result<f64> {
+    for _ in 0..warmup {
+        let idx = sample_indices(rng, data.len(), batch);
+        learner.update(&data.transitions(&idx), &idx)?;
+    }
+    let t0 = Instant::now();
+    for _ in 0..steps {
+        let idx = sample_indices(rng, data.len(), batch);
+        learner.update(&data.transitions(&idx), &idx)?;
+    }
+    Ok(steps as f64 / t0.elapsed().as_secs_f64().max(1e-12))
+}
+
+/// A scalar tensor as f64 (for metrics).
+pub fn scalar(t: &Tensor) -> Result<f64> {
+    Ok(t.to_dtype(candle_core::DType::F64)?
+        .flatten_all()?
+        .mean_all()?
+        .to_scalar::<f64>()?)
+}

@@ -1,0 +1,605 @@
+//! # CQL: conservative Q-learning (SAC-style, continuous actions)
+//!
+//! Kumar, Zhou, Tucker, Levine, "Conservative Q-Learning for Offline Reinforcement Learning",
+//! arXiv 2006.04779 (the importance-sampled log-sum-exp is its App. F); reference CORL's port
+//! of young-geng's CQL (`tinkoff-ai/CORL:algorithms/offline/cql.py@6afec90`); algorithms.md §5.
+//!
+//! Networks: a tanh-Gaussian actor (MLP 256-256-256 → mean and raw log σ; log σ = m·raw + b
+//! with learnable scalars m = 1, b = −1 at init, clamped to [−20, 2]); twin critics Q₁, Q₂ on
+//! concat(f(s), a), 3×256, built from the same config; target critics as real copies, Polyak
+//! ρ = 5e-3 every step; SAC temperature log α (init 0, target entropy −|A|); for the Lagrange
+//! variant log α′ (init 1, α′ clamped to [0, 1e6]). Per batch, in CORL's order:
+//!
+//! 1. (ã, log π(ã|s)) ~ π(·|s), reparameterised;
+//! 2. L_α = −mean(log α · sg(log π(ã|s) + target_entropy));
+//! 3. L_π = mean(α log π(ã|s) − min(Q₁, Q₂)(s, ã)) (during `bc_steps`: − log π(a_data|s));
+//! 4. y = r + (1 − terminal)·γ·min(Q̄₁, Q̄₂)(s′, a′), a′ ~ π(·|s′) (optionally − α log π(a′|s′));
+//! 5. L_TD,i = MSE(Qᵢ(s, a), y);
+//! 6. conservative term ([`cql_diff`]): N uniform actions, N from π(·|s), N from π(·|s′), all
+//!    detached and all evaluated at s; with importance sampling the 3N values
+//!    [Q_rand − log 0.5^|A|, Q_next − log π_next, Q_curr − log π_curr], then
+//!    ood = T·logsumexp(·/T) and diffᵢ = mean(clamp(ood − Qᵢ(s, a))); L_CQL,i = cql_alpha·diffᵢ
+//!    (Lagrange: α′·cql_alpha·(diffᵢ − gap), L_α′ = −½ Σᵢ L_CQL,i);
+//! 7. L_Q = Σᵢ L_TD,i + L_CQL,i; steps: α, actor, critics (and α′), then Polyak.
+//!
+//! Evaluation acts with tanh(μ(s)).
+//!
+//! Logged metrics: `policy_loss`, `qf_loss`, `td_loss`, `alpha_loss`, `alpha`, `log_pi`,
+//! `cql_diff` (mean of the two), `q_data`, `q_rand`, `q_target`, `alpha_prime`,
+//! `alpha_prime_loss` (Lagrange only).
+//!
+//! Implementation details:
+//! 1. All losses are built from the weights before this batch and all backward passes run
+//!    before any optimiser step (candle reads the weights at backward time), which is CORL's
+//!    semantics; each optimiser steps only its own maps, so the policy loss's gradients on the
+//!    critics are never applied.
+//! 2. The Lagrange step's α′ gradient comes from a separate loss on the detached diffs.
+//! 3. Initialisation: no orthogonal init (candle has none); hidden layers keep PyTorch's
+//!    default and the last layers of the actor and critics are U(±1e-2/√in), bias 0, in place
+//!    of CORL's gain-1e-2 orthogonal / Xavier last layers (same intent: near-zero outputs).
+//! 4. Reference values: the Gym-locomotion config (cql_alpha 10, no Lagrange, no max-target
+//!    backup, 10 actions, importance sampling, temperature 1, no backup entropy, automatic
+//!    entropy tuning, bc_steps 0), with the paper's lr 1e-4 for the actor and the critics
+//!    (CORL: 3e-5 and 3e-4) and batch 64. `cql_max_target_backup` is not implemented.
+//! 5. With an end-to-end encoder (`paper` preset) the encoder belongs to the critics and is
+//!    trained by L_Q; the actor and the targets read its features detached.
+//! 6. Costs 3N + 1 critic evaluations per state per critic; the feature is computed once per
+//!    state and repeated, never the raster.
+
+use std::path::Path;
+
+use agent_core::candle_core::{self, Device, Module, Tensor, D};
+use agent_core::candle_nn::VarMap;
+use agent_core::rng::{derive_seed, normal_tensor, uniform_tensor};
+use agent_core::train::scalar;
+use agent_core::{
+    agent_rng, config_from_toml, fit, load_flat_policy, polyak_update, target_copy, Activation,
+    Adam, AdamConfig, AgentRng, Algorithm, BatchSource, EncoderConfig, FlatPolicy, HeadFn, Init,
+    LearnedPolicy, Learner, Metrics, Mlp, ParamBuilder, ProgressFn, StateBatch, StateInput,
+    Trained, TransitionBatch, ACTION_DIM,
+};
+use anyhow::Result;
+use serde::{Deserialize, Serialize};
+
+/// The algorithm's id.
+pub const NAME: &str = "cql";
+
+/// CQL's hyperparameters (CORL names).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CqlConfig {
+    /// Actor (and SAC temperature) learning rate (default: 1e-4, the paper's; CORL 3e-5).
+    pub policy_lr: f64,
+    /// Critic (and α′) learning rate (default: 1e-4, the paper's; CORL 3e-4).
+    pub qf_lr: f64,
+    /// Transitions per update (default: 64, the paper's; CORL 256).
+    pub batch: usize,
+    /// Gradient updates (default: 20000).
+    pub steps: usize,
+    /// Discount γ (default: 0.99).
+    pub gamma: f64,
+    /// Polyak rate of the target critics (default: 5e-3, `soft_target_update_rate`).
+    pub soft_target_update_rate: f64,
+    /// Multiplier of the SAC temperature (default: 1.0).
+    pub alpha_multiplier: f64,
+    /// Learn α towards the target entropy (default: true).
+    pub use_automatic_entropy_tuning: bool,
+    /// Target entropy (default: none = −|A| = −2).
+    pub target_entropy: Option<f64>,
+    /// Subtract α log π(a′|s′) in the TD target (default: false).
+    pub backup_entropy: bool,
+    /// Updates at the start whose policy loss is BC by likelihood (default: 0).
+    pub bc_steps: usize,
+    /// Weight of the conservative term (default: 10.0, Gym locomotion).
+    pub cql_alpha: f64,
+    /// Sampled actions per state and per source (default: 10).
+    pub cql_n_actions: usize,
+    /// Importance-sampled log-sum-exp (default: true).
+    pub cql_importance_sample: bool,
+    /// Log-sum-exp temperature T (default: 1.0).
+    pub cql_temp: f64,
+    /// Lower clip of ood − Q(s, a) (default: none; AntMaze uses −200).
+    pub cql_clip_diff_min: Option<f64>,
+    /// Upper clip of ood − Q(s, a) (default: none).
+    pub cql_clip_diff_max: Option<f64>,
+    /// Lagrange (automatic) weight α′ on the conservative term (default: false).
+    pub cql_lagrange: bool,
+    /// Target gap of the Lagrange variant (default: 0.8, only with `cql_lagrange`).
+    pub cql_target_action_gap: f64,
+    /// Initial log σ multiplier m (default: 1.0, `policy_log_std_multiplier`).
+    pub policy_log_std_multiplier: f64,
+    /// Initial log σ offset b (default: −1.0, `log_std_offset`).
+    pub log_std_offset: f64,
+    /// Hidden widths of the actor and of both critics (default: [256, 256, 256]).
+    pub hidden: Vec<usize>,
+    /// Metrics are averaged and reported every this many updates (default: 500).
+    pub log_every: usize,
+    /// The encoder trained end to end on BEV data (default: `EncoderConfig::default()`).
+    pub encoder: EncoderConfig,
+}
+
+impl Default for CqlConfig {
+    fn default() -> Self {
+        Self {
+            policy_lr: 1e-4,
+            qf_lr: 1e-4,
+            batch: 64,
+            steps: 20_000,
+            gamma: 0.99,
+            soft_target_update_rate: 5e-3,
+            alpha_multiplier: 1.0,
+            use_automatic_entropy_tuning: true,
+            target_entropy: None,
+            backup_entropy: false,
+            bc_steps: 0,
+            cql_alpha: 10.0,
+            cql_n_actions: 10,
+            cql_importance_sample: true,
+            cql_temp: 1.0,
+            cql_clip_diff_min: None,
+            cql_clip_diff_max: None,
+            cql_lagrange: false,
+            cql_target_action_gap: 0.8,
+            policy_log_std_multiplier: 1.0,
+            log_std_offset: -1.0,
+            hidden: vec![256, 256, 256],
+            log_every: 500,
+            encoder: EncoderConfig::default(),
+        }
+    }
+}
+
+// ALGO LOGIC: the conservative term.
+
+/// The conservative gap mean(clamp(ood − Q(s, a))) of one critic.
+///
+/// `q_data`: Q(s, a_data), (n,); `q_rand`, `q_next`, `q_curr`: Q at s of the N uniform, π(·|s′)
+/// and π(·|s) actions, (n, N); `logp_next`, `logp_curr`: their log-probabilities (detached),
+/// (n, N). With `importance_sample`, ood = T·logsumexp([Q_rand − |A|·log 0.5, Q_next −
+/// log π_next, Q_curr − log π_curr] / T) (Q_data left out); without, T·logsumexp([Q_rand,
+/// Q_data, Q_next, Q_curr] / T).
+#[allow(clippy::too_many_arguments)]
+pub fn cql_diff(
+    q_data: &Tensor,
+    q_rand: &Tensor,
+    q_next: &Tensor,
+    q_curr: &Tensor,
+    logp_next: &Tensor,
+    logp_curr: &Tensor,
+    importance_sample: bool,
+    temp: f64,
+    clip: (Option<f64>, Option<f64>),
+) -> candle_core::Result<Tensor> {
+    let cat = if importance_sample {
+        let log_uniform = ACTION_DIM as f64 * 0.5f64.ln();
+        Tensor::cat(
+            &[
+                (q_rand - log_uniform)?,
+                (q_next - logp_next)?,
+                (q_curr - logp_curr)?,
+            ],
+            1,
+        )?
+    } else {
+        Tensor::cat(&[q_rand, &q_data.unsqueeze(1)?, q_next, q_curr], 1)?
+    };
+    let ood = ((cat / temp)?.log_sum_exp(D::Minus1)? * temp)?;
+    let diff = (ood - q_data)?;
+    let lo = clip.0.unwrap_or(f64::NEG_INFINITY);
+    let hi = clip.1.unwrap_or(f64::INFINITY);
+    let diff = if clip.0.is_some() || clip.1.is_some() {
+        diff.clamp(lo, hi)?
+    } else {
+        diff
+    };
+    diff.mean_all()
+}
+
+// ALGO LOGIC: networks.
+
+/// The tanh-Gaussian actor with CORL's learnable log σ multiplier and offset.
+#[derive(Clone, Debug)]
+pub struct Actor {
+    mlp: Mlp,
+    log_std_multiplier: Tensor,
+    log_std_offset: Tensor,
+}
+
+impl Actor {
+    fn new(pb: &ParamBuilder, fdim: usize, cfg: &CqlConfig) -> Result<Self> {
+        let pb = pb.pp("actor");
+        let mlp = Mlp::new(&pb.pp("mlp"), fdim, &cfg.hidden, 2 * ACTION_DIM, Activation::Relu)?
+            .small_output(&pb.pp("mlp"), 1e-2)?;
+        Ok(Self {
+            mlp,
+            log_std_multiplier: pb.get(
+                &[1],
+                "log_std_multiplier",
+                Init::Const(cfg.policy_log_std_multiplier as f32),
+            )?,
+            log_std_offset: pb.get(&[1], "log_std_offset", Init::Const(cfg.log_std_offset as f32))?,
+        })
+    }
+
+    /// (μ, log σ) of the pre-squash Gaussian, each (n, |A|).
+    pub fn forward(&self, f: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        let out = self.mlp.forward(f)?;
+        let mean = out.narrow(1, 0, ACTION_DIM)?;
+        let raw = out.narrow(1, ACTION_DIM, ACTION_DIM)?;
+        let log_std = raw
+            .broadcast_mul(&self.log_std_multiplier)?
+            .broadcast_add(&self.log_std_offset)?
+            .clamp(-20.0, 2.0)?;
+        Ok((mean, log_std))
+    }
+
+    /// A reparameterised sample a = tanh(μ + σ ε) and log π(a), (n, |A|) and (n,).
+    pub fn sample(&self, f: &Tensor, eps: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        let (mean, log_std) = self.forward(f)?;
+        let u = (&mean + log_std.exp()?.mul(eps)?)?;
+        let logp = agent_core::dist::tanh_gaussian_log_prob_pre(&u, &mean, &log_std)?;
+        Ok((u.tanh()?, logp))
+    }
+
+    /// tanh(μ).
+    pub fn mode(&self, f: &Tensor) -> candle_core::Result<Tensor> {
+        self.forward(f)?.0.tanh()
+    }
+}
+
+/// Twin critics on concat(f, a).
+#[derive(Clone, Debug)]
+pub struct TwinQ {
+    q1: Mlp,
+    q2: Mlp,
+}
+
+impl TwinQ {
+    fn new(pb: &ParamBuilder, fdim: usize, hidden: &[usize]) -> Result<Self> {
+        let q = |name: &str| -> Result<Mlp> {
+            let p = pb.pp(name);
+            Ok(Mlp::new(&p, fdim + ACTION_DIM, hidden, 1, Activation::Relu)?.small_output(&p, 1e-2)?)
+        };
+        Ok(Self {
+            q1: q("q1")?,
+            q2: q("q2")?,
+        })
+    }
+
+    fn both(&self, f: &Tensor, a: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        let x = Tensor::cat(&[f, a], 1)?;
+        Ok((self.q1.forward(&x)?.squeeze(1)?, self.q2.forward(&x)?.squeeze(1)?))
+    }
+}
+
+fn head(actor: Actor) -> HeadFn {
+    Box::new(move |f| actor.mode(f))
+}
+
+/// Repeats each row of (n, F) N times → (n·N, F), row i·N + j = row i.
+fn repeat_rows(x: &Tensor, times: usize) -> candle_core::Result<Tensor> {
+    let (n, f) = x.dims2()?;
+    x.unsqueeze(1)?
+        .broadcast_as((n, times, f))?
+        .contiguous()?
+        .reshape((n * times, f))
+}
+
+/// CQL's networks, targets, scalars and optimisers.
+pub struct CqlLearner {
+    config: CqlConfig,
+    input: StateInput,
+    actor_vm: VarMap,
+    critic_vm: VarMap,
+    target_vm: VarMap,
+    alpha_vm: VarMap,
+    alpha_prime_vm: VarMap,
+    actor: Actor,
+    critic: TwinQ,
+    target: TwinQ,
+    log_alpha: Tensor,
+    log_alpha_prime: Tensor,
+    actor_adam: Adam,
+    critic_adam: Adam,
+    alpha_adam: Adam,
+    alpha_prime_adam: Adam,
+    noise: AgentRng,
+    step: usize,
+}
+
+impl CqlLearner {
+    /// Networks for `data`, weights and sampling noise from `seed`.
+    pub fn new(config: &CqlConfig, data: &dyn BatchSource, seed: u64) -> Result<Self> {
+        let dev = Device::Cpu;
+        let input = StateInput::for_source(data, &config.encoder, derive_seed(seed, 0))?;
+        let fdim = input.dim();
+        let [actor_vm, critic_vm, alpha_vm, alpha_prime_vm] =
+            [(); 4].map(|_| VarMap::new());
+        let actor = Actor::new(
+            &ParamBuilder::new(&actor_vm, agent_rng(derive_seed(seed, 1)), &dev),
+            fdim,
+            config,
+        )?;
+        let cpb = ParamBuilder::new(&critic_vm, agent_rng(derive_seed(seed, 3)), &dev);
+        let critic = TwinQ::new(&cpb.pp("critic"), fdim, &config.hidden)?;
+        let target_vm = target_copy(&critic_vm)?;
+        let target = TwinQ::new(
+            &ParamBuilder::new(&target_vm, agent_rng(0), &dev).pp("critic"),
+            fdim,
+            &config.hidden,
+        )?;
+        let log_alpha = ParamBuilder::new(&alpha_vm, agent_rng(0), &dev).get(
+            &[1],
+            "log_alpha",
+            Init::Const(0.0),
+        )?;
+        let log_alpha_prime = ParamBuilder::new(&alpha_prime_vm, agent_rng(0), &dev).get(
+            &[1],
+            "log_alpha_prime",
+            Init::Const(1.0),
+        )?;
+        let adam = |maps: &[&VarMap], lr: f64| {
+            Adam::over(
+                maps,
+                AdamConfig {
+                    lr,
+                    ..Default::default()
+                },
+            )
+        };
+        let mut critic_maps = vec![&critic_vm];
+        critic_maps.extend(input.trainable());
+        Ok(Self {
+            actor_adam: adam(&[&actor_vm], config.policy_lr)?,
+            critic_adam: adam(&critic_maps, config.qf_lr)?,
+            alpha_adam: adam(&[&alpha_vm], config.policy_lr)?,
+            alpha_prime_adam: adam(&[&alpha_prime_vm], config.qf_lr)?,
+            config: config.clone(),
+            input,
+            actor_vm,
+            critic_vm,
+            target_vm,
+            alpha_vm,
+            alpha_prime_vm,
+            actor,
+            critic,
+            target,
+            log_alpha,
+            log_alpha_prime,
+            noise: agent_rng(derive_seed(seed, 5)),
+            step: 0,
+        })
+    }
+
+    /// The evaluation policy.
+    pub fn policy(&self) -> Result<FlatPolicy> {
+        Ok(FlatPolicy::new(
+            NAME,
+            self.input.featuriser()?,
+            self.actor_vm.clone(),
+            head(self.actor.clone()),
+            serde_json::to_value(&self.config)?,
+        ))
+    }
+
+    fn eps(&mut self, rows: usize) -> candle_core::Result<Tensor> {
+        normal_tensor(&mut self.noise, (rows, ACTION_DIM), &Device::Cpu)
+    }
+}
+
+impl Learner for CqlLearner {
+    // ALGO LOGIC: the update (CORL order, see the module docs).
+    fn update(&mut self, b: &TransitionBatch, _indices: &[usize]) -> Result<Metrics> {
+        let dev = Device::Cpu;
+        let c = self.config.clone();
+        let (n, k) = (b.len, c.cql_n_actions);
+        let a_data = b.actions_tensor(&dev)?;
+        let f = self.input.features(&b.obs, n)?;
+        let f_sg = f.detach();
+        let f_next = self.input.features(&b.next_obs, n)?.detach();
+        let mut m = Metrics::new();
+
+        // 1–2. Policy sample and the temperature.
+        let eps = self.eps(n)?;
+        let (new_a, log_pi) = self.actor.sample(&f_sg, &eps)?;
+        let target_entropy = c.target_entropy.unwrap_or(-(ACTION_DIM as f64));
+        let (alpha, alpha_loss) = if c.use_automatic_entropy_tuning {
+            let loss = self
+                .log_alpha
+                .broadcast_mul(&(log_pi.detach() + target_entropy)?)?
+                .mean_all()?
+                .neg()?;
+            let alpha = scalar(&self.log_alpha.exp()?)? * c.alpha_multiplier;
+            (alpha, Some(loss))
+        } else {
+            (c.alpha_multiplier, None)
+        };
+
+        // 3. Policy loss.
+        let policy_loss = if self.step < c.bc_steps {
+            let logp_data = {
+                let (mean, log_std) = self.actor.forward(&f_sg)?;
+                agent_core::dist::tanh_gaussian_log_prob(&a_data, &mean, &log_std)?
+            };
+            ((&log_pi * alpha)? - logp_data)?.mean_all()?
+        } else {
+            let (q1n, q2n) = self.critic.both(&f_sg, &new_a)?;
+            ((&log_pi * alpha)? - q1n.minimum(&q2n)?)?.mean_all()?
+        };
+
+        // 4–5. TD targets and losses.
+        let eps = self.eps(n)?;
+        let (next_a, next_logp) = self.actor.sample(&f_next, &eps)?;
+        let (t1, t2) = self.target.both(&f_next, &next_a.detach())?;
+        let mut target_q = t1.minimum(&t2)?.detach();
+        if c.backup_entropy {
+            target_q = (target_q - (next_logp.detach() * alpha)?)?;
+        }
+        let r = Tensor::from_vec(b.rewards.clone(), n, &dev)?;
+        let mask = (Tensor::from_vec(b.terminals.clone(), n, &dev)?.neg()? + 1.0)?;
+        let y = (r + (mask.mul(&target_q)? * c.gamma)?)?;
+        let (q1, q2) = self.critic.both(&f, &a_data)?;
+        let td1 = agent_core::dist::mse(&q1, &y)?;
+        let td2 = agent_core::dist::mse(&q2, &y)?;
+
+        // 6. The conservative term: 3N actions per state, all evaluated at s.
+        let f_rep = repeat_rows(&f, k)?;
+        let rand_a = uniform_tensor(&mut self.noise, (n * k, ACTION_DIM), -1.0, 1.0, &dev)?;
+        let eps = self.eps(n * k)?;
+        let (curr_a, curr_logp) = self.actor.sample(&repeat_rows(&f_sg, k)?, &eps)?;
+        let eps = self.eps(n * k)?;
+        let (next_rep_a, next_rep_logp) = self.actor.sample(&repeat_rows(&f_next, k)?, &eps)?;
+        let (curr_a, next_rep_a) = (curr_a.detach(), next_rep_a.detach());
+        let curr_logp = curr_logp.detach().reshape((n, k))?;
+        let next_rep_logp = next_rep_logp.detach().reshape((n, k))?;
+        let (r1, r2) = self.critic.both(&f_rep, &rand_a)?;
+        let (c1, c2) = self.critic.both(&f_rep, &curr_a)?;
+        let (x1, x2) = self.critic.both(&f_rep, &next_rep_a)?;
+        let shape = (n, k);
+        let clip = (c.cql_clip_diff_min, c.cql_clip_diff_max);
+        let diff1 = cql_diff(
+            &q1,
+            &r1.reshape(shape)?,
+            &x1.reshape(shape)?,
+            &c1.reshape(shape)?,
+            &next_rep_logp,
+            &curr_logp,
+            c.cql_importance_sample,
+            c.cql_temp,
+            clip,
+        )?;
+        let diff2 = cql_diff(
+            &q2,
+            &r2.reshape(shape)?,
+            &x2.reshape(shape)?,
+            &c2.reshape(shape)?,
+            &next_rep_logp,
+            &curr_logp,
+            c.cql_importance_sample,
+            c.cql_temp,
+            clip,
+        )?;
+        let (cql1, cql2, alpha_prime_loss) = if c.cql_lagrange {
+            let ap = scalar(&self.log_alpha_prime.exp()?)?.clamp(0.0, 1e6);
+            let gap = c.cql_target_action_gap;
+            let l1 = ((&diff1 - gap)? * (ap * c.cql_alpha))?;
+            let l2 = ((&diff2 - gap)? * (ap * c.cql_alpha))?;
+            // α′'s own loss from the detached diffs: −½ α′ cql_alpha Σᵢ (diffᵢ − gap).
+            let s = (scalar(&diff1)? + scalar(&diff2)? - 2.0 * gap) * c.cql_alpha;
+            let ap_t = self.log_alpha_prime.exp()?.clamp(0.0, 1e6)?;
+            let lp = (ap_t * (-0.5 * s))?.sum_all()?;
+            m.insert("alpha_prime".into(), ap);
+            (l1, l2, Some(lp))
+        } else {
+            ((&diff1 * c.cql_alpha)?, (&diff2 * c.cql_alpha)?, None)
+        };
+        let qf_loss = (((&td1 + &td2)? + &cql1)? + &cql2)?;
+
+        // 7. Gradients first, then the steps in CORL's order, then Polyak.
+        let g_alpha = alpha_loss.as_ref().map(|l| l.backward()).transpose()?;
+        let g_policy = policy_loss.backward()?;
+        let g_q = qf_loss.backward()?;
+        let g_ap = alpha_prime_loss.as_ref().map(|l| l.backward()).transpose()?;
+        if let Some(g) = &g_alpha {
+            self.alpha_adam.step(g)?;
+        }
+        self.actor_adam.step(&g_policy)?;
+        self.critic_adam.step(&g_q)?;
+        if let Some(g) = &g_ap {
+            self.alpha_prime_adam.step(g)?;
+        }
+        polyak_update(&self.critic_vm, &self.target_vm, c.soft_target_update_rate)?;
+        self.step += 1;
+
+        m.insert("policy_loss".into(), scalar(&policy_loss)?);
+        m.insert("qf_loss".into(), scalar(&qf_loss)?);
+        m.insert("td_loss".into(), 0.5 * (scalar(&td1)? + scalar(&td2)?));
+        m.insert("alpha".into(), alpha);
+        if let Some(l) = &alpha_loss {
+            m.insert("alpha_loss".into(), scalar(l)?);
+        }
+        if let Some(l) = &alpha_prime_loss {
+            m.insert("alpha_prime_loss".into(), scalar(l)?);
+        }
+        m.insert("log_pi".into(), scalar(&log_pi)?);
+        m.insert("cql_diff".into(), 0.5 * (scalar(&diff1)? + scalar(&diff2)?));
+        m.insert("q_data".into(), scalar(&q1)?);
+        m.insert("q_rand".into(), scalar(&r1)?);
+        m.insert("q_target".into(), scalar(&target_q)?);
+        Ok(m)
+    }
+
+    fn act(&self, states: &StateBatch, n: usize) -> Result<Tensor> {
+        let f = self.input.features(states, n)?.detach();
+        Ok(self.actor.mode(&f)?)
+    }
+
+    fn varmaps(&self) -> Vec<(&str, &VarMap)> {
+        let mut v = vec![
+            ("actor", &self.actor_vm),
+            ("critic", &self.critic_vm),
+            ("target", &self.target_vm),
+            ("alpha", &self.alpha_vm),
+            ("alpha_prime", &self.alpha_prime_vm),
+        ];
+        v.extend(self.input.trainable().map(|m| ("encoder", m)));
+        v
+    }
+}
+
+/// CQL as an [`Algorithm`].
+#[derive(Clone, Debug, Default)]
+pub struct Cql {
+    /// The config.
+    pub config: CqlConfig,
+}
+
+impl Algorithm for Cql {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn config_json(&self) -> serde_json::Value {
+        serde_json::to_value(&self.config).expect("config serialises")
+    }
+
+    fn train(
+        &self,
+        data: &dyn BatchSource,
+        seed: u64,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<Trained> {
+        let mut learner = CqlLearner::new(&self.config, data, seed)?;
+        let mut rng = agent_rng(derive_seed(seed, 2));
+        let c = &self.config;
+        let (metrics, history) = fit(
+            &mut learner,
+            data,
+            &mut rng,
+            c.steps,
+            c.batch,
+            c.log_every,
+            NAME,
+            progress,
+        )?;
+        Ok(Trained {
+            policy: Box::new(learner.policy()?),
+            metrics,
+            history,
+        })
+    }
+
+    fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>> {
+        let p = load_flat_policy::<CqlConfig>(NAME, dir, |cfg, pb, fdim| {
+            Ok(head(Actor::new(pb, fdim, cfg)?))
+        })?;
+        Ok(Box::new(p))
+    }
+}
+
+/// The registry entry: CQL with `cfg` (a partial TOML table; unknown keys are an error).
+pub fn algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
+    Ok(Box::new(Cql {
+        config: config_from_toml(cfg)?,
+    }))
+}

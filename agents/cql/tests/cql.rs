@@ -1,0 +1,118 @@
+//! Cql: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
+//! save + load → same actions (end to end on rasters and on cached frozen features).
+
+use agent_cql::{Cql, CqlConfig, CqlLearner};
+use agent_core::testing::{
+    bev_task, cached_bev_features, features_task, learn_check, save_load_actions, tiny_encoder,
+};
+use agent_core::{BatchSource, Learner};
+
+fn config() -> CqlConfig {
+    CqlConfig {
+        policy_lr: 1e-3,
+        qf_lr: 1e-3,
+        gamma: 0.5,
+        hidden: vec![64, 64],
+        steps: 30,
+        encoder: tiny_encoder(),
+        ..Default::default()
+    }
+}
+
+fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
+    Ok(Box::new(CqlLearner::new(&config(), d, seed)?))
+}
+
+#[test]
+fn loss_falls_and_policy_learns_the_target() {
+    let task = features_task(16);
+    let data = task.dataset(1, 6, 50);
+    let r = learn_check(&make, &task, &data, 600, 64, 3).unwrap();
+    let (l0, l1) = (r.first["td_loss"], r.last["td_loss"]);
+    assert!(l1 < 0.6 * l0, "loss {l0} → {l1}");
+    assert!(r.error_after < 0.3 * r.error_before, "{r:?}");
+}
+
+#[test]
+fn same_seed_same_weights() {
+    let task = features_task(16);
+    let data = task.dataset(1, 3, 40);
+    let a = learn_check(&make, &task, &data, 20, 64, 7).unwrap();
+    let b = learn_check(&make, &task, &data, 20, 64, 7).unwrap();
+    let c = learn_check(&make, &task, &data, 20, 64, 8).unwrap();
+    assert_eq!(a.digest, b.digest);
+    assert_ne!(a.digest, c.digest);
+}
+
+#[test]
+fn save_load_gives_identical_actions() {
+    let task = bev_task();
+    let (probe, _) = task.probe(5, 8);
+    let obs = task.observations(&probe, 8);
+    let alg = Cql { config: config() };
+    // Paper preset: the encoder is trained end to end.
+    let raw = task.dataset(2, 3, 30);
+    let (a, b, single) = save_load_actions(&alg, &raw, &obs, 4).unwrap();
+    assert_eq!(a, b);
+    // One observation at a time agrees with the batch (up to matmul blocking).
+    for (x, y) in a.iter().zip(&single) {
+        assert!((x.steer - y.steer).abs() < 1e-5 && (x.accel - y.accel).abs() < 1e-5);
+    }
+    // Default preset: cached features of a frozen pre-trained encoder.
+    let cached = cached_bev_features(2, 3, 30, 10).unwrap();
+    let (a, b, _) = save_load_actions(&alg, &cached, &obs, 4).unwrap();
+    assert_eq!(a, b);
+}
+
+#[test]
+fn config_rejects_unknown_keys() {
+    let t: toml::Table = toml::from_str("policy_lr = 3e-4\nbatch = 32").unwrap();
+    assert!(agent_cql::algorithm(&t).is_ok());
+    let t: toml::Table = toml::from_str("policy_lr = 3e-4\nlearning_rate = 1").unwrap();
+    assert!(agent_cql::algorithm(&t).is_err());
+}
+
+/// CORL `_q_loss`: with importance sampling,
+/// cat = [q_rand − log(0.5^|A|), q_next − logπ_next, q_curr − logπ_curr],
+/// ood = T·logsumexp(cat / T), diff = mean(clamp(ood − q_data)).
+#[test]
+fn conservative_term_known_values() {
+    use agent_core::candle_core::{Device, Tensor};
+    let d = Device::Cpu;
+    let t = |v: &[f32], c: usize| Tensor::from_vec(v.to_vec(), (v.len() / c, c), &d).unwrap();
+    let q_data = Tensor::new(&[0.5f32, 1.0], &d).unwrap();
+    let q_rand = t(&[1.0, 0.0, 2.0, 1.0], 2);
+    let q_next = t(&[2.0, 1.0, 0.0, 0.5], 2);
+    let q_curr = t(&[3.0, -1.0, 1.0, 1.0], 2);
+    let lp_next = t(&[0.0, -0.5, 1.0, 0.0], 2);
+    let lp_curr = t(&[-1.0, 0.0, 0.5, 2.0], 2);
+    let lse = |v: &[f64]| v.iter().map(|x| x.exp()).sum::<f64>().ln();
+    let c = 2.0 * 2f64.ln(); // −|A| log 0.5
+    let row0 = lse(&[1.0 + c, 0.0 + c, 2.0, 1.5, 4.0, -1.0]) - 0.5;
+    let row1 = lse(&[2.0 + c, 1.0 + c, -1.0, 0.5, 0.5, -1.0]) - 1.0;
+    let got = agent_cql::cql_diff(
+        &q_data, &q_rand, &q_next, &q_curr, &lp_next, &lp_curr, true, 1.0, (None, None),
+    )
+    .unwrap()
+    .to_scalar::<f32>()
+    .unwrap() as f64;
+    assert!((got - 0.5 * (row0 + row1)).abs() < 1e-5, "{got}");
+    // Clipped from above at 0.1: both rows clip.
+    let got = agent_cql::cql_diff(
+        &q_data, &q_rand, &q_next, &q_curr, &lp_next, &lp_curr, true, 1.0, (None, Some(0.1)),
+    )
+    .unwrap()
+    .to_scalar::<f32>()
+    .unwrap();
+    assert!((got - 0.1).abs() < 1e-6);
+    // Without importance sampling, temperature 2: T·logsumexp([q_rand, q_data, q_next, q_curr]/T).
+    let row0 = 2.0 * lse(&[0.5, 0.0, 0.25, 1.0, 0.5, 1.5, -0.5]) - 0.5;
+    let row1 = 2.0 * lse(&[1.0, 0.5, 0.5, 0.0, 0.25, 0.5, 0.5]) - 1.0;
+    let got = agent_cql::cql_diff(
+        &q_data, &q_rand, &q_next, &q_curr, &lp_next, &lp_curr, false, 2.0, (None, None),
+    )
+    .unwrap()
+    .to_scalar::<f32>()
+    .unwrap() as f64;
+    assert!((got - 0.5 * (row0 + row1)).abs() < 1e-5, "{got}");
+}

@@ -1,0 +1,386 @@
+//! # IQL: implicit Q-learning
+//!
+//! Kostrikov, Nair, Levine, "Offline Reinforcement Learning with Implicit Q-Learning",
+//! arXiv 2110.06169; references the official JAX code
+//! (`ikostrikov/implicit_q_learning:learner.py@5a8b031`, `critic.py`, `policy.py@e3d4e61`) and
+//! CORL's port (`tinkoff-ai/CORL:algorithms/offline/iql.py@6afec90`); algorithms.md §6.
+//!
+//! Networks: twin Q₁, Q₂ on concat(f(s), a) and V(s), MLPs 256-256; target twin Q̄ (a real
+//! copy, Polyak ρ = 0.005); a Gaussian actor with mean tanh(MLP(s)) and a state-independent
+//! log σ (init 0, clamped to the official [−5, 2]), actions scored under the unsquashed Normal.
+//! Per batch:
+//!
+//! - value: u = sg(min(Q̄₁, Q̄₂)(s, a)) − V(s); L_V = mean(|τ − 1[u < 0]|·u²);
+//! - critic: y = r + γ(1 − terminal)·sg(V(s′)); L_Q = ½ Σᵢ MSE(Qᵢ(s, a), y) (CORL's mean);
+//! - actor (AWR): w = min(exp(β·sg(u)), 100); L_π = −mean(w · Σ_d log N(a_d; μ_d, σ_d)).
+//!
+//! Evaluation acts with clip(μ(s), −1, 1).
+//!
+//! Logged metrics: `value_loss`, `q_loss`, `actor_loss`, `adv_mean`, `weight_mean`, `q_mean`,
+//! `v_mean`, `actor_lr`.
+//!
+//! Implementation details:
+//! 1. Update order: CORL's. All three losses are built from the weights before this batch
+//!    (V(s′) of the old V in the TD target, the advantage of the old V and the old target in
+//!    the actor's weights); their gradients are taken, then V, Q and the actor step, then the
+//!    Polyak update. candle's gradients read the weights at backward time, so every backward
+//!    runs before any step.
+//! 2. τ = 0.7, β = 3.0 (the official Gym-locomotion config, which algorithms.md §6 advises);
+//!    `EXP_ADV_MAX` = 100; actor cosine decay over the run's real number of steps; lr 1e-4
+//!    and batch 64 (the paper's) instead of 3e-4 / 256.
+//! 3. The TD mask is 1 − terminal only: a timeout still bootstraps (official IQL).
+//! 4. With an end-to-end encoder (`paper` preset) the encoder belongs to the critic and is
+//!    trained by L_Q alone; V, the actor and the targets read its features detached.
+//! 5. Rewards are used as recorded (the official code rescales D4RL rewards per domain).
+
+use std::path::Path;
+
+use agent_core::candle_core::{Device, Module, Tensor};
+use agent_core::candle_nn::VarMap;
+use agent_core::rng::derive_seed;
+use agent_core::train::scalar;
+use agent_core::{
+    agent_rng, config_from_toml, fit, load_flat_policy, polyak_update, target_copy, Activation,
+    Adam, AdamConfig, Algorithm, BatchSource, EncoderConfig, FlatPolicy, HeadFn, Init,
+    LearnedPolicy, Learner, Metrics, Mlp, ParamBuilder, ProgressFn, StateBatch, StateInput,
+    Trained, TransitionBatch,
+};
+use anyhow::Result;
+use serde::{Deserialize, Serialize};
+
+/// The algorithm's id.
+pub const NAME: &str = "iql";
+
+/// The cap on the advantage weights (official `EXP_ADV_MAX`).
+pub const EXP_ADV_MAX: f64 = 100.0;
+
+/// The official actor's log σ range.
+pub const LOG_STD_RANGE: (f64, f64) = (-5.0, 2.0);
+
+/// IQL's hyperparameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IqlConfig {
+    /// Adam learning rate of the actor, V and Q (default: 1e-4, the paper's; reference 3e-4).
+    pub lr: f64,
+    /// Transitions per update (default: 64, the paper's; CORL 256).
+    pub batch: usize,
+    /// Gradient updates (default: 20000); also the length of the actor's cosine decay.
+    pub steps: usize,
+    /// Discount γ (default: 0.99).
+    pub gamma: f64,
+    /// Expectile τ of the value loss (default: 0.7, official Gym locomotion).
+    pub expectile: f64,
+    /// Inverse temperature β of the advantage weights (default: 3.0, official Gym locomotion).
+    pub beta: f64,
+    /// Cap on the advantage weights (default: 100.0, `EXP_ADV_MAX`).
+    pub weight_cap: f64,
+    /// Polyak rate ρ of the target critics (default: 0.005).
+    pub tau: f64,
+    /// Cosine decay of the actor's learning rate over `steps` (default: true, both references).
+    pub actor_cosine_decay: bool,
+    /// Hidden widths of every MLP (default: [256, 256]).
+    pub hidden: Vec<usize>,
+    /// Metrics are averaged and reported every this many updates (default: 500).
+    pub log_every: usize,
+    /// The encoder trained end to end on BEV data (default: `EncoderConfig::default()`).
+    pub encoder: EncoderConfig,
+}
+
+impl Default for IqlConfig {
+    fn default() -> Self {
+        Self {
+            lr: 1e-4,
+            batch: 64,
+            steps: 20_000,
+            gamma: 0.99,
+            expectile: 0.7,
+            beta: 3.0,
+            weight_cap: EXP_ADV_MAX,
+            tau: 0.005,
+            actor_cosine_decay: true,
+            hidden: vec![256, 256],
+            log_every: 500,
+            encoder: EncoderConfig::default(),
+        }
+    }
+}
+
+// ALGO LOGIC: networks.
+
+/// The Gaussian actor: μ = tanh(MLP(f)), state-independent log σ.
+#[derive(Clone, Debug)]
+pub struct Actor {
+    mlp: Mlp,
+    log_std: Tensor,
+}
+
+impl Actor {
+    fn new(pb: &ParamBuilder, fdim: usize, cfg: &IqlConfig) -> Result<Self> {
+        let pb = pb.pp("actor");
+        Ok(Self {
+            mlp: Mlp::new(&pb.pp("mlp"), fdim, &cfg.hidden, 2, Activation::Relu)?,
+            log_std: pb.get(&[2], "log_std", Init::Const(0.0))?,
+        })
+    }
+
+    /// μ(f), (n, 2).
+    pub fn mean(&self, f: &Tensor) -> agent_core::candle_core::Result<Tensor> {
+        self.mlp.forward(f)?.tanh()
+    }
+
+    /// log π(a|f) summed over action dims, (n,).
+    pub fn log_prob(&self, f: &Tensor, a: &Tensor) -> agent_core::candle_core::Result<Tensor> {
+        let mean = self.mean(f)?;
+        let log_std = self
+            .log_std
+            .clamp(LOG_STD_RANGE.0, LOG_STD_RANGE.1)?
+            .unsqueeze(0)?
+            .broadcast_as(mean.shape())?
+            .contiguous()?;
+        agent_core::dist::gaussian_log_prob(a, &mean, &log_std)
+    }
+}
+
+/// Twin Q on concat(f, a).
+#[derive(Clone, Debug)]
+pub struct TwinQ {
+    q1: Mlp,
+    q2: Mlp,
+}
+
+impl TwinQ {
+    fn new(pb: &ParamBuilder, fdim: usize, hidden: &[usize]) -> Result<Self> {
+        Ok(Self {
+            q1: Mlp::new(&pb.pp("q1"), fdim + 2, hidden, 1, Activation::Relu)?,
+            q2: Mlp::new(&pb.pp("q2"), fdim + 2, hidden, 1, Activation::Relu)?,
+        })
+    }
+
+    /// (Q₁, Q₂), each (n,).
+    pub fn both(&self, f: &Tensor, a: &Tensor) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
+        let x = Tensor::cat(&[f, a], 1)?;
+        Ok((self.q1.forward(&x)?.squeeze(1)?, self.q2.forward(&x)?.squeeze(1)?))
+    }
+
+    /// min(Q₁, Q₂), (n,).
+    pub fn min(&self, f: &Tensor, a: &Tensor) -> agent_core::candle_core::Result<Tensor> {
+        let (a, b) = self.both(f, a)?;
+        a.minimum(&b)
+    }
+}
+
+fn head(actor: Actor) -> HeadFn {
+    Box::new(move |f| actor.mean(f))
+}
+
+/// IQL's networks, targets and optimisers.
+pub struct IqlLearner {
+    config: IqlConfig,
+    input: StateInput,
+    actor_vm: VarMap,
+    critic_vm: VarMap,
+    target_vm: VarMap,
+    value_vm: VarMap,
+    actor: Actor,
+    critic: TwinQ,
+    target: TwinQ,
+    value: Mlp,
+    actor_adam: Adam,
+    critic_adam: Adam,
+    value_adam: Adam,
+    step: usize,
+}
+
+impl IqlLearner {
+    /// Networks for `data`, weights from `seed`.
+    pub fn new(config: &IqlConfig, data: &dyn BatchSource, seed: u64) -> Result<Self> {
+        let dev = Device::Cpu;
+        let input = StateInput::for_source(data, &config.encoder, derive_seed(seed, 0))?;
+        let fdim = input.dim();
+        let (actor_vm, critic_vm, value_vm) = (VarMap::new(), VarMap::new(), VarMap::new());
+        let actor = Actor::new(
+            &ParamBuilder::new(&actor_vm, agent_rng(derive_seed(seed, 1)), &dev),
+            fdim,
+            config,
+        )?;
+        let cpb = ParamBuilder::new(&critic_vm, agent_rng(derive_seed(seed, 3)), &dev);
+        let critic = TwinQ::new(&cpb.pp("critic"), fdim, &config.hidden)?;
+        let vpb = ParamBuilder::new(&value_vm, agent_rng(derive_seed(seed, 4)), &dev);
+        let value = Mlp::new(&vpb.pp("value"), fdim, &config.hidden, 1, Activation::Relu)?;
+        let target_vm = target_copy(&critic_vm)?;
+        let tpb = ParamBuilder::new(&target_vm, agent_rng(0), &dev);
+        let target = TwinQ::new(&tpb.pp("critic"), fdim, &config.hidden)?;
+        let adam = |maps: &[&VarMap]| {
+            Adam::over(
+                maps,
+                AdamConfig {
+                    lr: config.lr,
+                    ..Default::default()
+                },
+            )
+        };
+        let mut critic_maps = vec![&critic_vm];
+        critic_maps.extend(input.trainable());
+        Ok(Self {
+            actor_adam: adam(&[&actor_vm])?,
+            critic_adam: adam(&critic_maps)?,
+            value_adam: adam(&[&value_vm])?,
+            config: config.clone(),
+            input,
+            actor_vm,
+            critic_vm,
+            target_vm,
+            value_vm,
+            actor,
+            critic,
+            target,
+            value,
+            step: 0,
+        })
+    }
+
+    /// The evaluation policy.
+    pub fn policy(&self) -> Result<FlatPolicy> {
+        Ok(FlatPolicy::new(
+            NAME,
+            self.input.featuriser()?,
+            self.actor_vm.clone(),
+            head(self.actor.clone()),
+            serde_json::to_value(&self.config)?,
+        ))
+    }
+}
+
+impl Learner for IqlLearner {
+    // ALGO LOGIC: the update (CORL order, see the module docs).
+    fn update(&mut self, b: &TransitionBatch, _indices: &[usize]) -> Result<Metrics> {
+        let dev = Device::Cpu;
+        let c = self.config.clone();
+        let n = b.len;
+        let a = b.actions_tensor(&dev)?;
+        let f = self.input.features(&b.obs, n)?;
+        let f_sg = f.detach();
+        let f_next = self.input.features(&b.next_obs, n)?.detach();
+
+        // Value: expectile regression of V(s) on the target min-Q.
+        let target_q = self.target.min(&f_sg, &a)?.detach();
+        let v = self.value.forward(&f_sg)?.squeeze(1)?;
+        let adv = (&target_q - &v)?;
+        let value_loss = agent_core::dist::expectile_loss(&adv, c.expectile)?;
+
+        // Critic: TD to r + γ(1 − d)·V(s′) with the pre-update V.
+        let next_v = self.value.forward(&f_next)?.squeeze(1)?.detach();
+        let r = Tensor::from_vec(b.rewards.clone(), n, &dev)?;
+        let mask = (Tensor::from_vec(b.terminals.clone(), n, &dev)?.neg()? + 1.0)?;
+        let y = (r + (mask.mul(&next_v)? * c.gamma)?)?;
+        let (q1, q2) = self.critic.both(&f, &a)?;
+        let q_loss = ((agent_core::dist::mse(&q1, &y)? + agent_core::dist::mse(&q2, &y)?)? * 0.5)?;
+
+        // Actor: advantage-weighted regression with the capped weights.
+        let w = (adv.detach() * c.beta)?
+            .clamp(f64::NEG_INFINITY, c.weight_cap.ln())?
+            .exp()?;
+        let actor_loss = w.mul(&self.actor.log_prob(&f_sg, &a)?)?.mean_all()?.neg()?;
+
+        let gv = value_loss.backward()?;
+        let gq = q_loss.backward()?;
+        let gpi = actor_loss.backward()?;
+        self.value_adam.step(&gv)?;
+        self.critic_adam.step(&gq)?;
+        self.step += 1;
+        let lr = if c.actor_cosine_decay {
+            let t = (self.step - 1) as f64 / c.steps.max(1) as f64;
+            c.lr * 0.5 * (1.0 + (std::f64::consts::PI * t.min(1.0)).cos())
+        } else {
+            c.lr
+        };
+        self.actor_adam.set_lr(lr);
+        self.actor_adam.step(&gpi)?;
+        polyak_update(&self.critic_vm, &self.target_vm, c.tau)?;
+
+        Ok(Metrics::from([
+            ("value_loss".to_string(), scalar(&value_loss)?),
+            ("q_loss".to_string(), scalar(&q_loss)?),
+            ("actor_loss".to_string(), scalar(&actor_loss)?),
+            ("adv_mean".to_string(), scalar(&adv)?),
+            ("weight_mean".to_string(), scalar(&w)?),
+            ("q_mean".to_string(), scalar(&q1)?),
+            ("v_mean".to_string(), scalar(&v)?),
+            ("actor_lr".to_string(), lr),
+        ]))
+    }
+
+    fn act(&self, states: &StateBatch, n: usize) -> Result<Tensor> {
+        let f = self.input.features(states, n)?.detach();
+        Ok(self.actor.mean(&f)?)
+    }
+
+    fn varmaps(&self) -> Vec<(&str, &VarMap)> {
+        let mut v = vec![
+            ("actor", &self.actor_vm),
+            ("critic", &self.critic_vm),
+            ("target", &self.target_vm),
+            ("value", &self.value_vm),
+        ];
+        v.extend(self.input.trainable().map(|m| ("encoder", m)));
+        v
+    }
+}
+
+/// IQL as an [`Algorithm`].
+#[derive(Clone, Debug, Default)]
+pub struct Iql {
+    /// The config.
+    pub config: IqlConfig,
+}
+
+impl Algorithm for Iql {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn config_json(&self) -> serde_json::Value {
+        serde_json::to_value(&self.config).expect("config serialises")
+    }
+
+    fn train(
+        &self,
+        data: &dyn BatchSource,
+        seed: u64,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<Trained> {
+        let mut learner = IqlLearner::new(&self.config, data, seed)?;
+        let mut rng = agent_rng(derive_seed(seed, 2));
+        let c = &self.config;
+        let (metrics, history) = fit(
+            &mut learner,
+            data,
+            &mut rng,
+            c.steps,
+            c.batch,
+            c.log_every,
+            NAME,
+            progress,
+        )?;
+        Ok(Trained {
+            policy: Box::new(learner.policy()?),
+            metrics,
+            history,
+        })
+    }
+
+    fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>> {
+        let p = load_flat_policy::<IqlConfig>(NAME, dir, |cfg, pb, fdim| {
+            Ok(head(Actor::new(pb, fdim, cfg)?))
+        })?;
+        Ok(Box::new(p))
+    }
+}
+
+/// The registry entry: IQL with `cfg` (a partial TOML table; unknown keys are an error).
+pub fn algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
+    Ok(Box::new(Iql {
+        config: config_from_toml(cfg)?,
+    }))
+}
