@@ -102,9 +102,9 @@ pub struct PatchLayout {
     patch: usize,
     levels: usize,
     grid: usize,
-    /// For output element i of one image's token matrix, the offset of its source pixel in the
-    /// (C, S, S) raster.
-    index: Vec<u32>,
+    /// For token r of one image (in token order), the offset in the (C, S, S) raster of its
+    /// top-left pixel in channel 0; its values are then C·P rows of P contiguous pixels.
+    token_base: Vec<u32>,
 }
 
 /// u8 → f32 / 255, exactly as `v as f32 / 255.0`.
@@ -125,9 +125,8 @@ impl PatchLayout {
         }
         let side = size / patch; // tokens per side
         let grid = side / cells;
-        let k = channels * patch * patch;
         let per_cell = cells * cells;
-        let mut index = Vec::with_capacity(side * side * k);
+        let mut token_base = Vec::with_capacity(side * side);
         for r in 0..side * side {
             let (g, m) = (r / per_cell, r % per_cell);
             let (gy, gx) = (g / grid, g % grid);
@@ -137,17 +136,9 @@ impl PatchLayout {
                 lx |= ((m >> (2 * j)) & 1) << j;
             }
             let (ty, tx) = (gy * cells + ly, gx * cells + lx);
-            for c in 0..channels {
-                for py in 0..patch {
-                    for px in 0..patch {
-                        let y = ty * patch + py;
-                        let x = tx * patch + px;
-                        index.push((c * size * size + y * size + x) as u32);
-                    }
-                }
-            }
+            token_base.push((ty * patch * size + tx * patch) as u32);
         }
-        Ok(Self { channels, size, patch, levels, grid, index })
+        Ok(Self { channels, size, patch, levels, grid, token_base })
     }
 
     /// The layout an encoder config implies.
@@ -188,9 +179,26 @@ impl PatchLayout {
     pub fn write_image(&self, bev: &[u8], out: &mut [f32]) {
         assert_eq!(bev.len(), self.image_len(), "raster length");
         assert_eq!(out.len(), self.image_len(), "token buffer length");
-        let lut = u8_lut();
-        for (o, &i) in out.iter_mut().zip(&self.index) {
-            *o = lut[bev[i as usize] as usize];
+        self.write_image_lut(bev, out, &u8_lut());
+    }
+
+    /// [`PatchLayout::write_image`] with the conversion table given: per token, C·P runs of P
+    /// contiguous pixels (the gather reads rows, not scattered bytes).
+    fn write_image_lut(&self, bev: &[u8], out: &mut [f32], lut: &[f32; 256]) {
+        let (p, s) = (self.patch, self.size);
+        let plane = s * s;
+        let k = self.token_dim();
+        for (o, &base) in out.chunks_exact_mut(k).zip(&self.token_base) {
+            let mut row_out = o.chunks_exact_mut(p);
+            for c in 0..self.channels {
+                for py in 0..p {
+                    let src = base as usize + c * plane + py * s;
+                    let dst = row_out.next().expect("token length");
+                    for (d, &v) in dst.iter_mut().zip(&bev[src..src + p]) {
+                        *d = lut[v as usize];
+                    }
+                }
+            }
         }
     }
 
@@ -203,7 +211,8 @@ impl PatchLayout {
         }
         let n = bevs.len() / len;
         let mut out = vec![0f32; bevs.len()];
-        out.par_chunks_mut(len).zip(bevs.par_chunks(len)).for_each(|(o, b)| self.write_image(b, o));
+        let lut = u8_lut();
+        out.par_chunks_mut(len).zip(bevs.par_chunks(len)).for_each(|(o, b)| self.write_image_lut(b, o, &lut));
         Tensor::from_vec(out, (n * self.tokens(), self.token_dim()), device)
     }
 }

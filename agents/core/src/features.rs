@@ -319,6 +319,9 @@ impl CachedFeatures {
         chunk: usize,
     ) -> anyhow::Result<Self> {
         let chunk = chunk.max(1);
+        if !matches!(source.spec().state, StateKind::Bev { .. }) {
+            anyhow::bail!("CachedFeatures encodes a BEV source, this one already serves features");
+        }
         let spec = DataSpec {
             state: StateKind::Features {
                 dim: featuriser.feature_dim(),

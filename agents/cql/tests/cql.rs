@@ -12,6 +12,7 @@ fn config() -> CqlConfig {
         policy_lr: 1e-3,
         qf_lr: 1e-3,
         gamma: 0.5,
+        cql_n_actions: 4,
         hidden: vec![64, 64],
         steps: 30,
         encoder: tiny_encoder(),
@@ -27,9 +28,10 @@ fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
 fn loss_falls_and_policy_learns_the_target() {
     let task = features_task(16);
     let data = task.dataset(1, 6, 50);
-    let r = learn_check(&make, &task, &data, 600, 64, 3).unwrap();
-    let (l0, l1) = (r.first["td_loss"], r.last["td_loss"]);
-    assert!(l1 < 0.6 * l0, "loss {l0} → {l1}");
+    let r = learn_check(&make, &task, &data, 400, 64, 3).unwrap();
+    // CQL's own objective: the conservative gap (weighted by cql_alpha) falls.
+    let (l0, l1) = (r.first["cql_diff"], r.last["cql_diff"]);
+    assert!(l1 < 0.6 * l0, "cql_diff {l0} → {l1}: {r:?}");
     assert!(r.error_after < 0.3 * r.error_before, "{r:?}");
 }
 

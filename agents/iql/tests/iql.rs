@@ -19,7 +19,12 @@ fn config() -> IqlConfig {
 }
 
 fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
-    Ok(Box::new(IqlLearner::new(&config(), d, seed)?))
+    // The actor's cosine decay runs over `steps`: match the 600 updates of the learning test.
+    let cfg = IqlConfig {
+        steps: 600,
+        ..config()
+    };
+    Ok(Box::new(IqlLearner::new(&cfg, d, seed)?))
 }
 
 #[test]
