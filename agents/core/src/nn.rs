@@ -235,6 +235,38 @@ impl Mlp {
     }
 }
 
+impl Mlp {
+    /// The MLP on concat(repeat_rows(state, k), extra) without building the repeat: the first
+    /// layer's state part, state·W_state, is computed once per state and broadcast over its k
+    /// rows of `extra` (row i·k + j pairs state i with extra row i·k + j). Critics that score
+    /// many actions per state (CQL: 3N per state) use it; same maths as the concat.
+    pub fn forward_repeated(&self, state: &Tensor, extra: &Tensor, k: usize) -> Result<Tensor> {
+        let first = &self.layers[0];
+        let (n, fdim) = state.dims2()?;
+        let (rows, edim) = extra.dims2()?;
+        let w = first.weight();
+        let (w_in, hidden) = w.dims2()?;
+        if rows != n * k || w_in != fdim + edim {
+            candle_core::bail!(
+                "forward_repeated: {n} states × {k} vs {rows} rows, widths {fdim} + {edim} vs {w_in}"
+            );
+        }
+        let hs = state.matmul(&w.narrow(0, 0, fdim)?)?;
+        let he = extra.matmul(&w.narrow(0, fdim, edim)?)?;
+        let mut h = he
+            .reshape((n, k, hidden))?
+            .broadcast_add(&hs.unsqueeze(1)?)?
+            .reshape((n * k, hidden))?;
+        if let Some(b) = first.bias() {
+            h = h.broadcast_add(b)?;
+        }
+        for layer in &self.layers[1..] {
+            h = layer.forward(&self.activation.apply(&h)?)?;
+        }
+        Ok(h)
+    }
+}
+
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = x.clone();

@@ -191,3 +191,19 @@ fn fused_dense_relu_matches_composed_ops() {
     assert!(g.get(x.as_tensor()).is_none());
     assert!(g.get(w.as_tensor()).is_some());
 }
+
+#[test]
+fn mlp_forward_repeated_equals_the_concat() {
+    let (_vm, pb) = builder(11);
+    let mlp = Mlp::new(&pb.pp("q"), 5 + 2, &[8, 8], 1, Activation::Relu).unwrap();
+    let mut r = agent_core::agent_rng(3);
+    let dev = Device::Cpu;
+    let s = agent_core::rng::normal_tensor(&mut r, (3, 5), &dev).unwrap();
+    let a = agent_core::rng::normal_tensor(&mut r, (3 * 4, 2), &dev).unwrap();
+    let rep = s.unsqueeze(1).unwrap().broadcast_as((3, 4, 5)).unwrap().contiguous().unwrap().reshape((12, 5)).unwrap();
+    let want = values(&mlp.forward(&Tensor::cat(&[&rep, &a], 1).unwrap()).unwrap());
+    let got = values(&mlp.forward_repeated(&s, &a, 4).unwrap());
+    for (g, w) in got.iter().zip(&want) {
+        assert!((g - w).abs() < 1e-5, "{got:?} vs {want:?}");
+    }
+}

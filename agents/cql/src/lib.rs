@@ -43,8 +43,10 @@
 //!    (CORL: 3e-5 and 3e-4) and batch 64. `cql_max_target_backup` is not implemented.
 //! 5. With an end-to-end encoder (`paper` preset) the encoder belongs to the critics and is
 //!    trained by L_Q; the actor and the targets read its features detached.
-//! 6. Costs 3N + 1 critic evaluations per state per critic; the feature is computed once per
-//!    state and repeated, never the raster.
+//! 6. Costs 3N + 1 critic evaluations per state per critic. The feature is computed once per
+//!    state, never per action; the 3N actions go through each critic in one pass whose first
+//!    layer computes the state's share once per state (`Mlp::forward_repeated`), and the
+//!    actor's MLP runs once per state for its N samples (`Actor::sample_repeated`).
 
 use std::path::Path;
 
@@ -241,6 +243,21 @@ impl Actor {
         Ok((u.tanh()?, logp))
     }
 
+    /// k reparameterised samples per state: the MLP runs once per state and (μ, log σ) are
+    /// repeated (row i·k + j is sample j of state i), `eps` is (n·k, |A|).
+    pub fn sample_repeated(
+        &self,
+        f: &Tensor,
+        eps: &Tensor,
+        k: usize,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let (mean, log_std) = self.forward(f)?;
+        let (mean, log_std) = (repeat_rows(&mean, k)?, repeat_rows(&log_std, k)?);
+        let u = (&mean + log_std.exp()?.mul(eps)?)?;
+        let logp = agent_core::dist::tanh_gaussian_log_prob_pre(&u, &mean, &log_std)?;
+        Ok((u.tanh()?, logp))
+    }
+
     /// tanh(μ).
     pub fn mode(&self, f: &Tensor) -> candle_core::Result<Tensor> {
         self.forward(f)?.0.tanh()
@@ -269,6 +286,16 @@ impl TwinQ {
     fn both(&self, f: &Tensor, a: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         let x = Tensor::cat(&[f, a], 1)?;
         Ok((self.q1.forward(&x)?.squeeze(1)?, self.q2.forward(&x)?.squeeze(1)?))
+    }
+
+    /// (Q₁, Q₂) of k actions per state, each (n, k): `a` is (n·k, |A|), row i·k + j for
+    /// state i; the states' share of the first layer is computed once per state.
+    fn many(&self, f: &Tensor, a: &Tensor, k: usize) -> candle_core::Result<(Tensor, Tensor)> {
+        let n = f.dim(0)?;
+        Ok((
+            self.q1.forward_repeated(f, a, k)?.reshape((n, k))?,
+            self.q2.forward_repeated(f, a, k)?.reshape((n, k))?,
+        ))
     }
 }
 
@@ -442,42 +469,29 @@ impl Learner for CqlLearner {
         let td1 = agent_core::dist::mse(&q1, &y)?;
         let td2 = agent_core::dist::mse(&q2, &y)?;
 
-        // 6. The conservative term: 3N actions per state, all evaluated at s.
-        let f_rep = repeat_rows(&f, k)?;
+        // 6. The conservative term: 3N actions per state, all evaluated at s, in one pass per
+        // critic (per state: N uniform, N from π(·|s), N from π(·|s′)).
         let rand_a = uniform_tensor(&mut self.noise, (n * k, ACTION_DIM), -1.0, 1.0, &dev)?;
         let eps = self.eps(n * k)?;
-        let (curr_a, curr_logp) = self.actor.sample(&repeat_rows(&f_sg, k)?, &eps)?;
+        let (curr_a, curr_logp) = self.actor.sample_repeated(&f_sg, &eps, k)?;
         let eps = self.eps(n * k)?;
-        let (next_rep_a, next_rep_logp) = self.actor.sample(&repeat_rows(&f_next, k)?, &eps)?;
-        let (curr_a, next_rep_a) = (curr_a.detach(), next_rep_a.detach());
+        let (next_rep_a, next_rep_logp) = self.actor.sample_repeated(&f_next, &eps, k)?;
+        let per_state = |x: Tensor| x.detach().reshape((n, k, ACTION_DIM));
+        let all_a = Tensor::cat(&[per_state(rand_a)?, per_state(curr_a)?, per_state(next_rep_a)?], 1)?
+            .reshape((n * 3 * k, ACTION_DIM))?;
         let curr_logp = curr_logp.detach().reshape((n, k))?;
         let next_rep_logp = next_rep_logp.detach().reshape((n, k))?;
-        let (r1, r2) = self.critic.both(&f_rep, &rand_a)?;
-        let (c1, c2) = self.critic.both(&f_rep, &curr_a)?;
-        let (x1, x2) = self.critic.both(&f_rep, &next_rep_a)?;
-        let shape = (n, k);
+        let (all1, all2) = self.critic.many(&f, &all_a, 3 * k)?;
+        let split = |q: &Tensor| -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+            Ok((q.narrow(1, 0, k)?, q.narrow(1, k, k)?, q.narrow(1, 2 * k, k)?))
+        };
+        let ((r1, c1, x1), (r2, c2, x2)) = (split(&all1)?, split(&all2)?);
         let clip = (c.cql_clip_diff_min, c.cql_clip_diff_max);
         let diff1 = cql_diff(
-            &q1,
-            &r1.reshape(shape)?,
-            &x1.reshape(shape)?,
-            &c1.reshape(shape)?,
-            &next_rep_logp,
-            &curr_logp,
-            c.cql_importance_sample,
-            c.cql_temp,
-            clip,
+            &q1, &r1, &x1, &c1, &next_rep_logp, &curr_logp, c.cql_importance_sample, c.cql_temp, clip,
         )?;
         let diff2 = cql_diff(
-            &q2,
-            &r2.reshape(shape)?,
-            &x2.reshape(shape)?,
-            &c2.reshape(shape)?,
-            &next_rep_logp,
-            &curr_logp,
-            c.cql_importance_sample,
-            c.cql_temp,
-            clip,
+            &q2, &r2, &x2, &c2, &next_rep_logp, &curr_logp, c.cql_importance_sample, c.cql_temp, clip,
         )?;
         let (cql1, cql2, alpha_prime_loss) = if c.cql_lagrange {
             let ap = scalar(&self.log_alpha_prime.exp()?)?.clamp(0.0, 1e6);
