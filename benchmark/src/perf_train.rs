@@ -80,7 +80,11 @@ pub fn mlp_head_updates_per_sec(batch: usize, steps: usize, seed: u64) -> Result
 }
 
 /// Updates per second of each flat agent (default config) on a synthetic 256-d feature set.
-pub fn agent_updates_per_sec(batch: usize, steps: usize, seed: u64) -> Result<BTreeMap<String, f64>> {
+pub fn agent_updates_per_sec(
+    batch: usize,
+    steps: usize,
+    seed: u64,
+) -> Result<BTreeMap<String, f64>> {
     let data = agent_core::testing::features_task(256).dataset(seed, 8, 500);
     let mut out = BTreeMap::new();
     let mut time = |name: &str, learner: &mut dyn agent_core::Learner| -> Result<()> {
@@ -89,20 +93,38 @@ pub fn agent_updates_per_sec(batch: usize, steps: usize, seed: u64) -> Result<BT
         out.insert(name.to_string(), ups);
         Ok(())
     };
-    let bc = agent_bc::BcConfig { batch, ..Default::default() };
+    let bc = agent_bc::BcConfig {
+        batch,
+        ..Default::default()
+    };
     time("bc", &mut agent_bc::BcLearner::new(&bc, &data, seed)?)?;
-    let marwil = agent_marwil::MarwilConfig { batch, ..Default::default() };
-    time("marwil", &mut agent_marwil::MarwilLearner::new(&marwil, &data, seed)?)?;
-    let cql = agent_cql::CqlConfig { batch, ..Default::default() };
+    let marwil = agent_marwil::MarwilConfig {
+        batch,
+        ..Default::default()
+    };
+    time(
+        "marwil",
+        &mut agent_marwil::MarwilLearner::new(&marwil, &data, seed)?,
+    )?;
+    let cql = agent_cql::CqlConfig {
+        batch,
+        ..Default::default()
+    };
     time("cql", &mut agent_cql::CqlLearner::new(&cql, &data, seed)?)?;
-    let iql = agent_iql::IqlConfig { batch, ..Default::default() };
+    let iql = agent_iql::IqlConfig {
+        batch,
+        ..Default::default()
+    };
     time("iql", &mut agent_iql::IqlLearner::new(&iql, &data, seed)?)?;
     Ok(out)
 }
 
 /// Runs the measurements.
 pub fn perf_train(args: &PerfTrainArgs) -> Result<PerfTrainReport> {
-    let config = EncoderConfig { size: args.size, ..Default::default() };
+    let config = EncoderConfig {
+        size: args.size,
+        ..Default::default()
+    };
     let encoder = encoder_train_throughput(&config, args.batch, 5, args.steps, args.seed)?;
     let mut updates_per_sec = agent_updates_per_sec(args.batch, 200, args.seed)?;
     updates_per_sec.insert(

@@ -23,9 +23,9 @@ use agent_core::candle_nn::VarMap;
 use agent_core::rng::derive_seed;
 use agent_core::train::scalar;
 use agent_core::{
-    agent_rng, config_from_toml, fit, load_flat_policy, Activation, Adam, AdamConfig,
-    Algorithm, BatchSource, EncoderConfig, FlatPolicy, HeadFn, LearnedPolicy, Learner, Metrics,
-    Mlp, ParamBuilder, ProgressFn, StateBatch, StateInput, Trained, TransitionBatch,
+    agent_rng, config_from_toml, fit, load_flat_policy, Activation, Adam, AdamConfig, Algorithm,
+    BatchSource, EncoderConfig, FlatPolicy, HeadFn, LearnedPolicy, Learner, Metrics, Mlp,
+    ParamBuilder, ProgressFn, StateBatch, StateInput, Trained, TransitionBatch,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};

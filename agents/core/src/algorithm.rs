@@ -56,7 +56,12 @@ pub trait Algorithm {
     /// The config in use, as JSON (written beside every result and checkpoint).
     fn config_json(&self) -> serde_json::Value;
     /// Trains on `data` from `seed` (all randomness derives from it), reporting to `progress`.
-    fn train(&self, data: &dyn BatchSource, seed: u64, progress: &mut ProgressFn<'_>) -> Result<Trained>;
+    fn train(
+        &self,
+        data: &dyn BatchSource,
+        seed: u64,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<Trained>;
     /// Loads a policy saved by [`LearnedPolicy::save`].
     fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>>;
 }
@@ -95,7 +100,11 @@ where
 {
     /// Wraps `policy` with an observation function.
     pub fn new(policy: P, observe: F) -> Self {
-        Self { policy, observe, errors: Vec::new() }
+        Self {
+            policy,
+            observe,
+            errors: Vec::new(),
+        }
     }
 
     /// Errors raised by the network so far.

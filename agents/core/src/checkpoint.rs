@@ -16,13 +16,19 @@ use serde::{de::DeserializeOwned, Serialize};
 pub const CONFIG_FILE: &str = "config.json";
 
 /// Writes `config` and each `(part, varmap)` into `dir` (created if missing).
-pub fn save_checkpoint<C: Serialize>(dir: &Path, config: &C, parts: &[(&str, &VarMap)]) -> Result<()> {
+pub fn save_checkpoint<C: Serialize>(
+    dir: &Path,
+    config: &C,
+    parts: &[(&str, &VarMap)],
+) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let json = serde_json::to_string_pretty(config)?;
-    std::fs::write(dir.join(CONFIG_FILE), json + "\n").with_context(|| format!("writing config in {}", dir.display()))?;
+    std::fs::write(dir.join(CONFIG_FILE), json + "\n")
+        .with_context(|| format!("writing config in {}", dir.display()))?;
     for (name, vm) in parts {
         let path = dir.join(format!("{name}.safetensors"));
-        vm.save(&path).with_context(|| format!("writing {}", path.display()))?;
+        vm.save(&path)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }
@@ -30,7 +36,8 @@ pub fn save_checkpoint<C: Serialize>(dir: &Path, config: &C, parts: &[(&str, &Va
 /// Reads the config of the checkpoint in `dir`.
 pub fn load_config<C: DeserializeOwned>(dir: &Path) -> Result<C> {
     let path = dir.join(CONFIG_FILE);
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
@@ -39,7 +46,8 @@ pub fn load_config<C: DeserializeOwned>(dir: &Path) -> Result<C> {
 pub fn load_parts(dir: &Path, parts: &mut [(&str, &mut VarMap)]) -> Result<()> {
     for (name, vm) in parts.iter_mut() {
         let path = dir.join(format!("{name}.safetensors"));
-        vm.load(&path).with_context(|| format!("loading {}", path.display()))?;
+        vm.load(&path)
+            .with_context(|| format!("loading {}", path.display()))?;
     }
     Ok(())
 }

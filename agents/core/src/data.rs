@@ -148,11 +148,18 @@ pub struct WindowBatch {
 impl WindowBatch {
     /// Actions as (n, c, 2).
     pub fn actions_tensor(&self, device: &Device) -> Result<Tensor> {
-        Tensor::from_vec(self.actions.clone(), (self.len, self.steps, ACTION_DIM), device)
+        Tensor::from_vec(
+            self.actions.clone(),
+            (self.len, self.steps, ACTION_DIM),
+            device,
+        )
     }
     /// Σ_{k<c} γᵏ r_{t+k} per window, n (the high level's reward).
     pub fn discounted_returns(&self, gamma: f32) -> Vec<f32> {
-        self.rewards.chunks(self.steps.max(1)).map(|r| r.iter().rev().fold(0.0, |acc, &x| x + gamma * acc)).collect()
+        self.rewards
+            .chunks(self.steps.max(1))
+            .map(|r| r.iter().rev().fold(0.0, |acc, &x| x + gamma * acc))
+            .collect()
     }
 }
 
@@ -240,14 +247,30 @@ impl InMemoryDataset {
             let t = e.len();
             let n_obs = t + 1;
             assert_eq!(e.actions.len(), t * ACTION_DIM, "actions of an episode");
-            assert_eq!(e.obs.measurements.len(), n_obs * spec.measurement_dim, "measurements of an episode");
+            assert_eq!(
+                e.obs.measurements.len(),
+                n_obs * spec.measurement_dim,
+                "measurements of an episode"
+            );
             match spec.state {
-                StateKind::Bev { .. } => assert_eq!(e.obs.bev.len(), n_obs * spec.state_len(), "rasters of an episode"),
-                StateKind::Features { .. } => assert_eq!(e.obs.features.len(), n_obs * spec.state_len(), "features of an episode"),
+                StateKind::Bev { .. } => assert_eq!(
+                    e.obs.bev.len(),
+                    n_obs * spec.state_len(),
+                    "rasters of an episode"
+                ),
+                StateKind::Features { .. } => assert_eq!(
+                    e.obs.features.len(),
+                    n_obs * spec.state_len(),
+                    "features of an episode"
+                ),
             }
             starts.push(starts.last().unwrap() + t);
         }
-        Self { spec, episodes, starts }
+        Self {
+            spec,
+            episodes,
+            starts,
+        }
     }
 
     /// The episodes.
@@ -264,11 +287,16 @@ impl InMemoryDataset {
         let ep = &self.episodes[e];
         let l = self.spec.state_len();
         match self.spec.state {
-            StateKind::Bev { .. } => out.bev.extend_from_slice(&ep.obs.bev[row * l..(row + 1) * l]),
-            StateKind::Features { .. } => out.features.extend_from_slice(&ep.obs.features[row * l..(row + 1) * l]),
+            StateKind::Bev { .. } => out
+                .bev
+                .extend_from_slice(&ep.obs.bev[row * l..(row + 1) * l]),
+            StateKind::Features { .. } => out
+                .features
+                .extend_from_slice(&ep.obs.features[row * l..(row + 1) * l]),
         }
         let m = self.spec.measurement_dim;
-        out.measurements.extend_from_slice(&ep.obs.measurements[row * m..(row + 1) * m]);
+        out.measurements
+            .extend_from_slice(&ep.obs.measurements[row * m..(row + 1) * m]);
     }
 
     /// (episode, first step) of window `j` of length `c`.
@@ -299,27 +327,39 @@ impl BatchSource for InMemoryDataset {
     }
 
     fn transitions(&self, indices: &[usize]) -> TransitionBatch {
-        let mut b = TransitionBatch { len: indices.len(), ..Default::default() };
+        let mut b = TransitionBatch {
+            len: indices.len(),
+            ..Default::default()
+        };
         for &i in indices {
             let (e, t) = self.locate(i);
             let ep = &self.episodes[e];
             let last = t + 1 == ep.len();
             self.push_state(&mut b.obs, e, t);
             self.push_state(&mut b.next_obs, e, t + 1);
-            b.actions.extend_from_slice(&ep.actions[t * ACTION_DIM..(t + 1) * ACTION_DIM]);
+            b.actions
+                .extend_from_slice(&ep.actions[t * ACTION_DIM..(t + 1) * ACTION_DIM]);
             b.rewards.push(ep.rewards[t]);
-            b.terminals.push(if last && ep.terminal { 1.0 } else { 0.0 });
+            b.terminals
+                .push(if last && ep.terminal { 1.0 } else { 0.0 });
             b.timeouts.push(if last && ep.timeout { 1.0 } else { 0.0 });
         }
         b
     }
 
     fn num_windows(&self, c: usize) -> usize {
-        self.episodes.iter().map(|e| (e.len() + 1).saturating_sub(c)).sum()
+        self.episodes
+            .iter()
+            .map(|e| (e.len() + 1).saturating_sub(c))
+            .sum()
     }
 
     fn windows(&self, indices: &[usize], c: usize) -> WindowBatch {
-        let mut b = WindowBatch { len: indices.len(), steps: c, ..Default::default() };
+        let mut b = WindowBatch {
+            len: indices.len(),
+            steps: c,
+            ..Default::default()
+        };
         for &j in indices {
             let (e, t) = self.window_at(j, c);
             let ep = &self.episodes[e];
@@ -327,10 +367,12 @@ impl BatchSource for InMemoryDataset {
                 self.push_state(&mut b.obs, e, k);
             }
             self.push_state(&mut b.next_obs, e, t + c);
-            b.actions.extend_from_slice(&ep.actions[t * ACTION_DIM..(t + c) * ACTION_DIM]);
+            b.actions
+                .extend_from_slice(&ep.actions[t * ACTION_DIM..(t + c) * ACTION_DIM]);
             b.rewards.extend_from_slice(&ep.rewards[t..t + c]);
             let last = t + c == ep.len();
-            b.terminals.push(if last && ep.terminal { 1.0 } else { 0.0 });
+            b.terminals
+                .push(if last && ep.terminal { 1.0 } else { 0.0 });
             b.timeouts.push(if last && ep.timeout { 1.0 } else { 0.0 });
         }
         b
@@ -338,6 +380,9 @@ impl BatchSource for InMemoryDataset {
 
     fn all_measurements(&self) -> Vec<f32> {
         let m = self.spec.measurement_dim;
-        self.episodes.iter().flat_map(|e| e.obs.measurements[..e.len() * m].iter().copied()).collect()
+        self.episodes
+            .iter()
+            .flat_map(|e| e.obs.measurements[..e.len() * m].iter().copied())
+            .collect()
     }
 }

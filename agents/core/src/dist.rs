@@ -50,7 +50,12 @@ pub fn tanh_gaussian_log_prob(a: &Tensor, mean: &Tensor, log_std: &Tensor) -> Re
 
 /// KL(N(μ_q, σ_q) ‖ N(μ_p, σ_p)) of diagonal Gaussians, summed over the last dimension:
 /// Σ_d log σ_p − log σ_q + (σ_q² + (μ_q − μ_p)²) / (2σ_p²) − ½. Posterior first.
-pub fn gaussian_kl(mean_q: &Tensor, log_std_q: &Tensor, mean_p: &Tensor, log_std_p: &Tensor) -> Result<Tensor> {
+pub fn gaussian_kl(
+    mean_q: &Tensor,
+    log_std_q: &Tensor,
+    mean_p: &Tensor,
+    log_std_p: &Tensor,
+) -> Result<Tensor> {
     let var_q = (log_std_q * 2.0)?.exp()?;
     let var_p = (log_std_p * 2.0)?.exp()?;
     let num = (var_q + (mean_q - mean_p)?.sqr()?)?;
@@ -76,7 +81,7 @@ pub fn categorical_kl(logits_q: &Tensor, logits_p: &Tensor) -> Result<Tensor> {
 /// u = Q − V). τ = 0.5 gives ½ MSE.
 pub fn expectile_loss(u: &Tensor, tau: f64) -> Result<Tensor> {
     let negative = u.lt(0.0)?.to_dtype(u.dtype())?; // 1 where u < 0
-    // |τ − 1[u<0]| = τ + (1 − 2τ)·1[u<0]
+                                                    // |τ − 1[u<0]| = τ + (1 − 2τ)·1[u<0]
     let weight = ((negative * (1.0 - 2.0 * tau))? + tau)?;
     (weight * u.sqr()?)?.mean_all()
 }
@@ -85,7 +90,12 @@ pub fn expectile_loss(u: &Tensor, tau: f64) -> Result<Tensor> {
 /// standard Gumbel noise `g` (from [`crate::rng::gumbel_tensor`]). With `hard`, the
 /// straight-through variant: the forward value is exactly one-hot(argmax), the gradient is
 /// that of the soft sample (onehot − sg(y_soft) + y_soft).
-pub fn gumbel_softmax(logits: &Tensor, gumbel: &Tensor, temperature: f64, hard: bool) -> Result<Tensor> {
+pub fn gumbel_softmax(
+    logits: &Tensor,
+    gumbel: &Tensor,
+    temperature: f64,
+    hard: bool,
+) -> Result<Tensor> {
     // Not `candle_nn::ops::softmax_last_dim`: that fused kernel has no backward (it is applied
     // with `apply_op1_no_bwd`) and would silently cut the gradient. `ops::softmax` is
     // max-subtracted and differentiable.
@@ -104,7 +114,15 @@ pub fn one_hot_argmax(x: &Tensor) -> Result<Tensor> {
     let k = x.dim(D::Minus1)?;
     let idx = x.argmax_keepdim(D::Minus1)?; // (…, 1) u32
     let range = Tensor::arange(0u32, k as u32, x.device())?;
-    idx.broadcast_eq(&range.reshape(vec![1; x.rank() - 1].into_iter().chain([k]).collect::<Vec<_>>())?)?.to_dtype(x.dtype())
+    idx.broadcast_eq(
+        &range.reshape(
+            vec![1; x.rank() - 1]
+                .into_iter()
+                .chain([k])
+                .collect::<Vec<_>>(),
+        )?,
+    )?
+    .to_dtype(x.dtype())
 }
 
 /// Mean squared error over all elements.

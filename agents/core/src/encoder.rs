@@ -35,7 +35,25 @@
 //! backward, Adam; 15×64×64, batch 64, this machine class (2 vCPUs), release build, from
 //! `perf train --json` and `cargo run --release -p agent-core --example encoder_alternatives`:
 //!
-//! MEASURED_TABLE
+//! Measured 2025-12-16 with `RAYON_NUM_THREADS=2 benchmark perf train --json` (release,
+//! `CANDLE_NUM_THREADS=1`), on the shared 2-vCPU development machine while other engineers'
+//! builds were running: the figures swing by 2.5× with the load average, so read the best run as
+//! the closest to a quiet machine and the spread as noise, not as a property of the code.
+//!
+//! | run | load avg (1 min) | images/s | step ms | convert | forward | backward | Adam |
+//! |---|---|---|---|---|---|---|---|
+//! | per-byte index gather (before) | ≈ 6 | 890 | 71.9 | 14.1 | 18.9 | 37.0 | 1.9 |
+//! | row gather (current) | ≈ 5 | 618 | 103.6 | 18.2 | 29.1 | 54.4 | 1.9 |
+//! | row gather | 2.6 → 4.7 | 1009 | 63.4 | 10.9 | 17.2 | 33.5 | 1.8 |
+//! | row gather | ≈ 1 → rising | 595 | 107.5 | 18.1 | 25.1 | 61.4 | 2.9 |
+//! | row gather | 1.8 | **1498** | 42.7 | 7.9 | 10.6 | 22.5 | 1.7 |
+//! | row gather | 1.6 | 965 | 66.4 | 12.2 | 15.3 | 36.7 | 2.2 |
+//!
+//! 201,954 parameters. The best run clears the 1,000 images/s target (DESIGN §9: candle's stock
+//! conv2d CNN 70–130 images/s, PyTorch 1,600–1,950 on this machine class); loaded runs do not.
+//! The row gather (per token, C·P runs of P contiguous pixels instead of one scattered index per
+//! value) replaced the per-byte index table; its gain could not be separated from the load
+//! noise here. Re-measure on a quiet machine before quoting a single figure.
 //!
 //! # Threads
 //!
@@ -138,7 +156,14 @@ impl PatchLayout {
             let (ty, tx) = (gy * cells + ly, gx * cells + lx);
             token_base.push((ty * patch * size + tx * patch) as u32);
         }
-        Ok(Self { channels, size, patch, levels, grid, token_base })
+        Ok(Self {
+            channels,
+            size,
+            patch,
+            levels,
+            grid,
+            token_base,
+        })
     }
 
     /// The layout an encoder config implies.
@@ -207,12 +232,17 @@ impl PatchLayout {
     pub fn batch_tensor(&self, bevs: &[u8], device: &Device) -> Result<Tensor> {
         let len = self.image_len();
         if bevs.len() % len != 0 {
-            candle_core::bail!("batch of {} bytes is not a whole number of {len}-byte rasters", bevs.len());
+            candle_core::bail!(
+                "batch of {} bytes is not a whole number of {len}-byte rasters",
+                bevs.len()
+            );
         }
         let n = bevs.len() / len;
         let mut out = vec![0f32; bevs.len()];
         let lut = u8_lut();
-        out.par_chunks_mut(len).zip(bevs.par_chunks(len)).for_each(|(o, b)| self.write_image_lut(b, o, &lut));
+        out.par_chunks_mut(len)
+            .zip(bevs.par_chunks(len))
+            .for_each(|(o, b)| self.write_image_lut(b, o, &lut));
         Tensor::from_vec(out, (n * self.tokens(), self.token_dim()), device)
     }
 }
@@ -239,16 +269,34 @@ impl StateEncoder {
             .map(|i| Linear::new(&pb.pp(&format!("merge{i}")), 4 * w[i - 1], w[i]))
             .collect::<Result<Vec<_>>>()?;
         let g = layout.grid();
-        let flatten = Linear::new(&pb.pp("flatten"), g * g * w[w.len() - 1], config.image_feature)?;
+        let flatten = Linear::new(
+            &pb.pp("flatten"),
+            g * g * w[w.len() - 1],
+            config.image_feature,
+        )?;
         let (measurements, fused_in) = if config.measurement_dim > 0 {
             let h = config.measurement_hidden;
-            let mlp = Mlp::new(&pb.pp("meas"), config.measurement_dim, &[h], h, Activation::Relu)?;
+            let mlp = Mlp::new(
+                &pb.pp("meas"),
+                config.measurement_dim,
+                &[h],
+                h,
+                Activation::Relu,
+            )?;
             (Some(mlp), config.image_feature + h)
         } else {
             (None, config.image_feature)
         };
         let fusion = Linear::new(&pb.pp("fusion"), fused_in, config.feature)?;
-        Ok(Self { config: config.clone(), layout, stem, merges, flatten, measurements, fusion })
+        Ok(Self {
+            config: config.clone(),
+            layout,
+            stem,
+            merges,
+            flatten,
+            measurements,
+            fusion,
+        })
     }
 
     /// The configuration.
@@ -276,7 +324,8 @@ impl StateEncoder {
         }
         let (rows, w) = h.dims2()?;
         let g2 = self.layout.grid() * self.layout.grid();
-        self.flatten.forward_relu(&h.reshape((rows / g2, g2 * w))?, true)
+        self.flatten
+            .forward_relu(&h.reshape((rows / g2, g2 * w))?, true)
     }
 
     /// f(s): tokens (B·tokens, token_dim) from [`PatchLayout::batch_tensor`] and normalised
@@ -319,7 +368,13 @@ pub struct Throughput {
 /// Times the encoder's training step: `warmup` untimed then `steps` timed steps of (u8 batch
 /// → tokens, forward, MSE on a linear head to 2 actions, backward, Adam) at batch `batch`,
 /// on random rasters and targets drawn from `seed`.
-pub fn encoder_train_throughput(config: &EncoderConfig, batch: usize, warmup: usize, steps: usize, seed: u64) -> Result<Throughput> {
+pub fn encoder_train_throughput(
+    config: &EncoderConfig,
+    batch: usize,
+    warmup: usize,
+    steps: usize,
+    seed: u64,
+) -> Result<Throughput> {
     let device = Device::Cpu;
     let vm = VarMap::new();
     let pb = ParamBuilder::new(&vm, agent_rng(seed), &device);
@@ -335,7 +390,9 @@ pub fn encoder_train_throughput(config: &EncoderConfig, batch: usize, warmup: us
         .map(|_| {
             use rand::Rng;
             // Sparse rasters like real BEVs: mostly 0, some 255 / 120 / 80.
-            (0..batch * image_len).map(|_| [0u8, 0, 0, 0, 80, 120, 255, 255][rng.random_range(0..8)]).collect()
+            (0..batch * image_len)
+                .map(|_| [0u8, 0, 0, 0, 80, 120, 255, 255][rng.random_range(0..8)])
+                .collect()
         })
         .collect();
     let meas = crate::rng::normal_tensor(&mut rng, (batch, config.measurement_dim), &device)?;

@@ -251,7 +251,10 @@ impl Learner for Pretrainer {
     }
 
     fn varmaps(&self) -> Vec<(&str, &VarMap)> {
-        vec![("encoder", self.featuriser.varmap()), ("heads", &self.heads)]
+        vec![
+            ("encoder", self.featuriser.varmap()),
+            ("heads", &self.heads),
+        ]
     }
 }
 

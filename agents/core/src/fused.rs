@@ -47,11 +47,24 @@ impl CustomOp3 for DenseRelu {
         "dense_relu"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let (rows, k) = l1.shape().dims2()?;
         let (k2, n) = l2.shape().dims2()?;
         if k != k2 || l3.shape().dims() != [n] {
-            candle_core::bail!("dense_relu: shapes {:?} {:?} {:?}", l1.shape(), l2.shape(), l3.shape());
+            candle_core::bail!(
+                "dense_relu: shapes {:?} {:?} {:?}",
+                l1.shape(),
+                l2.shape(),
+                l3.shape()
+            );
         }
         let x = contiguous_f32(s1, l1, "x")?;
         let w = contiguous_f32(s2, l2, "W")?;
@@ -91,15 +104,42 @@ impl CustomOp3 for DenseRelu {
         Ok((CpuStorage::F32(dst), Shape::from((rows, n))))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, _b: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let g = relu_mask(res, grad)?;
         let rows = g.dim(0)?;
         let x = x.contiguous()?;
-        let gw = x.apply_op2_no_bwd(&g, &MatMulT { transpose_lhs: true, transpose_rhs: false })?;
+        let gw = x.apply_op2_no_bwd(
+            &g,
+            &MatMulT {
+                transpose_lhs: true,
+                transpose_rhs: false,
+            },
+        )?;
         let ones = Tensor::ones((1, rows), g.dtype(), g.device())?;
-        let gb = ones.apply_op2_no_bwd(&g, &MatMulT { transpose_lhs: false, transpose_rhs: false })?.squeeze(0)?;
+        let gb = ones
+            .apply_op2_no_bwd(
+                &g,
+                &MatMulT {
+                    transpose_lhs: false,
+                    transpose_rhs: false,
+                },
+            )?
+            .squeeze(0)?;
         let gx = if self.input_grad {
-            Some(g.apply_op2_no_bwd(&w.contiguous()?, &MatMulT { transpose_lhs: false, transpose_rhs: true })?)
+            Some(g.apply_op2_no_bwd(
+                &w.contiguous()?,
+                &MatMulT {
+                    transpose_lhs: false,
+                    transpose_rhs: true,
+                },
+            )?)
         } else {
             None
         };
@@ -119,21 +159,55 @@ impl CustomOp2 for MatMulT {
         "matmul_t"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let a = contiguous_f32(s1, l1, "lhs")?;
         let b = contiguous_f32(s2, l2, "rhs")?;
         let (ar, ac) = l1.shape().dims2()?;
         let (br, bc) = l2.shape().dims2()?;
         // op(a): m×k with (column, row) strides; op(b): k×n.
-        let (m, k, a_cs, a_rs) = if self.transpose_lhs { (ac, ar, ac as isize, 1) } else { (ar, ac, 1, ac as isize) };
-        let (k2, n, b_cs, b_rs) = if self.transpose_rhs { (bc, br, bc as isize, 1) } else { (br, bc, 1, bc as isize) };
+        let (m, k, a_cs, a_rs) = if self.transpose_lhs {
+            (ac, ar, ac as isize, 1)
+        } else {
+            (ar, ac, 1, ac as isize)
+        };
+        let (k2, n, b_cs, b_rs) = if self.transpose_rhs {
+            (bc, br, bc as isize, 1)
+        } else {
+            (br, bc, 1, bc as isize)
+        };
         if k != k2 {
             candle_core::bail!("matmul_t: inner dimensions {k} and {k2}");
         }
         let mut dst = vec![0f32; m * n];
         // SAFETY: the strides describe the contiguous buffers read; dst has m·n elements.
         unsafe {
-            gemm::gemm(m, n, k, dst.as_mut_ptr(), 1, n as isize, false, a.as_ptr(), a_cs, a_rs, b.as_ptr(), b_cs, b_rs, 0.0f32, 1.0f32, false, false, false, parallelism(m * n * k));
+            gemm::gemm(
+                m,
+                n,
+                k,
+                dst.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                a.as_ptr(),
+                a_cs,
+                a_rs,
+                b.as_ptr(),
+                b_cs,
+                b_rs,
+                0.0f32,
+                1.0f32,
+                false,
+                false,
+                false,
+                parallelism(m * n * k),
+            );
         }
         Ok((CpuStorage::F32(dst), Shape::from((m, n))))
     }
@@ -147,10 +221,20 @@ impl CustomOp2 for ReluMask {
         "relu_mask"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let y = contiguous_f32(s1, l1, "output")?;
         let g = contiguous_f32(s2, l2, "gradient")?;
-        let out: Vec<f32> = y.iter().zip(g).map(|(&y, &g)| if y > 0.0 { g } else { 0.0 }).collect();
+        let out: Vec<f32> = y
+            .iter()
+            .zip(g)
+            .map(|(&y, &g)| if y > 0.0 { g } else { 0.0 })
+            .collect();
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }

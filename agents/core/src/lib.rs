@@ -40,18 +40,27 @@ pub mod rng;
 pub mod testing;
 pub mod train;
 
-pub use algorithm::{config_from_toml, config_from_toml_str, Algorithm, LearnedPolicy, Metrics, Progress, ProgressFn, SimPolicy, Trained};
-pub use data::{BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind, TransitionBatch, WindowBatch, ACTION_DIM};
-pub use features::{
-    pretrain_featuriser, CachedFeatures, Featuriser, PretrainConfig, StateInput,
+pub use algorithm::{
+    config_from_toml, config_from_toml_str, Algorithm, LearnedPolicy, Metrics, Progress,
+    ProgressFn, SimPolicy, Trained,
+};
+pub use data::{
+    BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind, TransitionBatch,
+    WindowBatch, ACTION_DIM,
+};
+pub use encoder::{encoder_train_throughput, EncoderConfig, PatchLayout, StateEncoder, Throughput};
+pub use features::{pretrain_featuriser, CachedFeatures, Featuriser, PretrainConfig, StateInput};
+pub use nn::{
+    Activation, BiGru, GaussianHead, Gru, Init, Linear, Mlp, ParamBuilder, StackedGru,
+    TanhGaussianHead,
+};
+pub use obs::{Normaliser, Observation};
+pub use optim::{
+    clip_grad_norm, grad_norm, polyak_update, target_copy, weight_digest, Adam, AdamConfig,
 };
 pub use policy::{load_flat_policy, FlatPolicy, HeadFn};
-pub use train::{fit, learner_digest, updates_per_sec, Learner};
-pub use encoder::{encoder_train_throughput, EncoderConfig, PatchLayout, StateEncoder, Throughput};
-pub use nn::{Activation, BiGru, GaussianHead, Gru, Init, Linear, Mlp, ParamBuilder, StackedGru, TanhGaussianHead};
-pub use obs::{Normaliser, Observation};
-pub use optim::{clip_grad_norm, grad_norm, polyak_update, target_copy, weight_digest, Adam, AdamConfig};
 pub use rng::{agent_rng, AgentRng};
+pub use train::{fit, learner_digest, updates_per_sec, Learner};
 
 /// Re-exports of candle so agent crates use the same versions.
 pub use candle_core;

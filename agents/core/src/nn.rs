@@ -53,13 +53,25 @@ pub struct ParamBuilder {
 impl ParamBuilder {
     /// A builder that writes into `varmap`, drawing initial values from `rng`.
     pub fn new(varmap: &VarMap, rng: AgentRng, device: &Device) -> Self {
-        Self { varmap: varmap.clone(), rng: Rc::new(RefCell::new(rng)), prefix: String::new(), device: device.clone() }
+        Self {
+            varmap: varmap.clone(),
+            rng: Rc::new(RefCell::new(rng)),
+            prefix: String::new(),
+            device: device.clone(),
+        }
     }
 
     /// The same builder with `name` appended to the prefix (`prefix.name`).
     pub fn pp(&self, name: &str) -> Self {
-        let prefix = if self.prefix.is_empty() { name.to_string() } else { format!("{}.{name}", self.prefix) };
-        Self { prefix, ..self.clone() }
+        let prefix = if self.prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.prefix)
+        };
+        Self {
+            prefix,
+            ..self.clone()
+        }
     }
 
     /// The full name of `name` under this prefix.
@@ -88,7 +100,10 @@ impl ParamBuilder {
         let mut data = self.varmap.data().lock().unwrap();
         if let Some(var) = data.get(&path) {
             if var.dims() != shape {
-                candle_core::bail!("variable {path}: shape {:?} in the map, {shape:?} asked", var.dims());
+                candle_core::bail!(
+                    "variable {path}: shape {:?} in the map, {shape:?} asked",
+                    var.dims()
+                );
             }
             return Ok(var.as_tensor().clone());
         }
@@ -129,11 +144,23 @@ impl Linear {
     /// A layer `in_dim → out_dim` initialised as PyTorch's `nn.Linear` (U(±1/√in)).
     pub fn new(pb: &ParamBuilder, in_dim: usize, out_dim: usize) -> Result<Self> {
         let bound = 1.0 / (in_dim as f32).sqrt();
-        Self::with_init(pb, in_dim, out_dim, Init::Uniform(bound), Some(Init::Uniform(bound)))
+        Self::with_init(
+            pb,
+            in_dim,
+            out_dim,
+            Init::Uniform(bound),
+            Some(Init::Uniform(bound)),
+        )
     }
 
     /// A layer with explicit weight and bias initialisations (`None`: no bias).
-    pub fn with_init(pb: &ParamBuilder, in_dim: usize, out_dim: usize, w: Init, b: Option<Init>) -> Result<Self> {
+    pub fn with_init(
+        pb: &ParamBuilder,
+        in_dim: usize,
+        out_dim: usize,
+        w: Init,
+        b: Option<Init>,
+    ) -> Result<Self> {
         let weight = pb.get(&[in_dim, out_dim], "weight", w)?;
         let bias = match b {
             Some(b) => Some(pb.get(&[out_dim], "bias", b)?),
@@ -207,7 +234,13 @@ pub struct Mlp {
 
 impl Mlp {
     /// An MLP `in_dim → hidden[0] → … → out_dim`; layers are named `l0`, `l1`, ….
-    pub fn new(pb: &ParamBuilder, in_dim: usize, hidden: &[usize], out_dim: usize, activation: Activation) -> Result<Self> {
+    pub fn new(
+        pb: &ParamBuilder,
+        in_dim: usize,
+        hidden: &[usize],
+        out_dim: usize,
+        activation: Activation,
+    ) -> Result<Self> {
         let mut dims = vec![in_dim];
         dims.extend_from_slice(hidden);
         dims.push(out_dim);
@@ -228,8 +261,16 @@ impl Mlp {
         let name = format!("l{last}");
         let bound = scale / (i as f32).sqrt();
         let w = crate::rng::uniform_values(&mut pb.rng.borrow_mut(), i * o, bound);
-        set_var(pb.varmap(), &pb.pp(&name).path("weight"), &Tensor::from_vec(w, (i, o), pb.device())?)?;
-        set_var(pb.varmap(), &pb.pp(&name).path("bias"), &Tensor::zeros(o, DType::F32, pb.device())?)?;
+        set_var(
+            pb.varmap(),
+            &pb.pp(&name).path("weight"),
+            &Tensor::from_vec(w, (i, o), pb.device())?,
+        )?;
+        set_var(
+            pb.varmap(),
+            &pb.pp(&name).path("bias"),
+            &Tensor::zeros(o, DType::F32, pb.device())?,
+        )?;
         self.layers[last] = Linear::new(&pb.pp(&name), i, o)?;
         Ok(self)
     }
@@ -305,10 +346,20 @@ pub struct GaussianHead {
 
 impl GaussianHead {
     /// A head `in_dim → hidden → (μ, log σ)` of action dimension `dim`.
-    pub fn new(pb: &ParamBuilder, in_dim: usize, hidden: &[usize], dim: usize, state_dependent_std: bool) -> Result<Self> {
+    pub fn new(
+        pb: &ParamBuilder,
+        in_dim: usize,
+        hidden: &[usize],
+        dim: usize,
+        state_dependent_std: bool,
+    ) -> Result<Self> {
         let out = if state_dependent_std { 2 * dim } else { dim };
         let mlp = Mlp::new(&pb.pp("mlp"), in_dim, hidden, out, Activation::Relu)?;
-        let log_std = if state_dependent_std { None } else { Some(pb.get(&[dim], "log_std", Init::Const(0.0))?) };
+        let log_std = if state_dependent_std {
+            None
+        } else {
+            Some(pb.get(&[dim], "log_std", Init::Const(0.0))?)
+        };
         Ok(Self { mlp, log_std, dim })
     }
 
@@ -316,8 +367,14 @@ impl GaussianHead {
     pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let out = self.mlp.forward(x)?;
         let (mean, log_std) = match &self.log_std {
-            Some(ls) => (out.clone(), ls.unsqueeze(0)?.broadcast_as(out.shape())?.contiguous()?),
-            None => (out.narrow(D::Minus1, 0, self.dim)?, out.narrow(D::Minus1, self.dim, self.dim)?),
+            Some(ls) => (
+                out.clone(),
+                ls.unsqueeze(0)?.broadcast_as(out.shape())?.contiguous()?,
+            ),
+            None => (
+                out.narrow(D::Minus1, 0, self.dim)?,
+                out.narrow(D::Minus1, self.dim, self.dim)?,
+            ),
         };
         Ok((mean, log_std.clamp(LOG_STD_RANGE.0, LOG_STD_RANGE.1)?))
     }
@@ -338,7 +395,9 @@ pub struct TanhGaussianHead {
 impl TanhGaussianHead {
     /// A head with a state-dependent σ.
     pub fn new(pb: &ParamBuilder, in_dim: usize, hidden: &[usize], dim: usize) -> Result<Self> {
-        Ok(Self { inner: GaussianHead::new(pb, in_dim, hidden, dim, true)? })
+        Ok(Self {
+            inner: GaussianHead::new(pb, in_dim, hidden, dim, true)?,
+        })
     }
 
     /// (μ, log σ) of the pre-squash Gaussian.
@@ -392,7 +451,13 @@ impl Gru {
         let w_hh = pb.get(&[3 * hidden, hidden], "weight_hh_l0", k)?;
         let b_ih = pb.get(&[3 * hidden], "bias_ih_l0", k)?;
         let b_hh = pb.get(&[3 * hidden], "bias_hh_l0", k)?;
-        Ok(Self { w_ih, w_hh, b_ih, b_hh, hidden })
+        Ok(Self {
+            w_ih,
+            w_hh,
+            b_ih,
+            b_hh,
+            hidden,
+        })
     }
 
     /// The hidden size H.
@@ -406,7 +471,11 @@ impl Gru {
         let (b, t, f) = x.dims3()?;
         let h = self.hidden;
         // Input projections of every step in one matmul: (B·T, in) × (in, 3H).
-        let gi = x.reshape((b * t, f))?.matmul(&self.w_ih.t()?)?.broadcast_add(&self.b_ih)?.reshape((b, t, 3 * h))?;
+        let gi = x
+            .reshape((b * t, f))?
+            .matmul(&self.w_ih.t()?)?
+            .broadcast_add(&self.b_ih)?
+            .reshape((b, t, 3 * h))?;
         let w_hh_t = self.w_hh.t()?;
         let mut state = match h0 {
             Some(h0) => h0.clone(),
@@ -442,7 +511,10 @@ pub struct BiGru {
 impl BiGru {
     /// Two GRUs `in_dim → hidden`, named `fwd` and `bwd`.
     pub fn new(pb: &ParamBuilder, in_dim: usize, hidden: usize) -> Result<Self> {
-        Ok(Self { fwd: Gru::new(&pb.pp("fwd"), in_dim, hidden)?, bwd: Gru::new(&pb.pp("bwd"), in_dim, hidden)? })
+        Ok(Self {
+            fwd: Gru::new(&pb.pp("fwd"), in_dim, hidden)?,
+            bwd: Gru::new(&pb.pp("bwd"), in_dim, hidden)?,
+        })
     }
 
     /// All steps, (B, T, 2H): at step t the forward half has read x_0..x_t, the backward half
@@ -458,7 +530,11 @@ impl BiGru {
     pub fn summary(&self, x: &Tensor) -> Result<Tensor> {
         let t = x.dim(1)?;
         let f = self.fwd.seq(x, None)?.narrow(1, t - 1, 1)?.squeeze(1)?;
-        let b = self.bwd.seq(&reverse_time(x)?, None)?.narrow(1, t - 1, 1)?.squeeze(1)?;
+        let b = self
+            .bwd
+            .seq(&reverse_time(x)?, None)?
+            .narrow(1, t - 1, 1)?
+            .squeeze(1)?;
         Tensor::cat(&[f, b], 1)
     }
 }
@@ -474,16 +550,34 @@ pub enum StackedGru {
 
 impl StackedGru {
     /// `layers` layers of `hidden` units, named `layer0`, `layer1`, ….
-    pub fn new(pb: &ParamBuilder, in_dim: usize, hidden: usize, layers: usize, bidirectional: bool) -> Result<Self> {
+    pub fn new(
+        pb: &ParamBuilder,
+        in_dim: usize,
+        hidden: usize,
+        layers: usize,
+        bidirectional: bool,
+    ) -> Result<Self> {
         let width = if bidirectional { 2 * hidden } else { hidden };
         if bidirectional {
             (0..layers)
-                .map(|i| BiGru::new(&pb.pp(&format!("layer{i}")), if i == 0 { in_dim } else { width }, hidden))
+                .map(|i| {
+                    BiGru::new(
+                        &pb.pp(&format!("layer{i}")),
+                        if i == 0 { in_dim } else { width },
+                        hidden,
+                    )
+                })
                 .collect::<Result<Vec<_>>>()
                 .map(StackedGru::Bi)
         } else {
             (0..layers)
-                .map(|i| Gru::new(&pb.pp(&format!("layer{i}")), if i == 0 { in_dim } else { width }, hidden))
+                .map(|i| {
+                    Gru::new(
+                        &pb.pp(&format!("layer{i}")),
+                        if i == 0 { in_dim } else { width },
+                        hidden,
+                    )
+                })
                 .collect::<Result<Vec<_>>>()
                 .map(StackedGru::Uni)
         }

@@ -19,10 +19,19 @@ pub struct Observation {
 
 /// Rasters (n·C·H·W u8) → (n, C, H, W) f32 in [0, 1] (value / 255), the layout convolutions
 /// read. The patch encoder has its own fused conversion ([`crate::PatchLayout::batch_tensor`]).
-pub fn bev_to_tensor(bevs: &[u8], channels: usize, height: usize, width: usize, device: &Device) -> Result<Tensor> {
+pub fn bev_to_tensor(
+    bevs: &[u8],
+    channels: usize,
+    height: usize,
+    width: usize,
+    device: &Device,
+) -> Result<Tensor> {
     let per = channels * height * width;
     if per == 0 || bevs.len() % per != 0 {
-        candle_core::bail!("{} bytes are not a whole number of {channels}×{height}×{width} rasters", bevs.len());
+        candle_core::bail!(
+            "{} bytes are not a whole number of {channels}×{height}×{width} rasters",
+            bevs.len()
+        );
     }
     let data: Vec<f32> = bevs.iter().map(|&v| v as f32 / 255.0).collect();
     Tensor::from_vec(data, (bevs.len() / per, channels, height, width), device)
@@ -44,7 +53,10 @@ pub struct Normaliser {
 impl Normaliser {
     /// The identity on `dim` dimensions.
     pub fn identity(dim: usize) -> Self {
-        Self { mean: vec![0.0; dim], std: vec![1.0; dim] }
+        Self {
+            mean: vec![0.0; dim],
+            std: vec![1.0; dim],
+        }
     }
 
     /// Mean and (population) std of `rows` (n·dim values, row after row), in f64.
@@ -68,7 +80,10 @@ impl Normaliser {
         }
         Self {
             mean: mean.iter().map(|&m| m as f32).collect(),
-            std: var.iter().map(|&v| ((v / n).sqrt() as f32).max(MIN_STD)).collect(),
+            std: var
+                .iter()
+                .map(|&v| ((v / n).sqrt() as f32).max(MIN_STD))
+                .collect(),
         }
     }
 

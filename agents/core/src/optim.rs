@@ -37,7 +37,13 @@ pub struct AdamConfig {
 
 impl Default for AdamConfig {
     fn default() -> Self {
-        Self { lr: 1e-4, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0 }
+        Self {
+            lr: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.0,
+        }
     }
 }
 
@@ -54,7 +60,8 @@ impl Adam {
     /// Adam over every variable of `varmap` (sorted by name so the order is fixed).
     pub fn new(varmap: &VarMap, config: AdamConfig) -> Result<Self> {
         let data = varmap.data().lock().unwrap();
-        let mut params: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        let mut params: Vec<(String, Var)> =
+            data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         params.sort_by(|a, b| a.0.cmp(&b.0));
         drop(data);
         Self::from_vars(params, config)
@@ -66,7 +73,10 @@ impl Adam {
         let mut params = Vec::new();
         for (i, vm) in varmaps.iter().enumerate() {
             let data = vm.data().lock().unwrap();
-            let mut p: Vec<(String, Var)> = data.iter().map(|(k, v)| (format!("{i}/{k}"), v.clone())).collect();
+            let mut p: Vec<(String, Var)> = data
+                .iter()
+                .map(|(k, v)| (format!("{i}/{k}"), v.clone()))
+                .collect();
             p.sort_by(|a, b| a.0.cmp(&b.0));
             params.extend(p);
         }
@@ -79,14 +89,25 @@ impl Adam {
         {
             let mut data = state.data().lock().unwrap();
             for (name, var) in &params {
-                data.insert(format!("m.{name}"), Var::zeros(var.shape(), DType::F32, var.device())?);
-                data.insert(format!("v.{name}"), Var::zeros(var.shape(), DType::F32, var.device())?);
+                data.insert(
+                    format!("m.{name}"),
+                    Var::zeros(var.shape(), DType::F32, var.device())?,
+                );
+                data.insert(
+                    format!("v.{name}"),
+                    Var::zeros(var.shape(), DType::F32, var.device())?,
+                );
             }
             if let Some((_, v)) = params.first() {
                 data.insert("step".into(), Var::zeros(1, DType::F32, v.device())?);
             }
         }
-        Ok(Self { config, params, state, step: 0 })
+        Ok(Self {
+            config,
+            params,
+            state,
+            step: 0,
+        })
     }
 
     /// The configuration.
@@ -142,13 +163,21 @@ impl Adam {
                 let gv = g.flatten_all()?.to_vec1::<f32>()?;
                 let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
                 let (one_m_b1, one_m_b2) = ((1.0 - c.beta1) as f32, (1.0 - c.beta2) as f32);
-                let (lr, eps, decay) = (c.lr as f32, c.eps as f32, (1.0 - c.lr * c.weight_decay) as f32);
+                let (lr, eps, decay) = (
+                    c.lr as f32,
+                    c.eps as f32,
+                    (1.0 - c.lr * c.weight_decay) as f32,
+                );
                 let (bc1, bc2) = (bc1 as f32, bc2 as f32);
                 for i in 0..th.len() {
                     mv[i] = b1 * mv[i] + one_m_b1 * gv[i];
                     vv[i] = b2 * vv[i] + one_m_b2 * gv[i] * gv[i];
                     let update = (mv[i] / bc1) / ((vv[i] / bc2).sqrt() + eps);
-                    let decayed = if c.weight_decay != 0.0 { th[i] * decay } else { th[i] };
+                    let decayed = if c.weight_decay != 0.0 {
+                        th[i] * decay
+                    } else {
+                        th[i]
+                    };
                     th[i] = decayed - lr * update;
                 }
                 let shape = var.shape().clone();
@@ -194,7 +223,11 @@ pub fn grad_norm<'a>(grads: &GradStore, vars: impl IntoIterator<Item = &'a Var>)
     let mut total = 0f64;
     for var in vars {
         if let Some(g) = grads.get(var) {
-            total += g.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+            total += g
+                .sqr()?
+                .sum_all()?
+                .to_dtype(DType::F64)?
+                .to_scalar::<f64>()?;
         }
     }
     Ok(total.sqrt())
@@ -203,7 +236,11 @@ pub fn grad_norm<'a>(grads: &GradStore, vars: impl IntoIterator<Item = &'a Var>)
 /// Global-norm clipping: if the norm n of the gradients of `vars` exceeds `max_norm`, scales
 /// every gradient by `max_norm / n` in `grads`. Returns n (before clipping), as torch's
 /// `clip_grad_norm_` does.
-pub fn clip_grad_norm<'a>(grads: &mut GradStore, vars: impl IntoIterator<Item = &'a Var> + Clone, max_norm: f64) -> Result<f64> {
+pub fn clip_grad_norm<'a>(
+    grads: &mut GradStore,
+    vars: impl IntoIterator<Item = &'a Var> + Clone,
+    max_norm: f64,
+) -> Result<f64> {
     let norm = grad_norm(grads, vars.clone())?;
     if norm > max_norm {
         let scale = max_norm / (norm + 1e-12);
@@ -236,7 +273,9 @@ pub fn polyak_update(online: &VarMap, target: &VarMap, tau: f64) -> Result<()> {
     let src = online.data().lock().unwrap();
     let dst = target.data().lock().unwrap();
     for (name, t) in dst.iter() {
-        let Some(o) = src.get(name) else { candle_core::bail!("polyak: {name} missing from the online map") };
+        let Some(o) = src.get(name) else {
+            candle_core::bail!("polyak: {name} missing from the online map")
+        };
         let new = ((o.as_tensor() * tau)? + (t.as_tensor() * (1.0 - tau))?)?;
         t.set(&new)?;
     }
@@ -245,7 +284,13 @@ pub fn polyak_update(online: &VarMap, target: &VarMap, tau: f64) -> Result<()> {
 
 /// The variables of a map by name (sorted), for digests and comparisons.
 pub fn named_tensors(varmap: &VarMap) -> BTreeMap<String, Tensor> {
-    varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect()
+    varmap
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect()
 }
 
 /// A digest of every weight of `varmap` (FNV-1a over sorted names and the f32 bit patterns):

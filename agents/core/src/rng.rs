@@ -36,9 +36,15 @@ pub fn standard_normal(rng: &mut AgentRng) -> f32 {
 }
 
 /// A tensor of i.i.d. N(0, 1) draws.
-pub fn normal_tensor(rng: &mut AgentRng, shape: impl Into<Shape>, device: &Device) -> Result<Tensor> {
+pub fn normal_tensor(
+    rng: &mut AgentRng,
+    shape: impl Into<Shape>,
+    device: &Device,
+) -> Result<Tensor> {
     let shape = shape.into();
-    let data: Vec<f32> = (0..shape.elem_count()).map(|_| standard_normal(rng)).collect();
+    let data: Vec<f32> = (0..shape.elem_count())
+        .map(|_| standard_normal(rng))
+        .collect();
     Tensor::from_vec(data, shape, device)
 }
 
@@ -51,7 +57,9 @@ pub fn uniform_tensor(
     device: &Device,
 ) -> Result<Tensor> {
     let shape = shape.into();
-    let data: Vec<f32> = (0..shape.elem_count()).map(|_| lo + (hi - lo) * rng.random::<f32>()).collect();
+    let data: Vec<f32> = (0..shape.elem_count())
+        .map(|_| lo + (hi - lo) * rng.random::<f32>())
+        .collect();
     Tensor::from_vec(data, shape, device)
 }
 
@@ -59,7 +67,11 @@ pub fn uniform_tensor(
 pub const GUMBEL_EPS: f64 = 1e-10;
 
 /// A tensor of i.i.d. standard Gumbel draws g = −log(−log u), u ~ U(ε, 1 − ε).
-pub fn gumbel_tensor(rng: &mut AgentRng, shape: impl Into<Shape>, device: &Device) -> Result<Tensor> {
+pub fn gumbel_tensor(
+    rng: &mut AgentRng,
+    shape: impl Into<Shape>,
+    device: &Device,
+) -> Result<Tensor> {
     let shape = shape.into();
     let data: Vec<f32> = (0..shape.elem_count())
         .map(|_| {

@@ -241,7 +241,11 @@ pub fn save_load_actions(
     data: &dyn crate::BatchSource,
     obs: &[Observation],
     seed: u64,
-) -> anyhow::Result<(Vec<sim::env::Action>, Vec<sim::env::Action>, Vec<sim::env::Action>)> {
+) -> anyhow::Result<(
+    Vec<sim::env::Action>,
+    Vec<sim::env::Action>,
+    Vec<sim::env::Action>,
+)> {
     let mut trained = alg.train(data, seed, &mut |_| {})?;
     let dir = std::env::temp_dir().join(format!(
         "agent-test-{}-{}-{seed}",

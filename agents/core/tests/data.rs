@@ -4,14 +4,19 @@ use agent_core::*;
 
 /// Two feature episodes: lengths 5 (timeout) and 3 (terminal); feature = (episode, step).
 fn dataset() -> InMemoryDataset {
-    let spec = DataSpec { state: StateKind::Features { dim: 2 }, measurement_dim: 1 };
+    let spec = DataSpec {
+        state: StateKind::Features { dim: 2 },
+        measurement_dim: 1,
+    };
     let ep = |e: usize, t: usize, terminal: bool| Episode {
         obs: StateBatch {
             features: (0..=t).flat_map(|k| [e as f32, k as f32]).collect(),
             measurements: (0..=t).map(|k| k as f32).collect(),
             ..Default::default()
         },
-        actions: (0..t).flat_map(|k| [k as f32 / 10.0, -(k as f32) / 10.0]).collect(),
+        actions: (0..t)
+            .flat_map(|k| [k as f32 / 10.0, -(k as f32) / 10.0])
+            .collect(),
         rewards: (0..t).map(|k| (10 * e + k) as f32).collect(),
         terminal,
         timeout: !terminal,
@@ -31,7 +36,10 @@ fn transitions_follow_the_contract() {
     assert_eq!(b.terminals, [0.0, 0.0, 1.0]);
     assert_eq!(b.timeouts, [0.0, 1.0, 0.0]);
     assert_eq!(b.rewards, [0.0, 4.0, 12.0]);
-    assert_eq!(b.actions_tensor(&candle_core::Device::Cpu).unwrap().dims(), &[3, 2]);
+    assert_eq!(
+        b.actions_tensor(&candle_core::Device::Cpu).unwrap().dims(),
+        &[3, 2]
+    );
 }
 
 #[test]
@@ -62,7 +70,10 @@ fn seeded_sampling_is_reproducible() {
     let c = d.sample_transitions(&mut agent_rng(2), 16);
     assert_eq!(a, b);
     assert_ne!(a, c);
-    assert_eq!(d.sample_windows(&mut agent_rng(1), 4, 3), d.sample_windows(&mut agent_rng(1), 4, 3));
+    assert_eq!(
+        d.sample_windows(&mut agent_rng(1), 4, 3),
+        d.sample_windows(&mut agent_rng(1), 4, 3)
+    );
 }
 
 #[test]
@@ -71,19 +82,30 @@ fn normaliser() {
     assert_eq!(n.mean, [2.0, 10.0]);
     assert_eq!(n.std[0], 1.0);
     assert_eq!(n.std[1], obs::MIN_STD); // a constant column stays finite
-    let t = n.tensor(&[3.0, 10.0], 1, &candle_core::Device::Cpu).unwrap();
+    let t = n
+        .tensor(&[3.0, 10.0], 1, &candle_core::Device::Cpu)
+        .unwrap();
     assert_eq!(t.to_vec2::<f32>().unwrap(), [[1.0, 0.0]]);
     // Over the dataset's sₜ only (not the final observations): steps 0..5 and 0..3.
     let d = dataset().measurement_normaliser();
     assert!((d.mean[0] - (10.0 + 3.0) / 8.0).abs() < 1e-6);
     let bev = obs::bev_to_tensor(&[0, 255, 51, 0], 1, 2, 2, &candle_core::Device::Cpu).unwrap();
-    assert_eq!(bev.flatten_all().unwrap().to_vec1::<f32>().unwrap(), [0.0, 1.0, 0.2, 0.0]);
+    assert_eq!(
+        bev.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        [0.0, 1.0, 0.2, 0.0]
+    );
 }
 
 #[test]
 fn configs_take_defaults_and_reject_unknown_keys() {
     let c: EncoderConfig = config_from_toml_str("size = 192\n").unwrap();
-    assert_eq!(c, EncoderConfig { size: 192, ..Default::default() });
+    assert_eq!(
+        c,
+        EncoderConfig {
+            size: 192,
+            ..Default::default()
+        }
+    );
     let err = config_from_toml_str::<EncoderConfig>("size = 192\nwidht = 3\n").unwrap_err();
     assert!(err.to_string().contains("widht"), "{err}");
     let table: toml::Table = toml::from_str("lr = 3e-4").unwrap();
@@ -91,5 +113,8 @@ fn configs_take_defaults_and_reject_unknown_keys() {
     assert_eq!((a.lr, a.weight_decay), (3e-4, 0.0));
     // Defaults round-trip through TOML.
     let text = toml::to_string(&EncoderConfig::default()).unwrap();
-    assert_eq!(config_from_toml_str::<EncoderConfig>(&text).unwrap(), EncoderConfig::default());
+    assert_eq!(
+        config_from_toml_str::<EncoderConfig>(&text).unwrap(),
+        EncoderConfig::default()
+    );
 }

@@ -21,10 +21,20 @@ fn train_digest(seed: u64) -> u64 {
     let mut r = agent_rng(seed + 100);
     for _ in 0..8 {
         use rand::Rng;
-        let bev: Vec<u8> = (0..64 * 15 * 64 * 64).map(|_| if r.random::<f32>() < 0.2 { 255 } else { 0 }).collect();
+        let bev: Vec<u8> = (0..64 * 15 * 64 * 64)
+            .map(|_| if r.random::<f32>() < 0.2 { 255 } else { 0 })
+            .collect();
         let m = rng::normal_tensor(&mut r, (64, 6), &dev).unwrap();
         let y = rng::uniform_tensor(&mut r, (64, 2), -1.0, 1.0, &dev).unwrap();
-        let loss = dist::mse(&head.forward(&enc.forward_u8(&bev, &m).unwrap()).unwrap().tanh().unwrap(), &y).unwrap();
+        let loss = dist::mse(
+            &head
+                .forward(&enc.forward_u8(&bev, &m).unwrap())
+                .unwrap()
+                .tanh()
+                .unwrap(),
+            &y,
+        )
+        .unwrap();
         adam.backward_step(&loss, Some(1.0)).unwrap();
     }
     weight_digest(&vm).unwrap()
@@ -46,17 +56,30 @@ fn print_digest() {
 fn digest_with_threads(n: usize) -> u64 {
     let exe = std::env::current_exe().unwrap();
     let out = std::process::Command::new(exe)
-        .args(["--ignored", "--exact", "print_digest", "--nocapture", "--test-threads", "1"])
+        .args([
+            "--ignored",
+            "--exact",
+            "print_digest",
+            "--nocapture",
+            "--test-threads",
+            "1",
+        ])
         .env("RAYON_NUM_THREADS", n.to_string())
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
-    let at = text.find("DIGEST=").unwrap_or_else(|| panic!("no digest in {text}"));
+    let at = text
+        .find("DIGEST=")
+        .unwrap_or_else(|| panic!("no digest in {text}"));
     let rest = &text[at + "DIGEST=".len()..];
     rest.split_whitespace().next().unwrap().parse().unwrap()
 }
 
 #[test]
 fn thread_count_does_not_change_results() {
-    assert_eq!(digest_with_threads(1), digest_with_threads(2), "1 vs 2 threads gave different weights");
+    assert_eq!(
+        digest_with_threads(1),
+        digest_with_threads(2),
+        "1 vs 2 threads gave different weights"
+    );
 }

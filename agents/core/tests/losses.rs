@@ -21,7 +21,12 @@ fn close(a: f32, b: f32, tol: f32) {
 fn gaussian_log_prob_known_value() {
     // x = (0.5, −1), μ = 0, σ = (1, 2):
     // (−0.125 − 0 − 0.9189385) + (−0.125 − ln 2 − 0.9189385) = −2.7810242
-    let lp = gaussian_log_prob(&t2(&[0.5, -1.0], 2), &t2(&[0.0, 0.0], 2), &t2(&[0.0, 2f32.ln()], 2)).unwrap();
+    let lp = gaussian_log_prob(
+        &t2(&[0.5, -1.0], 2),
+        &t2(&[0.0, 0.0], 2),
+        &t2(&[0.0, 2f32.ln()], 2),
+    )
+    .unwrap();
     assert_eq!(lp.dims(), &[1]);
     close(scalar(&lp), -2.781_024_2, 1e-5);
 }
@@ -34,24 +39,42 @@ fn tanh_gaussian_log_prob_known_value() {
     let pre = tanh_gaussian_log_prob_pre(&t2(&[0.5], 1), &mean, &ls).unwrap();
     close(scalar(&pre), -0.803_709_5, 1e-5);
     let a = t2(&[0.5f32.tanh()], 1);
-    close(scalar(&tanh_gaussian_log_prob(&a, &mean, &ls).unwrap()), -0.803_709_5, 1e-4);
+    close(
+        scalar(&tanh_gaussian_log_prob(&a, &mean, &ls).unwrap()),
+        -0.803_709_5,
+        1e-4,
+    );
     // Dataset actions at exactly ±1 stay finite thanks to the atanh clamp.
-    let edge = tanh_gaussian_log_prob(&t2(&[1.0, -1.0], 2), &t2(&[0.0, 0.0], 2), &t2(&[0.0, 0.0], 2)).unwrap();
+    let edge = tanh_gaussian_log_prob(
+        &t2(&[1.0, -1.0], 2),
+        &t2(&[0.0, 0.0], 2),
+        &t2(&[0.0, 0.0], 2),
+    )
+    .unwrap();
     assert!(scalar(&edge).is_finite());
 }
 
 #[test]
 fn stable_helpers() {
-    let sp = softplus(&t(&[0.0, 100.0, -100.0])).unwrap().to_vec1::<f32>().unwrap();
+    let sp = softplus(&t(&[0.0, 100.0, -100.0]))
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     close(sp[0], std::f32::consts::LN_2, 1e-6);
     close(sp[1], 100.0, 1e-4);
     assert!(sp[2] >= 0.0 && sp[2] < 1e-30);
-    let at = atanh_clamped(&t(&[0.5, 1.0])).unwrap().to_vec1::<f32>().unwrap();
+    let at = atanh_clamped(&t(&[0.5, 1.0]))
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     close(at[0], 0.549_306_1, 1e-6);
     assert!(at[1].is_finite() && at[1] > 6.0);
     // log(1 − tanh² u) by the stable identity, against the direct formula at moderate u.
     let u = t(&[-3.0, 0.0, 0.7]);
-    for (x, got) in [-3.0f64, 0.0, 0.7].iter().zip(log1m_tanh_sq(&u).unwrap().to_vec1::<f32>().unwrap()) {
+    for (x, got) in [-3.0f64, 0.0, 0.7]
+        .iter()
+        .zip(log1m_tanh_sq(&u).unwrap().to_vec1::<f32>().unwrap())
+    {
         close(got, (1.0 - x.tanh().powi(2)).ln() as f32, 1e-5);
     }
 }
@@ -59,20 +82,39 @@ fn stable_helpers() {
 #[test]
 fn gaussian_kls_known_values() {
     // KL(N(1, 1) ‖ N(0, 2²)) = ln 2 + (1 + 1) / 8 − ½ = 0.4431472
-    let kl = gaussian_kl(&t2(&[1.0], 1), &t2(&[0.0], 1), &t2(&[0.0], 1), &t2(&[2f32.ln()], 1)).unwrap();
+    let kl = gaussian_kl(
+        &t2(&[1.0], 1),
+        &t2(&[0.0], 1),
+        &t2(&[0.0], 1),
+        &t2(&[2f32.ln()], 1),
+    )
+    .unwrap();
     close(scalar(&kl), 0.443_147_2, 1e-6);
     // Identical Gaussians: 0.
     let (m, s) = (t2(&[0.3, -1.2], 2), t2(&[-0.5, 0.4], 2));
     close(scalar(&gaussian_kl(&m, &s, &m, &s).unwrap()), 0.0, 1e-6);
     // KL(N(1, 1) ‖ N(0, 1)) = ½; the standard-normal form agrees with the general one.
-    close(scalar(&gaussian_kl_standard(&t2(&[1.0], 1), &t2(&[0.0], 1)).unwrap()), 0.5, 1e-6);
+    close(
+        scalar(&gaussian_kl_standard(&t2(&[1.0], 1), &t2(&[0.0], 1)).unwrap()),
+        0.5,
+        1e-6,
+    );
     let general = gaussian_kl(&m, &s, &t2(&[0.0, 0.0], 2), &t2(&[0.0, 0.0], 2)).unwrap();
-    close(scalar(&gaussian_kl_standard(&m, &s).unwrap()), scalar(&general), 1e-6);
+    close(
+        scalar(&gaussian_kl_standard(&m, &s).unwrap()),
+        scalar(&general),
+        1e-6,
+    );
     // Never negative on random inputs.
     let mut r = agent_rng(3);
     let d = &Device::Cpu;
-    let args: Vec<Tensor> = (0..4).map(|_| rng::normal_tensor(&mut r, (32, 3), d).unwrap()).collect();
-    let kl = gaussian_kl(&args[0], &args[1], &args[2], &args[3]).unwrap().to_vec1::<f32>().unwrap();
+    let args: Vec<Tensor> = (0..4)
+        .map(|_| rng::normal_tensor(&mut r, (32, 3), d).unwrap())
+        .collect();
+    let kl = gaussian_kl(&args[0], &args[1], &args[2], &args[3])
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     assert!(kl.iter().all(|&x| x >= -1e-6));
 }
 
@@ -110,10 +152,20 @@ fn gumbel_softmax_soft_hard_and_gradients() {
     }
     // Hard: exactly one-hot, at the soft sample's argmax.
     let hard = gumbel_softmax(logits.as_tensor(), &g, 0.1, true).unwrap();
-    for (h, s) in hard.to_vec2::<f32>().unwrap().iter().zip(soft.to_vec2::<f32>().unwrap()) {
+    for (h, s) in hard
+        .to_vec2::<f32>()
+        .unwrap()
+        .iter()
+        .zip(soft.to_vec2::<f32>().unwrap())
+    {
         assert_eq!(h.iter().filter(|&&x| x == 1.0).count(), 1);
         assert_eq!(h.iter().filter(|&&x| x == 0.0).count(), 5);
-        let am = s.iter().enumerate().max_by(|a, b| a.1.partial_cmp(b.1).unwrap()).unwrap().0;
+        let am = s
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.partial_cmp(b.1).unwrap())
+            .unwrap()
+            .0;
         assert_eq!(h[am], 1.0);
     }
     // Gradients flow through the soft part (temperature 1 so they are not vanishingly small).
@@ -122,15 +174,39 @@ fn gumbel_softmax_soft_hard_and_gradients() {
         let y = gumbel_softmax(logits.as_tensor(), &g, 1.0, hard_flag).unwrap();
         let loss = (y * &w).unwrap().sum_all().unwrap();
         let grads = loss.backward().unwrap();
-        let gl = grads.get(logits.as_tensor()).expect("gradient reaches the logits");
+        let gl = grads
+            .get(logits.as_tensor())
+            .expect("gradient reaches the logits");
         let norm: f32 = gl.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
         assert!(norm > 1e-6, "hard={hard_flag}: gradient norm {norm}");
     }
     // The straight-through gradient equals the soft one.
-    let gs = (gumbel_softmax(logits.as_tensor(), &g, 1.0, false).unwrap() * &w).unwrap().sum_all().unwrap().backward().unwrap();
-    let gh = (gumbel_softmax(logits.as_tensor(), &g, 1.0, true).unwrap() * &w).unwrap().sum_all().unwrap().backward().unwrap();
-    let a = gs.get(logits.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let b = gh.get(logits.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let gs = (gumbel_softmax(logits.as_tensor(), &g, 1.0, false).unwrap() * &w)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let gh = (gumbel_softmax(logits.as_tensor(), &g, 1.0, true).unwrap() * &w)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let a = gs
+        .get(logits.as_tensor())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let b = gh
+        .get(logits.as_tensor())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     for (x, y) in a.iter().zip(&b) {
         close(*x, *y, 1e-6);
     }
@@ -139,17 +215,38 @@ fn gumbel_softmax_soft_hard_and_gradients() {
 #[test]
 fn seeded_noise_is_reproducible() {
     let d = &Device::Cpu;
-    let a = rng::normal_tensor(&mut agent_rng(5), 1000, d).unwrap().to_vec1::<f32>().unwrap();
-    let b = rng::normal_tensor(&mut agent_rng(5), 1000, d).unwrap().to_vec1::<f32>().unwrap();
-    let c = rng::normal_tensor(&mut agent_rng(6), 1000, d).unwrap().to_vec1::<f32>().unwrap();
+    let a = rng::normal_tensor(&mut agent_rng(5), 1000, d)
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let b = rng::normal_tensor(&mut agent_rng(5), 1000, d)
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let c = rng::normal_tensor(&mut agent_rng(6), 1000, d)
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     assert_eq!(a, b);
     assert_ne!(a, c);
     let mean = a.iter().sum::<f32>() / 1000.0;
     let var = a.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / 1000.0;
-    assert!(mean.abs() < 0.1 && (var - 1.0).abs() < 0.15, "mean {mean} var {var}");
-    let u = rng::uniform_tensor(&mut agent_rng(5), 1000, -2.0, 3.0, d).unwrap().to_vec1::<f32>().unwrap();
+    assert!(
+        mean.abs() < 0.1 && (var - 1.0).abs() < 0.15,
+        "mean {mean} var {var}"
+    );
+    let u = rng::uniform_tensor(&mut agent_rng(5), 1000, -2.0, 3.0, d)
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     assert!(u.iter().all(|&x| (-2.0..3.0).contains(&x)));
-    let g = rng::gumbel_tensor(&mut agent_rng(5), 1000, d).unwrap().to_vec1::<f32>().unwrap();
+    let g = rng::gumbel_tensor(&mut agent_rng(5), 1000, d)
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     let gm = g.iter().sum::<f32>() / 1000.0; // Euler–Mascheroni 0.5772
-    assert!(g.iter().all(|x| x.is_finite()) && (gm - 0.5772).abs() < 0.15, "gumbel mean {gm}");
+    assert!(
+        g.iter().all(|x| x.is_finite()) && (gm - 0.5772).abs() < 0.15,
+        "gumbel mean {gm}"
+    );
 }

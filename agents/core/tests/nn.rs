@@ -23,7 +23,8 @@ fn gru_matches_candles_gru_on_the_same_weights() {
     let ours = gru.seq(&x, None).unwrap();
     assert_eq!(ours.dims(), &[3, 4, 7]);
     let states = theirs.seq(&x).unwrap();
-    let theirs = Tensor::stack(&states.iter().map(|s| s.h().clone()).collect::<Vec<_>>(), 1).unwrap();
+    let theirs =
+        Tensor::stack(&states.iter().map(|s| s.h().clone()).collect::<Vec<_>>(), 1).unwrap();
     for (a, b) in values(&ours).iter().zip(values(&theirs)) {
         assert!((a - b).abs() < 1e-5, "{a} vs {b}");
     }
@@ -46,8 +47,16 @@ fn bidirectional_and_stacked_gru_shapes_and_directions() {
     let y2 = bi.seq(&x2).unwrap();
     let at0 = |y: &Tensor| values(&y.narrow(0, 0, 1).unwrap().narrow(1, 0, 1).unwrap());
     let (a, c) = (at0(&y), at0(&y2));
-    assert_eq!(a[..h], c[..h], "forward half at t=0 must not see the future");
-    assert_ne!(a[h..], c[h..], "backward half at t=0 reads the whole sequence");
+    assert_eq!(
+        a[..h],
+        c[..h],
+        "forward half at t=0 must not see the future"
+    );
+    assert_ne!(
+        a[h..],
+        c[h..],
+        "backward half at t=0 reads the whole sequence"
+    );
 
     let stacked = StackedGru::new(&pb.pp("sb"), f, h, 2, true).unwrap();
     assert_eq!(stacked.seq(&x).unwrap().dims(), &[b, t, 2 * h]);
@@ -79,7 +88,10 @@ fn gaussian_heads() {
 fn patch_layout_is_a_hierarchical_z_order() {
     let (c, s, p) = (2, 16, 2);
     let layout = PatchLayout::new(c, s, p, 2).unwrap(); // 8×8 tokens, 2 merges → G = 2
-    assert_eq!((layout.tokens(), layout.token_dim(), layout.grid()), (64, 8, 2));
+    assert_eq!(
+        (layout.tokens(), layout.token_dim(), layout.grid()),
+        (64, 8, 2)
+    );
     // Raster value = its own pixel position (mod 256) so we can read where each token came from.
     let bev: Vec<u8> = (0..c * s * s).map(|i| (i % 256) as u8).collect();
     let mut out = vec![0f32; bev.len()];
@@ -94,7 +106,10 @@ fn patch_layout_is_a_hierarchical_z_order() {
     let first = |r: usize| (out[r * 8] * 255.0).round() as usize;
     let pos = |ty: usize, tx: usize| (ty * p * s + tx * p) % 256;
     // Rows 0..4 are the 2×2 block at the origin, in (dy, dx) order; rows 4..8 the next block.
-    assert_eq!([first(0), first(1), first(2), first(3)], [pos(0, 0), pos(0, 1), pos(1, 0), pos(1, 1)]);
+    assert_eq!(
+        [first(0), first(1), first(2), first(3)],
+        [pos(0, 0), pos(0, 1), pos(1, 0), pos(1, 1)]
+    );
     assert_eq!(first(4), pos(0, 2));
     assert_eq!(first(8), pos(2, 0));
     // Row 16 starts the second cell of the final 2×2 grid: tokens (0, 4).
@@ -110,7 +125,10 @@ fn encoder_shapes_and_192px() {
     let bev = vec![0u8; 2 * 15 * 64 * 64];
     let m = Tensor::zeros((2, 6), DType::F32, &Device::Cpu).unwrap();
     assert_eq!(enc.forward_u8(&bev, &m).unwrap().dims(), &[2, 256]);
-    let cfg192 = EncoderConfig { size: 192, ..Default::default() };
+    let cfg192 = EncoderConfig {
+        size: 192,
+        ..Default::default()
+    };
     let layout = PatchLayout::for_config(&cfg192).unwrap();
     assert_eq!((layout.tokens(), layout.grid()), (48 * 48, 6));
 }
@@ -118,11 +136,26 @@ fn encoder_shapes_and_192px() {
 #[test]
 fn tiny_regression_through_the_encoder_learns() {
     // Target: the fraction of lit pixels of channel 0 in the left and right halves (×2 − 1).
-    let cfg = EncoderConfig { size: 32, widths: vec![16, 32, 32], image_feature: 64, measurement_dim: 2, measurement_hidden: 16, feature: 64, ..Default::default() };
+    let cfg = EncoderConfig {
+        size: 32,
+        widths: vec![16, 32, 32],
+        image_feature: 64,
+        measurement_dim: 2,
+        measurement_hidden: 16,
+        feature: 64,
+        ..Default::default()
+    };
     let (vm, pb) = builder(7);
     let enc = StateEncoder::new(&pb.pp("enc"), &cfg).unwrap();
     let head = Linear::new(&pb.pp("head"), 64, 2).unwrap();
-    let mut adam = Adam::new(&vm, AdamConfig { lr: 1e-3, ..Default::default() }).unwrap();
+    let mut adam = Adam::new(
+        &vm,
+        AdamConfig {
+            lr: 1e-3,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let mut r = agent_rng(8);
     let n = 32;
     let len = 15 * 32 * 32;
@@ -138,7 +171,11 @@ fn tiny_regression_through_the_encoder_learns() {
                     let on = r.random::<f32>() < if col < 16 { pl } else { pr };
                     if on {
                         bev[i * len + row * 32 + col] = 255;
-                        if col < 16 { cl += 1 } else { cr += 1 }
+                        if col < 16 {
+                            cl += 1
+                        } else {
+                            cr += 1
+                        }
                     }
                 }
             }
@@ -156,11 +193,18 @@ fn tiny_regression_through_the_encoder_learns() {
     let before = eval(&enc, &head);
     for _ in 0..150 {
         let (bev, y) = batch(&mut r);
-        let loss = dist::mse(&head.forward(&enc.forward_u8(&bev, &m).unwrap()).unwrap(), &y).unwrap();
+        let loss = dist::mse(
+            &head.forward(&enc.forward_u8(&bev, &m).unwrap()).unwrap(),
+            &y,
+        )
+        .unwrap();
         adam.backward_step(&loss, Some(10.0)).unwrap();
     }
     let after = eval(&enc, &head);
-    assert!(after < 0.2 * before && after < 0.05, "held-out loss {before} → {after}");
+    assert!(
+        after < 0.2 * before && after < 0.05,
+        "held-out loss {before} → {after}"
+    );
 }
 
 #[test]
@@ -168,22 +212,47 @@ fn fused_dense_relu_matches_composed_ops() {
     // Values and all three gradients of relu(x·W + b) against candle's own ops.
     let d = &Device::Cpu;
     let mut r = agent_rng(21);
-    let x = agent_core::candle_core::Var::from_tensor(&rng::normal_tensor(&mut r, (37, 9), d).unwrap()).unwrap();
-    let w = agent_core::candle_core::Var::from_tensor(&rng::normal_tensor(&mut r, (9, 5), d).unwrap()).unwrap();
-    let b = agent_core::candle_core::Var::from_tensor(&rng::normal_tensor(&mut r, 5, d).unwrap()).unwrap();
+    let x =
+        agent_core::candle_core::Var::from_tensor(&rng::normal_tensor(&mut r, (37, 9), d).unwrap())
+            .unwrap();
+    let w =
+        agent_core::candle_core::Var::from_tensor(&rng::normal_tensor(&mut r, (9, 5), d).unwrap())
+            .unwrap();
+    let b = agent_core::candle_core::Var::from_tensor(&rng::normal_tensor(&mut r, 5, d).unwrap())
+        .unwrap();
     let up = rng::normal_tensor(&mut r, (37, 5), d).unwrap();
     let fused = fused::dense_relu(x.as_tensor(), w.as_tensor(), b.as_tensor(), true).unwrap();
-    let plain = x.as_tensor().matmul(w.as_tensor()).unwrap().broadcast_add(b.as_tensor()).unwrap().relu().unwrap();
+    let plain = x
+        .as_tensor()
+        .matmul(w.as_tensor())
+        .unwrap()
+        .broadcast_add(b.as_tensor())
+        .unwrap()
+        .relu()
+        .unwrap();
     let close = |a: &Tensor, c: &Tensor| {
         for (p, q) in values(a).iter().zip(values(c)) {
             assert!((p - q).abs() < 1e-5, "{p} vs {q}");
         }
     };
     close(&fused, &plain);
-    let gf = (&fused * &up).unwrap().sum_all().unwrap().backward().unwrap();
-    let gp = (&plain * &up).unwrap().sum_all().unwrap().backward().unwrap();
+    let gf = (&fused * &up)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let gp = (&plain * &up)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
     for v in [&x, &w, &b] {
-        close(gf.get(v.as_tensor()).unwrap(), gp.get(v.as_tensor()).unwrap());
+        close(
+            gf.get(v.as_tensor()).unwrap(),
+            gp.get(v.as_tensor()).unwrap(),
+        );
     }
     // Without input_grad, x gets no gradient.
     let nf = fused::dense_relu(x.as_tensor(), w.as_tensor(), b.as_tensor(), false).unwrap();
@@ -200,7 +269,15 @@ fn mlp_forward_repeated_equals_the_concat() {
     let dev = Device::Cpu;
     let s = agent_core::rng::normal_tensor(&mut r, (3, 5), &dev).unwrap();
     let a = agent_core::rng::normal_tensor(&mut r, (3 * 4, 2), &dev).unwrap();
-    let rep = s.unsqueeze(1).unwrap().broadcast_as((3, 4, 5)).unwrap().contiguous().unwrap().reshape((12, 5)).unwrap();
+    let rep = s
+        .unsqueeze(1)
+        .unwrap()
+        .broadcast_as((3, 4, 5))
+        .unwrap()
+        .contiguous()
+        .unwrap()
+        .reshape((12, 5))
+        .unwrap();
     let want = values(&mlp.forward(&Tensor::cat(&[&rep, &a], 1).unwrap()).unwrap());
     let got = values(&mlp.forward_repeated(&s, &a, 4).unwrap());
     for (g, w) in got.iter().zip(&want) {

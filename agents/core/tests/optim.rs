@@ -22,7 +22,14 @@ fn adam_two_steps_match_hand_computation_and_candle() {
     // step 2 g = 1.8, m = 0.36, v = 0.007236, m̂ = 1.894737, v̂ = 3.619810 → θ = 0.8004122.
     let vm = VarMap::new();
     let theta = scalar_var(&vm, "theta", &[1.0]);
-    let mut adam = Adam::new(&vm, AdamConfig { lr: 0.1, ..Default::default() }).unwrap();
+    let mut adam = Adam::new(
+        &vm,
+        AdamConfig {
+            lr: 0.1,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     assert_eq!(adam.config().weight_decay, 0.0);
     let mut ours = vec![];
     for _ in 0..2 {
@@ -35,12 +42,21 @@ fn adam_two_steps_match_hand_computation_and_candle() {
     assert!((ours[1] - 0.800_412_2).abs() < 2e-6, "{ours:?}");
 
     // candle's AdamW with weight_decay 0.0 explicitly gives the same; its default decays.
-    assert_eq!(candle_nn::ParamsAdamW::default().weight_decay, 0.01, "candle's trap is still there");
+    assert_eq!(
+        candle_nn::ParamsAdamW::default().weight_decay,
+        0.01,
+        "candle's trap is still there"
+    );
     let w = Var::new(&[1.0f32], &Device::Cpu).unwrap();
-    let params = candle_nn::ParamsAdamW { lr: 0.1, weight_decay: 0.0, ..Default::default() };
+    let params = candle_nn::ParamsAdamW {
+        lr: 0.1,
+        weight_decay: 0.0,
+        ..Default::default()
+    };
     let mut opt = candle_nn::AdamW::new(vec![w.clone()], params).unwrap();
     for &expect in &ours {
-        opt.backward_step(&w.as_tensor().sqr().unwrap().sum_all().unwrap()).unwrap();
+        opt.backward_step(&w.as_tensor().sqr().unwrap().sum_all().unwrap())
+            .unwrap();
         assert!((values(w.as_tensor())[0] - expect).abs() < 2e-6);
     }
 }
@@ -65,7 +81,10 @@ fn gradient_clipping_scales_to_max_norm_only_above_it() {
     let b = scalar_var(&vm, "b", &[0.0]);
     // loss = 3a₀ + 4a₁ + 12b → gradient (3, 4, 12), global norm 13.
     let loss = || {
-        let la = (a.as_tensor() * &Tensor::new(&[3f32, 4.0], &Device::Cpu).unwrap()).unwrap().sum_all().unwrap();
+        let la = (a.as_tensor() * &Tensor::new(&[3f32, 4.0], &Device::Cpu).unwrap())
+            .unwrap()
+            .sum_all()
+            .unwrap();
         (la + (b.as_tensor() * 12.0).unwrap().sum_all().unwrap()).unwrap()
     };
     let vars = [a.clone(), b.clone()];
@@ -87,21 +106,35 @@ fn polyak_target_is_a_real_copy() {
     let w = scalar_var(&online, "w", &[1.0, 2.0]);
     let target = target_copy(&online).unwrap();
     // Changing the online weights does not touch the copy.
-    w.set(&Tensor::new(&[5f32, 10.0], &Device::Cpu).unwrap()).unwrap();
+    w.set(&Tensor::new(&[5f32, 10.0], &Device::Cpu).unwrap())
+        .unwrap();
     let tw = named_tensors(&target)["w"].clone();
     assert_eq!(values(&tw), [1.0, 2.0]);
     // θ′ ← τθ + (1 − τ)θ′ with τ = 0.1: (0.5 + 0.9, 1 + 1.8).
     polyak_update(&online, &target, 0.1).unwrap();
     let got = values(&named_tensors(&target)["w"]);
-    assert!((got[0] - 1.4).abs() < 1e-6 && (got[1] - 2.8).abs() < 1e-6, "{got:?}");
+    assert!(
+        (got[0] - 1.4).abs() < 1e-6 && (got[1] - 2.8).abs() < 1e-6,
+        "{got:?}"
+    );
     // …and it stays a separate copy afterwards.
-    w.set(&Tensor::new(&[-7f32, -7.0], &Device::Cpu).unwrap()).unwrap();
+    w.set(&Tensor::new(&[-7f32, -7.0], &Device::Cpu).unwrap())
+        .unwrap();
     let again = values(&named_tensors(&target)["w"]);
     assert_eq!(got, again);
 }
 
 fn small_encoder() -> EncoderConfig {
-    EncoderConfig { size: 32, patch: 4, widths: vec![8, 16, 16], image_feature: 32, measurement_dim: 3, measurement_hidden: 8, feature: 32, ..Default::default() }
+    EncoderConfig {
+        size: 32,
+        patch: 4,
+        widths: vec![8, 16, 16],
+        image_feature: 32,
+        measurement_dim: 3,
+        measurement_hidden: 8,
+        feature: 32,
+        ..Default::default()
+    }
 }
 
 fn build(seed: u64) -> (VarMap, StateEncoder, Mlp) {
@@ -147,7 +180,8 @@ fn checkpoint_round_trip() {
     let (_, enc1, head1) = build(1);
     let bev = vec![255u8; 15 * 32 * 32];
     let m = Tensor::zeros((1, 3), agent_core::candle_core::DType::F32, &Device::Cpu).unwrap();
-    let out = |e: &StateEncoder, h: &Mlp| values(&h.forward(&e.forward_u8(&bev, &m).unwrap()).unwrap());
+    let out =
+        |e: &StateEncoder, h: &Mlp| values(&h.forward(&e.forward_u8(&bev, &m).unwrap()).unwrap());
     assert_eq!(out(&enc, &head), out(&enc1, &head1));
     // A checkpoint of another architecture is refused.
     let vm3 = VarMap::new();

@@ -210,8 +210,14 @@ pub struct Actor {
 impl Actor {
     fn new(pb: &ParamBuilder, fdim: usize, cfg: &CqlConfig) -> Result<Self> {
         let pb = pb.pp("actor");
-        let mlp = Mlp::new(&pb.pp("mlp"), fdim, &cfg.hidden, 2 * ACTION_DIM, Activation::Relu)?
-            .small_output(&pb.pp("mlp"), 1e-2)?;
+        let mlp = Mlp::new(
+            &pb.pp("mlp"),
+            fdim,
+            &cfg.hidden,
+            2 * ACTION_DIM,
+            Activation::Relu,
+        )?
+        .small_output(&pb.pp("mlp"), 1e-2)?;
         Ok(Self {
             mlp,
             log_std_multiplier: pb.get(
@@ -219,7 +225,11 @@ impl Actor {
                 "log_std_multiplier",
                 Init::Const(cfg.policy_log_std_multiplier as f32),
             )?,
-            log_std_offset: pb.get(&[1], "log_std_offset", Init::Const(cfg.log_std_offset as f32))?,
+            log_std_offset: pb.get(
+                &[1],
+                "log_std_offset",
+                Init::Const(cfg.log_std_offset as f32),
+            )?,
         })
     }
 
@@ -275,7 +285,10 @@ impl TwinQ {
     fn new(pb: &ParamBuilder, fdim: usize, hidden: &[usize]) -> Result<Self> {
         let q = |name: &str| -> Result<Mlp> {
             let p = pb.pp(name);
-            Ok(Mlp::new(&p, fdim + ACTION_DIM, hidden, 1, Activation::Relu)?.small_output(&p, 1e-2)?)
+            Ok(
+                Mlp::new(&p, fdim + ACTION_DIM, hidden, 1, Activation::Relu)?
+                    .small_output(&p, 1e-2)?,
+            )
         };
         Ok(Self {
             q1: q("q1")?,
@@ -285,7 +298,10 @@ impl TwinQ {
 
     fn both(&self, f: &Tensor, a: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         let x = Tensor::cat(&[f, a], 1)?;
-        Ok((self.q1.forward(&x)?.squeeze(1)?, self.q2.forward(&x)?.squeeze(1)?))
+        Ok((
+            self.q1.forward(&x)?.squeeze(1)?,
+            self.q2.forward(&x)?.squeeze(1)?,
+        ))
     }
 
     /// (Q₁, Q₂) of k actions per state, each (n, k): `a` is (n·k, |A|), row i·k + j for
@@ -340,8 +356,7 @@ impl CqlLearner {
         let dev = Device::Cpu;
         let input = StateInput::for_source(data, &config.encoder, derive_seed(seed, 0))?;
         let fdim = input.dim();
-        let [actor_vm, critic_vm, alpha_vm, alpha_prime_vm] =
-            [(); 4].map(|_| VarMap::new());
+        let [actor_vm, critic_vm, alpha_vm, alpha_prime_vm] = [(); 4].map(|_| VarMap::new());
         let actor = Actor::new(
             &ParamBuilder::new(&actor_vm, agent_rng(derive_seed(seed, 1)), &dev),
             fdim,
@@ -477,21 +492,48 @@ impl Learner for CqlLearner {
         let eps = self.eps(n * k)?;
         let (next_rep_a, next_rep_logp) = self.actor.sample_repeated(&f_next, &eps, k)?;
         let per_state = |x: Tensor| x.detach().reshape((n, k, ACTION_DIM));
-        let all_a = Tensor::cat(&[per_state(rand_a)?, per_state(curr_a)?, per_state(next_rep_a)?], 1)?
-            .reshape((n * 3 * k, ACTION_DIM))?;
+        let all_a = Tensor::cat(
+            &[
+                per_state(rand_a)?,
+                per_state(curr_a)?,
+                per_state(next_rep_a)?,
+            ],
+            1,
+        )?
+        .reshape((n * 3 * k, ACTION_DIM))?;
         let curr_logp = curr_logp.detach().reshape((n, k))?;
         let next_rep_logp = next_rep_logp.detach().reshape((n, k))?;
         let (all1, all2) = self.critic.many(&f, &all_a, 3 * k)?;
         let split = |q: &Tensor| -> candle_core::Result<(Tensor, Tensor, Tensor)> {
-            Ok((q.narrow(1, 0, k)?, q.narrow(1, k, k)?, q.narrow(1, 2 * k, k)?))
+            Ok((
+                q.narrow(1, 0, k)?,
+                q.narrow(1, k, k)?,
+                q.narrow(1, 2 * k, k)?,
+            ))
         };
         let ((r1, c1, x1), (r2, c2, x2)) = (split(&all1)?, split(&all2)?);
         let clip = (c.cql_clip_diff_min, c.cql_clip_diff_max);
         let diff1 = cql_diff(
-            &q1, &r1, &x1, &c1, &next_rep_logp, &curr_logp, c.cql_importance_sample, c.cql_temp, clip,
+            &q1,
+            &r1,
+            &x1,
+            &c1,
+            &next_rep_logp,
+            &curr_logp,
+            c.cql_importance_sample,
+            c.cql_temp,
+            clip,
         )?;
         let diff2 = cql_diff(
-            &q2, &r2, &x2, &c2, &next_rep_logp, &curr_logp, c.cql_importance_sample, c.cql_temp, clip,
+            &q2,
+            &r2,
+            &x2,
+            &c2,
+            &next_rep_logp,
+            &curr_logp,
+            c.cql_importance_sample,
+            c.cql_temp,
+            clip,
         )?;
         let (cql1, cql2, alpha_prime_loss) = if c.cql_lagrange {
             let ap = scalar(&self.log_alpha_prime.exp()?)?.clamp(0.0, 1e6);
@@ -513,7 +555,10 @@ impl Learner for CqlLearner {
         let g_alpha = alpha_loss.as_ref().map(|l| l.backward()).transpose()?;
         let g_policy = policy_loss.backward()?;
         let g_q = qf_loss.backward()?;
-        let g_ap = alpha_prime_loss.as_ref().map(|l| l.backward()).transpose()?;
+        let g_ap = alpha_prime_loss
+            .as_ref()
+            .map(|l| l.backward())
+            .transpose()?;
         if let Some(g) = &g_alpha {
             self.alpha_adam.step(g)?;
         }

@@ -1,11 +1,11 @@
 //! Cql: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
 //! save + load → same actions (end to end on rasters and on cached frozen features).
 
-use agent_cql::{Cql, CqlConfig, CqlLearner};
 use agent_core::testing::{
     bev_task, cached_bev_features, features_task, learn_check, save_load_actions, tiny_encoder,
 };
 use agent_core::{BatchSource, Learner};
+use agent_cql::{Cql, CqlConfig, CqlLearner};
 
 fn config() -> CqlConfig {
     CqlConfig {
@@ -93,7 +93,15 @@ fn conservative_term_known_values() {
     let row0 = lse(&[1.0 + c, 0.0 + c, 2.0, 1.5, 4.0, -1.0]) - 0.5;
     let row1 = lse(&[2.0 + c, 1.0 + c, -1.0, 0.5, 0.5, -1.0]) - 1.0;
     let got = agent_cql::cql_diff(
-        &q_data, &q_rand, &q_next, &q_curr, &lp_next, &lp_curr, true, 1.0, (None, None),
+        &q_data,
+        &q_rand,
+        &q_next,
+        &q_curr,
+        &lp_next,
+        &lp_curr,
+        true,
+        1.0,
+        (None, None),
     )
     .unwrap()
     .to_scalar::<f32>()
@@ -101,7 +109,15 @@ fn conservative_term_known_values() {
     assert!((got - 0.5 * (row0 + row1)).abs() < 1e-5, "{got}");
     // Clipped from above at 0.1: both rows clip.
     let got = agent_cql::cql_diff(
-        &q_data, &q_rand, &q_next, &q_curr, &lp_next, &lp_curr, true, 1.0, (None, Some(0.1)),
+        &q_data,
+        &q_rand,
+        &q_next,
+        &q_curr,
+        &lp_next,
+        &lp_curr,
+        true,
+        1.0,
+        (None, Some(0.1)),
     )
     .unwrap()
     .to_scalar::<f32>()
@@ -111,7 +127,15 @@ fn conservative_term_known_values() {
     let row0 = 2.0 * lse(&[0.5, 0.0, 0.25, 1.0, 0.5, 1.5, -0.5]) - 0.5;
     let row1 = 2.0 * lse(&[1.0, 0.5, 0.5, 0.0, 0.25, 0.5, 0.5]) - 1.0;
     let got = agent_cql::cql_diff(
-        &q_data, &q_rand, &q_next, &q_curr, &lp_next, &lp_curr, false, 2.0, (None, None),
+        &q_data,
+        &q_rand,
+        &q_next,
+        &q_curr,
+        &lp_next,
+        &lp_curr,
+        false,
+        2.0,
+        (None, None),
     )
     .unwrap()
     .to_scalar::<f32>()

@@ -158,9 +158,16 @@ impl TwinQ {
     }
 
     /// (Q₁, Q₂), each (n,).
-    pub fn both(&self, f: &Tensor, a: &Tensor) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
+    pub fn both(
+        &self,
+        f: &Tensor,
+        a: &Tensor,
+    ) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
         let x = Tensor::cat(&[f, a], 1)?;
-        Ok((self.q1.forward(&x)?.squeeze(1)?, self.q2.forward(&x)?.squeeze(1)?))
+        Ok((
+            self.q1.forward(&x)?.squeeze(1)?,
+            self.q2.forward(&x)?.squeeze(1)?,
+        ))
     }
 
     /// min(Q₁, Q₂), (n,).

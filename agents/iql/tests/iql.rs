@@ -1,11 +1,11 @@
 //! Iql: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
 //! save + load → same actions (end to end on rasters and on cached frozen features).
 
-use agent_iql::{Iql, IqlConfig, IqlLearner};
 use agent_core::testing::{
     bev_task, cached_bev_features, features_task, learn_check, save_load_actions, tiny_encoder,
 };
 use agent_core::{BatchSource, Learner};
+use agent_iql::{Iql, IqlConfig, IqlLearner};
 
 fn config() -> IqlConfig {
     IqlConfig {

@@ -41,10 +41,9 @@ use agent_core::candle_nn::VarMap;
 use agent_core::rng::derive_seed;
 use agent_core::train::scalar;
 use agent_core::{
-    agent_rng, config_from_toml, fit, load_flat_policy, Activation, Adam, AdamConfig,
-    Algorithm, BatchSource, EncoderConfig, FlatPolicy, GaussianHead, HeadFn, LearnedPolicy,
-    Learner, Metrics, Mlp, ParamBuilder, ProgressFn, StateBatch, StateInput, Trained,
-    TransitionBatch,
+    agent_rng, config_from_toml, fit, load_flat_policy, Activation, Adam, AdamConfig, Algorithm,
+    BatchSource, EncoderConfig, FlatPolicy, GaussianHead, HeadFn, LearnedPolicy, Learner, Metrics,
+    Mlp, ParamBuilder, ProgressFn, StateBatch, StateInput, Trained, TransitionBatch,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -284,7 +283,8 @@ impl Learner for MarwilLearner {
         let n = b.len;
         let f = self.input.features(&b.obs, n)?;
         let (mean, log_std) = self.nets.policy.forward(&f)?;
-        let log_prob = agent_core::dist::gaussian_log_prob(&b.actions_tensor(&dev)?, &mean, &log_std)?;
+        let log_prob =
+            agent_core::dist::gaussian_log_prob(&b.actions_tensor(&dev)?, &mean, &log_std)?;
         let bc_term = (log_std.mean(1)? * c.bc_logstd_coeff)?;
         let mut m = Metrics::new();
         let (policy_loss, total) = if c.beta == 0.0 {
@@ -307,7 +307,8 @@ impl Learner for MarwilLearner {
                 .squeeze(1)?;
             let g: Vec<f32> = indices.iter().map(|&i| self.returns[i]).collect();
             let p: Vec<f32> = indices.iter().map(|&i| self.boot[i]).collect();
-            let ret = (Tensor::from_vec(g, n, &dev)? + Tensor::from_vec(p, n, &dev)?.mul(&v_final)?)?;
+            let ret =
+                (Tensor::from_vec(g, n, &dev)? + Tensor::from_vec(p, n, &dev)?.mul(&v_final)?)?;
             let v = self.nets.value.forward(&f)?.squeeze(1)?;
             let adv = (ret - v)?;
             let vf_loss = (adv.sqr()?.mean_all()? * 0.5)?;

@@ -1,11 +1,11 @@
 //! Marwil: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
 //! save + load → same actions (end to end on rasters and on cached frozen features).
 
-use agent_marwil::{Marwil, MarwilConfig, MarwilLearner};
 use agent_core::testing::{
     bev_task, cached_bev_features, features_task, learn_check, save_load_actions, tiny_encoder,
 };
 use agent_core::{BatchSource, Learner};
+use agent_marwil::{Marwil, MarwilConfig, MarwilLearner};
 
 fn config() -> MarwilConfig {
     MarwilConfig {
@@ -78,19 +78,31 @@ fn weights_and_normaliser_known_values() {
     use agent_core::candle_core::{Device, Tensor};
     use agent_marwil::{episode_returns, marwil_weights, SquaredAdvantageNorm};
     let adv = Tensor::new(&[1.0f32, -2.0, 30.0], &Device::Cpu).unwrap();
-    let w = marwil_weights(&adv, 1.0, 100.0, 10.0).unwrap().to_vec1::<f32>().unwrap();
+    let w = marwil_weights(&adv, 1.0, 100.0, 10.0)
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     let want = [(0.1f64).exp(), (-0.2f64).exp(), 10.0];
     for (g, e) in w.iter().zip(want) {
         assert!((*g as f64 - e).abs() < 1e-5, "{w:?}");
     }
     // β = 0.5, c² = 4: exp(0.5·Â/2).
-    let w = marwil_weights(&adv, 0.5, 4.0, 100.0).unwrap().to_vec1::<f32>().unwrap();
+    let w = marwil_weights(&adv, 0.5, 4.0, 100.0)
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     assert!((w[0] as f64 - 0.25f64.exp()).abs() < 1e-5);
     assert!((w[2] - 100.0).abs() < 1e-3, "exp(7.5) capped at 100");
-    let mut n = SquaredAdvantageNorm { value: 100.0, rate: 0.5 };
+    let mut n = SquaredAdvantageNorm {
+        value: 100.0,
+        rate: 0.5,
+    };
     assert_eq!(n.update(20.0), 60.0);
     assert_eq!(n.update(60.0), 60.0);
-    let mut n = SquaredAdvantageNorm { value: 100.0, rate: 1e-8 };
+    let mut n = SquaredAdvantageNorm {
+        value: 100.0,
+        rate: 1e-8,
+    };
     assert!((n.update(0.0) - (100.0 - 1e-6)).abs() < 1e-12);
     // Returns: r = [1, 2, 3], γ = 0.5 → G = [2.75, 3.5, 3], bootstrap γ^{T−t} = [1/8, 1/4, 1/2].
     let (g, p) = episode_returns(&[1.0, 2.0, 3.0], 0.5, false);
