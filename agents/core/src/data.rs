@@ -85,7 +85,7 @@ pub struct StateBatch {
 impl StateBatch {
     /// Cached features as an (n, F) tensor.
     pub fn features_tensor(&self, n: usize, device: &Device) -> Result<Tensor> {
-        let f = if n == 0 { 0 } else { self.features.len() / n };
+        let f = self.features.len().checked_div(n).unwrap_or(0);
         Tensor::from_vec(self.features.clone(), (n, f), device)
     }
 }
