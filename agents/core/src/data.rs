@@ -85,7 +85,7 @@ pub struct StateBatch {
 impl StateBatch {
     /// Cached features as an (n, F) tensor.
     pub fn features_tensor(&self, n: usize, device: &Device) -> Result<Tensor> {
-        let f = if n == 0 { 0 } else { self.features.len() / n };
+        let f = self.features.len().checked_div(n).unwrap_or(0);
         Tensor::from_vec(self.features.clone(), (n, f), device)
     }
 }
@@ -195,6 +195,11 @@ pub trait BatchSource: Sync {
     /// Mean / std of the measurements over the dataset.
     fn measurement_normaliser(&self) -> Normaliser {
         Normaliser::fit(&self.all_measurements(), self.spec().measurement_dim)
+    }
+    /// For a feature source: the frozen encoder that made the features (a policy trained on
+    /// them runs it at evaluation). `None` for raster sources and bare feature sets.
+    fn frozen_encoder(&self) -> Option<&crate::features::Featuriser> {
+        None
     }
 }
 

@@ -35,7 +35,25 @@
 //! backward, Adam; 15×64×64, batch 64, this machine class (2 vCPUs), release build, from
 //! `perf train --json` and `cargo run --release -p agent-core --example encoder_alternatives`:
 //!
-//! MEASURED_TABLE
+//! Measured 2025-12-16 with `RAYON_NUM_THREADS=2 benchmark perf train --json` (release,
+//! `CANDLE_NUM_THREADS=1`), on the shared 2-vCPU development machine while other engineers'
+//! builds were running: the figures swing by 2.5× with the load average, so read the best run as
+//! the closest to a quiet machine and the spread as noise, not as a property of the code.
+//!
+//! | run | load avg (1 min) | images/s | step ms | convert | forward | backward | Adam |
+//! |---|---|---|---|---|---|---|---|
+//! | per-byte index gather (before) | ≈ 6 | 890 | 71.9 | 14.1 | 18.9 | 37.0 | 1.9 |
+//! | row gather (current) | ≈ 5 | 618 | 103.6 | 18.2 | 29.1 | 54.4 | 1.9 |
+//! | row gather | 2.6 → 4.7 | 1009 | 63.4 | 10.9 | 17.2 | 33.5 | 1.8 |
+//! | row gather | ≈ 1 → rising | 595 | 107.5 | 18.1 | 25.1 | 61.4 | 2.9 |
+//! | row gather | 1.8 | **1498** | 42.7 | 7.9 | 10.6 | 22.5 | 1.7 |
+//! | row gather | 1.6 | 965 | 66.4 | 12.2 | 15.3 | 36.7 | 2.2 |
+//!
+//! 201,954 parameters. The best run clears the 1,000 images/s target (DESIGN §9: candle's stock
+//! conv2d CNN 70–130 images/s, PyTorch 1,600–1,950 on this machine class); loaded runs do not.
+//! The row gather (per token, C·P runs of P contiguous pixels instead of one scattered index per
+//! value) replaced the per-byte index table; its gain could not be separated from the load
+//! noise here. Re-measure on a quiet machine before quoting a single figure.
 //!
 //! # Threads
 //!
@@ -102,9 +120,9 @@ pub struct PatchLayout {
     patch: usize,
     levels: usize,
     grid: usize,
-    /// For output element i of one image's token matrix, the offset of its source pixel in the
-    /// (C, S, S) raster.
-    index: Vec<u32>,
+    /// For token r of one image (in token order), the offset in the (C, S, S) raster of its
+    /// top-left pixel in channel 0; its values are then C·P rows of P contiguous pixels.
+    token_base: Vec<u32>,
 }
 
 /// u8 → f32 / 255, exactly as `v as f32 / 255.0`.
@@ -125,9 +143,8 @@ impl PatchLayout {
         }
         let side = size / patch; // tokens per side
         let grid = side / cells;
-        let k = channels * patch * patch;
         let per_cell = cells * cells;
-        let mut index = Vec::with_capacity(side * side * k);
+        let mut token_base = Vec::with_capacity(side * side);
         for r in 0..side * side {
             let (g, m) = (r / per_cell, r % per_cell);
             let (gy, gx) = (g / grid, g % grid);
@@ -137,15 +154,7 @@ impl PatchLayout {
                 lx |= ((m >> (2 * j)) & 1) << j;
             }
             let (ty, tx) = (gy * cells + ly, gx * cells + lx);
-            for c in 0..channels {
-                for py in 0..patch {
-                    for px in 0..patch {
-                        let y = ty * patch + py;
-                        let x = tx * patch + px;
-                        index.push((c * size * size + y * size + x) as u32);
-                    }
-                }
-            }
+            token_base.push((ty * patch * size + tx * patch) as u32);
         }
         Ok(Self {
             channels,
@@ -153,7 +162,7 @@ impl PatchLayout {
             patch,
             levels,
             grid,
-            index,
+            token_base,
         })
     }
 
@@ -195,9 +204,26 @@ impl PatchLayout {
     pub fn write_image(&self, bev: &[u8], out: &mut [f32]) {
         assert_eq!(bev.len(), self.image_len(), "raster length");
         assert_eq!(out.len(), self.image_len(), "token buffer length");
-        let lut = u8_lut();
-        for (o, &i) in out.iter_mut().zip(&self.index) {
-            *o = lut[bev[i as usize] as usize];
+        self.write_image_lut(bev, out, &u8_lut());
+    }
+
+    /// [`PatchLayout::write_image`] with the conversion table given: per token, C·P runs of P
+    /// contiguous pixels (the gather reads rows, not scattered bytes).
+    fn write_image_lut(&self, bev: &[u8], out: &mut [f32], lut: &[f32; 256]) {
+        let (p, s) = (self.patch, self.size);
+        let plane = s * s;
+        let k = self.token_dim();
+        for (o, &base) in out.chunks_exact_mut(k).zip(&self.token_base) {
+            let mut row_out = o.chunks_exact_mut(p);
+            for c in 0..self.channels {
+                for py in 0..p {
+                    let src = base as usize + c * plane + py * s;
+                    let dst = row_out.next().expect("token length");
+                    for (d, &v) in dst.iter_mut().zip(&bev[src..src + p]) {
+                        *d = lut[v as usize];
+                    }
+                }
+            }
         }
     }
 
@@ -213,9 +239,10 @@ impl PatchLayout {
         }
         let n = bevs.len() / len;
         let mut out = vec![0f32; bevs.len()];
+        let lut = u8_lut();
         out.par_chunks_mut(len)
             .zip(bevs.par_chunks(len))
-            .for_each(|(o, b)| self.write_image(b, o));
+            .for_each(|(o, b)| self.write_image_lut(b, o, &lut));
         Tensor::from_vec(out, (n * self.tokens(), self.token_dim()), device)
     }
 }
