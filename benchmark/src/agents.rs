@@ -7,7 +7,7 @@
 //! Adding an agent is one dependency line in `benchmark/Cargo.toml` and one line here, e.g.
 //!
 //! ```text
-//! ("bc", |t| Ok(Box::new(agent_bc::Bc::new(agent_core::config_from_toml(t)?)))),
+//! ("bc", agent_bc::algorithm),
 //! ```
 //!
 //! The name is the agent's id in result rows and its key in the paper's tables
@@ -22,7 +22,12 @@ use anyhow::Result;
 pub type AgentFactory = fn(&toml::Table) -> Result<Box<dyn Algorithm>>;
 
 /// The registered agents, in leaderboard order.
-pub const AGENTS: &[(&str, AgentFactory)] = &[];
+pub const AGENTS: &[(&str, AgentFactory)] = &[
+    ("bc", agent_bc::algorithm),
+    ("marwil", agent_marwil::algorithm),
+    ("cql", agent_cql::algorithm),
+    ("iql", agent_iql::algorithm),
+];
 
 /// The registered agent names.
 pub fn agent_names() -> Vec<&'static str> {

@@ -42,8 +42,9 @@ use crate::cache::{self, Cache};
 use crate::collect::{self, ChunkConfig};
 use crate::datasource::DatasetSource;
 use crate::eval::{self, EpisodeRow, EvalConfig};
-use crate::preset::{EvalTown, Preset, Role};
+use crate::preset::{EvalTown, Preset, Role, StateInputKind};
 use crate::tables::{self, TableSpec};
+use agent_core::{pretrain_featuriser, BatchSource, CachedFeatures, Featuriser, PretrainConfig};
 
 /// The Expert's policy name (the registry's noise-free expert).
 pub const EXPERT: &str = "expert";
@@ -490,6 +491,83 @@ fn sort_rows(rows: &mut [EpisodeRow], jobs: &[Job], preset: &Preset) {
     });
 }
 
+/// The state-input part of every training key: the mode and, for features, the resolved
+/// pre-training config.
+fn state_input_json(preset: &Preset) -> Result<serde_json::Value> {
+    Ok(match preset.training.state {
+        StateInputKind::Bev => serde_json::json!({ "kind": "bev" }),
+        StateInputKind::Features => {
+            let cfg: PretrainConfig = agent_core::config_from_toml(&preset.training.pretrain)
+                .context("preset [training.pretrain]")?;
+            serde_json::json!({ "kind": "features", "pretrain": cfg })
+        }
+    })
+}
+
+/// What the planners train on: the BEV source itself (`state = "bev"`), or the features of
+/// one encoder pre-trained on it, frozen and cached (`state = "features"`). The encoder is
+/// a cached stage of its own, keyed by the data and its config.
+fn training_source(
+    preset: &Preset,
+    bev: DatasetSource,
+    train_keys: &[(&str, &Vec<String>)],
+    opts: &Options,
+    bars: &Bars,
+) -> Result<Box<dyn agent_core::BatchSource>> {
+    if preset.training.state == StateInputKind::Bev {
+        return Ok(Box::new(bev));
+    }
+    let cfg: PretrainConfig = agent_core::config_from_toml(&preset.training.pretrain)
+        .context("preset [training.pretrain]")?;
+    let key = cache::key(
+        "encoder",
+        &serde_json::json!({
+            "config": cfg, "bev_size": preset.bev_size, "data": train_keys,
+        }),
+    );
+    let dir = opts.cache.path("train", &format!("encoder-{key}"));
+    let featuriser = if opts.cache.hit(&dir) {
+        bars.log(format!("encoder: reused {}", dir.display()));
+        Featuriser::load(&dir).with_context(|| format!("loading {}", dir.display()))?
+    } else {
+        let bar = bars.stage("pre-train encoder".to_string(), cfg.steps as u64, "updates");
+        let t0 = Instant::now();
+        let mut progress = |p: &agent_core::Progress| {
+            bar.set_length(p.total as u64);
+            bar.set_position(p.step as u64);
+        };
+        let (f, metrics) = pretrain_featuriser(&bev, &cfg, ENCODER_SEED, &mut progress)
+            .context("pre-training the shared encoder")?;
+        cache::write_dir_atomic(&dir, |tmp| {
+            f.save(tmp)?;
+            std::fs::write(
+                tmp.join("metrics.json"),
+                serde_json::to_string_pretty(&metrics)?,
+            )?;
+            Ok(())
+        })?;
+        bar.finish_and_clear();
+        bars.log(format!(
+            "encoder: pre-trained in {:.1} s",
+            t0.elapsed().as_secs_f64()
+        ));
+        f
+    };
+    let bar = bars.stage("encode features".to_string(), 1, "");
+    let t0 = Instant::now();
+    let cached = CachedFeatures::build(&bev, featuriser, 256).context("encoding the dataset")?;
+    bar.finish_and_clear();
+    bars.log(format!(
+        "features: {} states encoded in {:.1} s",
+        cached.len() + cached.episodes().len(),
+        t0.elapsed().as_secs_f64()
+    ));
+    Ok(Box::new(cached))
+}
+
+/// Seed of the shared encoder's pre-training (one encoder per dataset, whatever the agent).
+const ENCODER_SEED: u64 = 7;
+
 /// Runs the pipeline; returns the rows written.
 pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
     let t_start = Instant::now();
@@ -549,7 +627,8 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
     // 2. Training.
     let train_dir = opts.cache.root().join("train");
     cache::clean_partials(&train_dir);
-    let mut source: Option<DatasetSource> = None;
+    let mut source: Option<Box<dyn agent_core::BatchSource>> = None;
+    let state_input = state_input_json(preset)?;
     let mut trained: Vec<((String, usize), PathBuf, String)> = Vec::new();
     for (agent, s) in &trainings {
         let (_, factory) = AGENTS
@@ -562,21 +641,23 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
             "train",
             &serde_json::json!({
                 "agent": agent, "config": algo.config_json(), "seed": s,
-                "bev_size": preset.bev_size, "data": train_keys,
+                "bev_size": preset.bev_size, "data": train_keys, "state": state_input,
             }),
         );
         let dir = opts.cache.path("train", &format!("{agent}-s{s}-{key}"));
         if opts.cache.hit(&dir) {
             bars.log(format!("train {agent} seed {s}: reused {}", dir.display()));
         } else {
-            let src = source.get_or_insert_with(|| {
+            if source.is_none() {
                 let parts = data
                     .iter()
                     .filter(|d| d.role == Role::Train)
                     .map(|d| (d.graph.clone(), d.dataset.clone()))
                     .collect();
-                DatasetSource::new(parts, BevConfig::new(preset.bev_size))
-            });
+                let bev = DatasetSource::new(parts, BevConfig::new(preset.bev_size));
+                source = Some(training_source(preset, bev, &train_keys, opts, &bars)?);
+            }
+            let src = source.as_deref().expect("made above");
             let bar = bars.stage(format!("train {agent} seed {s}"), 1, "updates");
             let t0 = Instant::now();
             let mut progress = |p: &agent_core::Progress| {

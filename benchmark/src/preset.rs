@@ -154,9 +154,28 @@ impl DataTown {
 pub struct TrainingPreset {
     /// Training runs (seeds) per agent: 1, or the number of evaluation seeds.
     pub seeds: usize,
+    /// The planners' state input (default: frozen pre-trained features).
+    #[serde(default)]
+    pub state: StateInputKind,
+    /// The shared encoder's pre-training ([`agent_core::PretrainConfig`] keys; only used with
+    /// `state = "features"`).
+    #[serde(default)]
+    pub pretrain: toml::Table,
     /// Keys merged into every agent's table (the agent's own keys win).
     #[serde(default)]
     pub common: toml::Table,
+}
+
+/// What the planners train on.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StateInputKind {
+    /// One encoder pre-trained on the training data, frozen; every planner trains on its
+    /// cached features (DESIGN §9, the `default` preset).
+    #[default]
+    Features,
+    /// BEV rasters: every planner trains its own encoder end to end (the `paper` preset).
+    Bev,
 }
 
 /// Evaluation settings.
@@ -353,8 +372,17 @@ mod tests {
         p.agents.insert("iql".into(), own);
         let t = p.agent_table("iql");
         assert_eq!(t["lr"].as_float(), Some(3e-4));
-        assert_eq!(t["batch_size"].as_integer(), Some(64));
+        assert_eq!(t["batch"].as_integer(), Some(64));
         assert_eq!(t["expectile"].as_float(), Some(0.7));
-        assert_eq!(p.agent_table("bc")["lr"].as_float(), Some(1e-4));
+        assert_eq!(p.agent_table("bc")["steps"].as_integer(), Some(20));
+        assert!(!p.agent_table("bc").contains_key("lr"));
+        // Every registered agent accepts the compiled presets' tables.
+        for name in ["smoke", "default", "paper"] {
+            let p = Preset::named(name).unwrap();
+            for (agent, make) in crate::agents::AGENTS {
+                make(&p.agent_table(agent))
+                    .unwrap_or_else(|e| panic!("preset {name}, agent {agent}: {e:#}"));
+            }
+        }
     }
 }
