@@ -112,7 +112,7 @@ enum Command {
         #[arg(long, default_value_t = 0.0)]
         time: f32,
     },
-    /// Render the BEV observation of an episode (the route follower drives) to a PNG (last
+    /// Render the BEV observation of an episode (the scripted expert drives) to a PNG (last
     /// frame) or an animated GIF (every frame, 10 per second), in Roach's debug palette.
     Render {
         /// An embedded town.

@@ -2,8 +2,8 @@
 //! whole episode to an animated GIF, in Roach's debug palette with the ego drawn in white.
 //!
 //! The RGB conversion is `sim::bev::to_rgb` (a pure function); this module only drives an
-//! episode and writes files. The ego follows its route with `sim::pilot::RouteFollower`, which
-//! ignores traffic and lights: the pictures show the observation, not good driving.
+//! episode and writes files. The scripted expert (`sim::expert`, noise off) drives, so the
+//! pictures show the observation of good driving: stops at lights and signs, yielding.
 
 use std::fs::File;
 use std::io::BufWriter;
@@ -14,8 +14,9 @@ use anyhow::{Context, Result};
 use image::codecs::gif::{GifEncoder, Repeat};
 use image::{Delay, Frame, RgbImage, RgbaImage};
 use sim::bev::{to_rgb, BevConfig};
+use sim::expert::Expert;
 use sim::map::Town;
-use sim::pilot::RouteFollower;
+use sim::policy::{Policy, PolicyInput};
 use sim::weather::Weather;
 use sim::{Env, Scenario};
 
@@ -58,15 +59,12 @@ pub fn episode_frames(town: &Town, opt: &RenderOptions) -> Result<Vec<Vec<u8>>> 
     sc.bev = Some(opt.bev);
     let half = glam::Vec2::new(sc.vehicle.length / 2.0, sc.vehicle.width / 2.0);
     let mut env = Env::new(Arc::new(town.graph.clone()), sc);
-    let follower = RouteFollower::default();
+    let mut expert = Expert::default();
+    expert.reset(opt.seed);
     let first = env.reset().observation.expect("observations are on");
     let mut frames = vec![to_rgb(&first.bev, Some(half))];
     for _ in 0..opt.steps {
-        let a = follower.act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        );
+        let a = expert.act(&PolicyInput::new(&env));
         let r = env.step(a);
         let obs = env.observation().expect("observations are on");
         frames.push(to_rgb(&obs.bev, Some(half)));
