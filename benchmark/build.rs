@@ -7,6 +7,11 @@
 //! edit there (a comment included: over-invalidation is safe, staleness is not) gives new
 //! cache keys, so a result from older code is never reused. Tests, examples and docs are
 //! left out: they cannot change a result.
+//!
+//! A second digest, `DATA_CODE_VERSION`, covers only what the expert's datasets depend on:
+//! `sim`, `maps`, this crate's `collect.rs` and `preset.rs` (the collection code and the
+//! preset types it reads) and the manifests. Editing an agent, the leaderboard or the tables
+//! re-trains and re-evaluates as needed but does not re-collect the data.
 
 use std::path::{Path, PathBuf};
 
@@ -26,6 +31,25 @@ fn files(dir: &Path, out: &mut Vec<PathBuf>) {
             out.push(p);
         }
     }
+}
+
+/// FNV-1a 64 over (relative path, length, bytes) of every file, in path order.
+fn digest(root: &Path, all: &[PathBuf]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut feed = |b: &[u8]| {
+        for &x in b {
+            h ^= x as u64;
+            h = h.wrapping_mul(0x100_0000_01b3);
+        }
+    };
+    for p in all {
+        let rel = p.strip_prefix(root).unwrap_or(p);
+        let bytes = std::fs::read(p).unwrap_or_default();
+        feed(rel.to_string_lossy().replace('\\', "/").as_bytes());
+        feed(&(bytes.len() as u64).to_le_bytes());
+        feed(&bytes);
+    }
+    h
 }
 
 fn main() {
@@ -53,21 +77,27 @@ fn main() {
         }
     }
     all.sort();
-    // FNV-1a 64 over (relative path, length, bytes) of every file, in path order.
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    let mut feed = |b: &[u8]| {
-        for &x in b {
-            h ^= x as u64;
-            h = h.wrapping_mul(0x100_0000_01b3);
-        }
-    };
-    for p in &all {
-        let rel = p.strip_prefix(&root).unwrap_or(p);
-        let bytes = std::fs::read(p).unwrap_or_default();
-        feed(rel.to_string_lossy().replace('\\', "/").as_bytes());
-        feed(&(bytes.len() as u64).to_le_bytes());
-        feed(&bytes);
-    }
-    println!("cargo:rustc-env=BENCHMARK_CODE_VERSION={h:016x}");
+    // The data chunks' sources: the simulator, the maps, the collection code and the preset
+    // types it reads, and the manifests.
+    let src = manifest.join("src");
+    let data_src = [src.join("collect.rs"), src.join("preset.rs")];
+    let data: Vec<PathBuf> = all
+        .iter()
+        .filter(|p| {
+            p.starts_with(root.join("sim"))
+                || p.starts_with(root.join("maps"))
+                || data_src.contains(p)
+                || !p.starts_with(&src) && !p.starts_with(root.join("agents"))
+        })
+        .cloned()
+        .collect();
+    println!(
+        "cargo:rustc-env=BENCHMARK_CODE_VERSION={:016x}",
+        digest(&root, &all)
+    );
+    println!(
+        "cargo:rustc-env=BENCHMARK_DATA_CODE_VERSION={:016x}",
+        digest(&root, &data)
+    );
     println!("cargo:rustc-env=BENCHMARK_CODE_FILES={}", all.len());
 }

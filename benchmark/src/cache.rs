@@ -5,7 +5,9 @@
 //! **Keys.** A key is the FNV-1a 64 digest of the stage name, [`CODE_VERSION`] and the JSON of
 //! everything the unit depends on (its part of the preset, the keys of the units it reads).
 //! The code version is a digest of the sources that can change a result (`sim`, `maps`,
-//! `agents`, `benchmark/src`, the lock file), computed by `benchmark/build.rs` at build time.
+//! `agents`, `benchmark/src`, the lock file), computed by `benchmark/build.rs` at build time;
+//! dataset chunks use [`DATA_CODE_VERSION`], the digest of what collection depends on only
+//! (`sim`, `maps`, `collect.rs`, `preset.rs`, the manifests).
 //! An explicit version constant would be cheaper to keep stable across harmless edits, but it
 //! relies on someone remembering to bump it; a stale cached result that silently survives a
 //! physics fix is the worse failure, so the build hashes the sources and any change there
@@ -22,16 +24,30 @@ use anyhow::{Context, Result};
 use serde::Serialize;
 use sim::rng::Digest;
 
+/// The stage name of dataset chunks.
+pub const DATA_STAGE: &str = "data";
+
 /// The code version: a digest of the result-relevant sources, computed by `build.rs`.
 pub const CODE_VERSION: &str = env!("BENCHMARK_CODE_VERSION");
 
-/// The key of a unit of `stage` with `inputs`: 16 hex digits.
+/// The code version of the expert's datasets: a digest of the sources collection depends on
+/// (`sim`, `maps`, `collect.rs`, `preset.rs`, the manifests), so an agent edit does not
+/// re-collect them.
+pub const DATA_CODE_VERSION: &str = env!("BENCHMARK_DATA_CODE_VERSION");
+
+/// The key of a unit of `stage` with `inputs`: 16 hex digits. Data chunks are keyed with
+/// [`DATA_CODE_VERSION`], every other stage with [`CODE_VERSION`].
 pub fn key<T: Serialize>(stage: &str, inputs: &T) -> String {
     let json = serde_json::to_string(inputs).expect("cache inputs serialise");
+    let version = if stage == DATA_STAGE {
+        DATA_CODE_VERSION
+    } else {
+        CODE_VERSION
+    };
     let mut d = Digest::default();
     d.bytes(stage.as_bytes());
     d.bytes(&[0]);
-    d.bytes(CODE_VERSION.as_bytes());
+    d.bytes(version.as_bytes());
     d.bytes(&[0]);
     d.bytes(json.as_bytes());
     format!("{:016x}", d.0)

@@ -6,7 +6,7 @@
 //! keeps only the episodes (moved in, never copied) and renders the frames a batch needs,
 //! in parallel on rayon, with one renderer per town whose static layers are shared (`Arc`),
 //! so a frame costs tens of microseconds and memory stays at the dataset's size. A rendered
-//! frame is bit-identical to what the environment showed live (`sim/tests/dataset.rs`).
+//! frame is bit-identical to what the environment showed live (`sim/tests/suite/dataset.rs`).
 //!
 //! **Contract** (agent-core `data.rs`, followed exactly and tested against its
 //! [`agent_core::InMemoryDataset`]): transitions are indexed episode after episode, step
@@ -166,6 +166,32 @@ impl DatasetSource {
             measurements,
         }
     }
+
+    /// Transitions at `indices`, with sₜ₊₁ rendered only when `next` is set.
+    fn transitions_rendering(&self, indices: &[usize], next: bool) -> TransitionBatch {
+        let at: Vec<(usize, usize)> = indices.iter().map(|&i| self.locate(i)).collect();
+        let obs = self.render_states(&at);
+        let next_obs = if next {
+            let next: Vec<(usize, usize)> = at.iter().map(|&(e, t)| (e, t + 1)).collect();
+            self.render_states(&next)
+        } else {
+            StateBatch::default()
+        };
+        let mut b = TransitionBatch {
+            len: indices.len(),
+            obs,
+            next_obs,
+            ..Default::default()
+        };
+        for &(e, t) in &at {
+            let s = &self.episodes[e].1.steps[t];
+            b.actions.extend_from_slice(&s.label.to_array());
+            b.rewards.push(s.reward);
+            b.terminals.push(if s.terminal { 1.0 } else { 0.0 });
+            b.timeouts.push(if s.timeout { 1.0 } else { 0.0 });
+        }
+        b
+    }
 }
 
 impl BatchSource for DatasetSource {
@@ -188,24 +214,11 @@ impl BatchSource for DatasetSource {
     }
 
     fn transitions(&self, indices: &[usize]) -> TransitionBatch {
-        let at: Vec<(usize, usize)> = indices.iter().map(|&i| self.locate(i)).collect();
-        let obs = self.render_states(&at);
-        let next: Vec<(usize, usize)> = at.iter().map(|&(e, t)| (e, t + 1)).collect();
-        let next_obs = self.render_states(&next);
-        let mut b = TransitionBatch {
-            len: indices.len(),
-            obs,
-            next_obs,
-            ..Default::default()
-        };
-        for &(e, t) in &at {
-            let s = &self.episodes[e].1.steps[t];
-            b.actions.extend_from_slice(&s.label.to_array());
-            b.rewards.push(s.reward);
-            b.terminals.push(if s.terminal { 1.0 } else { 0.0 });
-            b.timeouts.push(if s.timeout { 1.0 } else { 0.0 });
-        }
-        b
+        self.transitions_rendering(indices, true)
+    }
+
+    fn transitions_without_next(&self, indices: &[usize]) -> TransitionBatch {
+        self.transitions_rendering(indices, false)
     }
 
     fn num_windows(&self, c: usize) -> usize {

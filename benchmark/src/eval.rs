@@ -20,6 +20,10 @@
 //!   policy; the rows are collected in grid order (seed, route, weather) whatever the thread
 //!   count, and written as JSONL with serde's fixed key order and shortest round-trip floats,
 //!   so 1 and N threads give byte-identical files.
+//! - **Lockstep** ([`run_grid_lockstep`]): learned policies run all episodes of a grid step by
+//!   step, one batched network pass per step for every running episode (a batch of 24–72
+//!   observations instead of 24–72 passes of one); the batch composition depends on the grid
+//!   only, so this too is thread-count independent.
 //! - **Aggregates.** Per seed, the leaderboard means over that seed's routes
 //!   ([`sim::score::summarise`]) and the mean normalised reward; then the mean and the sample
 //!   standard deviation (n − 1; 0 for a single seed) of those per-seed values.
@@ -284,6 +288,84 @@ pub fn run_episode(
     run_episode_with(graph, routes, cfg, task, &|| Ok(factory()))
 }
 
+/// An episode in progress: its grid cell, environment and running totals.
+struct Running {
+    task: EpisodeTask,
+    seed: u64,
+    env: Env,
+    events: Vec<sim::infractions::Infraction>,
+    ret: f64,
+    steps: u32,
+    end: Option<(Termination, sim::infractions::Progress)>,
+}
+
+impl Running {
+    /// The environment of grid cell `task`.
+    fn start(
+        graph: &Arc<LaneGraph>,
+        routes: &[EvalRoute],
+        cfg: &EvalConfig,
+        task: EpisodeTask,
+    ) -> Self {
+        let r = &routes[task.route];
+        let seed = episode_seed(task.seed, task.route, task.weather);
+        let mut sc = Scenario::new(
+            r.route.clone(),
+            task.weather,
+            cfg.vehicles,
+            cfg.walkers,
+            seed,
+        );
+        sc.terminal_reward = TerminalReward::None;
+        sc.max_steps = cfg.max_steps;
+        sc.criteria = cfg.criteria.clone();
+        sc.bev = cfg.bev;
+        Self {
+            task,
+            seed,
+            env: Env::new(graph.clone(), sc),
+            events: Vec::new(),
+            ret: 0.0,
+            steps: 0,
+            end: None,
+        }
+    }
+
+    /// Steps with `action`; true once the episode has ended.
+    fn step(&mut self, action: sim::Action) -> bool {
+        let step = self.env.step(action);
+        self.ret += step.reward.total as f64;
+        self.steps += 1;
+        self.events.extend_from_slice(&step.events);
+        if let Some(t) = step.termination {
+            self.end = Some((t, step.progress));
+        }
+        self.end.is_some()
+    }
+
+    /// The row of the ended episode.
+    fn row(self, routes: &[EvalRoute], cfg: &EvalConfig) -> EpisodeRow {
+        let (termination, progress) = self.end.expect("the episode has ended");
+        let task = self.task;
+        EpisodeRow {
+            policy: cfg.policy.clone(),
+            town: cfg.town.clone(),
+            route: task.route,
+            route_name: routes[task.route].name.clone(),
+            weather: task.weather,
+            seed: task.seed,
+            episode_seed: self.seed,
+            route_length_m: progress.route_length as f64,
+            score: RouteScore::new(&progress, &self.events, Some(termination)),
+            termination,
+            steps: self.steps,
+            episode_return: self.ret,
+            normalized_reward: self.ret / self.steps.max(1) as f64,
+            clamped_actions: self.env.clamped_actions(),
+        }
+    }
+}
+
 /// Runs one episode of the grid with a policy from `factory` (rows are named `cfg.policy`).
 pub fn run_episode_with(
     graph: &Arc<LaneGraph>,
@@ -292,50 +374,94 @@ pub fn run_episode_with(
     task: EpisodeTask,
     factory: &DynPolicyFactory<'_>,
 ) -> Result<EpisodeRow> {
-    let r = &routes[task.route];
-    let seed = episode_seed(task.seed, task.route, task.weather);
-    let mut sc = Scenario::new(
-        r.route.clone(),
-        task.weather,
-        cfg.vehicles,
-        cfg.walkers,
-        seed,
-    );
-    sc.terminal_reward = TerminalReward::None;
-    sc.max_steps = cfg.max_steps;
-    sc.criteria = cfg.criteria.clone();
-    sc.bev = cfg.bev;
-    let mut env = Env::new(graph.clone(), sc);
+    let mut ep = Running::start(graph, routes, cfg, task);
     let mut policy = factory()?;
-    policy.reset(seed);
-    let mut events = Vec::new();
-    let (mut ret, mut steps) = (0.0f64, 0u32);
-    let (termination, progress) = loop {
-        let action = policy.act(&PolicyInput::new(&env));
-        let step = env.step(action);
-        ret += step.reward.total as f64;
-        steps += 1;
-        events.extend_from_slice(&step.events);
-        if let Some(t) = step.termination {
-            break (t, step.progress);
+    policy.reset(ep.seed);
+    loop {
+        let action = policy.act(&PolicyInput::new(&ep.env));
+        if ep.step(action) {
+            break;
         }
-    };
-    Ok(EpisodeRow {
-        policy: cfg.policy.clone(),
-        town: cfg.town.clone(),
-        route: task.route,
-        route_name: r.name.clone(),
-        weather: task.weather,
-        seed: task.seed,
-        episode_seed: seed,
-        route_length_m: progress.route_length as f64,
-        score: RouteScore::new(&progress, &events, Some(termination)),
-        termination,
-        steps,
-        episode_return: ret,
-        normalized_reward: ret / steps.max(1) as f64,
-        clamped_actions: env.clamped_actions(),
+    }
+    Ok(ep.row(routes, cfg))
+}
+
+/// What a learned policy reads from an environment (its BEV and measurements).
+pub type ObserveFn<'a> = dyn Fn(&Env) -> agent_core::Observation + Sync + 'a;
+
+/// Runs the whole grid in lockstep with one learned policy: every step, all running episodes
+/// advance in parallel on `threads` threads, then `policy` acts for all of them in one
+/// [`agent_core::LearnedPolicy::act_batch`] call, so its encoder runs one batched pass per
+/// step instead of one pass per episode. Ticks `progress` once per finished episode; rows
+/// come back in grid order.
+///
+/// The policy must be stateless between calls ([`agent_core::LearnedPolicy::stateless`]):
+/// one instance serves every episode. The batch at a step holds the running episodes in grid
+/// order, a function of the grid alone, so results do not depend on the thread count (a
+/// batched matmul may round differently from one-row passes, so rows can differ in the last
+/// bits from per-episode evaluation of the same policy).
+pub fn run_grid_lockstep(
+    graph: Arc<LaneGraph>,
+    routes: &[EvalRoute],
+    cfg: &EvalConfig,
+    threads: Option<usize>,
+    progress: &ProgressBar,
+    policy: &mut dyn agent_core::LearnedPolicy,
+    observe: &ObserveFn<'_>,
+) -> Result<Vec<EpisodeRow>> {
+    check_grid(routes, cfg)?;
+    anyhow::ensure!(
+        policy.stateless(),
+        "policy '{}' keeps per-episode state and cannot be evaluated in lockstep",
+        policy.name()
+    );
+    let tasks = grid(cfg, routes.len());
+    let pool = thread_pool(threads)?;
+    pool.install(|| -> Result<Vec<EpisodeRow>> {
+        let mut eps: Vec<Running> = tasks
+            .par_iter()
+            .map(|&t| Running::start(&graph, routes, cfg, t))
+            .collect();
+        policy.reset(0);
+        loop {
+            let mut live: Vec<&mut Running> = eps.iter_mut().filter(|e| e.end.is_none()).collect();
+            if live.is_empty() {
+                break;
+            }
+            let obs: Vec<agent_core::Observation> =
+                live.par_iter().map(|e| observe(&e.env)).collect();
+            let actions = policy
+                .act_batch(&obs)
+                .with_context(|| format!("policy '{}' failed to act", policy.name()))?;
+            anyhow::ensure!(
+                actions.len() == live.len(),
+                "policy '{}' returned {} actions for {} observations",
+                policy.name(),
+                actions.len(),
+                live.len()
+            );
+            live.par_iter_mut().zip(actions).for_each(|(e, a)| {
+                if e.step(a) {
+                    progress.inc(1);
+                }
+            });
+        }
+        Ok(eps.into_iter().map(|e| e.row(routes, cfg)).collect())
     })
+}
+
+fn check_grid(routes: &[EvalRoute], cfg: &EvalConfig) -> Result<()> {
+    anyhow::ensure!(!routes.is_empty(), "the route set is empty");
+    anyhow::ensure!(!cfg.weathers.is_empty(), "the weather set is empty");
+    anyhow::ensure!(!cfg.seeds.is_empty(), "give at least one seed");
+    Ok(())
+}
+
+fn thread_pool(threads: Option<usize>) -> Result<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.unwrap_or(0))
+        .build()
+        .context("building the thread pool")
 }
 
 /// Runs the whole grid on `threads` threads (None: rayon's default), ticking `progress` once
@@ -360,14 +486,9 @@ pub fn run_grid_with(
     progress: &ProgressBar,
     factory: &DynPolicyFactory<'_>,
 ) -> Result<Vec<EpisodeRow>> {
-    anyhow::ensure!(!routes.is_empty(), "the route set is empty");
-    anyhow::ensure!(!cfg.weathers.is_empty(), "the weather set is empty");
-    anyhow::ensure!(!cfg.seeds.is_empty(), "give at least one seed");
+    check_grid(routes, cfg)?;
     let tasks = grid(cfg, routes.len());
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads.unwrap_or(0))
-        .build()
-        .context("building the thread pool")?;
+    let pool = thread_pool(threads)?;
     let rows: Vec<Result<EpisodeRow>> = pool.install(|| {
         tasks
             .par_iter()

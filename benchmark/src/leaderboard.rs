@@ -187,6 +187,29 @@ pub struct Options {
     pub kill_at: Option<KillAt>,
     /// Draw progress bars.
     pub progress: bool,
+    /// Only these registered agents (`None`: all of them).
+    pub agents: Option<Vec<String>>,
+}
+
+/// The registered agents `selection` names, in registry order (all of them for `None`); an
+/// unknown name is an error that lists the registry.
+pub fn selected_agents(selection: Option<&[String]>) -> Result<Vec<&'static str>> {
+    let all: Vec<&'static str> = AGENTS.iter().map(|(n, _)| *n).collect();
+    let Some(names) = selection else {
+        return Ok(all);
+    };
+    for n in names {
+        if !all.contains(&n.as_str()) {
+            anyhow::bail!(
+                "--agents: no agent named '{n}' (registered: {})",
+                all.join(", ")
+            );
+        }
+    }
+    Ok(all
+        .into_iter()
+        .filter(|a| names.iter().any(|n| n == a))
+        .collect())
 }
 
 /// What a part writes beside its rows, so [`merge`] can check completeness.
@@ -292,7 +315,7 @@ fn collect_all(
     bars: &Bars,
 ) -> Result<Vec<TownData>> {
     let data = &preset.data;
-    let dir = cache.root().join("data");
+    let dir = cache.root().join(cache::DATA_STAGE);
     cache::clean_partials(&dir);
     let mut out = Vec::new();
     for town in &data.towns {
@@ -314,8 +337,11 @@ fn collect_all(
         let mut j = 0usize;
         loop {
             let cfg = ChunkConfig::new(data, town, j)?;
-            let key = cache::key("data", &cfg);
-            let path = cache.path("data", &format!("{}-{j:04}-{key}.drvsimds", town.name));
+            let key = cache::key(cache::DATA_STAGE, &cfg);
+            let path = cache.path(
+                cache::DATA_STAGE,
+                &format!("{}-{j:04}-{key}.drvsimds", town.name),
+            );
             let ds = if cache.hit(&path) {
                 reused += 1;
                 Dataset::load_matching(&path, &cfg.json()).map_err(|e| {
@@ -447,6 +473,9 @@ impl agent_core::LearnedPolicy for Boxed {
     fn save(&self, dir: &Path) -> Result<()> {
         self.0.save(dir)
     }
+    fn stateless(&self) -> bool {
+        self.0.stateless()
+    }
 }
 
 /// The observation a learned agent gets: the env's rendered BEV and measurements.
@@ -572,7 +601,7 @@ const ENCODER_SEED: u64 = 7;
 pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
     let t_start = Instant::now();
     let preset = &opts.preset;
-    let agents: Vec<&str> = AGENTS.iter().map(|(n, _)| *n).collect();
+    let agents = selected_agents(opts.agents.as_deref())?;
     let jobs = job_list(preset, &agents);
     let mine = shard_jobs(&jobs, opts.shard);
     let mut killer = Killer {
@@ -759,32 +788,48 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
                         .find(|(n, _)| *n == job.agent)
                         .expect("registered");
                     let algo = factory(&preset.agent_table(&job.agent))?;
-                    // `Algorithm` is not `Sync`, so the checkpoints (one fresh copy per
-                    // episode, as registry policies are made fresh) are loaded here and
-                    // handed out to the episode threads.
-                    let loaded = (0..routes[ti].len())
-                        .map(|_| {
-                            algo.load(dir)
-                                .with_context(|| format!("loading {}", dir.display()))
-                        })
-                        .collect::<Result<Vec<_>>>()?;
-                    let pool = std::sync::Mutex::new(loaded);
-                    let make = || -> Result<Box<dyn sim::policy::Policy>> {
-                        let p = pool
-                            .lock()
-                            .expect("not poisoned")
-                            .pop()
-                            .context("one checkpoint per episode")?;
-                        Ok(Box::new(agent_core::SimPolicy::new(Boxed(p), observe)))
+                    let load = || {
+                        algo.load(dir)
+                            .with_context(|| format!("loading {}", dir.display()))
                     };
-                    eval::run_grid_with(
-                        graphs[ti].clone(),
-                        &routes[ti],
-                        &cfg,
-                        threads,
-                        &bar,
-                        &make,
-                    )?
+                    let mut first = load()?;
+                    if first.stateless() {
+                        // One instance acts for every episode, one batched pass per step.
+                        eval::run_grid_lockstep(
+                            graphs[ti].clone(),
+                            &routes[ti],
+                            &cfg,
+                            threads,
+                            &bar,
+                            first.as_mut(),
+                            &observe,
+                        )?
+                    } else {
+                        // `Algorithm` is not `Sync`, so the checkpoints (one fresh copy per
+                        // episode, as registry policies are made fresh) are loaded here and
+                        // handed out to the episode threads.
+                        let mut loaded = vec![first];
+                        for _ in 1..eval::grid(&cfg, routes[ti].len()).len() {
+                            loaded.push(load()?);
+                        }
+                        let pool = std::sync::Mutex::new(loaded);
+                        let make = || -> Result<Box<dyn sim::policy::Policy>> {
+                            let p = pool
+                                .lock()
+                                .expect("not poisoned")
+                                .pop()
+                                .context("one checkpoint per episode")?;
+                            Ok(Box::new(agent_core::SimPolicy::new(Boxed(p), observe)))
+                        };
+                        eval::run_grid_with(
+                            graphs[ti].clone(),
+                            &routes[ti],
+                            &cfg,
+                            threads,
+                            &bar,
+                            &make,
+                        )?
+                    }
                 }
             };
             let mut buf = Vec::new();
@@ -1036,4 +1081,20 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
     };
     write_results(out, &preset, &rows, &merged, true)?;
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn agent_selection_keeps_registry_order_and_names_unknown_agents() {
+        let all: Vec<&str> = AGENTS.iter().map(|(n, _)| *n).collect();
+        assert_eq!(selected_agents(None).unwrap(), all);
+        let picked = selected_agents(Some(&["iql".to_string(), "bc".to_string()])).unwrap();
+        assert_eq!(picked, vec!["bc", "iql"]);
+        let err = selected_agents(Some(&["nope".to_string()])).unwrap_err();
+        assert!(err.to_string().contains("'nope'"), "{err}");
+        assert!(err.to_string().contains("bc"), "{err}");
+    }
 }

@@ -45,6 +45,10 @@ struct RunArgs {
     /// Output folder (default: results/<preset>/, or results/<preset>/shard-I-of-N/).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Train and evaluate only these registered agents (comma-separated, e.g. bc,iql; the
+    /// Expert row is always there). Default: every registered agent.
+    #[arg(long, value_delimiter = ',')]
+    agents: Option<Vec<String>>,
     /// No progress bars.
     #[arg(long, global = true)]
     quiet: bool,
@@ -277,6 +281,7 @@ fn run_leaderboard(a: &RunArgs) -> Result<()> {
         shard,
         kill_at,
         progress: a.progress(),
+        agents: a.agents.clone(),
     };
     leaderboard::run(&opts)?;
     Ok(())

@@ -16,16 +16,14 @@
 //! 4. State input: cached frozen features (`default` preset) or the agent's own encoder
 //!    trained end to end by the BC loss (`paper` preset); see `agent_core::features`.
 
-use std::path::Path;
-
 use agent_core::candle_core::{Device, Module};
 use agent_core::candle_nn::VarMap;
 use agent_core::rng::derive_seed;
 use agent_core::train::scalar;
 use agent_core::{
-    agent_rng, config_from_toml, fit, load_flat_policy, Activation, Adam, AdamConfig, Algorithm,
-    BatchSource, EncoderConfig, FlatPolicy, HeadFn, LearnedPolicy, Learner, Metrics, Mlp,
-    ParamBuilder, ProgressFn, StateBatch, StateInput, Trained, TransitionBatch,
+    agent_rng, flat_algorithm, Activation, Adam, AdamConfig, Algorithm, BatchSource, EncoderConfig,
+    FlatAgent, FlatAlgorithm, FlatPolicy, HeadFn, Learner, Metrics, Mlp, ParamBuilder, Schedule,
+    StateBatch, StateInput, TransitionBatch,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -154,61 +152,41 @@ impl Learner for BcLearner {
         v.extend(self.input.trainable().map(|m| ("encoder", m)));
         v
     }
-}
 
-/// BC as an [`Algorithm`].
-#[derive(Clone, Debug, Default)]
-pub struct Bc {
-    /// The config.
-    pub config: BcConfig,
-}
-
-impl Algorithm for Bc {
-    fn name(&self) -> &'static str {
-        NAME
-    }
-
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(&self.config).expect("config serialises")
-    }
-
-    fn train(
-        &self,
-        data: &dyn BatchSource,
-        seed: u64,
-        progress: &mut ProgressFn<'_>,
-    ) -> Result<Trained> {
-        let mut learner = BcLearner::new(&self.config, data, seed)?;
-        let mut rng = agent_rng(derive_seed(seed, 2));
-        let c = &self.config;
-        let (metrics, history) = fit(
-            &mut learner,
-            data,
-            &mut rng,
-            c.steps,
-            c.batch,
-            c.log_every,
-            NAME,
-            progress,
-        )?;
-        Ok(Trained {
-            policy: Box::new(learner.policy()?),
-            metrics,
-            history,
-        })
-    }
-
-    fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>> {
-        let p = load_flat_policy::<BcConfig>(NAME, dir, |cfg, pb, fdim| {
-            Ok(head(build_actor(pb, fdim, cfg)?))
-        })?;
-        Ok(Box::new(p))
+    fn reads_next_states(&self) -> bool {
+        false
     }
 }
+
+impl FlatAgent for BcConfig {
+    const NAME: &'static str = NAME;
+    type Learner = BcLearner;
+
+    fn learner(&self, data: &dyn BatchSource, seed: u64) -> Result<BcLearner> {
+        BcLearner::new(self, data, seed)
+    }
+
+    fn policy(learner: &BcLearner) -> Result<FlatPolicy> {
+        learner.policy()
+    }
+
+    fn head(&self, pb: &ParamBuilder, feature_dim: usize) -> Result<HeadFn> {
+        Ok(head(build_actor(pb, feature_dim, self)?))
+    }
+
+    fn schedule(&self) -> Schedule {
+        Schedule {
+            steps: self.steps,
+            batch: self.batch,
+            log_every: self.log_every,
+        }
+    }
+}
+
+/// BC as an [`Algorithm`] (agent-core's [`FlatAlgorithm`] over [`BcConfig`]).
+pub type Bc = FlatAlgorithm<BcConfig>;
 
 /// The registry entry: BC with `cfg` (a partial TOML table; unknown keys are an error).
 pub fn algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
-    Ok(Box::new(Bc {
-        config: config_from_toml(cfg)?,
-    }))
+    flat_algorithm::<BcConfig>(cfg)
 }

@@ -81,6 +81,12 @@ pub trait LearnedPolicy: Send {
     }
     /// Writes the checkpoint (weights + config) into `dir`.
     fn save(&self, dir: &Path) -> Result<()>;
+    /// Whether the policy keeps no state between calls, so one instance may act for many
+    /// episodes at once (lockstep evaluation). Default: false (a policy holding a skill or a
+    /// recurrent state is evaluated one episode per instance).
+    fn stateless(&self) -> bool {
+        false
+    }
 }
 
 /// Adapts a [`LearnedPolicy`] to the simulator's [`Policy`]: `observe` renders the

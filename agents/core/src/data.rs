@@ -184,6 +184,12 @@ pub trait BatchSource: Sync {
     /// Raw measurements of every transition's sₜ (n·M), to fit the normaliser.
     fn all_measurements(&self) -> Vec<f32>;
 
+    /// As [`BatchSource::transitions`], but `next_obs` may be left empty: for learners that
+    /// never read sₜ₊₁ (behaviour cloning, the encoder's pre-training), so that a source that
+    /// renders its states renders half as many. Default: [`BatchSource::transitions`].
+    fn transitions_without_next(&self, indices: &[usize]) -> TransitionBatch {
+        self.transitions(indices)
+    }
     /// `batch` transitions drawn uniformly with replacement.
     fn sample_transitions(&self, rng: &mut AgentRng, batch: usize) -> TransitionBatch {
         self.transitions(&sample_indices(rng, self.len(), batch))

@@ -90,10 +90,47 @@ pub struct EncoderConfig {
     /// Length M of the measurement vector (default: 6, Roach's throttle, steer, brake, gear,
     /// vx, vy); 0 disables the measurement branch.
     pub measurement_dim: usize,
+    /// The entries of the measurement vector the measurement MLP reads, by index (default:
+    /// empty, all M). The benchmark's presets read only the speed (`[4, 5]` of Roach's
+    /// vector): a policy that also sees its previous action learns to copy it and never
+    /// leaves a standstill (the "copycat" form of causal confusion; de Haan et al. 2019,
+    /// Wen et al. 2020).
+    pub measurement_inputs: Vec<usize>,
     /// Hidden width of the measurement MLP (default: 64).
     pub measurement_hidden: usize,
     /// Width of the output feature f(s) (default: 256).
     pub feature: usize,
+}
+
+impl EncoderConfig {
+    /// Width of the measurement MLP's input: the selected entries, or all M.
+    pub fn measurement_width(&self) -> usize {
+        if self.measurement_inputs.is_empty() {
+            self.measurement_dim
+        } else {
+            self.measurement_inputs.len()
+        }
+    }
+
+    /// The selected entries of `n` measurement rows of M values (all of them when no
+    /// selection is set), row after row.
+    pub fn select_measurements(&self, rows: &[f32], n: usize) -> Result<Vec<f32>> {
+        let m = self.measurement_dim;
+        if rows.len() != n * m {
+            candle_core::bail!("{} measurement values are not {n} rows of {m}", rows.len());
+        }
+        if let Some(&bad) = self.measurement_inputs.iter().find(|&&i| i >= m) {
+            candle_core::bail!("measurement_inputs names entry {bad} of a {m}-entry vector");
+        }
+        if self.measurement_inputs.is_empty() {
+            return Ok(rows.to_vec());
+        }
+        let mut out = Vec::with_capacity(n * self.measurement_inputs.len());
+        for r in rows.chunks(m.max(1)).take(n) {
+            out.extend(self.measurement_inputs.iter().map(|&i| r[i]));
+        }
+        Ok(out)
+    }
 }
 
 impl Default for EncoderConfig {
@@ -105,6 +142,7 @@ impl Default for EncoderConfig {
             widths: vec![32, 64, 64, 64],
             image_feature: 256,
             measurement_dim: 6,
+            measurement_inputs: Vec::new(),
             measurement_hidden: 64,
             feature: 256,
         }
@@ -274,11 +312,21 @@ impl StateEncoder {
             g * g * w[w.len() - 1],
             config.image_feature,
         )?;
-        let (measurements, fused_in) = if config.measurement_dim > 0 {
+        if let Some(&bad) = config
+            .measurement_inputs
+            .iter()
+            .find(|&&i| i >= config.measurement_dim)
+        {
+            candle_core::bail!(
+                "measurement_inputs names entry {bad} of a {}-entry measurement vector",
+                config.measurement_dim
+            );
+        }
+        let (measurements, fused_in) = if config.measurement_width() > 0 {
             let h = config.measurement_hidden;
             let mlp = Mlp::new(
                 &pb.pp("meas"),
-                config.measurement_dim,
+                config.measurement_width(),
                 &[h],
                 h,
                 Activation::Relu,
@@ -395,7 +443,7 @@ pub fn encoder_train_throughput(
                 .collect()
         })
         .collect();
-    let meas = crate::rng::normal_tensor(&mut rng, (batch, config.measurement_dim), &device)?;
+    let meas = crate::rng::normal_tensor(&mut rng, (batch, config.measurement_width()), &device)?;
     let target = crate::rng::uniform_tensor(&mut rng, (batch, 2), -1.0, 1.0, &device)?;
 
     let (mut convert, mut fwd, mut bwd, mut opt) = (0f64, 0f64, 0f64, 0f64);

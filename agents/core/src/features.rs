@@ -122,9 +122,17 @@ impl Featuriser {
 
     /// f(s) of `n` states, (n, F), differentiable in the encoder's weights.
     pub fn forward(&self, states: &StateBatch, n: usize) -> Result<Tensor> {
-        let meas = self
-            .normaliser
-            .tensor(&states.measurements, n, &Device::Cpu)?;
+        let mut rows = states.measurements.clone();
+        if rows.len() != n * self.normaliser.dim() {
+            candle_core::bail!(
+                "{} measurement values are not {n} rows of {}",
+                rows.len(),
+                self.normaliser.dim()
+            );
+        }
+        self.normaliser.apply_in_place(&mut rows);
+        let rows = self.config.select_measurements(&rows, n)?;
+        let meas = Tensor::from_vec(rows, (n, self.config.measurement_width()), &Device::Cpu)?;
         self.net.forward_u8(&states.bev, &meas)
     }
 
@@ -256,6 +264,10 @@ impl Learner for Pretrainer {
             ("heads", &self.heads),
         ]
     }
+
+    fn reads_next_states(&self) -> bool {
+        false
+    }
 }
 
 /// Pre-trains one encoder on the BEV source `data` (objective in the module docs) and returns
@@ -336,7 +348,7 @@ impl CachedFeatures {
             let mut ep = Episode::default();
             let idx: Vec<usize> = range.clone().collect();
             for (k, part) in idx.chunks(chunk).enumerate() {
-                let b = source.transitions(part);
+                let b = source.transitions_without_next(part);
                 let f = featuriser.encode(&b.obs, b.len)?;
                 ep.obs.features.extend(f.flatten_all()?.to_vec1::<f32>()?);
                 ep.obs.measurements.extend_from_slice(&b.obs.measurements);
@@ -345,12 +357,7 @@ impl CachedFeatures {
                 if (k + 1) * chunk >= idx.len() {
                     // The observation after the final step.
                     let last = b.len - 1;
-                    let m = spec.measurement_dim;
-                    let next = StateBatch {
-                        bev: b.next_obs.bev[last * source.spec().state_len()..].to_vec(),
-                        features: Vec::new(),
-                        measurements: b.next_obs.measurements[last * m..].to_vec(),
-                    };
+                    let next = source.transitions(&part[last..]).next_obs;
                     let f = featuriser.encode(&next, 1)?;
                     ep.obs.features.extend(f.flatten_all()?.to_vec1::<f32>()?);
                     ep.obs.measurements.extend_from_slice(&next.measurements);
@@ -384,6 +391,9 @@ impl BatchSource for CachedFeatures {
     }
     fn transitions(&self, indices: &[usize]) -> crate::data::TransitionBatch {
         self.data.transitions(indices)
+    }
+    fn transitions_without_next(&self, indices: &[usize]) -> crate::data::TransitionBatch {
+        self.data.transitions_without_next(indices)
     }
     fn num_windows(&self, c: usize) -> usize {
         self.data.num_windows(c)

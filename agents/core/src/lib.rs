@@ -18,6 +18,7 @@
 //! - [`features`]: the planners' state input (own encoder end to end, or the `default`
 //!   preset's pre-trained frozen encoder and its cached features);
 //! - [`train`]: the shared [`Learner`] loop; [`policy`]: [`FlatPolicy`] (encoder → head);
+//!   [`flat`]: [`FlatAlgorithm`], the `Algorithm` plumbing of every flat planner;
 //! - [`testing`]: small synthetic datasets with a learnable signal, for agents' tests.
 //!
 //! Determinism contract: the same seed and the same data give bit-identical weights (tested).
@@ -31,6 +32,7 @@ pub mod data;
 pub mod dist;
 pub mod encoder;
 pub mod features;
+pub mod flat;
 pub mod fused;
 pub mod nn;
 pub mod obs;
@@ -50,6 +52,7 @@ pub use data::{
 };
 pub use encoder::{encoder_train_throughput, EncoderConfig, PatchLayout, StateEncoder, Throughput};
 pub use features::{pretrain_featuriser, CachedFeatures, Featuriser, PretrainConfig, StateInput};
+pub use flat::{flat_algorithm, FlatAgent, FlatAlgorithm, Schedule};
 pub use nn::{
     Activation, BiGru, GaussianHead, Gru, Init, Linear, Mlp, ParamBuilder, StackedGru,
     TanhGaussianHead,

@@ -85,6 +85,11 @@ impl LearnedPolicy for FlatPolicy {
         save_checkpoint(dir, &self.config, &[("policy", &self.head_weights)])?;
         self.featuriser.save(&dir.join("encoder"))
     }
+
+    /// Encoder and head are pure functions of the observation.
+    fn stateless(&self) -> bool {
+        true
+    }
 }
 
 /// Loads a [`FlatPolicy`] checkpoint: reads the config, lets `build` create the head's

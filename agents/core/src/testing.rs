@@ -69,6 +69,7 @@ pub fn tiny_encoder() -> EncoderConfig {
         widths: vec![16, 16],
         image_feature: 32,
         measurement_dim: 2,
+        measurement_inputs: Vec::new(),
         measurement_hidden: 16,
         feature: 32,
     }
@@ -283,4 +284,59 @@ pub fn cached_bev_features(
     };
     let (f, _) = crate::pretrain_featuriser(&raw, &cfg, seed, &mut |_| {})?;
     crate::CachedFeatures::build(&raw, f, 128)
+}
+
+/// The reproducibility check every agent's tests run: 20 updates on the features task with
+/// seed 7 twice give the same weight digest, seed 8 another.
+pub fn check_same_seed_same_weights(make: MakeLearner<'_>) -> anyhow::Result<()> {
+    let task = features_task(16);
+    let data = task.dataset(1, 3, 40);
+    let a = learn_check(make, &task, &data, 20, 64, 7)?;
+    let b = learn_check(make, &task, &data, 20, 64, 7)?;
+    let c = learn_check(make, &task, &data, 20, 64, 8)?;
+    anyhow::ensure!(a.digest == b.digest, "same seed, different weights");
+    anyhow::ensure!(a.digest != c.digest, "different seeds, same weights");
+    Ok(())
+}
+
+/// The checkpoint check every agent's tests run, in both state-input modes: trained end to
+/// end on the raster task (`paper`) and on cached frozen features (`default`), a saved and
+/// reloaded policy acts exactly as the trained one, and one observation at a time agrees with
+/// the batch (up to matmul blocking, 1e-5).
+pub fn check_save_load(alg: &dyn crate::Algorithm) -> anyhow::Result<()> {
+    let task = bev_task();
+    let (probe, _) = task.probe(5, 8);
+    let obs = task.observations(&probe, 8);
+    let raw = task.dataset(2, 3, 30);
+    let (a, b, single) = save_load_actions(alg, &raw, &obs, 4)?;
+    anyhow::ensure!(a == b, "end to end: reloaded policy acts differently");
+    for (x, y) in a.iter().zip(&single) {
+        anyhow::ensure!(
+            (x.steer - y.steer).abs() < 1e-5 && (x.accel - y.accel).abs() < 1e-5,
+            "one observation at a time: {y:?} vs batched {x:?}"
+        );
+    }
+    let cached = cached_bev_features(2, 3, 30, 10)?;
+    let (a, b, _) = save_load_actions(alg, &cached, &obs, 4)?;
+    anyhow::ensure!(a == b, "cached features: reloaded policy acts differently");
+    Ok(())
+}
+
+/// The config check every agent's tests run: the registry entry `factory` accepts the TOML
+/// `good` and rejects `good` plus the unknown key `learning_rate`, naming it.
+pub fn check_config_keys(
+    factory: fn(&toml::Table) -> anyhow::Result<Box<dyn crate::Algorithm>>,
+    good: &str,
+) -> anyhow::Result<()> {
+    let t: toml::Table = toml::from_str(good)?;
+    factory(&t)?;
+    let t: toml::Table = toml::from_str(&format!("{good}\nlearning_rate = 1"))?;
+    match factory(&t) {
+        Ok(_) => anyhow::bail!("an unknown key was accepted"),
+        Err(e) => anyhow::ensure!(
+            e.to_string().contains("learning_rate"),
+            "the error does not name the key: {e}"
+        ),
+    }
+    Ok(())
 }

@@ -22,6 +22,20 @@ pub trait Learner {
     fn act(&self, states: &StateBatch, n: usize) -> Result<Tensor>;
     /// Every weight map, named (online networks, targets, learned scalars).
     fn varmaps(&self) -> Vec<(&str, &VarMap)>;
+    /// Whether [`Learner::update`] reads sₜ₊₁ (`next_obs`); when false, batches come from
+    /// [`BatchSource::transitions_without_next`]. Default: true.
+    fn reads_next_states(&self) -> bool {
+        true
+    }
+}
+
+/// The batch of transitions `idx` that `learner` needs.
+fn batch_for(learner: &dyn Learner, data: &dyn BatchSource, idx: &[usize]) -> TransitionBatch {
+    if learner.reads_next_states() {
+        data.transitions(idx)
+    } else {
+        data.transitions_without_next(idx)
+    }
 }
 
 /// One digest over all of a learner's maps (names and bit patterns, see
@@ -60,7 +74,8 @@ pub fn fit(
     let mut last = Metrics::new();
     for step in 1..=steps {
         let idx = sample_indices(rng, data.len(), batch);
-        let m = learner.update(&data.transitions(&idx), &idx)?;
+        let b = batch_for(learner, data, &idx);
+        let m = learner.update(&b, &idx)?;
         for (k, v) in m {
             *sum.entry(k).or_insert(0.0) += v;
         }
@@ -99,12 +114,14 @@ pub fn updates_per_sec(
 ) -> Result<f64> {
     for _ in 0..warmup {
         let idx = sample_indices(rng, data.len(), batch);
-        learner.update(&data.transitions(&idx), &idx)?;
+        let b = batch_for(learner, data, &idx);
+        learner.update(&b, &idx)?;
     }
     let t0 = Instant::now();
     for _ in 0..steps {
         let idx = sample_indices(rng, data.len(), batch);
-        learner.update(&data.transitions(&idx), &idx)?;
+        let b = batch_for(learner, data, &idx);
+        learner.update(&b, &idx)?;
     }
     Ok(steps as f64 / t0.elapsed().as_secs_f64().max(1e-12))
 }

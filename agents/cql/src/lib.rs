@@ -48,17 +48,15 @@
 //!    layer computes the state's share once per state (`Mlp::forward_repeated`), and the
 //!    actor's MLP runs once per state for its N samples (`Actor::sample_repeated`).
 
-use std::path::Path;
-
 use agent_core::candle_core::{self, Device, Module, Tensor, D};
 use agent_core::candle_nn::VarMap;
 use agent_core::rng::{derive_seed, normal_tensor, uniform_tensor};
 use agent_core::train::scalar;
 use agent_core::{
-    agent_rng, config_from_toml, fit, load_flat_policy, polyak_update, target_copy, Activation,
-    Adam, AdamConfig, AgentRng, Algorithm, BatchSource, EncoderConfig, FlatPolicy, HeadFn, Init,
-    LearnedPolicy, Learner, Metrics, Mlp, ParamBuilder, ProgressFn, StateBatch, StateInput,
-    Trained, TransitionBatch, ACTION_DIM,
+    agent_rng, flat_algorithm, polyak_update, target_copy, Activation, Adam, AdamConfig, AgentRng,
+    Algorithm, BatchSource, EncoderConfig, FlatAgent, FlatAlgorithm, FlatPolicy, HeadFn, Init,
+    Learner, Metrics, Mlp, ParamBuilder, Schedule, StateBatch, StateInput, TransitionBatch,
+    ACTION_DIM,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -606,59 +604,35 @@ impl Learner for CqlLearner {
     }
 }
 
-/// CQL as an [`Algorithm`].
-#[derive(Clone, Debug, Default)]
-pub struct Cql {
-    /// The config.
-    pub config: CqlConfig,
-}
+impl FlatAgent for CqlConfig {
+    const NAME: &'static str = NAME;
+    type Learner = CqlLearner;
 
-impl Algorithm for Cql {
-    fn name(&self) -> &'static str {
-        NAME
+    fn learner(&self, data: &dyn BatchSource, seed: u64) -> Result<CqlLearner> {
+        CqlLearner::new(self, data, seed)
     }
 
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(&self.config).expect("config serialises")
+    fn policy(learner: &CqlLearner) -> Result<FlatPolicy> {
+        learner.policy()
     }
 
-    fn train(
-        &self,
-        data: &dyn BatchSource,
-        seed: u64,
-        progress: &mut ProgressFn<'_>,
-    ) -> Result<Trained> {
-        let mut learner = CqlLearner::new(&self.config, data, seed)?;
-        let mut rng = agent_rng(derive_seed(seed, 2));
-        let c = &self.config;
-        let (metrics, history) = fit(
-            &mut learner,
-            data,
-            &mut rng,
-            c.steps,
-            c.batch,
-            c.log_every,
-            NAME,
-            progress,
-        )?;
-        Ok(Trained {
-            policy: Box::new(learner.policy()?),
-            metrics,
-            history,
-        })
+    fn head(&self, pb: &ParamBuilder, feature_dim: usize) -> Result<HeadFn> {
+        Ok(head(Actor::new(pb, feature_dim, self)?))
     }
 
-    fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>> {
-        let p = load_flat_policy::<CqlConfig>(NAME, dir, |cfg, pb, fdim| {
-            Ok(head(Actor::new(pb, fdim, cfg)?))
-        })?;
-        Ok(Box::new(p))
+    fn schedule(&self) -> Schedule {
+        Schedule {
+            steps: self.steps,
+            batch: self.batch,
+            log_every: self.log_every,
+        }
     }
 }
+
+/// CQL as an [`Algorithm`] (agent-core's [`FlatAlgorithm`] over [`CqlConfig`]).
+pub type Cql = FlatAlgorithm<CqlConfig>;
 
 /// The registry entry: CQL with `cfg` (a partial TOML table; unknown keys are an error).
 pub fn algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
-    Ok(Box::new(Cql {
-        config: config_from_toml(cfg)?,
-    }))
+    flat_algorithm::<CqlConfig>(cfg)
 }

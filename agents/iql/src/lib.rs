@@ -33,17 +33,14 @@
 //!    trained by L_Q alone; V, the actor and the targets read its features detached.
 //! 5. Rewards are used as recorded (the official code rescales D4RL rewards per domain).
 
-use std::path::Path;
-
 use agent_core::candle_core::{Device, Module, Tensor};
 use agent_core::candle_nn::VarMap;
 use agent_core::rng::derive_seed;
 use agent_core::train::scalar;
 use agent_core::{
-    agent_rng, config_from_toml, fit, load_flat_policy, polyak_update, target_copy, Activation,
-    Adam, AdamConfig, Algorithm, BatchSource, EncoderConfig, FlatPolicy, HeadFn, Init,
-    LearnedPolicy, Learner, Metrics, Mlp, ParamBuilder, ProgressFn, StateBatch, StateInput,
-    Trained, TransitionBatch,
+    agent_rng, flat_algorithm, polyak_update, target_copy, Activation, Adam, AdamConfig, Algorithm,
+    BatchSource, EncoderConfig, FlatAgent, FlatAlgorithm, FlatPolicy, HeadFn, Init, Learner,
+    Metrics, Mlp, ParamBuilder, Schedule, StateBatch, StateInput, TransitionBatch,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -335,59 +332,35 @@ impl Learner for IqlLearner {
     }
 }
 
-/// IQL as an [`Algorithm`].
-#[derive(Clone, Debug, Default)]
-pub struct Iql {
-    /// The config.
-    pub config: IqlConfig,
-}
+impl FlatAgent for IqlConfig {
+    const NAME: &'static str = NAME;
+    type Learner = IqlLearner;
 
-impl Algorithm for Iql {
-    fn name(&self) -> &'static str {
-        NAME
+    fn learner(&self, data: &dyn BatchSource, seed: u64) -> Result<IqlLearner> {
+        IqlLearner::new(self, data, seed)
     }
 
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(&self.config).expect("config serialises")
+    fn policy(learner: &IqlLearner) -> Result<FlatPolicy> {
+        learner.policy()
     }
 
-    fn train(
-        &self,
-        data: &dyn BatchSource,
-        seed: u64,
-        progress: &mut ProgressFn<'_>,
-    ) -> Result<Trained> {
-        let mut learner = IqlLearner::new(&self.config, data, seed)?;
-        let mut rng = agent_rng(derive_seed(seed, 2));
-        let c = &self.config;
-        let (metrics, history) = fit(
-            &mut learner,
-            data,
-            &mut rng,
-            c.steps,
-            c.batch,
-            c.log_every,
-            NAME,
-            progress,
-        )?;
-        Ok(Trained {
-            policy: Box::new(learner.policy()?),
-            metrics,
-            history,
-        })
+    fn head(&self, pb: &ParamBuilder, feature_dim: usize) -> Result<HeadFn> {
+        Ok(head(Actor::new(pb, feature_dim, self)?))
     }
 
-    fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>> {
-        let p = load_flat_policy::<IqlConfig>(NAME, dir, |cfg, pb, fdim| {
-            Ok(head(Actor::new(pb, fdim, cfg)?))
-        })?;
-        Ok(Box::new(p))
+    fn schedule(&self) -> Schedule {
+        Schedule {
+            steps: self.steps,
+            batch: self.batch,
+            log_every: self.log_every,
+        }
     }
 }
+
+/// IQL as an [`Algorithm`] (agent-core's [`FlatAlgorithm`] over [`IqlConfig`]).
+pub type Iql = FlatAlgorithm<IqlConfig>;
 
 /// The registry entry: IQL with `cfg` (a partial TOML table; unknown keys are an error).
 pub fn algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
-    Ok(Box::new(Iql {
-        config: config_from_toml(cfg)?,
-    }))
+    flat_algorithm::<IqlConfig>(cfg)
 }

@@ -34,16 +34,14 @@
 //! 4. log σ is clamped to [−20, 2] (the shared Gaussian head).
 //! 5. With an end-to-end encoder (`paper` preset) the encoder is trained by the combined loss.
 
-use std::path::Path;
-
 use agent_core::candle_core::{Device, Module, Tensor};
 use agent_core::candle_nn::VarMap;
 use agent_core::rng::derive_seed;
 use agent_core::train::scalar;
 use agent_core::{
-    agent_rng, config_from_toml, fit, load_flat_policy, Activation, Adam, AdamConfig, Algorithm,
-    BatchSource, EncoderConfig, FlatPolicy, GaussianHead, HeadFn, LearnedPolicy, Learner, Metrics,
-    Mlp, ParamBuilder, ProgressFn, StateBatch, StateInput, Trained, TransitionBatch,
+    agent_rng, flat_algorithm, Activation, Adam, AdamConfig, Algorithm, BatchSource, EncoderConfig,
+    FlatAgent, FlatAlgorithm, FlatPolicy, GaussianHead, HeadFn, Learner, Metrics, Mlp,
+    ParamBuilder, Schedule, StateBatch, StateInput, TransitionBatch,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -232,7 +230,7 @@ impl MarwilLearner {
             // Rewards only: fetch in chunks so a raster source never holds an episode at once.
             let mut rewards = Vec::with_capacity(idx.len());
             for part in idx.chunks(512) {
-                rewards.extend(data.transitions(part).rewards);
+                rewards.extend(data.transitions_without_next(part).rewards);
             }
             let (r, p) = episode_returns(&rewards, config.gamma, last.terminals[0] > 0.5);
             returns.extend(r);
@@ -342,61 +340,41 @@ impl Learner for MarwilLearner {
         v.extend(self.input.trainable().map(|m| ("encoder", m)));
         v
     }
-}
 
-/// MARWIL as an [`Algorithm`].
-#[derive(Clone, Debug, Default)]
-pub struct Marwil {
-    /// The config.
-    pub config: MarwilConfig,
-}
-
-impl Algorithm for Marwil {
-    fn name(&self) -> &'static str {
-        NAME
-    }
-
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(&self.config).expect("config serialises")
-    }
-
-    fn train(
-        &self,
-        data: &dyn BatchSource,
-        seed: u64,
-        progress: &mut ProgressFn<'_>,
-    ) -> Result<Trained> {
-        let mut learner = MarwilLearner::new(&self.config, data, seed)?;
-        let mut rng = agent_rng(derive_seed(seed, 2));
-        let c = &self.config;
-        let (metrics, history) = fit(
-            &mut learner,
-            data,
-            &mut rng,
-            c.steps,
-            c.batch,
-            c.log_every,
-            NAME,
-            progress,
-        )?;
-        Ok(Trained {
-            policy: Box::new(learner.policy()?),
-            metrics,
-            history,
-        })
-    }
-
-    fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>> {
-        let p = load_flat_policy::<MarwilConfig>(NAME, dir, |cfg, pb, fdim| {
-            Ok(head(build_policy(pb, fdim, cfg)?))
-        })?;
-        Ok(Box::new(p))
+    fn reads_next_states(&self) -> bool {
+        false
     }
 }
+
+impl FlatAgent for MarwilConfig {
+    const NAME: &'static str = NAME;
+    type Learner = MarwilLearner;
+
+    fn learner(&self, data: &dyn BatchSource, seed: u64) -> Result<MarwilLearner> {
+        MarwilLearner::new(self, data, seed)
+    }
+
+    fn policy(learner: &MarwilLearner) -> Result<FlatPolicy> {
+        learner.policy()
+    }
+
+    fn head(&self, pb: &ParamBuilder, feature_dim: usize) -> Result<HeadFn> {
+        Ok(head(build_policy(pb, feature_dim, self)?))
+    }
+
+    fn schedule(&self) -> Schedule {
+        Schedule {
+            steps: self.steps,
+            batch: self.batch,
+            log_every: self.log_every,
+        }
+    }
+}
+
+/// MARWIL as an [`Algorithm`] (agent-core's [`FlatAlgorithm`] over [`MarwilConfig`]).
+pub type Marwil = FlatAlgorithm<MarwilConfig>;
 
 /// The registry entry: MARWIL with `cfg` (a partial TOML table; unknown keys are an error).
 pub fn algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
-    Ok(Box::new(Marwil {
-        config: config_from_toml(cfg)?,
-    }))
+    flat_algorithm::<MarwilConfig>(cfg)
 }

@@ -1,9 +1,7 @@
 //! Marwil: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
 //! save + load → same actions (end to end on rasters and on cached frozen features).
 
-use agent_core::testing::{
-    bev_task, cached_bev_features, features_task, learn_check, save_load_actions, tiny_encoder,
-};
+use agent_core::testing::{features_task, learn_check, tiny_encoder};
 use agent_core::{BatchSource, Learner};
 use agent_marwil::{Marwil, MarwilConfig, MarwilLearner};
 
@@ -34,41 +32,18 @@ fn loss_falls_and_policy_learns_the_target() {
 
 #[test]
 fn same_seed_same_weights() {
-    let task = features_task(16);
-    let data = task.dataset(1, 3, 40);
-    let a = learn_check(&make, &task, &data, 20, 64, 7).unwrap();
-    let b = learn_check(&make, &task, &data, 20, 64, 7).unwrap();
-    let c = learn_check(&make, &task, &data, 20, 64, 8).unwrap();
-    assert_eq!(a.digest, b.digest);
-    assert_ne!(a.digest, c.digest);
+    agent_core::testing::check_same_seed_same_weights(&make).unwrap();
 }
 
 #[test]
 fn save_load_gives_identical_actions() {
-    let task = bev_task();
-    let (probe, _) = task.probe(5, 8);
-    let obs = task.observations(&probe, 8);
-    let alg = Marwil { config: config() };
-    // Paper preset: the encoder is trained end to end.
-    let raw = task.dataset(2, 3, 30);
-    let (a, b, single) = save_load_actions(&alg, &raw, &obs, 4).unwrap();
-    assert_eq!(a, b);
-    // One observation at a time agrees with the batch (up to matmul blocking).
-    for (x, y) in a.iter().zip(&single) {
-        assert!((x.steer - y.steer).abs() < 1e-5 && (x.accel - y.accel).abs() < 1e-5);
-    }
-    // Default preset: cached features of a frozen pre-trained encoder.
-    let cached = cached_bev_features(2, 3, 30, 10).unwrap();
-    let (a, b, _) = save_load_actions(&alg, &cached, &obs, 4).unwrap();
-    assert_eq!(a, b);
+    agent_core::testing::check_save_load(&Marwil { config: config() }).unwrap();
 }
 
 #[test]
 fn config_rejects_unknown_keys() {
-    let t: toml::Table = toml::from_str("lr = 3e-4\nbatch = 32").unwrap();
-    assert!(agent_marwil::algorithm(&t).is_ok());
-    let t: toml::Table = toml::from_str("lr = 3e-4\nlearning_rate = 1").unwrap();
-    assert!(agent_marwil::algorithm(&t).is_err());
+    agent_core::testing::check_config_keys(agent_marwil::algorithm, "lr = 3e-4\nbatch = 32")
+        .unwrap();
 }
 
 /// RLlib `marwil_torch_learner.py`: c² ← c² + ρ(mean(Â²) − c²), then

@@ -59,7 +59,7 @@ fn digest_with_threads(n: usize) -> u64 {
         .args([
             "--ignored",
             "--exact",
-            "print_digest",
+            "determinism::print_digest",
             "--nocapture",
             "--test-threads",
             "1",

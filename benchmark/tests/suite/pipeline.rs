@@ -257,7 +257,7 @@ fn damaged_dataset_files_get_their_own_errors() {
 #[test]
 fn bad_presets_are_refused() {
     let d = tmp("preset");
-    let text = include_str!("../presets/smoke.toml").replace("[eval]", "[eval]\nseedz = 3");
+    let text = include_str!("../../presets/smoke.toml").replace("[eval]", "[eval]\nseedz = 3");
     let f = d.join("mine.toml");
     std::fs::write(&f, text).unwrap();
     let e = failed(&bench(

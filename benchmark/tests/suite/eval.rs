@@ -269,3 +269,94 @@ fn cli_json_report_has_mean_and_std() {
     assert_eq!(v["episodes"], 4);
     assert_eq!(v["seeds"][0], 1_000_001);
 }
+
+/// A stateless learned policy for the lockstep tests: speed control towards 4 m/s from the
+/// measurement vector, a steer read off the BEV (so both inputs matter), no network.
+struct SpeedKeeper;
+
+impl agent_core::LearnedPolicy for SpeedKeeper {
+    fn name(&self) -> &str {
+        "speed_keeper"
+    }
+    fn reset(&mut self, _seed: u64) {}
+    fn act(&mut self, obs: &agent_core::Observation) -> anyhow::Result<sim::Action> {
+        let v = obs.measurements[4];
+        let lit = obs.bev.iter().filter(|&&b| b > 0).count() as f32 / obs.bev.len() as f32;
+        Ok(sim::Action::new(
+            0.2 * (lit - 0.1),
+            (4.0 - v).clamp(-1.0, 1.0) * 0.5,
+        ))
+    }
+    fn save(&self, _dir: &std::path::Path) -> anyhow::Result<()> {
+        Ok(())
+    }
+    fn stateless(&self) -> bool {
+        true
+    }
+}
+
+fn speed_keeper_obs(env: &sim::Env) -> agent_core::Observation {
+    let o = env.observation().expect("observations are on");
+    agent_core::Observation {
+        bev: o.bev.data().to_vec(),
+        measurements: o.measurements.to_array().to_vec(),
+    }
+}
+
+fn lockstep_setup() -> (
+    std::sync::Arc<sim::map::LaneGraph>,
+    Vec<eval::EvalRoute>,
+    EvalConfig,
+) {
+    let town = load_embedded("downtown").expect("town");
+    let routes = eval::town_routes(&town, Some(3)).expect("routes");
+    let mut cfg = EvalConfig::new("speed_keeper", "downtown", 2);
+    cfg.max_steps = Some(120);
+    cfg.bev = Some(sim::BevConfig::new(64));
+    (std::sync::Arc::new(town.graph.clone()), routes, cfg)
+}
+
+fn lockstep_jsonl(threads: usize) -> Vec<u8> {
+    let (graph, routes, cfg) = lockstep_setup();
+    let rows = eval::run_grid_lockstep(
+        graph,
+        &routes,
+        &cfg,
+        Some(threads),
+        &ProgressBar::hidden(),
+        &mut SpeedKeeper,
+        &speed_keeper_obs,
+    )
+    .expect("lockstep grid");
+    let mut out = Vec::new();
+    eval::write_jsonl(&rows, &mut out).expect("write");
+    out
+}
+
+#[test]
+fn lockstep_equals_per_episode_evaluation_and_ignores_the_thread_count() {
+    let one = lockstep_jsonl(1);
+    assert!(
+        one == lockstep_jsonl(2),
+        "lockstep JSONL differs between 1 and 2 threads"
+    );
+    // The same policy, one instance per episode through the simulator's Policy trait: a
+    // policy without batched arithmetic gives the very same rows.
+    let (graph, routes, cfg) = lockstep_setup();
+    let make = || -> anyhow::Result<Box<dyn sim::policy::Policy>> {
+        Ok(Box::new(agent_core::SimPolicy::new(
+            SpeedKeeper,
+            speed_keeper_obs,
+        )))
+    };
+    let rows = eval::run_grid_with(graph, &routes, &cfg, Some(2), &ProgressBar::hidden(), &make)
+        .expect("per-episode grid");
+    let mut per_episode = Vec::new();
+    eval::write_jsonl(&rows, &mut per_episode).expect("write");
+    assert!(one == per_episode, "lockstep and per-episode rows differ");
+    assert_eq!(rows.len(), 6);
+    assert!(
+        rows.iter().any(|r| r.steps > 50),
+        "the episodes drive a while"
+    );
+}

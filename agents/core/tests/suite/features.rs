@@ -73,3 +73,38 @@ fn pretraining_learns_and_the_cache_follows_the_source() {
     assert_eq!(a, b);
     assert_eq!(g.normaliser(), f.normaliser());
 }
+
+#[test]
+fn measurement_inputs_select_what_the_encoder_reads() {
+    use agent_core::{Normaliser, Observation};
+    let cfg = agent_core::EncoderConfig {
+        measurement_inputs: vec![1],
+        ..tiny_encoder()
+    };
+    let f = Featuriser::new(&cfg, Normaliser::identity(2), 3).unwrap();
+    let bev = vec![7u8; cfg.channels * cfg.size * cfg.size];
+    let obs = |m0: f32, m1: f32| Observation {
+        bev: bev.clone(),
+        measurements: vec![m0, m1],
+    };
+    let feat = |o: Observation| {
+        f.encode_observations(&[o])
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    // Entry 0 is not read; entry 1 is.
+    assert_eq!(feat(obs(0.0, 1.0)), feat(obs(5.0, 1.0)));
+    assert_ne!(feat(obs(0.0, 1.0)), feat(obs(0.0, -1.0)));
+    // An index past the vector is refused with the index named.
+    let bad = agent_core::EncoderConfig {
+        measurement_inputs: vec![2],
+        ..tiny_encoder()
+    };
+    let err = Featuriser::new(&bad, Normaliser::identity(2), 3)
+        .err()
+        .expect("entry 2 of a 2-entry vector");
+    assert!(err.to_string().contains("entry 2"), "{err}");
+}

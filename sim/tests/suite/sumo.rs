@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use sim::map::sumo::{load_net, parse_net, SumoError};
 use sim::map::{BoundaryKind, JunctionControl, LaneGraph, LaneId, LightState, SignalLink};
 
-const TINY: &str = include_str!("data/tiny_tl.net.xml");
+const TINY: &str = include_str!("../data/tiny_tl.net.xml");
 const TINY_NAME: &str = "tiny_tl.net.xml";
 
 fn tiny_path() -> PathBuf {

@@ -273,7 +273,7 @@ fn noise_perturbs_the_executed_action_and_keeps_the_label_clean() {
 
 /// The main measurement: every embedded town's 24 routes, default traffic, seeds 0–2,
 /// training weathers in the training towns and the test weathers in the test town. Run with
-/// `cargo test --release -p sim --test expert -- --ignored --nocapture`.
+/// `cargo test --release -p sim --test suite expert -- --ignored --nocapture`.
 #[test]
 #[ignore]
 fn expert_full_table() {

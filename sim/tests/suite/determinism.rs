@@ -5,7 +5,7 @@
 //! run on rayon pools of 1 and 2 threads.
 //!
 //! When a deliberate change to the simulation moves these numbers, run
-//! `cargo test --release -p sim --test determinism -- --nocapture` and copy the printed values.
+//! `cargo test --release -p sim --test suite determinism -- --nocapture` and copy the printed values.
 
 use std::sync::Arc;
 

@@ -245,7 +245,7 @@ fn straight_two_lane_road_geometry() {
 }
 
 /// Prints candidate evaluation routes for a town (`TOWN=downtown cargo test --release -p sim
-/// --test towns generate_routes -- --ignored --nocapture`); the routes files were made with it.
+/// --test suite generate_routes -- --ignored --nocapture`); the routes files were made with it.
 #[test]
 #[ignore]
 fn generate_routes() {
@@ -322,7 +322,7 @@ fn generate_routes() {
     println!("{}", out.join("\n"));
 }
 
-/// Prints each town's size and contents (`cargo test --release -p sim --test towns town_stats
+/// Prints each town's size and contents (`cargo test --release -p sim --test suite town_stats
 /// -- --ignored --nocapture`).
 #[test]
 #[ignore]

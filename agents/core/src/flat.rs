@@ -1,0 +1,106 @@
+//! [`FlatAlgorithm`]: the [`Algorithm`] plumbing every flat planner (BC, MARWIL, CQL, IQL)
+//! shares, written once.
+//!
+//! A flat planner is a config type that implements [`FlatAgent`]: how to build its
+//! [`Learner`] (networks and optimisers), how to turn a trained learner into its
+//! [`FlatPolicy`], how to rebuild the policy head from a checkpoint's config, and its update
+//! schedule. [`FlatAlgorithm`] then supplies the rest as CORL's files do in each script: the
+//! config as JSON, the seeded training loop ([`fit`], batches drawn from seed stream 2 of the
+//! training seed), and loading checkpoints ([`load_flat_policy`]). An agent crate keeps only
+//! its config, networks and `update`.
+
+use std::path::Path;
+
+use anyhow::Result;
+use serde::{de::DeserializeOwned, Serialize};
+
+use crate::algorithm::{config_from_toml, Algorithm, LearnedPolicy, ProgressFn, Trained};
+use crate::data::BatchSource;
+use crate::nn::ParamBuilder;
+use crate::policy::{load_flat_policy, FlatPolicy, HeadFn};
+use crate::rng::{agent_rng, derive_seed};
+use crate::train::{fit, Learner};
+
+/// How many updates a flat planner runs, on batches of what size, and how often it logs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Schedule {
+    /// Gradient updates.
+    pub steps: usize,
+    /// Transitions per update.
+    pub batch: usize,
+    /// Metrics are averaged and reported every this many updates.
+    pub log_every: usize,
+}
+
+/// A flat planner, implemented by its config type.
+pub trait FlatAgent: Clone + std::fmt::Debug + Default + Serialize + DeserializeOwned {
+    /// The algorithm's id (result rows, the registry, checkpoints).
+    const NAME: &'static str;
+    /// Its networks and optimisers.
+    type Learner: Learner;
+    /// A fresh learner for `data`, weights and noise from `seed`.
+    fn learner(&self, data: &dyn BatchSource, seed: u64) -> Result<Self::Learner>;
+    /// The evaluation policy of a trained learner.
+    fn policy(learner: &Self::Learner) -> Result<FlatPolicy>;
+    /// The policy head of this config, its variables created in `pb` for features of width
+    /// `feature_dim` (weights are filled from the checkpoint afterwards).
+    fn head(&self, pb: &ParamBuilder, feature_dim: usize) -> Result<HeadFn>;
+    /// The update schedule.
+    fn schedule(&self) -> Schedule;
+}
+
+/// A flat planner as an [`Algorithm`].
+#[derive(Clone, Debug, Default)]
+pub struct FlatAlgorithm<C> {
+    /// The config.
+    pub config: C,
+}
+
+impl<C: FlatAgent> Algorithm for FlatAlgorithm<C> {
+    fn name(&self) -> &'static str {
+        C::NAME
+    }
+
+    fn config_json(&self) -> serde_json::Value {
+        serde_json::to_value(&self.config).expect("config serialises")
+    }
+
+    fn train(
+        &self,
+        data: &dyn BatchSource,
+        seed: u64,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<Trained> {
+        let mut learner = self.config.learner(data, seed)?;
+        let mut rng = agent_rng(derive_seed(seed, 2));
+        let s = self.config.schedule();
+        let (metrics, history) = fit(
+            &mut learner,
+            data,
+            &mut rng,
+            s.steps,
+            s.batch,
+            s.log_every,
+            C::NAME,
+            progress,
+        )?;
+        Ok(Trained {
+            policy: Box::new(C::policy(&learner)?),
+            metrics,
+            history,
+        })
+    }
+
+    fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>> {
+        let p = load_flat_policy::<C>(C::NAME, dir, |cfg, pb, fdim| cfg.head(pb, fdim))?;
+        Ok(Box::new(p))
+    }
+}
+
+/// A registry entry: the flat planner `C` configured by `cfg` (a partial TOML table; unknown
+/// keys are an error).
+pub fn flat_algorithm<C: FlatAgent + 'static>(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
+    Ok(Box::new(FlatAlgorithm::<C> {
+        config: config_from_toml(cfg)?,
+    }))
+}

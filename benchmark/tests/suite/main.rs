@@ -1,0 +1,9 @@
+//! The benchmark's integration tests: the data source, the evaluation harness and the pipeline.
+//!
+//! One test binary for the whole crate (each file below is one module): one link instead of
+//! one per file keeps CI's build short. Run one part with a filter, e.g.
+//! `cargo test --release -p benchmark --test suite determinism`.
+
+mod datasource;
+mod eval;
+mod pipeline;
