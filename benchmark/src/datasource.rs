@@ -41,6 +41,8 @@ pub struct DatasetSource {
     parts: Vec<Part>,
     /// (part, episode) in transition order.
     episodes: Vec<(usize, Episode)>,
+    /// Each episode's route, built once (rendering reads it every frame).
+    routes: Vec<sim::geom::Polyline>,
     /// First transition of each episode, and the total at the end.
     starts: Vec<usize>,
     /// Per window length c: the first window of each episode, and the total at the end.
@@ -68,10 +70,12 @@ impl DatasetSource {
             );
             starts.push(starts.last().unwrap() + e.steps.len());
         }
+        let routes = episodes.iter().map(|(_, e)| e.route_polyline()).collect();
         Self {
             config,
             parts,
             episodes,
+            routes,
             starts,
             window_starts: Mutex::new(Vec::new()),
         }
@@ -133,7 +137,10 @@ impl DatasetSource {
         k: usize,
         bev: &mut Bev,
     ) -> [f32; MEASUREMENT_DIM] {
-        self.episodes[e].1.observation(k, renderer, bev).to_array()
+        self.episodes[e]
+            .1
+            .observation_on(&self.routes[e], k, renderer, bev)
+            .to_array()
     }
 
     /// Renders the states `(episode, state)` in order into a [`StateBatch`], in parallel.

@@ -251,6 +251,19 @@ enum PerfCommand {
     },
     /// Training throughput: encoder images/s and updates/s per agent.
     Train(perf_train::PerfTrainArgs),
+    /// Dataset rendering: BEV frames/s of the preset's training data (collected or loaded
+    /// from the cache first), as training batches render them.
+    Data {
+        /// Random transitions to render.
+        #[arg(long, default_value_t = 20_000)]
+        frames: usize,
+        /// Transitions per batch.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        /// Print one JSON object on stdout.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() {
@@ -452,6 +465,34 @@ fn run(cli: Cli) -> Result<()> {
         Some(Command::Perf {
             what: PerfCommand::Train(args),
         }) => perf_train::run(&args),
+        Some(Command::Perf {
+            what:
+                PerfCommand::Data {
+                    frames,
+                    batch,
+                    json,
+                },
+        }) => {
+            let preset = cli.run.preset()?;
+            let data =
+                leaderboard::collect_data(&preset, &cli.run.cache(), None, cli.run.progress())?;
+            let r = perf::data_throughput(&preset, data, frames, batch)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "dataset rendering, preset {} ({} transitions, {} px): {:.0} frames/s \
+                     (states only), {:.0} frames/s (states + next states), {} threads",
+                    preset.name,
+                    r.transitions,
+                    r.bev_size,
+                    r.frames_per_sec_states,
+                    r.frames_per_sec_transitions,
+                    r.threads
+                );
+            }
+            Ok(())
+        }
     }
 }
 

@@ -249,3 +249,69 @@ pub fn bev_throughput(
         walkers,
     })
 }
+
+/// Result of `perf data`.
+#[derive(Clone, Debug, Serialize)]
+pub struct DataPerf {
+    /// BEV frames rendered per second for batches of states sₜ only (what behaviour cloning
+    /// and the encoder's pre-training read), on rayon's threads.
+    pub frames_per_sec_states: f64,
+    /// The same for full transitions (sₜ and sₜ₊₁: two frames per transition).
+    pub frames_per_sec_transitions: f64,
+    /// Transitions in the training data.
+    pub transitions: usize,
+    /// BEV side [px].
+    pub bev_size: usize,
+    /// Frames timed per setting.
+    pub frames: usize,
+    /// Transitions per batch.
+    pub batch: usize,
+    /// Rayon threads.
+    pub threads: usize,
+}
+
+/// Times [`crate::datasource::DatasetSource`] rendering random batches of the preset's
+/// training data, with and without the next states.
+pub fn data_throughput(
+    preset: &crate::preset::Preset,
+    data: Vec<crate::leaderboard::TownData>,
+    frames: usize,
+    batch: usize,
+) -> Result<DataPerf> {
+    use agent_core::BatchSource;
+    let parts: Vec<_> = data
+        .into_iter()
+        .filter(|d| d.role == crate::preset::Role::Train)
+        .map(|d| (d.graph, d.dataset))
+        .collect();
+    let source = crate::datasource::DatasetSource::new(parts, sim::BevConfig::new(preset.bev_size));
+    anyhow::ensure!(source.len() > 0, "the preset has no training data");
+    let batch = batch.max(1);
+    let batches = frames.div_ceil(batch).max(1);
+    let mut rng = agent_core::agent_rng(1);
+    let draws: Vec<Vec<usize>> = (0..batches)
+        .map(|_| agent_core::rng::sample_indices(&mut rng, source.len(), batch))
+        .collect();
+    let time = |next: bool| {
+        let t0 = Instant::now();
+        for idx in &draws {
+            let b = if next {
+                source.transitions(idx)
+            } else {
+                source.transitions_without_next(idx)
+            };
+            std::hint::black_box(b.obs.bev.len());
+        }
+        let rendered = batches * batch * if next { 2 } else { 1 };
+        rendered as f64 / t0.elapsed().as_secs_f64()
+    };
+    Ok(DataPerf {
+        frames_per_sec_states: time(false),
+        frames_per_sec_transitions: time(true),
+        transitions: source.len(),
+        bev_size: preset.bev_size,
+        frames: batches * batch,
+        batch,
+        threads: rayon::current_num_threads(),
+    })
+}

@@ -240,7 +240,10 @@ impl Learner for Pretrainer {
         let dev = Device::Cpu;
         let f = self.featuriser.forward(&b.obs, b.len)?;
         let a = b.actions_tensor(&dev)?;
-        let bc = crate::dist::mse(&self.action_head.forward(&f)?.tanh()?, &a)?;
+        let pred = self.action_head.forward(&f)?.tanh()?;
+        let bc = crate::dist::mse(&pred, &a)?;
+        // Per action dimension (steer, accel), for diagnosis; no gradient.
+        let per_dim = (pred.detach() - &a)?.sqr()?.mean(0)?.to_vec1::<f32>()?;
         let r = ((b.rewards_tensor(&dev)? - self.reward_mean as f64)? / self.reward_std as f64)?;
         let r_pred = self.reward_head.forward(&Tensor::cat(&[&f, &a], 1)?)?;
         let rw = crate::dist::mse(&r_pred, &r)?;
@@ -248,6 +251,8 @@ impl Learner for Pretrainer {
         self.adam.backward_step(&loss, None)?;
         let mut m = Metrics::new();
         m.insert("bc_mse".into(), bc.to_scalar::<f32>()? as f64);
+        m.insert("bc_mse_steer".into(), per_dim[0] as f64);
+        m.insert("bc_mse_accel".into(), per_dim[1] as f64);
         m.insert("reward_mse".into(), rw.to_scalar::<f32>()? as f64);
         m.insert("loss".into(), loss.to_scalar::<f32>()? as f64);
         Ok(m)

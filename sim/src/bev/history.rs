@@ -105,6 +105,14 @@ impl Snapshot {
         self.stop_sign = None;
     }
 
+    /// Makes this snapshot equal to `other`, reusing this one's buffers.
+    pub fn copy_from(&mut self, other: &Snapshot) {
+        self.vehicles.clone_from(&other.vehicles);
+        self.walkers.clone_from(&other.walkers);
+        self.lights.clone_from(&other.lights);
+        self.stop_sign = other.stop_sign;
+    }
+
     /// Adds a vehicle box (raw half-extents; the 0.8 m minimum is applied here) unless it is
     /// the ego at `ego` or farther than [`CAPTURE_RADIUS`].
     pub fn add_vehicle(&mut self, ego: Vec2, pose: Pose, half_length: f32, half_width: f32) {

@@ -316,14 +316,44 @@ impl Episode {
     /// episode's): the state's snapshot and the ones at t−5, t−10, t−15 steps (the oldest
     /// repeated near the episode start), as the environment rendered it live.
     pub fn observation(&self, k: usize, renderer: &mut BevRenderer, out: &mut Bev) -> Measurements {
+        self.observation_on(&self.route_polyline(), k, renderer, out)
+    }
+
+    /// The recorded route as a polyline (build it once per episode for
+    /// [`Episode::observation_on`]).
+    pub fn route_polyline(&self) -> Polyline {
+        Polyline::new(self.route.clone()).expect("a recorded route is a valid polyline")
+    }
+
+    /// [`Episode::observation`] with the episode's route polyline built by the caller
+    /// ([`Episode::route_polyline`]), so that rendering many states of one episode does not
+    /// rebuild it each time.
+    ///
+    /// The history ring gets the 16 snapshots up to state `k` as the live environment pushed
+    /// them, but only the four that the BEV draws ([`crate::bev::HISTORY_INDICES`], clamped
+    /// to the first state) are copied in; the others are left empty, which the renderer never
+    /// reads. The frame is bit-identical to the live one (`sim/tests/suite/dataset.rs`).
+    pub fn observation_on(
+        &self,
+        route: &Polyline,
+        k: usize,
+        renderer: &mut BevRenderer,
+        out: &mut Bev,
+    ) -> Measurements {
         let s = &self.states[k];
         renderer.reset();
-        for j in k.saturating_sub(15)..=k {
-            *renderer.push() = self.states[j].snapshot.clone();
+        let first = k.saturating_sub(HISTORY_SPAN - 1);
+        let drawn = crate::bev::HISTORY_INDICES.map(|pos| {
+            let back = ((-pos) as usize).min(k - first + 1) - 1;
+            k - back
+        });
+        for j in first..=k {
+            let slot = renderer.push();
+            if drawn.contains(&j) {
+                slot.copy_from(&self.states[j].snapshot);
+            }
         }
-        let route =
-            Polyline::new(self.route.clone()).expect("a recorded route is a valid polyline");
-        renderer.render(s.ego, &route, s.route_index as usize, out);
+        renderer.render(s.ego, route, s.route_index as usize, out);
         Measurements::new(s.control, s.ego, s.velocity)
     }
 
@@ -334,6 +364,9 @@ impl Episode {
         Observation { bev, measurements }
     }
 }
+
+/// How many snapshots up to a state its observation reads: the oldest history index.
+const HISTORY_SPAN: usize = -crate::bev::HISTORY_INDICES[0] as usize;
 
 /// A renderer for datasets of `map` at `config`.
 pub fn renderer_for(map: &std::sync::Arc<crate::map::LaneGraph>, config: BevConfig) -> BevRenderer {
