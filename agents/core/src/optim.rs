@@ -156,34 +156,26 @@ impl Adam {
             let m = &data[&format!("m.{name}")];
             let v = &data[&format!("v.{name}")];
             if var.device().is_cpu() {
-                // One host pass per variable: no per-op tensor allocation, no thread hand-off.
-                let mut th = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-                let mut mv = m.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-                let mut vv = v.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-                let gv = g.flatten_all()?.to_vec1::<f32>()?;
-                let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
-                let (one_m_b1, one_m_b2) = ((1.0 - c.beta1) as f32, (1.0 - c.beta2) as f32);
-                let (lr, eps, decay) = (
-                    c.lr as f32,
-                    c.eps as f32,
-                    (1.0 - c.lr * c.weight_decay) as f32,
-                );
-                let (bc1, bc2) = (bc1 as f32, bc2 as f32);
-                for i in 0..th.len() {
-                    mv[i] = b1 * mv[i] + one_m_b1 * gv[i];
-                    vv[i] = b2 * vv[i] + one_m_b2 * gv[i] * gv[i];
-                    let update = (mv[i] / bc1) / ((vv[i] / bc2).sqrt() + eps);
-                    let decayed = if c.weight_decay != 0.0 {
-                        th[i] * decay
-                    } else {
-                        th[i]
-                    };
-                    th[i] = decayed - lr * update;
-                }
-                let shape = var.shape().clone();
-                var.set(&Tensor::from_vec(th, shape.clone(), var.device())?)?;
-                m.set(&Tensor::from_vec(mv, shape.clone(), var.device())?)?;
-                v.set(&Tensor::from_vec(vv, shape, var.device())?)?;
+                let op = AdamCpuStep {
+                    b1: c.beta1 as f32,
+                    b2: c.beta2 as f32,
+                    one_m_b1: (1.0 - c.beta1) as f32,
+                    one_m_b2: (1.0 - c.beta2) as f32,
+                    lr: c.lr as f32,
+                    eps: c.eps as f32,
+                    decay: (c.weight_decay != 0.0).then_some((1.0 - c.lr * c.weight_decay) as f32),
+                    bc1: bc1 as f32,
+                    bc2: bc2 as f32,
+                };
+                // m and v first (each from g), then θ from the new m and v: three in-place
+                // passes, no allocation and no copy of the weights.
+                let g = g.contiguous()?;
+                m.as_tensor()
+                    .inplace_op2(&g, &MomentStep { op, second: false })?;
+                v.as_tensor()
+                    .inplace_op2(&g, &MomentStep { op, second: true })?;
+                var.as_tensor()
+                    .inplace_op3(m.as_tensor(), v.as_tensor(), &op)?;
                 continue;
             }
             let m_new = ((m.as_tensor() * c.beta1)? + (g * (1.0 - c.beta1))?)?;
@@ -215,6 +207,129 @@ impl Adam {
         };
         self.step(&grads)?;
         Ok(norm)
+    }
+}
+
+/// Adam's constants for one step on the CPU (see [`Adam::step`]).
+#[derive(Clone, Copy)]
+struct AdamCpuStep {
+    b1: f32,
+    b2: f32,
+    one_m_b1: f32,
+    one_m_b2: f32,
+    lr: f32,
+    eps: f32,
+    /// 1 − lr·weight_decay, when weights decay.
+    decay: Option<f32>,
+    bc1: f32,
+    bc2: f32,
+}
+
+/// Subnormal floats are flushed to zero in the moments. Without it a weight whose gradient
+/// stays zero (a stem weight of a pixel that is almost never lit) has a first moment that
+/// decays by β₁ = 0.9 a step into the subnormal range within ~700 steps, where every multiply
+/// and divide on it takes a microcode assist (~100× slower): on the 0.5 M-parameter encoder
+/// Adam's pass went from ~2 ms to ~30 ms a step and dominated pre-training. A subnormal moment
+/// (< 1.2e-38) changes the weight by less than one ulp, so flushing it changes nothing else.
+fn flush_subnormal(x: f32) -> f32 {
+    if x.abs() < f32::MIN_POSITIVE {
+        0.0
+    } else {
+        x
+    }
+}
+
+/// The contiguous f32 slice a layout covers.
+fn f32_span<'a>(s: &'a candle_core::CpuStorage, l: &candle_core::Layout) -> Result<&'a [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (candle_core::CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
+        _ => candle_core::bail!("Adam's CPU step needs contiguous f32 tensors"),
+    }
+}
+
+/// The contiguous f32 slice a layout covers, mutable.
+fn f32_span_mut<'a>(
+    s: &'a mut candle_core::CpuStorage,
+    l: &candle_core::Layout,
+) -> Result<&'a mut [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (candle_core::CpuStorage::F32(v), Some((a, b))) => Ok(&mut v[a..b]),
+        _ => candle_core::bail!("Adam's CPU step needs contiguous f32 tensors"),
+    }
+}
+
+/// m ← β₁m + (1 − β₁)g, or v ← β₂v + (1 − β₂)g², in place.
+struct MomentStep {
+    op: AdamCpuStep,
+    second: bool,
+}
+
+impl candle_core::InplaceOp2 for MomentStep {
+    fn name(&self) -> &'static str {
+        "adam-moment"
+    }
+
+    fn cpu_fwd(
+        &self,
+        dst: &mut candle_core::CpuStorage,
+        dst_l: &candle_core::Layout,
+        g: &candle_core::CpuStorage,
+        g_l: &candle_core::Layout,
+    ) -> Result<()> {
+        let (d, g) = (f32_span_mut(dst, dst_l)?, f32_span(g, g_l)?);
+        if d.len() != g.len() {
+            candle_core::bail!(
+                "Adam: moment of {} values, gradient of {}",
+                d.len(),
+                g.len()
+            );
+        }
+        let o = self.op;
+        if self.second {
+            for (x, &gi) in d.iter_mut().zip(g) {
+                *x = flush_subnormal(o.b2 * *x + o.one_m_b2 * gi * gi);
+            }
+        } else {
+            for (x, &gi) in d.iter_mut().zip(g) {
+                *x = flush_subnormal(o.b1 * *x + o.one_m_b1 * gi);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// θ ← θ·decay − lr · (m / bc1) / (√(v / bc2) + ε), in place.
+impl candle_core::InplaceOp3 for AdamCpuStep {
+    fn name(&self) -> &'static str {
+        "adam-update"
+    }
+
+    fn cpu_fwd(
+        &self,
+        dst: &mut candle_core::CpuStorage,
+        dst_l: &candle_core::Layout,
+        m: &candle_core::CpuStorage,
+        m_l: &candle_core::Layout,
+        v: &candle_core::CpuStorage,
+        v_l: &candle_core::Layout,
+    ) -> Result<()> {
+        let (th, m, v) = (
+            f32_span_mut(dst, dst_l)?,
+            f32_span(m, m_l)?,
+            f32_span(v, v_l)?,
+        );
+        if th.len() != m.len() || th.len() != v.len() {
+            candle_core::bail!("Adam: weights, moments and gradient differ in size");
+        }
+        for ((t, &mi), &vi) in th.iter_mut().zip(m).zip(v) {
+            let update = (mi / self.bc1) / ((vi / self.bc2).sqrt() + self.eps);
+            let decayed = match self.decay {
+                Some(d) => *t * d,
+                None => *t,
+            };
+            *t = decayed - self.lr * update;
+        }
+        Ok(())
     }
 }
 

@@ -62,6 +62,33 @@ fn adam_two_steps_match_hand_computation_and_candle() {
 }
 
 #[test]
+fn adam_moments_of_a_weight_without_gradient_decay_to_zero_not_to_subnormals() {
+    // loss = a·θ₀ + 0·θ₁ once with a = 1, then 0 for 850 steps: m = 0.1·0.9ⁿ would be
+    // subnormal from n ≈ 810 until it underflows near n ≈ 960; it is flushed to exactly 0.
+    let vm = VarMap::new();
+    let theta = scalar_var(&vm, "theta", &[1.0, 1.0]);
+    let mut adam = Adam::new(&vm, AdamConfig::default()).unwrap();
+    let weights = |a: f32| Tensor::new(&[a, 0.0], &Device::Cpu).unwrap();
+    let step = |adam: &mut Adam, a: f32| {
+        let loss = (theta.as_tensor() * weights(a)).unwrap().sum_all().unwrap();
+        adam.backward_step(&loss, None).unwrap();
+    };
+    step(&mut adam, 1.0);
+    let after_one = values(theta.as_tensor())[0];
+    for _ in 0..850 {
+        step(&mut adam, 0.0);
+    }
+    let state = named_tensors(adam.state());
+    let m = values(&state["m.theta"]);
+    let v = values(&state["v.theta"]);
+    assert_eq!(m[0], 0.0, "first moment {:e}", m[0]);
+    assert!(v[0] > 0.0 && v[0].is_normal(), "second moment {:e}", v[0]);
+    assert!(m.iter().chain(&v).all(|x| *x == 0.0 || x.is_normal()));
+    // The weight kept moving while m was normal, then stopped.
+    assert!(values(theta.as_tensor())[0] < after_one);
+}
+
+#[test]
 fn adam_state_is_checkpointable() {
     let vm = VarMap::new();
     let theta = scalar_var(&vm, "theta", &[1.0, -2.0]);
