@@ -71,6 +71,9 @@ pub struct ChunkConfig {
     pub route_m: (f32, f32),
     /// The noise settings.
     pub noise: crate::preset::NoisePreset,
+    /// The expert's perception range [m] (absent: its own horizons).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub expert_perception_m: Option<f32>,
     /// The dataset format version.
     pub format_version: u32,
 }
@@ -102,6 +105,7 @@ impl ChunkConfig {
             max_episode_steps: data.max_episode_steps,
             route_m: (data.route_min_m, data.route_max_m),
             noise: data.noise,
+            expert_perception_m: data.expert_perception_m,
             format_version: sim::dataset::FORMAT_VERSION,
         })
     }
@@ -139,6 +143,7 @@ pub fn collect_episode(graph: &Arc<LaneGraph>, cfg: &ChunkConfig, k: usize) -> R
     let mut env = Env::new(graph.clone(), sc);
     let mut expert = Expert::new(ExpertConfig {
         noise: Some(cfg.noise.config()),
+        perception_range: cfg.expert_perception_m,
         ..ExpertConfig::default()
     });
     expert.reset(seed);

@@ -17,8 +17,6 @@ pub const POLICIES: &[(&str, PolicyFactory)] = &[
     ("expert", || Box::new(sim::expert::Expert::default())),
     // Pure pursuit at 8 m/s, blind to traffic, lights and signs: a harness stand-in.
     ("follower", || Box::new(RouteFollowerPolicy::default())),
-    // The scripted expert without noise: the leaderboard's Expert row.
-    ("expert", || Box::new(sim::expert::Expert::default())),
 ];
 
 /// The registered policy names, in registry order.

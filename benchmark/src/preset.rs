@@ -59,6 +59,10 @@ pub struct DataPreset {
     pub route_max_m: f32,
     /// Expert action noise.
     pub noise: NoisePreset,
+    /// The expert's perception range for hazards [m] (`sim::expert::ExpertConfig::
+    /// perception_range`; absent: its own horizons).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expert_perception_m: Option<f32>,
     /// The towns driven.
     pub towns: Vec<DataTown>,
 }

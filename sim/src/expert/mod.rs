@@ -148,6 +148,11 @@ pub struct ExpertConfig {
     pub yield_patience_s: f32,
     /// Noise injection for data collection (`None`: clean driving).
     pub noise: Option<NoiseConfig>,
+    /// Hazards (vehicles, walkers, lights, stop signs, junction yields) whose gap ahead of
+    /// the front bumper exceeds this are ignored [m] (`None`: the expert's own horizons, up
+    /// to ~80 m). Set it to what the BEV shows ahead so that a policy imitating the expert
+    /// sees every cause of its braking.
+    pub perception_range: Option<f32>,
 }
 
 impl Default for ExpertConfig {
@@ -183,6 +188,7 @@ impl Default for ExpertConfig {
             yield_horizon_s: 4.5,
             yield_patience_s: 12.0,
             noise: None,
+            perception_range: None,
         }
     }
 }
@@ -435,6 +441,10 @@ impl Expert {
             &veh_obs,
             &mut obstacles,
         );
+
+        if let Some(range) = cfg.perception_range {
+            obstacles.retain(|o| o.gap <= range);
+        }
 
         // 5. Longitudinal control.
         let mut a_des = (cfg.speed_gain * (v_target - v))

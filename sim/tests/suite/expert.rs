@@ -26,6 +26,8 @@ struct Run {
     sign_stops: usize,
     /// Steps whose executed action differs from the label.
     perturbed: usize,
+    /// The first step at which a light was the binding hazard.
+    first_light_step: Option<usize>,
 }
 
 fn town(name: &str) -> (Town, Arc<LaneGraph>) {
@@ -68,6 +70,7 @@ fn run(
         light_stops: 0,
         sign_stops: 0,
         perturbed: 0,
+        first_light_step: None,
     };
     loop {
         let a = expert.act(&PolicyInput::new(&env));
@@ -76,6 +79,9 @@ fn run(
         assert_eq!(expert.label(), Some(st.label));
         if st.executed != st.label {
             out.perturbed += 1;
+        }
+        if st.hazard == Some(Hazard::Light) && out.first_light_step.is_none() {
+            out.first_light_step = Some(out.actions.len());
         }
         if env.ego_state().speed < 0.1 {
             match st.hazard {
@@ -217,6 +223,49 @@ fn drives_two_routes_per_town_in_default_traffic() {
             );
         }
     }
+}
+
+#[test]
+fn a_perception_range_delays_the_reaction_to_lights_and_still_stops_for_them() {
+    // The BEV shows ~28 m ahead of the front bumper: an expert limited to that reacts to red
+    // lights later than with its own ~80 m horizon (summed over the routes: on one route the
+    // binding hazard can switch a step earlier), changes its driving, and never runs a light.
+    let (t, g) = town("downtown");
+    let limited = ExpertConfig {
+        perception_range: Some(28.0),
+        ..ExpertConfig::default()
+    };
+    let (mut first_full, mut first_near, mut stops, mut changed) = (0, 0, 0, 0);
+    for route in 0..6 {
+        let full = run(
+            &t,
+            &g,
+            route,
+            (0, 0),
+            0,
+            Weather::ClearNoon,
+            ExpertConfig::default(),
+        );
+        let near = run(&t, &g, route, (0, 0), 0, Weather::ClearNoon, limited);
+        assert_eq!(near.termination, Termination::Completed, "route {route}");
+        assert!(
+            !kinds(&near.events).contains(&InfractionKind::RedLight),
+            "route {route}: {:?}",
+            near.events
+        );
+        stops += near.light_stops;
+        changed += usize::from(near.actions != full.actions);
+        if let (Some(a), Some(b)) = (full.first_light_step, near.first_light_step) {
+            first_full += a;
+            first_near += b;
+        }
+    }
+    assert!(stops > 0, "never stood still at a red light");
+    assert!(changed > 0, "the range changed nothing");
+    assert!(
+        first_near > first_full,
+        "first light reactions at steps {first_near} (limited) vs {first_full}"
+    );
 }
 
 #[test]
