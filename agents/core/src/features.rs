@@ -122,14 +122,9 @@ impl Featuriser {
 
     /// f(s) of `n` states, (n, F), differentiable in the encoder's weights.
     pub fn forward(&self, states: &StateBatch, n: usize) -> Result<Tensor> {
+        // Normalise all M entries (the normaliser was fitted on them), then keep the selected
+        // ones; `select_measurements` checks that there are n rows of M.
         let mut rows = states.measurements.clone();
-        if rows.len() != n * self.normaliser.dim() {
-            candle_core::bail!(
-                "{} measurement values are not {n} rows of {}",
-                rows.len(),
-                self.normaliser.dim()
-            );
-        }
         self.normaliser.apply_in_place(&mut rows);
         let rows = self.config.select_measurements(&rows, n)?;
         let meas = Tensor::from_vec(rows, (n, self.config.measurement_width()), &Device::Cpu)?;
