@@ -24,7 +24,8 @@
 //! **Policies.** Learned agents are evaluated through [`agent_core::SimPolicy`]: each episode
 //! loads the trained checkpoint and acts on the observation the environment renders
 //! (`Scenario::bev` at the preset's size), never on the privileged state. The Expert is the
-//! registry's noise-free `expert`.
+//! demonstrator of the data with its noise off: the scripted expert with the preset's
+//! `data.expert_perception_m` (the registry's `expert` when that is absent).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -46,7 +47,7 @@ use crate::preset::{EvalTown, Preset, Role, StateInputKind};
 use crate::tables::{self, TableSpec};
 use agent_core::{pretrain_featuriser, BatchSource, CachedFeatures, Featuriser, PretrainConfig};
 
-/// The Expert's policy name (the registry's noise-free expert).
+/// The Expert's policy name (the data's demonstrator, noise off).
 pub const EXPERT: &str = "expert";
 
 /// A pipeline stage, for the kill hook.
@@ -763,6 +764,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
             &serde_json::json!({
                 "agent": job.agent, "train": train_key, "table": job.table,
                 "town": eval_town(preset, job.table), "seed": job.seed, "bev_size": preset.bev_size,
+                "expert_perception_m": preset.data.expert_perception_m,
             }),
         );
         let path = opts.cache.path(
@@ -781,7 +783,24 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
                 "episodes",
             );
             let rows = match &train_dir {
-                None => eval::run_grid(graphs[ti].clone(), &routes[ti], &cfg, threads, &bar)?,
+                None => {
+                    // The demonstrator of the data, noise off.
+                    let expert = sim::expert::ExpertConfig {
+                        perception_range: preset.data.expert_perception_m,
+                        ..sim::expert::ExpertConfig::default()
+                    };
+                    let make = || -> Result<Box<dyn sim::policy::Policy>> {
+                        Ok(Box::new(sim::expert::Expert::new(expert)))
+                    };
+                    eval::run_grid_with(
+                        graphs[ti].clone(),
+                        &routes[ti],
+                        &cfg,
+                        threads,
+                        &bar,
+                        &make,
+                    )?
+                }
                 Some(dir) => {
                     let (_, factory) = AGENTS
                         .iter()

@@ -13,7 +13,8 @@ pub type PolicyFactory = fn() -> Box<dyn Policy>;
 
 /// The registered policies: (name, factory). The name is the one `--policy` takes.
 pub const POLICIES: &[(&str, PolicyFactory)] = &[
-    // The scripted expert (privileged state, noise off): the demonstrator and the Expert row.
+    // The scripted expert (privileged state, noise off, its own horizons): the default
+    // demonstrator, and the leaderboard's Expert when a preset does not limit its perception.
     ("expert", || Box::new(sim::expert::Expert::default())),
     // Pure pursuit at 8 m/s, blind to traffic, lights and signs: a harness stand-in.
     ("follower", || Box::new(RouteFollowerPolicy::default())),

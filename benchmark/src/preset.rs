@@ -88,6 +88,16 @@ pub struct NoisePreset {
     pub accel_amplitude: (f32, f32),
     /// No window starts below this speed [m/s].
     pub min_speed: f32,
+    /// Share of the starts from standstill that are delayed (absent: 0).
+    #[serde(default)]
+    pub start_delay_share: f32,
+    /// Shortest and longest start delay [s] (absent: 0.5–2 s).
+    #[serde(default = "default_start_delay_s")]
+    pub start_delay_s: (f32, f32),
+}
+
+fn default_start_delay_s() -> (f32, f32) {
+    NoiseConfig::default().start_delay_s
 }
 
 impl NoisePreset {
@@ -102,6 +112,8 @@ impl NoisePreset {
             steer_amplitude: self.steer_amplitude,
             accel_amplitude: self.accel_amplitude,
             min_speed: self.min_speed,
+            start_delay_share: self.start_delay_share,
+            start_delay_s: self.start_delay_s,
         }
     }
 }

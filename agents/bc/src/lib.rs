@@ -45,6 +45,10 @@ pub struct BcConfig {
     pub hidden: Vec<usize>,
     /// Global-norm gradient clip (default: none, as CORL).
     pub grad_clip: Option<f64>,
+    /// Weights of the steer and accel squared errors (default: [1, 1], CORL's plain mean).
+    pub action_weights: Vec<f64>,
+    /// Cosine decay of the learning rate to 0 over `steps` (default: false, as CORL).
+    pub cosine_decay: bool,
     /// Metrics are averaged and reported every this many updates (default: 500).
     pub log_every: usize,
     /// The encoder trained end to end when the data are BEV rasters (default:
@@ -60,6 +64,8 @@ impl Default for BcConfig {
             steps: 20_000,
             hidden: vec![256, 256],
             grad_clip: None,
+            action_weights: vec![1.0, 1.0],
+            cosine_decay: false,
             log_every: 500,
             encoder: EncoderConfig::default(),
         }
@@ -90,11 +96,17 @@ pub struct BcLearner {
     actor_vm: VarMap,
     actor: Mlp,
     adam: Adam,
+    step: usize,
 }
 
 impl BcLearner {
     /// Networks for `data`, weights from `seed`.
     pub fn new(config: &BcConfig, data: &dyn BatchSource, seed: u64) -> Result<Self> {
+        anyhow::ensure!(
+            config.action_weights.len() == agent_core::ACTION_DIM,
+            "action_weights: {} values, one per action dimension (steer, accel) is needed",
+            config.action_weights.len()
+        );
         let input = StateInput::for_source(data, &config.encoder, derive_seed(seed, 0))?;
         let actor_vm = VarMap::new();
         let pb = ParamBuilder::new(&actor_vm, agent_rng(derive_seed(seed, 1)), &Device::Cpu);
@@ -114,6 +126,7 @@ impl BcLearner {
             actor_vm,
             actor,
             adam,
+            step: 0,
         })
     }
 
@@ -134,7 +147,17 @@ impl Learner for BcLearner {
     fn update(&mut self, b: &TransitionBatch, _indices: &[usize]) -> Result<Metrics> {
         let f = self.input.features(&b.obs, b.len)?;
         let pred = self.actor.forward(&f)?.tanh()?;
-        let loss = agent_core::dist::mse(&pred, &b.actions_tensor(&Device::Cpu)?)?;
+        let loss = agent_core::dist::weighted_mse(
+            &pred,
+            &b.actions_tensor(&Device::Cpu)?,
+            &self.config.action_weights,
+        )?;
+        if self.config.cosine_decay {
+            let c = &self.config;
+            self.adam
+                .set_lr(agent_core::cosine_decay_lr(c.lr, self.step, c.steps));
+        }
+        self.step += 1;
         let grad_norm = self.adam.backward_step(&loss, self.config.grad_clip)?;
         Ok(Metrics::from([
             ("loss".to_string(), scalar(&loss)?),

@@ -43,3 +43,18 @@ fn save_load_gives_identical_actions() {
 fn config_rejects_unknown_keys() {
     agent_core::testing::check_config_keys(agent_bc::algorithm, "lr = 3e-4\nbatch = 32").unwrap();
 }
+
+#[test]
+fn action_weights_need_one_value_per_action_dimension() {
+    let task = features_task(16);
+    let data = task.dataset(1, 2, 10);
+    let cfg = BcConfig {
+        action_weights: vec![1.0],
+        ..config()
+    };
+    let err = BcLearner::new(&cfg, &data, 0)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(err.contains("action_weights: 1 values"), "{err}");
+}

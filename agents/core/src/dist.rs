@@ -129,3 +129,15 @@ pub fn one_hot_argmax(x: &Tensor) -> Result<Tensor> {
 pub fn mse(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
     (pred - target)?.sqr()?.mean_all()
 }
+
+/// Mean squared error of (N, D) rows with the squared error of column d scaled by
+/// `weights[d]`: mean over n and d of w_d (pred − target)². All weights 1 is [`mse`].
+pub fn weighted_mse(pred: &Tensor, target: &Tensor, weights: &[f64]) -> Result<Tensor> {
+    let (_, d) = pred.dims2()?;
+    if weights.len() != d {
+        candle_core::bail!("{} loss weights for {} action dimensions", weights.len(), d);
+    }
+    let w: Vec<f32> = weights.iter().map(|&x| x as f32).collect();
+    let w = Tensor::from_vec(w, (1, d), pred.device())?.to_dtype(pred.dtype())?;
+    (pred - target)?.sqr()?.broadcast_mul(&w)?.mean_all()
+}

@@ -193,6 +193,8 @@ pub struct PretrainConfig {
     pub head_hidden: usize,
     /// Weight of the reward-prediction term (default: 1.0; 0 gives pure behaviour cloning).
     pub reward_weight: f64,
+    /// Weights of the steer and accel squared errors of the action term (default: [1, 1]).
+    pub action_weights: Vec<f64>,
     /// Transitions sampled to fit the reward's mean and std (default: 2048).
     pub reward_fit_samples: usize,
     /// Metrics are averaged and reported every this many steps (default: 200).
@@ -208,6 +210,7 @@ impl Default for PretrainConfig {
             lr: 3e-4,
             head_hidden: 256,
             reward_weight: 1.0,
+            action_weights: vec![1.0, 1.0],
             reward_fit_samples: 2048,
             log_every: 200,
         }
@@ -224,6 +227,7 @@ struct Pretrainer {
     reward_mean: f32,
     reward_std: f32,
     reward_weight: f64,
+    action_weights: Vec<f64>,
 }
 
 impl Learner for Pretrainer {
@@ -236,16 +240,17 @@ impl Learner for Pretrainer {
         let f = self.featuriser.forward(&b.obs, b.len)?;
         let a = b.actions_tensor(&dev)?;
         let pred = self.action_head.forward(&f)?.tanh()?;
-        let bc = crate::dist::mse(&pred, &a)?;
+        let bc = crate::dist::weighted_mse(&pred, &a, &self.action_weights)?;
         // Per action dimension (steer, accel), for diagnosis; no gradient.
         let per_dim = (pred.detach() - &a)?.sqr()?.mean(0)?.to_vec1::<f32>()?;
+        let bc_mse = per_dim.iter().map(|&x| x as f64).sum::<f64>() / per_dim.len() as f64;
         let r = ((b.rewards_tensor(&dev)? - self.reward_mean as f64)? / self.reward_std as f64)?;
         let r_pred = self.reward_head.forward(&Tensor::cat(&[&f, &a], 1)?)?;
         let rw = crate::dist::mse(&r_pred, &r)?;
         let loss = (&bc + (&rw * self.reward_weight)?)?;
         self.adam.backward_step(&loss, None)?;
         let mut m = Metrics::new();
-        m.insert("bc_mse".into(), bc.to_scalar::<f32>()? as f64);
+        m.insert("bc_mse".into(), bc_mse);
         m.insert("bc_mse_steer".into(), per_dim[0] as f64);
         m.insert("bc_mse_accel".into(), per_dim[1] as f64);
         m.insert("reward_mse".into(), rw.to_scalar::<f32>()? as f64);
@@ -278,6 +283,11 @@ pub fn pretrain_featuriser(
     seed: u64,
     progress: &mut ProgressFn<'_>,
 ) -> anyhow::Result<(Featuriser, Metrics)> {
+    anyhow::ensure!(
+        config.action_weights.len() == crate::data::ACTION_DIM,
+        "pretrain action_weights: {} values, one per action dimension (steer, accel) is needed",
+        config.action_weights.len()
+    );
     let featuriser = Featuriser::for_source(&config.encoder, data, derive_seed(seed, 0))?;
     let heads = VarMap::new();
     let pb = ParamBuilder::new(&heads, agent_rng(derive_seed(seed, 1)), &Device::Cpu);
@@ -304,6 +314,7 @@ pub fn pretrain_featuriser(
         reward_mean: rn.mean[0],
         reward_std: rn.std[0],
         reward_weight: config.reward_weight,
+        action_weights: config.action_weights.clone(),
     };
     let (metrics, _) = fit(
         &mut learner,

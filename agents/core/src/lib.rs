@@ -59,7 +59,8 @@ pub use nn::{
 };
 pub use obs::{Normaliser, Observation};
 pub use optim::{
-    clip_grad_norm, grad_norm, polyak_update, target_copy, weight_digest, Adam, AdamConfig,
+    clip_grad_norm, cosine_decay_lr, grad_norm, polyak_update, target_copy, weight_digest, Adam,
+    AdamConfig,
 };
 pub use policy::{load_flat_policy, FlatPolicy, HeadFn};
 pub use rng::{agent_rng, AgentRng};

@@ -333,6 +333,13 @@ impl candle_core::InplaceOp3 for AdamCpuStep {
     }
 }
 
+/// The learning rate of update `step` (0-based) of `total` under cosine decay from `lr` to 0:
+/// lr · ½ (1 + cos(π · min(step / total, 1))), as the IQL references' actor schedule.
+pub fn cosine_decay_lr(lr: f64, step: usize, total: usize) -> f64 {
+    let t = (step as f64 / total.max(1) as f64).min(1.0);
+    lr * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+}
+
 /// The global L2 norm √(Σ_vars ‖g‖²) of the gradients of `vars`.
 pub fn grad_norm<'a>(grads: &GradStore, vars: impl IntoIterator<Item = &'a Var>) -> Result<f64> {
     let mut total = 0f64;

@@ -294,8 +294,7 @@ impl Learner for IqlLearner {
         self.critic_adam.step(&gq)?;
         self.step += 1;
         let lr = if c.actor_cosine_decay {
-            let t = (self.step - 1) as f64 / c.steps.max(1) as f64;
-            c.lr * 0.5 * (1.0 + (std::f64::consts::PI * t.min(1.0)).cos())
+            agent_core::cosine_decay_lr(c.lr, self.step - 1, c.steps)
         } else {
             c.lr
         };

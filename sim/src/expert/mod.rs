@@ -63,6 +63,9 @@ mod plan;
 
 pub use noise::NoiseConfig;
 
+/// The expert's command while it stands still and waits: a light brake that holds the car.
+pub const HOLD_BRAKE: f32 = -0.3;
+
 use std::collections::BTreeMap;
 
 use glam::Vec2;
@@ -149,9 +152,10 @@ pub struct ExpertConfig {
     /// Noise injection for data collection (`None`: clean driving).
     pub noise: Option<NoiseConfig>,
     /// Hazards (vehicles, walkers, lights, stop signs, junction yields) whose gap ahead of
-    /// the front bumper exceeds this are ignored [m] (`None`: the expert's own horizons, up
-    /// to ~80 m). Set it to what the BEV shows ahead so that a policy imitating the expert
-    /// sees every cause of its braking.
+    /// the front bumper exceeds this are ignored [m], and so are the speed caps of curves and
+    /// limits farther ahead (`None`: the expert's own horizons, up to ~80 m). Set it to what
+    /// the BEV shows ahead so that a policy imitating the expert sees every cause of its
+    /// braking.
     pub perception_range: Option<f32>,
 }
 
@@ -389,7 +393,11 @@ impl Expert {
             .lateral_accel
             .min(cfg.lateral_friction_share * mu * GRAVITY);
         let b_plan = cfg.plan_decel.min(0.35 * mu * GRAVITY);
-        let horizon = v * v / (2.0 * b_plan) + 30.0;
+        let mut horizon = v * v / (2.0 * b_plan) + 30.0;
+        if let Some(range) = cfg.perception_range {
+            // Curves beyond what the planner sees do not slow it down either.
+            horizon = horizon.min(range + hl);
+        }
         let i0 = plan.index_at(s_c);
         let mut v_target = f32::INFINITY;
         // The deceleration that reaches every cap ahead in time (feed-forward of the profile).
@@ -469,7 +477,14 @@ impl Expert {
             }
         }
         let a_des = a_des.max(-cfg.max_decel);
-        let prev = if v < 0.2 {
+        // Near standstill the ramp starts from the holding brake (at most −0.5 m/s²) while the
+        // expert waits, but from 0 once it wants to go: ramping up from the brake halves the
+        // first command after a light turns green (0.07 instead of 0.14 of throttle), a
+        // hesitation only the expert's internal state explains, which a cloned policy learns
+        // as "stay put".
+        let prev = if v < 0.2 && a_des > 0.0 {
+            self.ep.accel.max(0.0)
+        } else if v < 0.2 {
             self.ep.accel.max(-0.5)
         } else {
             self.ep.accel
@@ -490,7 +505,7 @@ impl Expert {
         }
 
         let accel = if v < 0.05 && a_cmd <= 0.0 {
-            -0.3
+            HOLD_BRAKE
         } else {
             let roll = vp.rolling_resistance * GRAVITY;
             let drag = 0.5 * 1.2 * vp.drag_area * v * v / vp.mass;

@@ -7,6 +7,14 @@
 //! expert's clean action, so the data shows how to recover. Which episodes are noisy, when a
 //! window starts, how long it lasts and how strong it is all come from the expert's seeded
 //! stream, so collection is reproducible.
+//!
+//! **Start delays** are the longitudinal counterpart for standstill, where windows do not
+//! start (`min_speed`). When the expert wants to move off after standing still (a light turned
+//! green, a leader moved off), a share of these starts is delayed: for 0.5–2 s the executed
+//! action keeps holding the brake while the label already says "go". Without them, a cloned
+//! policy that hesitates one step at a green light finds itself in a state the data only shows
+//! for waiting — standing still for seconds at a green light — and keeps waiting (the inertia
+//! of behaviour cloning).
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -33,7 +41,15 @@ pub struct NoiseConfig {
     pub accel_amplitude: (f32, f32),
     /// No window starts below this speed [m/s] (noise while waiting teaches nothing).
     pub min_speed: f32,
+    /// Share of the starts from standstill that are delayed, in every episode [0–1].
+    pub start_delay_share: f32,
+    /// Shortest and longest start delay [s].
+    pub start_delay_s: (f32, f32),
 }
+
+/// Speed below which the ego stands still for start delays [m/s] (the expert's own
+/// threshold for holding the brake).
+const STILL: f32 = 0.05;
 
 impl Default for NoiseConfig {
     fn default() -> Self {
@@ -46,6 +62,8 @@ impl Default for NoiseConfig {
             steer_amplitude: (0.1, 0.3),
             accel_amplitude: (0.3, 0.7),
             min_speed: 2.0,
+            start_delay_share: 0.0,
+            start_delay_s: (0.5, 2.0),
         }
     }
 }
@@ -73,6 +91,10 @@ pub(crate) struct Noise {
     steer_on: bool,
     accel_on: bool,
     window: Option<Window>,
+    /// Seconds left of the running start delay.
+    delay_left: f32,
+    /// Whether the start from the current standstill has been decided (delayed or not).
+    start_decided: bool,
 }
 
 impl Noise {
@@ -85,6 +107,8 @@ impl Noise {
             steer_on,
             accel_on,
             window: None,
+            delay_left: 0.0,
+            start_decided: false,
         }
     }
 
@@ -102,6 +126,9 @@ impl Noise {
         dt: f32,
         rng: &mut ChaCha8Rng,
     ) -> (Action, bool) {
+        if let Some(held) = self.start_delay(clean, speed, dt, rng) {
+            return (held, true);
+        }
         if !self.active() {
             return (clean, false);
         }
@@ -151,5 +178,37 @@ impl Noise {
             Channel::Accel => out.accel = (clean.accel + bump).clamp(-1.0, 1.0),
         }
         (out, true)
+    }
+
+    /// The held action while a start from standstill is delayed, else None. Draws from `rng`
+    /// only when `start_delay_share` is positive, so the other noise is unchanged without it.
+    fn start_delay(
+        &mut self,
+        clean: Action,
+        speed: f32,
+        dt: f32,
+        rng: &mut ChaCha8Rng,
+    ) -> Option<Action> {
+        if self.cfg.start_delay_share <= 0.0 {
+            return None;
+        }
+        if self.delay_left > 0.0 && clean.accel > 0.0 {
+            self.delay_left -= dt;
+            return Some(Action::new(clean.steer, super::HOLD_BRAKE));
+        }
+        self.delay_left = 0.0;
+        if speed >= STILL {
+            self.start_decided = false;
+            return None;
+        }
+        if clean.accel > 0.0 && !self.start_decided {
+            self.start_decided = true;
+            if rng.random::<f32>() < self.cfg.start_delay_share {
+                let (lo, hi) = self.cfg.start_delay_s;
+                self.delay_left = lo + (hi - lo).max(0.0) * rng.random::<f32>() - dt;
+                return Some(Action::new(clean.steer, super::HOLD_BRAKE));
+            }
+        }
+        None
     }
 }

@@ -275,6 +275,7 @@ fn same_seed_same_actions_with_and_without_noise() {
         noise: Some(NoiseConfig {
             steer_episode_share: 1.0,
             accel_episode_share: 1.0,
+            start_delay_share: 0.5,
             ..NoiseConfig::default()
         }),
         ..ExpertConfig::default()
@@ -320,6 +321,53 @@ fn noise_perturbs_the_executed_action_and_keeps_the_label_clean() {
     );
 }
 
+#[test]
+fn start_delays_hold_the_brake_while_the_label_says_go() {
+    // Every start from a red light is delayed by 0.5–2 s: the executed action holds the brake,
+    // the label goes; then the expert moves off and still completes the route.
+    let cfg = ExpertConfig {
+        noise: Some(NoiseConfig {
+            steer_episode_share: 0.0,
+            accel_episode_share: 0.0,
+            start_delay_share: 1.0,
+            ..NoiseConfig::default()
+        }),
+        ..ExpertConfig::default()
+    };
+    let (t, g) = town("downtown");
+    let (mut delayed_steps, mut starts) = (0, 0);
+    for route in 0..6 {
+        let r = t.plan(route).expect("route plans");
+        let mut env = Env::new(g.clone(), Scenario::new(r, Weather::ClearNoon, 0, 0, 0));
+        let mut expert = Expert::new(cfg);
+        expert.reset(0);
+        let mut run_len = 0;
+        let term = loop {
+            let a = expert.act(&PolicyInput::new(&env));
+            let st = expert.last_step().expect("act records its step");
+            if st.perturbed {
+                assert_eq!(st.executed.accel, sim::expert::HOLD_BRAKE);
+                assert!(st.label.accel > 0.0, "a delay while the label holds");
+                assert!(env.ego_state().speed < 0.05, "a delay while moving");
+                run_len += 1;
+            } else if run_len > 0 {
+                assert!((5..=20).contains(&run_len), "a delay of {run_len} steps");
+                delayed_steps += run_len;
+                starts += 1;
+                run_len = 0;
+            }
+            if let Some(term) = env.step(a).termination {
+                break term;
+            }
+        };
+        assert_eq!(term, Termination::Completed, "route {route}");
+    }
+    assert!(
+        starts > 0 && delayed_steps >= 5 * starts,
+        "{starts} delayed starts"
+    );
+}
+
 /// The main measurement: every embedded town's 24 routes, default traffic, seeds 0–2,
 /// training weathers in the training towns and the test weathers in the test town. Run with
 /// `cargo test --release -p sim --test suite expert -- --ignored --nocapture`.
@@ -356,4 +404,47 @@ fn expert_full_table() {
             s.route_completion
         );
     }
+}
+
+#[test]
+fn the_first_label_after_a_light_turns_green_says_go() {
+    // A cloned policy sees the light and its speed, not the expert's acceleration ramp: if the
+    // step the light turns green were labelled "hold" like the steps before it, standing still
+    // at a green light would look like the expert's choice.
+    // Going means at least the first step of the jerk-limited ramp from zero acceleration
+    // (jerk · DT) in throttle units, rolling resistance aside.
+    let cfg = ExpertConfig::default();
+    let vp = sim::physics::VehicleParams::default();
+    let go = cfg.jerk * sim::env::DT * vp.mass / vp.max_drive_force;
+    let (t, g) = town("downtown");
+    let mut starts = 0;
+    for route in 0..6 {
+        let r = t.plan(route).expect("route plans");
+        let mut env = Env::new(g.clone(), Scenario::new(r, Weather::ClearNoon, 0, 0, 0));
+        let mut expert = Expert::new(ExpertConfig::default());
+        expert.reset(0);
+        let mut held = 0;
+        loop {
+            let a = expert.act(&PolicyInput::new(&env));
+            let st = expert.last_step().expect("act records its step");
+            let still = env.ego_state().speed < 0.05;
+            if still && st.hazard == Some(Hazard::Light) {
+                held += 1;
+            } else {
+                if still && held >= 10 && st.hazard.is_none() {
+                    assert!(
+                        st.label.accel >= go,
+                        "route {route}: first label after a red light {:?}, go is {go}",
+                        st.label
+                    );
+                    starts += 1;
+                }
+                held = 0;
+            }
+            if env.step(a).termination.is_some() {
+                break;
+            }
+        }
+    }
+    assert!(starts > 0, "the expert never waited at a red light");
 }

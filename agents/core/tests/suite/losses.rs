@@ -250,3 +250,39 @@ fn seeded_noise_is_reproducible() {
         "gumbel mean {gm}"
     );
 }
+
+#[test]
+fn weighted_mse_known_value_and_unit_weights_equal_mse() {
+    // Errors (1, 2) and (−1, 0): weights (3, 1) give (3·1 + 4 + 3·1 + 0) / 4 = 2.5.
+    let pred = t2(&[1.0, 2.0, -1.0, 0.0], 2);
+    let target = t2(&[0.0; 4], 2);
+    close(
+        scalar(&weighted_mse(&pred, &target, &[3.0, 1.0]).unwrap()),
+        2.5,
+        1e-6,
+    );
+    assert_eq!(
+        scalar(&weighted_mse(&pred, &target, &[1.0, 1.0]).unwrap()),
+        scalar(&mse(&pred, &target).unwrap())
+    );
+    let err = weighted_mse(&pred, &target, &[1.0])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("1 loss weights for 2 action dimensions"),
+        "{err}"
+    );
+}
+
+#[test]
+fn cosine_decay_lr_known_values() {
+    use agent_core::cosine_decay_lr;
+    assert_eq!(cosine_decay_lr(1e-4, 0, 100), 1e-4);
+    assert!((cosine_decay_lr(1e-4, 50, 100) - 0.5e-4).abs() < 1e-12);
+    assert!((cosine_decay_lr(1e-4, 25, 100) - 1e-4 * (0.5 + 0.5 * 0.5f64.sqrt())).abs() < 1e-12);
+    assert!(cosine_decay_lr(1e-4, 100, 100).abs() < 1e-20);
+    assert!(
+        cosine_decay_lr(1e-4, 150, 100).abs() < 1e-20,
+        "stays at 0 past the end"
+    );
+}
