@@ -21,7 +21,12 @@ fn main() -> Result<()> {
     let factory = benchmark::agents::AGENTS
         .iter()
         .find(|(n, _)| n == agent)
-        .context("unknown agent")?
+        .with_context(|| {
+            format!(
+                "unknown agent '{agent}'; the agents are: {}",
+                benchmark::agents::agent_names().join(", ")
+            )
+        })?
         .1;
     let mut policy = factory(&toml::Table::new())?.load(std::path::Path::new(dir))?;
     let town = benchmark::source::embedded_town(town_name)?;
