@@ -331,6 +331,8 @@ fn export_writes_arrays_python_can_read() {
         None,
     ));
     assert!(e.contains("64 or 192"), "{e}");
+    // The arrays are ~95 MB; the other folders are small and kept for inspection.
+    std::fs::remove_dir_all(&d).ok();
 }
 
 #[test]
