@@ -782,6 +782,9 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
                 routes[ti].len() as u64,
                 "episodes",
             );
+            let per_episode = |make: &eval::DynPolicyFactory<'_>| {
+                eval::run_grid_with(graphs[ti].clone(), &routes[ti], &cfg, threads, &bar, make)
+            };
             let rows = match &train_dir {
                 None => {
                     // The demonstrator of the data, noise off.
@@ -789,17 +792,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
                         perception_range: preset.data.expert_perception_m,
                         ..sim::expert::ExpertConfig::default()
                     };
-                    let make = || -> Result<Box<dyn sim::policy::Policy>> {
-                        Ok(Box::new(sim::expert::Expert::new(expert)))
-                    };
-                    eval::run_grid_with(
-                        graphs[ti].clone(),
-                        &routes[ti],
-                        &cfg,
-                        threads,
-                        &bar,
-                        &make,
-                    )?
+                    per_episode(&|| Ok(Box::new(sim::expert::Expert::new(expert))))?
                 }
                 Some(dir) => {
                     let (_, factory) = AGENTS
@@ -840,14 +833,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
                                 .context("one checkpoint per episode")?;
                             Ok(Box::new(agent_core::SimPolicy::new(Boxed(p), observe)))
                         };
-                        eval::run_grid_with(
-                            graphs[ti].clone(),
-                            &routes[ti],
-                            &cfg,
-                            threads,
-                            &bar,
-                            &make,
-                        )?
+                        per_episode(&make)?
                     }
                 }
             };

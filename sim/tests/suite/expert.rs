@@ -5,7 +5,7 @@
 
 use std::sync::Arc;
 
-use sim::expert::{Expert, ExpertConfig, Hazard, NoiseConfig};
+use sim::expert::{Expert, ExpertConfig, ExpertStep, Hazard, NoiseConfig};
 use sim::infractions::{Infraction, InfractionKind, Termination};
 use sim::map::town::{default_traffic, is_training_town, load_embedded, Town, EMBEDDED_TOWNS};
 use sim::map::LaneGraph;
@@ -43,6 +43,28 @@ fn weather_for(town: &str, route: usize, seed: u64) -> Weather {
         &Weather::TEST
     };
     set[(route + seed as usize) % set.len()]
+}
+
+/// Drives one episode of `route` in an empty town, clear noon, seed 0, calling `each` before
+/// every step with the environment and the expert's step record; returns how it ended.
+fn drive_empty(
+    t: &Town,
+    g: &Arc<LaneGraph>,
+    route: usize,
+    cfg: ExpertConfig,
+    mut each: impl FnMut(&Env, &ExpertStep),
+) -> Termination {
+    let r = t.plan(route).expect("route plans");
+    let mut env = Env::new(g.clone(), Scenario::new(r, Weather::ClearNoon, 0, 0, 0));
+    let mut expert = Expert::new(cfg);
+    expert.reset(0);
+    loop {
+        let a = expert.act(&PolicyInput::new(&env));
+        each(&env, &expert.last_step().expect("act records its step"));
+        if let Some(term) = env.step(a).termination {
+            return term;
+        }
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -337,14 +359,8 @@ fn start_delays_hold_the_brake_while_the_label_says_go() {
     let (t, g) = town("downtown");
     let (mut delayed_steps, mut starts) = (0, 0);
     for route in 0..6 {
-        let r = t.plan(route).expect("route plans");
-        let mut env = Env::new(g.clone(), Scenario::new(r, Weather::ClearNoon, 0, 0, 0));
-        let mut expert = Expert::new(cfg);
-        expert.reset(0);
         let mut run_len = 0;
-        let term = loop {
-            let a = expert.act(&PolicyInput::new(&env));
-            let st = expert.last_step().expect("act records its step");
+        let term = drive_empty(&t, &g, route, cfg, |env, st| {
             if st.perturbed {
                 assert_eq!(st.executed.accel, sim::expert::HOLD_BRAKE);
                 assert!(st.label.accel > 0.0, "a delay while the label holds");
@@ -356,10 +372,7 @@ fn start_delays_hold_the_brake_while_the_label_says_go() {
                 starts += 1;
                 run_len = 0;
             }
-            if let Some(term) = env.step(a).termination {
-                break term;
-            }
-        };
+        });
         assert_eq!(term, Termination::Completed, "route {route}");
     }
     assert!(
@@ -419,14 +432,8 @@ fn the_first_label_after_a_light_turns_green_says_go() {
     let (t, g) = town("downtown");
     let mut starts = 0;
     for route in 0..6 {
-        let r = t.plan(route).expect("route plans");
-        let mut env = Env::new(g.clone(), Scenario::new(r, Weather::ClearNoon, 0, 0, 0));
-        let mut expert = Expert::new(ExpertConfig::default());
-        expert.reset(0);
         let mut held = 0;
-        loop {
-            let a = expert.act(&PolicyInput::new(&env));
-            let st = expert.last_step().expect("act records its step");
+        drive_empty(&t, &g, route, cfg, |env, st| {
             let still = env.ego_state().speed < 0.05;
             if still && st.hazard == Some(Hazard::Light) {
                 held += 1;
@@ -441,10 +448,7 @@ fn the_first_label_after_a_light_turns_green_says_go() {
                 }
                 held = 0;
             }
-            if env.step(a).termination.is_some() {
-                break;
-            }
-        }
+        });
     }
     assert!(starts > 0, "the expert never waited at a red light");
 }
