@@ -1,5 +1,6 @@
 //! Traces one evaluation episode of a trained checkpoint: every 10th step (pose, speed,
-//! action) and every infraction, to see where and how a planner fails.
+//! action, the route hazards of its BEV) and every infraction, to see where and how a planner
+//! fails.
 //!
 //! `cargo run --release -p benchmark --example trace -- AGENT CHECKPOINT_DIR TOWN ROUTE SEED_INDEX [BEV]`
 
@@ -57,11 +58,16 @@ fn main() -> Result<()> {
             bev: o.bev.data().to_vec(),
             measurements: o.measurements.to_array().to_vec(),
         };
+        let bev_config = o.bev.config();
         let a = policy.act(&obs)?;
         let r = env.step(a);
         if step % 10 == 0 {
+            // What the encoder's pre-training asked it to see: how close the nearest vehicle,
+            // walker, red / yellow and green stop line on the route ahead are (0: none).
+            let [hv, hw, hs, hg] = sim::bev::route_hazards(&obs.bev, bev_config);
             println!(
-                "t {:6.1} x {:7.1} y {:7.1} v {:5.2} steer {:+.3} accel {:+.3} completion {:.1} of {:.0} m",
+                "t {:6.1} x {:7.1} y {:7.1} v {:5.2} steer {:+.3} accel {:+.3} completion {:.1} of {:.0} m \
+                 hazards v {hv:.2} w {hw:.2} s {hs:.2} g {hg:.2}",
                 r.time, r.ego.pose.pos.x, r.ego.pose.pos.y, r.ego.speed, a.steer, a.accel,
                 r.progress.completion, r.progress.route_length
             );

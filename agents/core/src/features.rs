@@ -14,10 +14,17 @@
 //!
 //! # Pre-training objective
 //!
-//! L = MSE(tanh(h_a(f(s))), a_label) + `reward_weight` · MSE(h_r([f(s), a]), r̃), where
+//! ```text
+//! L = MSE(tanh(h_a(f(s))), a_label) + reward_weight · MSE(h_r([f(s), a]), r̃)
+//!     + hazard_weight · MSE(σ(h_z(f(s))), z(s))
+//! ```
+//!
+//! where
 //! a_label is the expert's noise-free action, r̃ the reward standardised by its dataset mean
-//! and std (fitted on a seeded sample of transitions), and h_a, h_r small MLP heads that are
-//! thrown away afterwards.
+//! and std (fitted on a seeded sample of transitions), z(s) the route hazards of the state's
+//! own BEV ([`sim::bev::route_hazards`]: how close the nearest vehicle, walker, red or yellow
+//! stop line and green stop line on the drawn route ahead are), and h_a, h_r, h_z small MLP
+//! heads that are thrown away afterwards.
 //!
 //! Why: behaviour cloning of the label makes the feature keep exactly what drives the expert
 //! (route geometry, lights, signs, the vehicles and walkers ahead, speed), and it is the
@@ -27,7 +34,14 @@
 //! on speed against the target speed, lateral offset and hazards, which the feature must then
 //! encode. Pixel reconstruction was rejected (the BEV is mostly static layout, and an image
 //! decoder costs more than the encoder); contrastive objectives need augmentations that a
-//! metric ego-centric raster does not have. The bias this gives (the features favour
+//! metric ego-centric raster does not have.
+//!
+//! The hazard term is self-supervised (z is read back from the input, nothing privileged), and
+//! it is there because the action term alone left the stop decision weak: a stop line is two
+//! pixels at 64 px whose value (80 / 170 / 255) is all that tells green from red, it decides
+//! the action in a few per cent of the frames, and a planner cloned on features trained
+//! without z braked at red lights with a fraction of the expert's force (the average of a stop
+//! and a go). The bias this gives (the features favour
 //! imitation) is shared by every planner, as the paper's "same state input for all" asks.
 
 use std::path::Path;
@@ -35,6 +49,7 @@ use std::path::Path;
 use anyhow::Context;
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarMap;
+use sim::bev::{route_hazards, HAZARD_KINDS};
 
 use crate::algorithm::{Metrics, ProgressFn};
 use crate::data::{BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind};
@@ -195,6 +210,9 @@ pub struct PretrainConfig {
     pub reward_weight: f64,
     /// Weights of the steer and accel squared errors of the action term (default: [1, 1]).
     pub action_weights: Vec<f64>,
+    /// Weight of the route-hazard term (default: 1.0; 0 leaves it out): the squared error of a
+    /// sigmoid head predicting [`sim::bev::route_hazards`] of the state's BEV.
+    pub hazard_weight: f64,
     /// Transitions sampled to fit the reward's mean and std (default: 2048).
     pub reward_fit_samples: usize,
     /// Metrics are averaged and reported every this many steps (default: 200).
@@ -211,6 +229,7 @@ impl Default for PretrainConfig {
             head_hidden: 256,
             reward_weight: 1.0,
             action_weights: vec![1.0, 1.0],
+            hazard_weight: 1.0,
             reward_fit_samples: 2048,
             log_every: 200,
         }
@@ -222,12 +241,29 @@ struct Pretrainer {
     featuriser: Featuriser,
     action_head: Mlp,
     reward_head: Mlp,
+    hazard_head: Mlp,
     heads: VarMap,
     adam: Adam,
     reward_mean: f32,
     reward_std: f32,
     reward_weight: f64,
     action_weights: Vec<f64>,
+    hazard_weight: f64,
+}
+
+impl Pretrainer {
+    /// The route-hazard targets of the batch's BEVs, (n, [`HAZARD_KINDS`]).
+    fn hazard_targets(&self, b: &crate::data::TransitionBatch) -> Result<Tensor> {
+        let config = sim::bev::BevConfig::new(self.featuriser.config().size);
+        let per = sim::bev::CHANNELS * config.pixels();
+        let z: Vec<f32> = b
+            .obs
+            .bev
+            .chunks_exact(per)
+            .flat_map(|bev| route_hazards(bev, config))
+            .collect();
+        Tensor::from_vec(z, (b.len, HAZARD_KINDS), &Device::Cpu)
+    }
 }
 
 impl Learner for Pretrainer {
@@ -247,9 +283,16 @@ impl Learner for Pretrainer {
         let r = ((b.rewards_tensor(&dev)? - self.reward_mean as f64)? / self.reward_std as f64)?;
         let r_pred = self.reward_head.forward(&Tensor::cat(&[&f, &a], 1)?)?;
         let rw = crate::dist::mse(&r_pred, &r)?;
-        let loss = (&bc + (&rw * self.reward_weight)?)?;
-        self.adam.backward_step(&loss, None)?;
+        let mut loss = (&bc + (&rw * self.reward_weight)?)?;
         let mut m = Metrics::new();
+        if self.hazard_weight > 0.0 {
+            let z = self.hazard_targets(b)?;
+            let z_pred = candle_nn::ops::sigmoid(&self.hazard_head.forward(&f)?)?;
+            let hz = crate::dist::mse(&z_pred, &z)?;
+            m.insert("hazard_mse".into(), hz.to_scalar::<f32>()? as f64);
+            loss = (loss + (&hz * self.hazard_weight)?)?;
+        }
+        self.adam.backward_step(&loss, None)?;
         m.insert("bc_mse".into(), bc_mse);
         m.insert("bc_mse_steer".into(), per_dim[0] as f64);
         m.insert("bc_mse_accel".into(), per_dim[1] as f64);
@@ -288,6 +331,17 @@ pub fn pretrain_featuriser(
         "pretrain action_weights: {} values, one per action dimension (steer, accel) is needed",
         config.action_weights.len()
     );
+    if config.hazard_weight > 0.0 {
+        anyhow::ensure!(
+            matches!(data.spec().state, StateKind::Bev { channels, size }
+                if channels == sim::bev::CHANNELS && size >= 16),
+            "pretrain hazard_weight = {}: the route-hazard targets read the simulator's \
+             {}-channel BEV, this source serves {:?} (set hazard_weight = 0)",
+            config.hazard_weight,
+            sim::bev::CHANNELS,
+            data.spec().state
+        );
+    }
     let featuriser = Featuriser::for_source(&config.encoder, data, derive_seed(seed, 0))?;
     let heads = VarMap::new();
     let pb = ParamBuilder::new(&heads, agent_rng(derive_seed(seed, 1)), &Device::Cpu);
@@ -295,6 +349,7 @@ pub fn pretrain_featuriser(
     let h = config.head_hidden;
     let action_head = Mlp::new(&pb.pp("action"), fdim, &[h], 2, Activation::Relu)?;
     let reward_head = Mlp::new(&pb.pp("reward"), fdim + 2, &[h], 1, Activation::Relu)?;
+    let hazard_head = Mlp::new(&pb.pp("hazard"), fdim, &[h], HAZARD_KINDS, Activation::Relu)?;
     let adam = Adam::over(
         &[featuriser.varmap(), &heads],
         AdamConfig {
@@ -309,12 +364,14 @@ pub fn pretrain_featuriser(
         featuriser,
         action_head,
         reward_head,
+        hazard_head,
         heads,
         adam,
         reward_mean: rn.mean[0],
         reward_std: rn.std[0],
         reward_weight: config.reward_weight,
         action_weights: config.action_weights.clone(),
+        hazard_weight: config.hazard_weight,
     };
     let (metrics, _) = fit(
         &mut learner,

@@ -280,6 +280,8 @@ pub fn cached_bev_features(
         steps: pretrain_steps,
         head_hidden: 32,
         reward_fit_samples: 256,
+        // The task's 3-channel raster is not the simulator's BEV.
+        hazard_weight: 0.0,
         ..Default::default()
     };
     let (f, _) = crate::pretrain_featuriser(&raw, &cfg, seed, &mut |_| {})?;

@@ -40,6 +40,7 @@
 //! at positions −16, −11, −6 and −1 are re-projected with the *current* ego pose, and early in
 //! an episode the oldest snapshot stands in for the missing ones.
 
+pub mod hazards;
 pub mod history;
 pub mod measure;
 pub mod render;
@@ -49,6 +50,7 @@ pub mod statics;
 #[cfg(test)]
 mod tests;
 
+pub use hazards::{route_hazards, HAZARD_KINDS, HAZARD_NAMES};
 pub use history::{ActorBox, History, LightMark, Snapshot, HISTORY_DEPTH, HISTORY_INDICES};
 pub use measure::{gear_for_speed, Measurements, GEAR_UPSHIFT_SPEEDS};
 pub use render::{route_ahead, BevRenderer, ROUTE_AHEAD, ROUTE_THICKNESS, STOP_LINE_THICKNESS};

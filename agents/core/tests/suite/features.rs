@@ -16,6 +16,7 @@ fn pretraining_learns_and_the_cache_follows_the_source() {
         head_hidden: 32,
         reward_fit_samples: 256,
         log_every: 30,
+        hazard_weight: 0.0,
         ..Default::default()
     };
     let mut curve = Vec::new();
@@ -107,4 +108,75 @@ fn measurement_inputs_select_what_the_encoder_reads() {
         .err()
         .expect("entry 2 of a 2-entry vector");
     assert!(err.to_string().contains("entry 2"), "{err}");
+}
+
+/// A dataset of simulator-shaped 16 px BEVs: the route straight ahead, and in half of the
+/// states a red stop line on it at a random distance (actions and rewards are noise).
+fn stop_line_dataset(episodes: usize, steps: usize) -> agent_core::InMemoryDataset {
+    use agent_core::{DataSpec, Episode};
+    use rand::Rng;
+    use sim::bev::{channel, value, BevConfig, CHANNELS};
+    let config = BevConfig::new(16);
+    let (n, px) = (config.size, config.pixels());
+    let mut rng = agent_core::agent_rng(5);
+    let eps = (0..episodes)
+        .map(|_| {
+            let mut ep = Episode::default();
+            for t in 0..=steps {
+                let mut bev = vec![0u8; CHANNELS * px];
+                for y in 0..n {
+                    bev[channel::ROUTE * px + y * n + n / 2] = value::ON;
+                }
+                if rng.random::<bool>() {
+                    let y = rng.random_range(0..n / 2);
+                    bev[(channel::LIGHTS + 3) * px + y * n + n / 2] = value::RED;
+                }
+                ep.obs.bev.extend(bev);
+                ep.obs.measurements.push(rng.random());
+                if t < steps {
+                    ep.actions.extend([rng.random::<f32>() - 0.5, 0.0]);
+                    ep.rewards.push(rng.random());
+                }
+            }
+            ep.timeout = true;
+            ep
+        })
+        .collect();
+    let spec = DataSpec {
+        state: StateKind::Bev {
+            channels: CHANNELS,
+            size: n,
+        },
+        measurement_dim: 1,
+    };
+    agent_core::InMemoryDataset::new(spec, eps)
+}
+
+#[test]
+fn pretraining_learns_the_route_hazards_and_refuses_them_on_a_foreign_raster() {
+    let raw = stop_line_dataset(3, 60);
+    let cfg = PretrainConfig {
+        encoder: agent_core::EncoderConfig {
+            channels: sim::bev::CHANNELS,
+            measurement_dim: 1,
+            ..tiny_encoder()
+        },
+        steps: 300,
+        lr: 1e-3,
+        head_hidden: 32,
+        reward_fit_samples: 128,
+        log_every: 30,
+        ..Default::default()
+    };
+    let mut curve = Vec::new();
+    pretrain_featuriser(&raw, &cfg, 1, &mut |p| curve.push(p.metrics["hazard_mse"])).unwrap();
+    // A half-present target at a random distance has a variance near 0.2.
+    assert!(curve[0] > 0.05, "{curve:?}");
+    assert!(curve.last().unwrap() < &(0.3 * curve[0]), "{curve:?}");
+
+    let foreign = bev_task().dataset(3, 2, 10);
+    let Err(err) = pretrain_featuriser(&foreign, &cfg, 1, &mut |_| {}) else {
+        panic!("a 3-channel raster was accepted for the hazard targets");
+    };
+    assert!(err.to_string().contains("hazard_weight"), "{err}");
 }
