@@ -601,6 +601,9 @@ const ENCODER_SEED: u64 = 7;
 /// Runs the pipeline; returns the rows written.
 pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
     let t_start = Instant::now();
+    // Taken before anything is written: the results folder may be tracked, and the rows
+    // written into it would otherwise mark the revision they came from as dirty.
+    let revision = git_revision();
     let preset = &opts.preset;
     let agents = selected_agents(opts.agents.as_deref())?;
     let jobs = job_list(preset, &agents);
@@ -855,7 +858,14 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         routes: (routes[0].len(), routes[1].len()),
         preset: preset.to_toml(),
     };
-    write_results(&opts.out, preset, &rows, &info, opts.shard.is_none())?;
+    write_results(
+        &opts.out,
+        preset,
+        &rows,
+        &info,
+        &revision,
+        opts.shard.is_none(),
+    )?;
     bars.log(format!(
         "wrote {} ({} rows) in {:.1} s; computed {} chunk(s), {} training run(s), {} evaluation job(s)",
         opts.out.display(),
@@ -982,6 +992,7 @@ fn write_results(
     preset: &Preset,
     rows: &[EpisodeRow],
     info: &PartInfo,
+    revision: &str,
     tables: bool,
 ) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
@@ -992,7 +1003,7 @@ fn write_results(
     cache::write_atomic(&out.join("config.toml"), preset.to_toml().as_bytes())?;
     cache::write_atomic(
         &out.join("revision.txt"),
-        format!("{}\n", git_revision()).as_bytes(),
+        format!("{revision}\n").as_bytes(),
     )?;
     cache::write_atomic(
         &out.join("part.json"),
@@ -1011,6 +1022,7 @@ fn write_results(
 /// on a duplicate or a missing row), and writes the full results to `out`.
 pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
     anyhow::ensure!(!parts.is_empty(), "merge: give at least one folder");
+    let revision = git_revision();
     let mut info: Option<PartInfo> = None;
     let mut rows: Vec<EpisodeRow> = Vec::new();
     for dir in parts {
@@ -1084,7 +1096,7 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
         shard: None,
         ..info
     };
-    write_results(out, &preset, &rows, &merged, true)?;
+    write_results(out, &preset, &rows, &merged, &revision, true)?;
     Ok(rows)
 }
 
