@@ -41,7 +41,12 @@
 //! pixels at 64 px whose value (80 / 170 / 255) is all that tells green from red, it decides
 //! the action in a few per cent of the frames, and a planner cloned on features trained
 //! without z braked at red lights with a fraction of the expert's force (the average of a stop
-//! and a go). The bias this gives (the features favour
+//! and a go). With z, BC's red-light runs in the training town fell from 45 to 22 over 72
+//! episodes and its driving score rose from 55.0 to 60.4 (three training seeds), but only with
+//! twice the steps: at the old 10,000 the two terms shared too few updates, the action error
+//! rose and BC stood at green lights (measurements in `benchmark/presets/default.toml`).
+//!
+//! The bias this gives (the features favour
 //! imitation) is shared by every planner, as the paper's "same state input for all" asks.
 
 use std::path::Path;
