@@ -49,10 +49,7 @@ pub fn route_hazards(bev: &[u8], config: BevConfig) -> [f32; HAZARD_KINDS] {
     let n = config.size;
     let px = config.pixels();
     assert_eq!(bev.len(), CHANNELS * px, "a BEV of {n} px");
-    let ppm = config.px_per_m();
-    // Forward distance of the centre of row `y` [m].
-    let forward = |y: usize| (n as f32 - config.bottom_px() - (y as f32 + 0.5)) / ppm;
-    let far = forward(0);
+    let far = config.row_forward(0);
     let route = &bev[channel::ROUTE * px..(channel::ROUTE + 1) * px];
     let mut out = [0.0; HAZARD_KINDS];
     for (k, &c) in KIND_CHANNELS.iter().enumerate() {
@@ -60,7 +57,7 @@ pub fn route_hazards(bev: &[u8], config: BevConfig) -> [f32; HAZARD_KINDS] {
         // Rows from the ego's front outwards (row 0 is the far edge).
         let hit = (0..n)
             .rev()
-            .filter(|&y| forward(y) >= HAZARD_FROM_M)
+            .filter(|&y| config.row_forward(y) >= HAZARD_FROM_M)
             .find(|&y| {
                 let row = y * n..(y + 1) * n;
                 route[row.clone()]
@@ -69,7 +66,8 @@ pub fn route_hazards(bev: &[u8], config: BevConfig) -> [f32; HAZARD_KINDS] {
                     .any(|(&r, &v)| r > 0 && is_hazard(k, v))
             });
         if let Some(y) = hit {
-            out[k] = (1.0 - (forward(y) - HAZARD_FROM_M) / (far - HAZARD_FROM_M)).clamp(0.0, 1.0);
+            out[k] = (1.0 - (config.row_forward(y) - HAZARD_FROM_M) / (far - HAZARD_FROM_M))
+                .clamp(0.0, 1.0);
         }
     }
     out
@@ -147,7 +145,7 @@ mod tests {
         mark(&mut bev, config, channel::VEHICLES, (5.0, 0.0), value::ON);
         let h = route_hazards(&bev, config);
         assert_eq!(h[0], 0.0);
-        let far = (config.size as f32 - config.bottom_px() - 0.5) / config.px_per_m();
+        let far = config.row_forward(0);
         let expect = |f: f32| 1.0 - (f - HAZARD_FROM_M) / (far - HAZARD_FROM_M);
         // One pixel is 0.6 m deep at 64 px: within half a pixel of the marked distance.
         let tol = 0.5 / config.px_per_m() / (far - HAZARD_FROM_M);

@@ -145,6 +145,12 @@ impl BevConfig {
         (n / 2.0 + right * s, n - self.bottom_px() - forward * s)
     }
 
+    /// How far ahead of the ego the centre of pixel row `row` lies [m] (negative behind it):
+    /// the inverse of [`BevConfig::ego_to_pixel`]'s row.
+    pub fn row_forward(&self, row: usize) -> f32 {
+        (self.size as f32 - self.bottom_px() - (row as f32 + 0.5)) / self.px_per_m()
+    }
+
     /// The pixel (column, row) that contains the point `forward` / `right` metres from the
     /// ego, if it is inside the view.
     pub fn pixel_of(&self, forward: f32, right: f32) -> Option<(usize, usize)> {

@@ -239,7 +239,7 @@ impl StaticLayers {
         // Pixel (col j, row i) has its centre at r = (j + ½ − n/2)/s right, f = (n − bottom −
         // i − ½)/s forward; its bilinear cell pair starts at floor(g − ½).
         let r0 = (0.5 - n as f32 / 2.0) / s;
-        let f0 = (n as f32 - cfg.bottom_px() - 0.5) / s;
+        let f0 = cfg.row_forward(0);
         let g0 = (ego.pos + fwd * f0 + right * r0 - self.origin) * self.res
             - Vec2::splat(0.5 - FLOOR_BIAS);
         let dc = right * (self.res / s);
