@@ -3,7 +3,8 @@
 //! Every cached result (a dataset chunk, a trained policy, an evaluation job) is a function of
 //! its inputs *and of the code that made it*. Rather than trusting people to bump a version
 //! constant, the build digests the sources that can change a result — `sim`, `maps`, every
-//! crate under `agents/`, this crate's `src/` and the lock file — into `CODE_VERSION`. Any
+//! crate under `agents/`, the patched dependencies in `vendor/`, this crate's `src/` and the
+//! lock file — into `CODE_VERSION`. Any
 //! edit there (a comment included: over-invalidation is safe, staleness is not) gives new
 //! cache keys, so a result from older code is never reused. Tests, examples and docs are
 //! left out: they cannot change a result.
@@ -62,6 +63,8 @@ fn main() {
         root.join("sim"),
         root.join("maps"),
         root.join("agents"),
+        // Patched dependencies (the matmul blocking that fixes training's bits).
+        root.join("vendor"),
         manifest.join("src"),
         manifest.join("Cargo.toml"),
         root.join("Cargo.lock"),
@@ -87,7 +90,9 @@ fn main() {
             p.starts_with(root.join("sim"))
                 || p.starts_with(root.join("maps"))
                 || data_src.contains(p)
-                || !p.starts_with(&src) && !p.starts_with(root.join("agents"))
+                || !p.starts_with(&src)
+                    && !p.starts_with(root.join("agents"))
+                    && !p.starts_with(root.join("vendor"))
         })
         .cloned()
         .collect();

@@ -287,6 +287,9 @@ fn run_leaderboard(a: &RunArgs) -> Result<()> {
             None => base,
         }
     });
+    if let Err(why) = agent_core::numerics::check() {
+        eprintln!("warning: {why}");
+    }
     let opts = leaderboard::Options {
         preset,
         out,

@@ -16,6 +16,7 @@ pub mod physics;
 pub mod reward;
 pub mod rng;
 pub mod score;
+pub mod skip;
 pub mod traffic;
 pub mod walkers;
 pub mod weather;

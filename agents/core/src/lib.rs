@@ -15,15 +15,17 @@
 //!   weight digests;
 //! - [`rng`]: the seeded generator and noise tensors (candle's CPU generator cannot be seeded);
 //! - [`checkpoint`]: safetensors + config JSON;
+//! - [`numerics`]: why every matmul gives the same bits on every x86-64 AVX2+FMA machine
+//!   (the patched reduction blocking), and the check of this machine's class;
 //! - [`features`]: the planners' state input (own encoder end to end, or the `default`
 //!   preset's pre-trained frozen encoder and its cached features);
 //! - [`train`]: the shared [`Learner`] loop; [`policy`]: [`FlatPolicy`] (encoder → head);
 //!   [`flat`]: [`FlatAlgorithm`], the `Algorithm` plumbing of every flat planner;
 //! - [`testing`]: small synthetic datasets with a learnable signal, for agents' tests.
 //!
-//! Determinism contract: the same seed and the same data give bit-identical weights (tested).
-//! The thread-count finding is in the `thread_determinism` test's docs and in the README of
-//! this crate's module [`encoder`].
+//! Determinism contract: the same seed and the same data give bit-identical weights, whatever
+//! the thread count and the CPU's cache sizes, on every x86-64 machine with AVX2 + FMA (tested;
+//! see [`numerics`]).
 #![warn(missing_docs)]
 
 pub mod algorithm;
@@ -35,6 +37,7 @@ pub mod features;
 pub mod flat;
 pub mod fused;
 pub mod nn;
+pub mod numerics;
 pub mod obs;
 pub mod optim;
 pub mod policy;

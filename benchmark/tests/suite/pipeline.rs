@@ -128,7 +128,7 @@ fn killed_runs_resume_to_the_same_rows() {
             String::from_utf8_lossy(&o.stderr)
         );
     } else {
-        eprintln!("no agent registered: the kill-during-training case is skipped");
+        sim::skip::skip("the kill-during-training case", "no agent is registered");
     }
     // Killed after the first, then the second, evaluation job.
     let o = smoke(&cache, &out, &[], Some("eval:1"));

@@ -189,7 +189,10 @@ fn carla_dir() -> Option<PathBuf> {
         .chain(manifest.ancestors().map(|a| a.join("shared/maps/carla")))
         .find(|d| d.is_dir());
     if found.is_none() {
-        eprintln!("skipping: ../shared/maps/carla not found");
+        sim::skip::skip(
+            "the CARLA town tests",
+            "../shared/maps/carla was not found next to the project",
+        );
     }
     found
 }
