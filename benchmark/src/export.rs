@@ -141,7 +141,7 @@ pub fn export(
     size: usize,
     out: &Path,
     cache: &Cache,
-    progress: bool,
+    progress: crate::progress::ProgressMode,
 ) -> Result<Vec<Exported>> {
     anyhow::ensure!(
         size == 64 || size == 192,

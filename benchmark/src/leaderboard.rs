@@ -32,7 +32,6 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use sim::dataset::Dataset;
 use sim::map::LaneGraph;
@@ -44,6 +43,7 @@ use crate::collect::{self, ChunkConfig};
 use crate::datasource::DatasetSource;
 use crate::eval::{self, EpisodeRow, EvalConfig};
 use crate::preset::{EvalTown, Preset, Role, StateInputKind};
+use crate::progress::{Bars, ProgressMode};
 use crate::tables::{self, TableSpec};
 use agent_core::{pretrain_featuriser, BatchSource, CachedFeatures, Featuriser, PretrainConfig};
 
@@ -186,8 +186,8 @@ pub struct Options {
     pub shard: Option<Shard>,
     /// The kill hook (the binary sets it from `BENCHMARK_KILL_AT`).
     pub kill_at: Option<KillAt>,
-    /// Draw progress bars.
-    pub progress: bool,
+    /// How the stages show their progress.
+    pub progress: ProgressMode,
     /// Only these registered agents (`None`: all of them).
     pub agents: Option<Vec<String>>,
 }
@@ -244,52 +244,6 @@ impl Killer {
                 );
                 std::process::exit(137);
             }
-        }
-    }
-}
-
-/// Progress display: an overall bar over all units and one bar for the current stage.
-struct Bars {
-    multi: MultiProgress,
-    overall: ProgressBar,
-}
-
-impl Bars {
-    fn new(enabled: bool, units: u64) -> Self {
-        let multi = MultiProgress::with_draw_target(if enabled {
-            ProgressDrawTarget::stderr()
-        } else {
-            ProgressDrawTarget::hidden()
-        });
-        let overall = multi.add(ProgressBar::new(units));
-        overall.set_style(
-            ProgressStyle::with_template(
-                "overall [{bar:30}] {pos}/{len} units, {elapsed} (eta {eta})",
-            )
-            .expect("a valid template")
-            .progress_chars("=> "),
-        );
-        Self { multi, overall }
-    }
-
-    fn stage(&self, msg: String, len: u64, unit: &str) -> ProgressBar {
-        let b = self.multi.add(ProgressBar::new(len));
-        b.set_style(
-            ProgressStyle::with_template(&format!(
-                "{{msg}} [{{bar:30}}] {{pos}}/{{len}} {unit} ({{per_sec}}, eta {{eta}})"
-            ))
-            .expect("a valid template")
-            .progress_chars("=> "),
-        );
-        b.set_message(msg);
-        b
-    }
-
-    fn log(&self, line: String) {
-        if self.multi.is_hidden() {
-            eprintln!("{line}");
-        } else {
-            self.multi.println(line).ok();
         }
     }
 }
@@ -366,14 +320,14 @@ fn collect_all(
             chunks.push(ds);
             keys.push(key);
             j += 1;
-            bars.overall.inc(1);
+            bars.overall().inc(1);
             if j >= collect::min_chunks(data, town) {
                 let mut cut = chunks.clone();
                 if collect::cut_to_amount(town, &mut cut) {
                     chunks = cut;
                     break;
                 }
-                bars.overall.inc_length(1);
+                bars.overall().inc_length(1);
             }
         }
         keys.truncate(chunks.len());
@@ -422,7 +376,7 @@ pub fn collect_data(
     preset: &Preset,
     cache: &Cache,
     kill_at: Option<KillAt>,
-    progress: bool,
+    progress: ProgressMode,
 ) -> Result<Vec<TownData>> {
     let mut killer = Killer {
         at: kill_at,
@@ -723,7 +677,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
             ));
             killer.finished(Stage::Train);
         }
-        bars.overall.inc(1);
+        bars.overall().inc(1);
         trained.push(((agent.clone(), *s), dir, key));
     }
     drop(source);
@@ -847,10 +801,10 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
             killer.finished(Stage::Eval);
             rows
         };
-        bars.overall.inc(1);
+        bars.overall().inc(1);
         rows.extend(job_rows);
     }
-    bars.overall.finish_and_clear();
+    bars.overall().finish_and_clear();
     sort_rows(&mut rows, &jobs, preset);
     let info = PartInfo {
         shard: opts.shard,

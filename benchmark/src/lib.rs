@@ -6,7 +6,7 @@
 //! pipeline's modules, one job each: [`preset`] (the run's TOML), [`collect`] (expert data),
 //! [`datasource`] (batches for training), [`export`] (arrays for Python), [`agents`] (the
 //! registry), [`cache`] (keys, atomic writes), [`leaderboard`] (the stages, shards, merge),
-//! [`tables`] (the paper's tables from rows).
+//! [`tables`] (the paper's tables from rows), [`progress`] (bars on a terminal, lines in a log).
 
 pub mod agents;
 pub mod cache;
@@ -20,6 +20,7 @@ pub mod perf;
 pub mod perf_train;
 pub mod policies;
 pub mod preset;
+pub mod progress;
 pub mod render;
 pub mod source;
 pub mod tables;

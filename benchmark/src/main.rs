@@ -6,6 +6,7 @@ use anyhow::{Context, Result};
 use benchmark::cache::Cache;
 use benchmark::leaderboard::{self, KillAt, Shard};
 use benchmark::preset::Preset;
+use benchmark::progress::{Bars, ProgressMode};
 use benchmark::{eval, export, mapdraw, perf, perf_train, policies, render, source};
 use clap::{Parser, Subcommand};
 use sim::map::town::EMBEDDED_TOWNS;
@@ -65,9 +66,8 @@ impl RunArgs {
     fn cache(&self) -> Cache {
         Cache::new(&self.cache_dir, !self.no_cache)
     }
-    fn progress(&self) -> bool {
-        use std::io::IsTerminal;
-        !self.quiet && std::io::stderr().is_terminal()
+    fn progress(&self) -> ProgressMode {
+        ProgressMode::detect(self.quiet)
     }
 }
 
@@ -524,8 +524,6 @@ fn towns() -> Result<()> {
 }
 
 fn run_eval(a: EvalArgs) -> Result<()> {
-    use std::io::IsTerminal;
-
     policies::policy_factory(&a.policy)?;
     anyhow::ensure!(a.seeds >= 1, "--seeds must be at least 1");
     anyhow::ensure!(a.threads != Some(0), "--threads must be at least 1");
@@ -564,20 +562,13 @@ fn run_eval(a: EvalArgs) -> Result<()> {
         eval::town_routes(&t, a.routes)?
     };
     let n = eval::grid(&cfg, routes.len()).len() as u64;
-    let bar = if a.json || !std::io::stderr().is_terminal() {
-        indicatif::ProgressBar::hidden()
+    let mode = if a.json {
+        ProgressMode::Off
     } else {
-        let b = indicatif::ProgressBar::new(n);
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{msg} [{bar:40}] {pos}/{len} episodes, {elapsed} (eta {eta})",
-            )
-            .expect("a valid template")
-            .progress_chars("=> "),
-        );
-        b.set_message(format!("{} in {}", cfg.policy, cfg.town));
-        b
+        ProgressMode::detect(false)
     };
+    let bars = Bars::new(mode, 1);
+    let bar = bars.stage(format!("{} in {}", cfg.policy, cfg.town), n, "episodes");
     let rows = eval::run_grid(source::shared_graph(&t), &routes, &cfg, a.threads, &bar)?;
     bar.finish_and_clear();
     if let Some(path) = &a.out {

@@ -20,8 +20,10 @@
 //!   and gets other bits ([`check`] says so);
 //! - **threads**: gemm splits the output, never K, across threads, and the project's own
 //!   parallel loops write disjoint rows, so 1, 2 or 3 threads give the same bits (tested);
-//! - **candle's elementwise kernels** are plain loops compiled for the baseline target (no
-//!   run-time SIMD dispatch for f32 outside the quantised kernels this project does not use);
+//! - **candle's CPU kernels**: elementwise ops are plain loops compiled for the baseline target;
+//!   its f32 dot products and row sums (softmax, convolutions) pick an AVX2 version at run time
+//!   when the CPU has AVX2 and have no AVX-512 version, so every machine of the class runs the
+//!   same code;
 //! - **libm** (`exp`, `tanh`, `ln` through glibc): glibc picks its FMA variants on every such CPU.
 //!
 //! On aarch64 the NEON kernels and glibc's aarch64 routines round differently: results are
