@@ -5,6 +5,7 @@
 //! `cargo test --release -p sim --test suite determinism`.
 
 mod bev;
+mod criteria;
 mod dataset;
 mod determinism;
 mod env;
