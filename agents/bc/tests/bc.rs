@@ -58,3 +58,20 @@ fn action_weights_need_one_value_per_action_dimension() {
         .to_string();
     assert!(err.contains("action_weights: 1 values"), "{err}");
 }
+
+/// On mostly poor data (30 % good actions, 70 % their mirror image) BC learns the behaviour's
+/// mean, as imitation must: its error stays near the best imitator's. The reward-driven agents
+/// run the same check and must beat this by a wide margin.
+#[test]
+fn on_mostly_poor_data_bc_imitates_the_mean_behaviour() {
+    let (r, imitation) = agent_core::testing::reward_check(&make, 1500).unwrap();
+    eprintln!(
+        "BC error {} against the imitator's {imitation}",
+        r.error_after
+    );
+    assert!(
+        (0.7 * imitation..1.3 * imitation).contains(&r.error_after),
+        "BC error {} against the imitator's {imitation} ({r:?})",
+        r.error_after
+    );
+}

@@ -4,7 +4,8 @@
 //! Each state has a hidden target action a*(s) that the state determines; the recorded action
 //! is a* plus N(0, 0.3²) noise, clipped to [−1, 1], and the reward is 1 − ‖a − a*‖², so
 //! imitation and offline RL both recover a*. Episodes end in a timeout except every third,
-//! which ends terminal.
+//! which ends terminal. [`Task::biased_dataset`] records mostly poor actions instead, so that
+//! only an algorithm that reads the rewards recovers a* ([`reward_check`]).
 //!
 //! - **BEV** ([`bev_task`]): 3×16×16 rasters; channel 0 holds a bright vertical bar at column
 //!   x, channels 1–2 sparse noise; measurements (speed v ∈ [0, 1], noise).
@@ -119,6 +120,48 @@ impl Task {
 
     /// `episodes` episodes of `steps` steps from `seed`.
     pub fn dataset(&self, seed: u64, episodes: usize, steps: usize) -> InMemoryDataset {
+        self.episodes(seed, episodes, steps, |rng, target| {
+            target.map(|x| (x + 0.3 * standard_normal(rng)).clamp(-1.0, 1.0))
+        })
+    }
+
+    /// `episodes` episodes of `steps` steps from `seed` whose behaviour is mostly poor: a
+    /// share `good_share` of the actions is a* + N(0, 0.1²), the rest −a* + N(0, 0.1²), with the
+    /// same reward 1 − ‖a − a*‖², which says which is which. Imitation learns the behaviour's
+    /// mean (2·good_share − 1)·a* (see [`Task::imitation_error`]); an algorithm that uses the
+    /// rewards must do better.
+    pub fn biased_dataset(
+        &self,
+        seed: u64,
+        episodes: usize,
+        steps: usize,
+        good_share: f32,
+    ) -> InMemoryDataset {
+        self.episodes(seed, episodes, steps, |rng, target| {
+            let sign = if rng.random::<f32>() < good_share {
+                1.0
+            } else {
+                -1.0
+            };
+            target.map(|x| (sign * x + 0.1 * standard_normal(rng)).clamp(-1.0, 1.0))
+        })
+    }
+
+    /// The error (MSE to a*) of the best imitator of [`Task::biased_dataset`], the behaviour's
+    /// mean (2g − 1)·a*: 4(1 − g)² times the mean square of a* (`target_mean_square`, as
+    /// [`LearnCheck`] reports it), up to the clipping at ±1.
+    pub fn imitation_error(good_share: f32, target_mean_square: f64) -> f64 {
+        4.0 * (1.0 - good_share as f64).powi(2) * target_mean_square
+    }
+
+    /// Episodes whose actions are `act(rng, a*)`, with reward 1 − ‖a − a*‖².
+    fn episodes(
+        &self,
+        seed: u64,
+        episodes: usize,
+        steps: usize,
+        act: impl Fn(&mut AgentRng, [f32; 2]) -> [f32; 2],
+    ) -> InMemoryDataset {
         let mut rng = agent_rng(seed);
         let eps = (0..episodes)
             .map(|e| {
@@ -126,10 +169,7 @@ impl Task {
                 for t in 0..=steps {
                     let target = self.state(&mut rng, &mut ep.obs);
                     if t < steps {
-                        let a: Vec<f32> = target
-                            .iter()
-                            .map(|&x| (x + 0.3 * standard_normal(&mut rng)).clamp(-1.0, 1.0))
-                            .collect();
+                        let a = act(&mut rng, target);
                         let err: f32 = a.iter().zip(&target).map(|(a, b)| (a - b).powi(2)).sum();
                         ep.actions.extend(a);
                         ep.rewards.push(1.0 - err);
@@ -197,6 +237,8 @@ pub struct LearnCheck {
     pub last: crate::Metrics,
     /// The learner's weight digest at the end.
     pub digest: u64,
+    /// The mean square of a* over the probe states (the error of the zero policy).
+    pub target_mean_square: f64,
 }
 
 /// Trains a learner from `make` for `steps` updates of `batch` on `data` (seed `seed`) and
@@ -231,7 +273,24 @@ pub fn learn_check(
         first: history.first().map(|h| h.1.clone()).unwrap_or_default(),
         last: history.last().map(|h| h.1.clone()).unwrap_or_default(),
         digest: crate::learner_digest(learner.as_ref())?,
+        target_mean_square: targets.iter().map(|&t| (t as f64).powi(2)).sum::<f64>()
+            / targets.len().max(1) as f64,
     })
+}
+
+/// The share of good actions in [`reward_check`]'s data.
+pub const REWARD_CHECK_GOOD_SHARE: f32 = 0.3;
+
+/// The test that separates offline RL from imitation: `steps` updates of batch 64 on the
+/// feature task's [`Task::biased_dataset`] (30 % good actions, 70 % their mirror image, rewards
+/// that tell them apart). Returns the learn check and the error of the best imitator of those
+/// data ([`Task::imitation_error`]): BC must land near it, a reward-driven algorithm well below.
+pub fn reward_check(make: MakeLearner<'_>, steps: usize) -> anyhow::Result<(LearnCheck, f64)> {
+    let task = features_task(16);
+    let data = task.biased_dataset(11, 20, 50, REWARD_CHECK_GOOD_SHARE);
+    let r = learn_check(make, &task, &data, steps, 64, 3)?;
+    let imitation = Task::imitation_error(REWARD_CHECK_GOOD_SHARE, r.target_mean_square);
+    Ok((r, imitation))
 }
 
 /// Trains `alg` on `data`, saves the policy to a temporary directory, loads it back and

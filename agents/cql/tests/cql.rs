@@ -117,3 +117,33 @@ fn conservative_term_known_values() {
     .unwrap() as f64;
     assert!((got - 0.5 * (row0 + row1)).abs() < 1e-5, "{got}");
 }
+
+/// On mostly poor data (30 % good actions, 70 % their mirror image, rewards that tell them
+/// apart) imitation learns the behaviour's mean (BC's test lands there); CQL must use
+/// the rewards and end with under half of that error. Fails with the algorithm replaced by
+/// BC (checked with the weights or the critic term switched off).
+///
+/// The conservative weight is 1 here: CQL's penalty lifts Q by about cql_alpha·log of the
+/// behaviour density, so at the Gym default of 10 the 70 % mode (−a*) outweighs the reward gap
+/// of about 3 and the policy goes there (error 1.44, the mode's 4·E[a*²]): conservatism turns
+/// into imitation of the behaviour's mode, as CQL's analysis predicts for large α.
+#[test]
+fn on_mostly_poor_data_the_rewards_beat_imitation() {
+    let make = |d: &dyn BatchSource, seed: u64| -> anyhow::Result<Box<dyn Learner>> {
+        let cfg = CqlConfig {
+            cql_alpha: 1.0,
+            ..config()
+        };
+        Ok(Box::new(CqlLearner::new(&cfg, d, seed)?))
+    };
+    let (r, imitation) = agent_core::testing::reward_check(&make, 1500).unwrap();
+    eprintln!(
+        "CQL error {} against the imitator's {imitation}",
+        r.error_after
+    );
+    assert!(
+        r.error_after < imitation / 2.0,
+        "CQL error {} against the imitator's {imitation} ({r:?})",
+        r.error_after
+    );
+}

@@ -49,3 +49,21 @@ fn save_load_gives_identical_actions() {
 fn config_rejects_unknown_keys() {
     agent_core::testing::check_config_keys(agent_iql::algorithm, "lr = 3e-4\nbatch = 32").unwrap();
 }
+
+/// On mostly poor data (30 % good actions, 70 % their mirror image, rewards that tell them
+/// apart) imitation learns the behaviour's mean (BC's test lands there); IQL must use
+/// the rewards and end with under half of that error. Fails with the algorithm replaced by
+/// BC (checked with the weights or the critic term switched off).
+#[test]
+fn on_mostly_poor_data_the_rewards_beat_imitation() {
+    let (r, imitation) = agent_core::testing::reward_check(&make, 1500).unwrap();
+    eprintln!(
+        "IQL error {} against the imitator's {imitation}",
+        r.error_after
+    );
+    assert!(
+        r.error_after < imitation / 2.0,
+        "IQL error {} against the imitator's {imitation} ({r:?})",
+        r.error_after
+    );
+}

@@ -86,3 +86,33 @@ fn weights_and_normaliser_known_values() {
     let (_, p) = episode_returns(&[1.0, 2.0, 3.0], 0.5, true);
     assert_eq!(p, vec![0.0; 3]);
 }
+
+/// On mostly poor data (30 % good actions, 70 % their mirror image, rewards that tell them
+/// apart) imitation learns the behaviour's mean (BC's test lands there); MARWIL must use
+/// the rewards and end with under half of that error. Fails with the algorithm replaced by
+/// BC (checked with the weights or the critic term switched off).
+///
+/// The squared-advantage normaliser tracks its data here (ρ = 0.01 from c² = 1): at RLlib's
+/// defaults (ρ = 1e-8 from c² = 100) the weights are exp(β·Â/10), nearly flat for this task's
+/// advantages of about 3, and MARWIL stays BC (error 0.88 against the imitator's 0.68).
+#[test]
+fn on_mostly_poor_data_the_rewards_beat_imitation() {
+    let make = |d: &dyn BatchSource, seed: u64| -> anyhow::Result<Box<dyn Learner>> {
+        let cfg = MarwilConfig {
+            moving_average_rate: 0.01,
+            moving_average_start: 1.0,
+            ..config()
+        };
+        Ok(Box::new(MarwilLearner::new(&cfg, d, seed)?))
+    };
+    let (r, imitation) = agent_core::testing::reward_check(&make, 1500).unwrap();
+    eprintln!(
+        "MARWIL error {} against the imitator's {imitation}",
+        r.error_after
+    );
+    assert!(
+        r.error_after < imitation / 2.0,
+        "MARWIL error {} against the imitator's {imitation} ({r:?})",
+        r.error_after
+    );
+}
