@@ -125,6 +125,29 @@ pub fn one_hot_argmax(x: &Tensor) -> Result<Tensor> {
     .to_dtype(x.dtype())
 }
 
+/// The one-step TD target y = r + γ·(1 − terminal)·next_value of a batch (all (B,)): a
+/// terminal transition does not bootstrap, a timeout does (its next state is real; official
+/// IQL and CORL). Shared by every critic.
+pub fn td_target(
+    rewards: &[f32],
+    terminals: &[f32],
+    next_value: &Tensor,
+    gamma: f64,
+) -> Result<Tensor> {
+    let n = rewards.len();
+    if terminals.len() != n || next_value.elem_count() != n {
+        candle_core::bail!(
+            "td_target: {n} rewards, {} terminals and {} next values",
+            terminals.len(),
+            next_value.elem_count()
+        );
+    }
+    let dev = next_value.device();
+    let r = Tensor::from_vec(rewards.to_vec(), n, dev)?;
+    let mask = (Tensor::from_vec(terminals.to_vec(), n, dev)?.neg()? + 1.0)?;
+    r + (mask.mul(next_value)? * gamma)?
+}
+
 /// Mean squared error over all elements.
 pub fn mse(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
     (pred - target)?.sqr()?.mean_all()

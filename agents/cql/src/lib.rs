@@ -475,9 +475,7 @@ impl Learner for CqlLearner {
         if c.backup_entropy {
             target_q = (target_q - (next_logp.detach() * alpha)?)?;
         }
-        let r = Tensor::from_vec(b.rewards.clone(), n, &dev)?;
-        let mask = (Tensor::from_vec(b.terminals.clone(), n, &dev)?.neg()? + 1.0)?;
-        let y = (r + (mask.mul(&target_q)? * c.gamma)?)?;
+        let y = agent_core::dist::td_target(&b.rewards, &b.terminals, &target_q, c.gamma)?;
         let (q1, q2) = self.critic.both(&f, &a_data)?;
         let td1 = agent_core::dist::mse(&q1, &y)?;
         let td2 = agent_core::dist::mse(&q2, &y)?;

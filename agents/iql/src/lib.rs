@@ -275,9 +275,7 @@ impl Learner for IqlLearner {
 
         // Critic: TD to r + γ(1 − d)·V(s′) with the pre-update V.
         let next_v = self.value.forward(&f_next)?.squeeze(1)?.detach();
-        let r = Tensor::from_vec(b.rewards.clone(), n, &dev)?;
-        let mask = (Tensor::from_vec(b.terminals.clone(), n, &dev)?.neg()? + 1.0)?;
-        let y = (r + (mask.mul(&next_v)? * c.gamma)?)?;
+        let y = agent_core::dist::td_target(&b.rewards, &b.terminals, &next_v, c.gamma)?;
         let (q1, q2) = self.critic.both(&f, &a)?;
         let q_loss = ((agent_core::dist::mse(&q1, &y)? + agent_core::dist::mse(&q2, &y)?)? * 0.5)?;
 

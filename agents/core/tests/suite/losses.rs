@@ -286,3 +286,15 @@ fn cosine_decay_lr_known_values() {
         "stays at 0 past the end"
     );
 }
+
+/// y = r + γ(1 − terminal)·V(s′): the terminal transition takes its reward only, the timeout
+/// and the mid-episode ones bootstrap; mismatched lengths are an error.
+#[test]
+fn td_target_bootstraps_timeouts_but_not_terminals() {
+    let next_v = t(&[10.0, 20.0, 30.0]);
+    // Mid-episode, terminal, timeout (a timeout's terminal flag is 0).
+    let y = td_target(&[1.0, 2.0, 3.0], &[0.0, 1.0, 0.0], &next_v, 0.5).unwrap();
+    assert_eq!(y.to_vec1::<f32>().unwrap(), [6.0, 2.0, 18.0]);
+    let err = td_target(&[1.0, 2.0], &[0.0, 1.0, 0.0], &next_v, 0.5).unwrap_err();
+    assert!(err.to_string().contains("2 rewards"), "{err}");
+}
