@@ -49,6 +49,8 @@ fn pretraining_learns_and_the_cache_follows_the_source() {
         .unwrap()
         .to_vec1::<f32>()
         .unwrap();
+    assert_eq!(c.next_obs.features.len(), fresh.len());
+    assert!(!fresh.is_empty());
     for (a, b) in c.next_obs.features.iter().zip(&fresh) {
         assert!((a - b).abs() < 1e-5);
     }

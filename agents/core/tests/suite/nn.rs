@@ -64,6 +64,125 @@ fn bidirectional_and_stacked_gru_shapes_and_directions() {
     assert_eq!(uni.seq(&x).unwrap().dims(), &[b, t, h]);
 }
 
+/// A GRU written out in f64 from the weights in `vm` under `prefix` (PyTorch's equations, as
+/// the `Gru` docs give them), over one sequence `xs` (T × in); every hidden state.
+fn reference_gru(vm: &VarMap, prefix: &str, xs: &[Vec<f64>]) -> Vec<Vec<f64>> {
+    let data = vm.data().lock().unwrap();
+    let get = |name: &str| -> Vec<f64> {
+        let v = data
+            .get(&format!("{prefix}.{name}"))
+            .unwrap_or_else(|| panic!("no {prefix}.{name}"));
+        values(v.as_tensor()).into_iter().map(f64::from).collect()
+    };
+    let (w_ih, w_hh, b_ih, b_hh) = (
+        get("weight_ih_l0"),
+        get("weight_hh_l0"),
+        get("bias_ih_l0"),
+        get("bias_hh_l0"),
+    );
+    let h = b_ih.len() / 3;
+    let f = w_ih.len() / (3 * h);
+    let sigmoid = |x: f64| 1.0 / (1.0 + (-x).exp());
+    let mut state = vec![0.0; h];
+    let mut out = Vec::new();
+    for x in xs {
+        assert_eq!(x.len(), f);
+        let gi = |row: usize| b_ih[row] + (0..f).map(|k| w_ih[row * f + k] * x[k]).sum::<f64>();
+        let gh = |row: usize, s: &[f64]| {
+            b_hh[row] + (0..h).map(|k| w_hh[row * h + k] * s[k]).sum::<f64>()
+        };
+        let next: Vec<f64> = (0..h)
+            .map(|j| {
+                let r = sigmoid(gi(j) + gh(j, &state));
+                let z = sigmoid(gi(h + j) + gh(h + j, &state));
+                let n = (gi(2 * h + j) + r * gh(2 * h + j, &state)).tanh();
+                (1.0 - z) * n + z * state[j]
+            })
+            .collect();
+        state = next;
+        out.push(state.clone());
+    }
+    out
+}
+
+/// Sequence `b` of a (B, T, D) tensor as T rows of D values.
+fn rows(t: &Tensor, b: usize) -> Vec<Vec<f64>> {
+    let (_, steps, d) = t.dims3().unwrap();
+    let v = values(&t.narrow(0, b, 1).unwrap());
+    (0..steps)
+        .map(|s| v[s * d..(s + 1) * d].iter().map(|&x| x as f64).collect())
+        .collect()
+}
+
+fn assert_rows_close(ours: &[Vec<f64>], want: &[Vec<f64>], what: &str) {
+    assert_eq!(ours.len(), want.len(), "{what}: steps");
+    for (t, (a, b)) in ours.iter().zip(want).enumerate() {
+        assert_eq!(a.len(), b.len(), "{what}: width at step {t}");
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() < 1e-5, "{what} step {t}: {x} vs {y}");
+        }
+    }
+}
+
+/// The bidirectional and stacked GRUs against the f64 reference: the backward half is the
+/// reference GRU over the reversed sequence, reversed back; a stacked layer reads the layer
+/// below's outputs; summaries are the two last states.
+#[test]
+fn bidirectional_and_stacked_grus_equal_a_hand_written_gru() {
+    let (vm, pb) = builder(7);
+    let (b, t, f, h) = (2, 5, 3, 4);
+    let x = rng::normal_tensor(&mut agent_rng(8), (b, t, f), &Device::Cpu).unwrap();
+    let concat = |a: &[Vec<f64>], c: &[Vec<f64>]| -> Vec<Vec<f64>> {
+        a.iter()
+            .zip(c)
+            .map(|(a, c)| a.iter().chain(c).copied().collect())
+            .collect()
+    };
+    let bi_ref = |prefix: &str, xs: &[Vec<f64>]| -> Vec<Vec<f64>> {
+        let fwd = reference_gru(&vm, &format!("{prefix}.fwd"), xs);
+        let rev: Vec<Vec<f64>> = xs.iter().rev().cloned().collect();
+        let mut bwd = reference_gru(&vm, &format!("{prefix}.bwd"), &rev);
+        bwd.reverse();
+        concat(&fwd, &bwd)
+    };
+
+    let bi = BiGru::new(&pb.pp("bi"), f, h).unwrap();
+    let y = bi.seq(&x).unwrap();
+    let summary = bi.summary(&x).unwrap();
+    for seq in 0..b {
+        let xs = rows(&x, seq);
+        let want = bi_ref("bi", &xs);
+        assert_rows_close(&rows(&y, seq), &want, "BiGru::seq");
+        // Summary: the forward half's last state and the backward half's state at t = 0.
+        let s = values(&summary.narrow(0, seq, 1).unwrap());
+        let expect: Vec<f64> = want[t - 1][..h]
+            .iter()
+            .chain(&want[0][h..])
+            .copied()
+            .collect();
+        assert_rows_close(
+            &[s.iter().map(|&v| v as f64).collect()],
+            &[expect],
+            "BiGru::summary",
+        );
+    }
+
+    let stacked = StackedGru::new(&pb.pp("sb"), f, h, 2, true).unwrap();
+    let uni = StackedGru::new(&pb.pp("su"), f, h, 2, false).unwrap();
+    let (ys, yu) = (stacked.seq(&x).unwrap(), uni.seq(&x).unwrap());
+    for seq in 0..b {
+        let xs = rows(&x, seq);
+        let l0 = bi_ref("sb.layer0", &xs);
+        assert_rows_close(&rows(&ys, seq), &bi_ref("sb.layer1", &l0), "stacked BiGru");
+        let u0 = reference_gru(&vm, "su.layer0", &xs);
+        assert_rows_close(
+            &rows(&yu, seq),
+            &reference_gru(&vm, "su.layer1", &u0),
+            "stacked Gru",
+        );
+    }
+}
+
 #[test]
 fn gaussian_heads() {
     let (_vm, pb) = builder(1);

@@ -41,12 +41,8 @@ fn adam_two_steps_match_hand_computation_and_candle() {
     assert!((ours[0] - 0.9).abs() < 2e-6, "{ours:?}");
     assert!((ours[1] - 0.800_412_2).abs() < 2e-6, "{ours:?}");
 
-    // candle's AdamW with weight_decay 0.0 explicitly gives the same; its default decays.
-    assert_eq!(
-        candle_nn::ParamsAdamW::default().weight_decay,
-        0.01,
-        "candle's trap is still there"
-    );
+    // candle's AdamW with weight_decay 0.0 explicitly gives the same (its default, 0.01,
+    // decays: `Adam` never takes it).
     let w = Var::new(&[1.0f32], &Device::Cpu).unwrap();
     let params = candle_nn::ParamsAdamW {
         lr: 0.1,
