@@ -64,14 +64,5 @@ fn action_weights_need_one_value_per_action_dimension() {
 /// run the same check and must beat this by a wide margin.
 #[test]
 fn on_mostly_poor_data_bc_imitates_the_mean_behaviour() {
-    let (r, imitation) = agent_core::testing::reward_check(&make, 1500).unwrap();
-    eprintln!(
-        "BC error {} against the imitator's {imitation}",
-        r.error_after
-    );
-    assert!(
-        (0.7 * imitation..1.3 * imitation).contains(&r.error_after),
-        "BC error {} against the imitator's {imitation} ({r:?})",
-        r.error_after
-    );
+    agent_core::testing::check_imitates_poor_data(&make, "BC").unwrap();
 }

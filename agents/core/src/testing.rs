@@ -293,6 +293,42 @@ pub fn reward_check(make: MakeLearner<'_>, steps: usize) -> anyhow::Result<(Lear
     Ok((r, imitation))
 }
 
+/// Updates of [`check_rewards_beat_imitation`] and [`check_imitates_poor_data`].
+pub const REWARD_CHECK_STEPS: usize = 1500;
+
+/// The reward check of every offline-RL agent: on [`reward_check`]'s mostly poor data the
+/// policy must end with under half of the best imitator's error (`name` labels the message).
+/// Fails for an agent that ignores the rewards (BC lands near the imitator).
+pub fn check_rewards_beat_imitation(make: MakeLearner<'_>, name: &str) -> anyhow::Result<()> {
+    let (r, imitation) = reward_check(make, REWARD_CHECK_STEPS)?;
+    eprintln!(
+        "{name} error {} against the imitator's {imitation}",
+        r.error_after
+    );
+    anyhow::ensure!(
+        r.error_after < imitation / 2.0,
+        "{name} error {} against the imitator's {imitation}: the rewards were not used ({r:?})",
+        r.error_after
+    );
+    Ok(())
+}
+
+/// The imitation side of the reward check: on the same data the policy lands within 30 % of
+/// the best imitator's error (what BC must do).
+pub fn check_imitates_poor_data(make: MakeLearner<'_>, name: &str) -> anyhow::Result<()> {
+    let (r, imitation) = reward_check(make, REWARD_CHECK_STEPS)?;
+    eprintln!(
+        "{name} error {} against the imitator's {imitation}",
+        r.error_after
+    );
+    anyhow::ensure!(
+        (0.7 * imitation..1.3 * imitation).contains(&r.error_after),
+        "{name} error {} against the imitator's {imitation} ({r:?})",
+        r.error_after
+    );
+    Ok(())
+}
+
 /// Trains `alg` on `data`, saves the policy to a temporary directory, loads it back and
 /// returns both policies' actions on `obs` (they must be identical), with the trained policy's
 /// single-observation actions (they must equal the batched ones).

@@ -136,14 +136,5 @@ fn on_mostly_poor_data_the_rewards_beat_imitation() {
         };
         Ok(Box::new(CqlLearner::new(&cfg, d, seed)?))
     };
-    let (r, imitation) = agent_core::testing::reward_check(&make, 1500).unwrap();
-    eprintln!(
-        "CQL error {} against the imitator's {imitation}",
-        r.error_after
-    );
-    assert!(
-        r.error_after < imitation / 2.0,
-        "CQL error {} against the imitator's {imitation} ({r:?})",
-        r.error_after
-    );
+    agent_core::testing::check_rewards_beat_imitation(&make, "CQL").unwrap();
 }

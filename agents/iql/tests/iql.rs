@@ -56,14 +56,5 @@ fn config_rejects_unknown_keys() {
 /// BC (checked with the weights or the critic term switched off).
 #[test]
 fn on_mostly_poor_data_the_rewards_beat_imitation() {
-    let (r, imitation) = agent_core::testing::reward_check(&make, 1500).unwrap();
-    eprintln!(
-        "IQL error {} against the imitator's {imitation}",
-        r.error_after
-    );
-    assert!(
-        r.error_after < imitation / 2.0,
-        "IQL error {} against the imitator's {imitation} ({r:?})",
-        r.error_after
-    );
+    agent_core::testing::check_rewards_beat_imitation(&make, "IQL").unwrap();
 }
