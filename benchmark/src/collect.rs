@@ -86,14 +86,25 @@ impl ChunkConfig {
             .iter()
             .position(|t| *t == town.name)
             .with_context(|| format!("unknown town '{}'", town.name))? as u64;
-        let first_seed =
-            data.seed_base + idx * SEEDS_PER_TOWN + (chunk * data.episodes_per_chunk) as u64;
+        // Checked: a preset's amounts are outside input, and a wrapped product would pass.
+        let per = data.episodes_per_chunk as u64;
+        let first_seed = (chunk as u64)
+            .checked_mul(per)
+            .and_then(|x| x.checked_add(idx * SEEDS_PER_TOWN))
+            .and_then(|x| x.checked_add(data.seed_base));
+        let in_range = first_seed
+            .and_then(|f| f.checked_add(per))
+            .and_then(|x| x.checked_sub(1))
+            .is_some_and(|last| last <= DATA_SEED_MAX)
+            && (chunk as u64 + 1)
+                .checked_mul(per)
+                .is_some_and(|n| n <= SEEDS_PER_TOWN);
         anyhow::ensure!(
-            first_seed + data.episodes_per_chunk as u64 - 1 <= DATA_SEED_MAX
-                && (chunk + 1) as u64 * data.episodes_per_chunk as u64 <= SEEDS_PER_TOWN,
+            in_range,
             "data seeds of {} chunk {chunk} leave the data seed range (at most {SEEDS_PER_TOWN} episodes per town, seeds ≤ {DATA_SEED_MAX})",
             town.name
         );
+        let first_seed = first_seed.expect("checked above");
         Ok(Self {
             town: town.name.clone(),
             chunk,

@@ -523,12 +523,35 @@ pub fn write_jsonl(rows: &[EpisodeRow], mut out: impl Write) -> Result<()> {
     Ok(())
 }
 
-/// Reads rows back from JSONL.
+/// Reads the rows of the JSONL file `path` (a cached evaluation job, a part's `runs.jsonl`);
+/// errors name the file and the line.
+pub fn read_jsonl_file(path: &std::path::Path) -> Result<Vec<EpisodeRow>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    read_jsonl(&text).with_context(|| path.display().to_string())
+}
+
+/// Reads rows back from JSONL. An error names the line and quotes the row's text around the
+/// fault (a row is one long line, so serde's column alone would not say which key is wrong);
+/// callers add the file.
 pub fn read_jsonl(text: &str) -> Result<Vec<EpisodeRow>> {
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("JSONL line {}", i + 1)))
+        .map(|(i, l)| {
+            serde_json::from_str(l).map_err(|e| {
+                let at = l
+                    .char_indices()
+                    .nth(e.column().saturating_sub(1))
+                    .map_or(l.len(), |(b, _)| b);
+                let from = l[..at].char_indices().rev().nth(40).map_or(0, |(b, _)| b);
+                let to = l[at..]
+                    .char_indices()
+                    .nth(20)
+                    .map_or(l.len(), |(b, _)| at + b);
+                anyhow::anyhow!("JSONL line {}: {e} (near `{}`)", i + 1, &l[from..to])
+            })
+        })
         .collect()
 }
 

@@ -729,10 +729,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
             &format!("{}-{:?}-s{}-{key}.jsonl", job.agent, job.table, job.seed),
         );
         let job_rows = if opts.cache.hit(&path) {
-            let text = std::fs::read_to_string(&path)
-                .with_context(|| format!("reading {}", path.display()))?;
-            eval::read_jsonl(&text)
-                .with_context(|| format!("cached evaluation {}", path.display()))?
+            eval::read_jsonl_file(&path).context("a cached evaluation")?
         } else {
             let bar = bars.stage(
                 format!("eval {} table {:?} seed {}", job.agent, job.table, job.seed),
@@ -975,15 +972,29 @@ fn write_results(
 /// `merge DIR...`: joins the rows of shard folders, checks them against the job list (an error
 /// on a duplicate or a missing row), and writes the full results to `out`.
 pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
-    anyhow::ensure!(!parts.is_empty(), "merge: give at least one folder");
     let revision = git_revision();
+    let (merged, preset, rows) = read_parts(parts)?;
+    write_results(out, &preset, &rows, &merged, &revision, true)?;
+    Ok(rows)
+}
+
+/// What [`merge`] reads: the parts' job list and preset (checked to agree) and their rows,
+/// checked against the job list (no row twice, none missing, none unexpected) and sorted.
+/// Everything in a part folder is outside input: errors name the file, and the job list
+/// and route counts must be those of the part's preset, so a damaged `part.json` cannot make
+/// the expected-row list as long as it likes.
+pub fn read_parts(parts: &[PathBuf]) -> Result<(PartInfo, Preset, Vec<EpisodeRow>)> {
+    anyhow::ensure!(!parts.is_empty(), "merge: give at least one folder");
     let mut info: Option<PartInfo> = None;
     let mut rows: Vec<EpisodeRow> = Vec::new();
+    // The part folder each row came from, for errors.
+    let mut origins: Vec<&PathBuf> = Vec::new();
     for dir in parts {
         let p: PartInfo = serde_json::from_str(
             &std::fs::read_to_string(dir.join("part.json")).with_context(|| {
                 format!(
-                    "merge: {} has no part.json (not a benchmark output folder)",
+                    "merge: reading {}/part.json (is {} a benchmark output folder?)",
+                    dir.display(),
                     dir.display()
                 )
             })?,
@@ -997,16 +1008,31 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
                 parts[0].display()
             );
         }
-        let text = std::fs::read_to_string(dir.join("runs.jsonl"))
-            .with_context(|| format!("merge: reading {}/runs.jsonl", dir.display()))?;
-        rows.extend(
-            eval::read_jsonl(&text)
-                .with_context(|| format!("merge: {}/runs.jsonl", dir.display()))?,
-        );
+        let part_rows = eval::read_jsonl_file(&dir.join("runs.jsonl")).context("merge")?;
+        origins.extend(std::iter::repeat_n(dir, part_rows.len()));
+        rows.extend(part_rows);
         info.get_or_insert(p);
     }
     let info = info.expect("at least one part");
-    let preset = Preset::parse(&info.preset, "part.json preset")?;
+    let part_json = format!("{}/part.json", parts[0].display());
+    let preset = Preset::parse(&info.preset, &format!("the preset in {part_json}"))?;
+    // The job list must be the preset's for the agents it names, in order.
+    let mut agents: Vec<&str> = Vec::new();
+    for j in &info.jobs {
+        if j.agent != EXPERT && !agents.contains(&j.agent.as_str()) {
+            agents.push(&j.agent);
+        }
+    }
+    anyhow::ensure!(
+        info.jobs == job_list(&preset, &agents),
+        "merge: {part_json}: jobs: not the job list of its preset for agents {agents:?}"
+    );
+    let want = (preset.eval.train_town.routes, preset.eval.test_town.routes);
+    anyhow::ensure!(
+        info.routes == want,
+        "merge: {part_json}: routes: {:?}, but its preset evaluates {want:?} routes per table",
+        info.routes
+    );
     // Expected rows: every job × route.
     let mut expected: Vec<(String, String, u64, usize)> = Vec::new();
     for j in &info.jobs {
@@ -1025,24 +1051,33 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
             ));
         }
     }
-    let mut seen: Vec<(String, String, u64, usize)> = Vec::new();
-    for r in &rows {
+    let expected_set: std::collections::HashSet<_> = expected.iter().cloned().collect();
+    let mut seen: std::collections::HashSet<(String, String, u64, usize)> =
+        std::collections::HashSet::new();
+    for (r, dir) in rows.iter().zip(&origins) {
         let k = (r.policy.clone(), r.town.clone(), r.seed, r.route);
         anyhow::ensure!(
-            expected.contains(&k),
-            "merge: unexpected row {k:?} (not in the job list)"
+            expected_set.contains(&k),
+            "merge: {}/runs.jsonl: unexpected row {k:?} (not in the job list)",
+            dir.display()
         );
         anyhow::ensure!(
             !seen.contains(&k),
-            "merge: duplicate row {k:?} (a shard given twice?)"
+            "merge: {}/runs.jsonl: duplicate row {k:?} (a shard given twice?)",
+            dir.display()
         );
-        seen.push(k);
+        seen.insert(k);
     }
     let missing: Vec<_> = expected.iter().filter(|k| !seen.contains(k)).collect();
     anyhow::ensure!(
         missing.is_empty(),
-        "merge: {} row(s) missing, e.g. {:?} (a shard not given or not finished?)",
+        "merge: {} row(s) missing from {}, e.g. {:?} (a shard not given or not finished?)",
         missing.len(),
+        parts
+            .iter()
+            .map(|d| format!("{}/runs.jsonl", d.display()))
+            .collect::<Vec<_>>()
+            .join(", "),
         missing[0]
     );
     sort_rows(&mut rows, &info.jobs, &preset);
@@ -1050,8 +1085,7 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
         shard: None,
         ..info
     };
-    write_results(out, &preset, &rows, &merged, &revision, true)?;
-    Ok(rows)
+    Ok((merged, preset, rows))
 }
 
 #[cfg(test)]

@@ -326,11 +326,14 @@ fn run(cli: Cli) -> Result<()> {
             let out = match into {
                 Some(o) => o,
                 None => {
+                    let path = dirs[0].join("part.json");
                     let info: leaderboard::PartInfo = serde_json::from_str(
-                        &std::fs::read_to_string(dirs[0].join("part.json"))
-                            .with_context(|| format!("{} has no part.json", dirs[0].display()))?,
-                    )?;
-                    let p = Preset::parse(&info.preset, "part.json")?;
+                        &std::fs::read_to_string(&path)
+                            .with_context(|| format!("reading {}", path.display()))?,
+                    )
+                    .with_context(|| path.display().to_string())?;
+                    let p =
+                        Preset::parse(&info.preset, &format!("the preset in {}", path.display()))?;
                     PathBuf::from("results").join(p.name)
                 }
             };

@@ -4,7 +4,10 @@
 //! ([`include_str!`]), so `benchmark --preset default` works from any folder; a custom file is
 //! read with `--preset-file PATH`. `default.toml` documents every key. Parsing is strict: every
 //! struct here is `deny_unknown_fields`, so a misspelt key is an error that names the key and
-//! the file instead of a silently ignored setting. The resolved preset is written beside the
+//! the file instead of a silently ignored setting; every number is range-checked (no NaN or
+//! infinity anywhere, counts and amounts bounded, ordered ranges ordered), and the agent and
+//! pre-training tables are parsed with the preset, so a bad value fails at once, naming its
+//! key, not minutes into a run. The resolved preset is written beside the
 //! results as `config.toml`, and its parts key the caches (see [`crate::cache`]).
 
 use std::collections::BTreeMap;
@@ -83,8 +86,10 @@ pub struct NoisePreset {
     /// Longest window [s].
     pub window_max_s: f32,
     /// Steer peak range.
+    #[serde(deserialize_with = "sim::map::spec::exact::pair")]
     pub steer_amplitude: (f32, f32),
     /// Accel peak range.
+    #[serde(deserialize_with = "sim::map::spec::exact::pair")]
     pub accel_amplitude: (f32, f32),
     /// No window starts below this speed [m/s].
     pub min_speed: f32,
@@ -92,7 +97,10 @@ pub struct NoisePreset {
     #[serde(default)]
     pub start_delay_share: f32,
     /// Shortest and longest start delay [s] (absent: 0.5–2 s).
-    #[serde(default = "default_start_delay_s")]
+    #[serde(
+        default = "default_start_delay_s",
+        deserialize_with = "sim::map::spec::exact::pair"
+    )]
     pub start_delay_s: (f32, f32),
 }
 
@@ -231,9 +239,15 @@ pub struct EvalTown {
 }
 
 impl Preset {
-    /// Parses preset text; `file` names it in errors (an unknown key names the key and file).
+    /// Parses preset text; `file` names it in errors (an unknown key names the key and file,
+    /// a value out of its range names the key).
     pub fn parse(text: &str, file: &str) -> Result<Self> {
         let p: Preset = toml::from_str(text).map_err(|e| anyhow::anyhow!("{file}: {e}"))?;
+        // No setting anywhere (agent tables included) is meant to be NaN or infinite.
+        let raw: toml::Table = toml::from_str(text).map_err(|e| anyhow::anyhow!("{file}: {e}"))?;
+        if let Some(key) = non_finite(&toml::Value::Table(raw), "") {
+            anyhow::bail!("{file}: invalid preset: {key} is not a finite number");
+        }
         p.validate()
             .with_context(|| format!("{file}: invalid preset"))?;
         Ok(p)
@@ -277,26 +291,46 @@ impl Preset {
         t
     }
 
-    /// Checks what serde cannot: ranges, names and exclusive keys.
+    /// Checks what serde cannot: ranges, names, exclusive keys, and that the agent and
+    /// pre-training tables parse. Every number is bounded (see the `MAX_*` constants), so a
+    /// value from a damaged or hand-edited file (1e300 hours, 2^60 vehicles, NaN shares) is
+    /// an error naming its key rather than a run that hangs, allocates without bound or
+    /// records NaN actions.
     pub fn validate(&self) -> Result<()> {
-        anyhow::ensure!(self.bev_size >= 16, "bev_size must be at least 16 px");
+        anyhow::ensure!(
+            (16..=MAX_BEV_SIZE).contains(&self.bev_size),
+            "bev_size must be 16..={MAX_BEV_SIZE} px (got {})",
+            self.bev_size
+        );
         let d = &self.data;
         anyhow::ensure!(
-            d.episodes_per_chunk >= 1,
-            "data.episodes_per_chunk must be ≥ 1"
+            (1..=crate::collect::SEEDS_PER_TOWN as usize).contains(&d.episodes_per_chunk),
+            "data.episodes_per_chunk must be 1..={} (got {})",
+            crate::collect::SEEDS_PER_TOWN,
+            d.episodes_per_chunk
         );
         anyhow::ensure!(
             d.max_episode_steps >= 1,
             "data.max_episode_steps must be ≥ 1"
         );
         anyhow::ensure!(
-            d.route_min_m > 0.0 && d.route_min_m < d.route_max_m,
-            "data.route_min_m must be positive and below data.route_max_m"
+            d.route_min_m > 0.0 && d.route_min_m < d.route_max_m && d.route_max_m <= MAX_ROUTE_M,
+            "data.route_min_m and data.route_max_m must satisfy 0 < route_min_m < route_max_m ≤ {MAX_ROUTE_M} (got {} and {})",
+            d.route_min_m,
+            d.route_max_m
         );
         anyhow::ensure!(
-            d.seed_base >= 1,
-            "data.seed_base must be ≥ 1 (data seeds are 1..=DATA_SEED_MAX)"
+            (1..=sim::rng::DATA_SEED_MAX).contains(&d.seed_base),
+            "data.seed_base must be 1..={} (data seeds are 1..=DATA_SEED_MAX)",
+            sim::rng::DATA_SEED_MAX
         );
+        if let Some(r) = d.expert_perception_m {
+            anyhow::ensure!(
+                r.is_finite() && r > 0.0,
+                "data.expert_perception_m must be a positive number of metres (got {r})"
+            );
+        }
+        d.noise.validate().context("data.noise")?;
         let mut seen = Vec::new();
         for t in &d.towns {
             anyhow::ensure!(
@@ -312,11 +346,13 @@ impl Preset {
             );
             seen.push(&t.name);
             t.weather_set()
-                .with_context(|| format!("data.towns '{}'", t.name))?;
+                .with_context(|| format!("data.towns '{}': weathers", t.name))?;
             match (t.hours, t.episodes) {
-                (Some(h), None) => {
-                    anyhow::ensure!(h > 0.0, "data.towns '{}': hours must be positive", t.name)
-                }
+                (Some(h), None) => anyhow::ensure!(
+                    h.is_finite() && h > 0.0,
+                    "data.towns '{}': hours must be a positive number (got {h})",
+                    t.name
+                ),
                 (None, Some(n)) => {
                     anyhow::ensure!(n > 0, "data.towns '{}': episodes must be positive", t.name)
                 }
@@ -325,12 +361,33 @@ impl Preset {
                     t.name
                 ),
             }
+            check_traffic(t.vehicles, t.walkers)
+                .with_context(|| format!("data.towns '{}'", t.name))?;
+            // The last chunk this amount may need must have data seeds of its own.
+            let last = crate::collect::min_chunks(d, t) - 1;
+            crate::collect::ChunkConfig::new(d, t, last).with_context(|| {
+                format!(
+                    "data.towns '{}': the amount asked for needs at least {} chunk(s) of {} episodes",
+                    t.name,
+                    last + 1,
+                    d.episodes_per_chunk
+                )
+            })?;
         }
         anyhow::ensure!(
             d.towns.iter().any(|t| t.role == Role::Train),
             "data.towns: no town has role = \"train\""
         );
-        anyhow::ensure!(self.eval.seeds >= 1, "eval.seeds must be ≥ 1");
+        anyhow::ensure!(
+            (1..=MAX_EVAL_SEEDS).contains(&self.eval.seeds),
+            "eval.seeds must be 1..={MAX_EVAL_SEEDS} (got {})",
+            self.eval.seeds
+        );
+        anyhow::ensure!(
+            self.eval.threads <= MAX_THREADS,
+            "eval.threads must be 0 (one per core) ..={MAX_THREADS} (got {})",
+            self.eval.threads
+        );
         anyhow::ensure!(
             self.training.seeds == 1 || self.training.seeds == self.eval.seeds,
             "training.seeds must be 1 or eval.seeds ({})",
@@ -340,14 +397,139 @@ impl Preset {
             ("eval.train_town", &self.eval.train_town),
             ("eval.test_town", &self.eval.test_town),
         ] {
-            let town = sim::map::town::load_embedded(&e.town).with_context(|| key.to_string())?;
+            // The number of routes is all that is needed here: the routes file, not the town.
+            let (_, routes) = sim::map::town::embedded_sources(&e.town).with_context(|| {
+                format!(
+                    "{key}: unknown town '{}'; the embedded towns are: {}",
+                    e.town,
+                    sim::map::town::EMBEDDED_TOWNS.join(", ")
+                )
+            })?;
+            let n = sim::map::town::parse_routes(routes, &format!("maps/{}.routes.toml", e.town))?
+                .len();
             anyhow::ensure!(
-                e.routes >= 1 && e.routes <= town.routes.len(),
-                "{key}: routes must be 1..={} for '{}'",
-                town.routes.len(),
+                e.routes >= 1 && e.routes <= n,
+                "{key}: routes must be 1..={n} for '{}'",
                 e.town
             );
-            crate::eval::parse_weathers(&e.weathers).with_context(|| key.to_string())?;
+            crate::eval::parse_weathers(&e.weathers).with_context(|| format!("{key}: weathers"))?;
+            anyhow::ensure!(
+                e.max_steps != Some(0),
+                "{key}: max_steps must be ≥ 1 (leave it out for the route timeout)"
+            );
+            check_traffic(e.vehicles, e.walkers).with_context(|| key.to_string())?;
+        }
+        if self.training.state == StateInputKind::Features {
+            let cfg: agent_core::PretrainConfig =
+                agent_core::config_from_toml(&self.training.pretrain)
+                    .context("training.pretrain")?;
+            // The encoder reads this preset's BEVs: its patches and merges must tile them.
+            let enc = agent_core::EncoderConfig {
+                channels: sim::bev::CHANNELS,
+                size: self.bev_size,
+                ..cfg.encoder
+            };
+            agent_core::PatchLayout::for_config(&enc)
+                .map_err(|e| anyhow::anyhow!("{e}"))
+                .context("training.pretrain.encoder")?;
+        }
+        for (name, make) in crate::agents::AGENTS {
+            make(&self.agent_table(name))
+                .with_context(|| format!("agents.{name} (with training.common merged in)"))?;
+        }
+        Ok(())
+    }
+}
+
+/// The key (`agents.bc.lr`, `data.towns[0].hours`) of the first NaN or infinite float in `v`.
+fn non_finite(v: &toml::Value, path: &str) -> Option<String> {
+    match v {
+        toml::Value::Float(f) if !f.is_finite() => Some(format!("{path} = {f}")),
+        toml::Value::Table(t) => t.iter().find_map(|(k, v)| {
+            let p = if path.is_empty() {
+                k.clone()
+            } else {
+                format!("{path}.{k}")
+            };
+            non_finite(v, &p)
+        }),
+        toml::Value::Array(a) => a
+            .iter()
+            .enumerate()
+            .find_map(|(i, v)| non_finite(v, &format!("{path}[{i}]"))),
+        _ => None,
+    }
+}
+
+/// The largest BEV side a preset may ask for [px] (the paper's is 192).
+pub const MAX_BEV_SIZE: usize = 1024;
+/// The most background vehicles or walkers a town may be given.
+pub const MAX_TRAFFIC: usize = 1000;
+/// The most evaluation seeds.
+pub const MAX_EVAL_SEEDS: usize = 1000;
+/// The most evaluation threads.
+pub const MAX_THREADS: usize = 1024;
+/// The longest random data route [m].
+pub const MAX_ROUTE_M: f32 = 100_000.0;
+
+fn check_traffic(vehicles: Option<usize>, walkers: Option<usize>) -> Result<()> {
+    for (key, v) in [("vehicles", vehicles), ("walkers", walkers)] {
+        if let Some(v) = v {
+            anyhow::ensure!(
+                v <= MAX_TRAFFIC,
+                "{key} must be at most {MAX_TRAFFIC} (got {v})"
+            );
+        }
+    }
+    Ok(())
+}
+
+impl NoisePreset {
+    /// Checks the ranges: shares in [0, 1], times and speeds finite and non-negative, the
+    /// mean interval positive, every (min, max) pair ordered, amplitudes in [0, 2] (actions
+    /// span [−1, 1]). A NaN here would be recorded in every noisy action.
+    pub fn validate(&self) -> Result<()> {
+        for (key, v) in [
+            ("steer_episode_share", self.steer_episode_share),
+            ("accel_episode_share", self.accel_episode_share),
+            ("start_delay_share", self.start_delay_share),
+        ] {
+            anyhow::ensure!(
+                (0.0..=1.0).contains(&v),
+                "{key} must be a share in [0, 1] (got {v})"
+            );
+        }
+        anyhow::ensure!(
+            self.mean_interval_s.is_finite() && self.mean_interval_s > 0.0,
+            "mean_interval_s must be a positive number of seconds (got {})",
+            self.mean_interval_s
+        );
+        anyhow::ensure!(
+            self.min_speed.is_finite() && self.min_speed >= 0.0,
+            "min_speed must be a speed ≥ 0 (got {})",
+            self.min_speed
+        );
+        for (key, (lo, hi), max) in [
+            (
+                "window_min_s, window_max_s",
+                (self.window_min_s, self.window_max_s),
+                None,
+            ),
+            ("start_delay_s", self.start_delay_s, None),
+            ("steer_amplitude", self.steer_amplitude, Some(2.0)),
+            ("accel_amplitude", self.accel_amplitude, Some(2.0)),
+        ] {
+            let ok = lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo <= hi;
+            match max {
+                Some(max) => anyhow::ensure!(
+                    ok && hi <= max,
+                    "{key} must be an ordered range in [0, {max}] (got {lo}, {hi})"
+                ),
+                None => anyhow::ensure!(
+                    ok,
+                    "{key} must be an ordered range of finite numbers ≥ 0 (got {lo}, {hi})"
+                ),
+            }
         }
         Ok(())
     }

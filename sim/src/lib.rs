@@ -9,6 +9,8 @@ pub mod bev;
 pub mod dataset;
 pub mod env;
 pub mod expert;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod geom;
 pub mod infractions;
 pub mod map;

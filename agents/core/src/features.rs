@@ -86,6 +86,17 @@ struct FeaturiserFile {
 impl Featuriser {
     /// A new encoder of `config`, weights drawn from `seed`.
     pub fn new(config: &EncoderConfig, normaliser: Normaliser, seed: u64) -> Result<Self> {
+        Self::build(config, normaliser, seed, None)
+    }
+
+    /// [`Featuriser::new`], creating at most `budget` weight values when given.
+    fn build(
+        config: &EncoderConfig,
+        normaliser: Normaliser,
+        seed: u64,
+        budget: Option<usize>,
+    ) -> Result<Self> {
+        check_encoder_config(config)?;
         if normaliser.dim() != config.measurement_dim {
             candle_core::bail!(
                 "normaliser of {} dims for an encoder reading {} measurements",
@@ -94,7 +105,10 @@ impl Featuriser {
             );
         }
         let varmap = VarMap::new();
-        let pb = ParamBuilder::new(&varmap, agent_rng(seed), &Device::Cpu);
+        let mut pb = ParamBuilder::new(&varmap, agent_rng(seed), &Device::Cpu);
+        if let Some(b) = budget {
+            pb = pb.with_budget(b);
+        }
         let net = StateEncoder::new(&pb.pp("encoder"), config)?;
         Ok(Self {
             config: config.clone(),
@@ -181,19 +195,109 @@ impl Featuriser {
         Ok(())
     }
 
-    /// Reads a featuriser written by [`Featuriser::save`].
+    /// Reads a featuriser written by [`Featuriser::save`]. The config and normaliser are
+    /// checked (shapes within limits; one finite std ≥ [`crate::obs::MIN_STD`] per finite
+    /// mean), the network may not ask for more values than `encoder.safetensors` holds, and
+    /// every weight must be finite; errors name the file.
     pub fn load(dir: &Path) -> anyhow::Result<Self> {
         let path = dir.join("encoder.json");
-        let text = std::fs::read_to_string(&path)
-            .with_context(|| format!("reading {}", path.display()))?;
-        let file: FeaturiserFile =
-            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-        let mut f = Self::new(&file.config, file.normaliser, 0)?;
-        f.varmap
-            .load(dir.join("encoder.safetensors"))
-            .with_context(|| format!("loading the encoder in {}", dir.display()))?;
+        let file: FeaturiserFile = crate::checkpoint::read_json(&path)?;
+        check_normaliser(&file.normaliser)
+            .with_context(|| format!("{}: normaliser", path.display()))?;
+        let weights = dir.join("encoder.safetensors");
+        let budget = crate::checkpoint::weight_budget(&weights)?;
+        let mut f =
+            Self::build(&file.config, file.normaliser, 0, Some(budget)).with_context(|| {
+                format!(
+                    "building the encoder of {} for {}",
+                    path.display(),
+                    weights.display()
+                )
+            })?;
+        crate::checkpoint::load_varmap(&mut f.varmap, &weights)?;
         Ok(f)
     }
+}
+
+/// The largest BEV side an encoder may read [px] (the paper's is 192).
+pub const MAX_BEV_SIZE: usize = 2048;
+/// The most 2×2 merges (entries of `widths` after the stem).
+pub const MAX_MERGES: usize = 8;
+/// The most channels an encoder may read.
+pub const MAX_CHANNELS: usize = 1024;
+/// The widest layer an encoder may have (keeps the layer arithmetic far from overflow).
+pub const MAX_WIDTH: usize = 1 << 20;
+
+/// Checks what [`StateEncoder::new`] takes on trust: no zero widths, a BEV size and merge
+/// count within limits (the token layout is sized by them before any weight), a patch that
+/// fits. Called for every new or loaded encoder.
+fn check_encoder_config(c: &EncoderConfig) -> Result<()> {
+    let fail = |key: &str, what: String| candle_core::bail!("encoder config: {key}: {what}");
+    if c.channels == 0 || c.channels > MAX_CHANNELS {
+        return fail(
+            "channels",
+            format!("{} is not in 1..={MAX_CHANNELS}", c.channels),
+        );
+    }
+    if c.size == 0 || c.size > MAX_BEV_SIZE {
+        return fail("size", format!("{} is not in 1..={MAX_BEV_SIZE}", c.size));
+    }
+    if c.patch == 0 || c.patch > c.size {
+        return fail(
+            "patch",
+            format!("{} is not in 1..=size ({})", c.patch, c.size),
+        );
+    }
+    if c.widths.is_empty() || c.widths.len() > MAX_MERGES + 1 {
+        return fail(
+            "widths",
+            format!(
+                "{} entries; the stem and up to {MAX_MERGES} merges are needed",
+                c.widths.len()
+            ),
+        );
+    }
+    if let Some(i) = c.widths.iter().position(|&w| w == 0 || w > MAX_WIDTH) {
+        return fail(
+            "widths",
+            format!("entry {i} = {} is not in 1..={MAX_WIDTH}", c.widths[i]),
+        );
+    }
+    let mut widths = vec![("image_feature", c.image_feature), ("feature", c.feature)];
+    if c.measurement_width() > 0 {
+        widths.push(("measurement_hidden", c.measurement_hidden));
+    }
+    for (key, v) in widths {
+        if v == 0 || v > MAX_WIDTH {
+            return fail(key, format!("{v} is not in 1..={MAX_WIDTH}"));
+        }
+    }
+    Ok(())
+}
+
+/// A normaliser read from a file: one std per mean, all finite, std ≥ [`crate::obs::MIN_STD`].
+fn check_normaliser(n: &Normaliser) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        n.mean.len() == n.std.len(),
+        "{} means but {} stds",
+        n.mean.len(),
+        n.std.len()
+    );
+    if let Some(i) = n.mean.iter().position(|m| !m.is_finite()) {
+        anyhow::bail!("mean[{i}] = {} is not finite", n.mean[i]);
+    }
+    if let Some(i) = n
+        .std
+        .iter()
+        .position(|s| !(s.is_finite() && *s >= crate::obs::MIN_STD))
+    {
+        anyhow::bail!(
+            "std[{i}] = {} is not a finite number ≥ {}",
+            n.std[i],
+            crate::obs::MIN_STD
+        );
+    }
+    Ok(())
 }
 
 /// How [`pretrain_featuriser`] trains the shared encoder (see the module docs).

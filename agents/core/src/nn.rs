@@ -48,7 +48,14 @@ pub struct ParamBuilder {
     rng: Rc<RefCell<AgentRng>>,
     prefix: String,
     device: Device,
+    /// Values the builder may still create, shared by its clones (`None`: up to
+    /// [`MAX_VARIABLE_VALUES`] per variable).
+    budget: Option<Rc<std::cell::Cell<usize>>>,
 }
+
+/// The most values one variable may have (2^28 `f32`, 1 GiB): a shape computed from a corrupt
+/// or absurd config (`hidden = [4294967296]`) is an error, not an abort on allocation.
+pub const MAX_VARIABLE_VALUES: usize = 1 << 28;
 
 impl ParamBuilder {
     /// A builder that writes into `varmap`, drawing initial values from `rng`.
@@ -58,7 +65,17 @@ impl ParamBuilder {
             rng: Rc::new(RefCell::new(rng)),
             prefix: String::new(),
             device: device.clone(),
+            budget: None,
         }
+    }
+
+    /// The same builder, allowed to create at most `values` values in all (shared by every
+    /// clone and [`ParamBuilder::pp`]): loading a checkpoint builds its networks with the
+    /// number of values its weight files can hold, so a config that asks for more fails
+    /// before anything large is allocated.
+    pub fn with_budget(mut self, values: usize) -> Self {
+        self.budget = Some(Rc::new(std::cell::Cell::new(values)));
+        self
     }
 
     /// The same builder with `name` appended to the prefix (`prefix.name`).
@@ -107,7 +124,31 @@ impl ParamBuilder {
             }
             return Ok(var.as_tensor().clone());
         }
-        let n: usize = shape.iter().product();
+        let n = shape
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .filter(|&n| n <= MAX_VARIABLE_VALUES)
+            .ok_or_else(|| {
+                candle_core::Error::Msg(format!(
+                    "variable {path}: shape {shape:?} has more than {MAX_VARIABLE_VALUES} values"
+                ))
+            })?;
+        if let Some(b) = &self.budget {
+            if n > b.get() {
+                candle_core::bail!(
+                    "variable {path}: shape {shape:?} needs {n} values, but the weight files hold only {} more",
+                    b.get()
+                );
+            }
+            b.set(b.get() - n);
+        }
+        let spread = match init {
+            Init::Const(v) => v,
+            Init::Uniform(b) | Init::Normal(b) => b,
+        };
+        if !spread.is_finite() || matches!(init, Init::Uniform(b) if b < 0.0) {
+            candle_core::bail!("variable {path}: initialisation {init:?} is not a finite spread");
+        }
         let mut rng = self.rng.borrow_mut();
         let values: Vec<f32> = match init {
             Init::Const(v) => vec![v; n],
@@ -161,6 +202,12 @@ impl Linear {
         w: Init,
         b: Option<Init>,
     ) -> Result<Self> {
+        if in_dim == 0 || out_dim == 0 {
+            candle_core::bail!(
+                "layer {}: {in_dim} inputs, {out_dim} outputs (a layer needs at least one of each)",
+                pb.path("weight")
+            );
+        }
         let weight = pb.get(&[in_dim, out_dim], "weight", w)?;
         let bias = match b {
             Some(b) => Some(pb.get(&[out_dim], "bias", b)?),

@@ -7,14 +7,14 @@
 
 use std::path::Path;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use candle_core::Tensor;
 use candle_nn::VarMap;
 use serde::{de::DeserializeOwned, Serialize};
 use sim::env::Action;
 
 use crate::algorithm::LearnedPolicy;
-use crate::checkpoint::{load_config, load_parts, save_checkpoint};
+use crate::checkpoint::{load_config, load_parts, save_checkpoint, weight_budget};
 use crate::features::Featuriser;
 use crate::obs::Observation;
 
@@ -103,8 +103,16 @@ pub fn load_flat_policy<C: DeserializeOwned + Serialize>(
     let config: C = load_config(dir)?;
     let featuriser = Featuriser::load(&dir.join("encoder"))?;
     let mut vm = VarMap::new();
-    let pb = crate::nn::ParamBuilder::new(&vm, crate::rng::agent_rng(0), &candle_core::Device::Cpu);
-    let head = build(&config, &pb, featuriser.feature_dim())?;
+    let weights = dir.join("policy.safetensors");
+    let pb = crate::nn::ParamBuilder::new(&vm, crate::rng::agent_rng(0), &candle_core::Device::Cpu)
+        .with_budget(weight_budget(&weights)?);
+    let head = build(&config, &pb, featuriser.feature_dim()).with_context(|| {
+        format!(
+            "building the policy of {} for {}",
+            dir.join(crate::checkpoint::CONFIG_FILE).display(),
+            weights.display()
+        )
+    })?;
     load_parts(dir, &mut [("policy", &mut vm)])?;
     let json = serde_json::to_value(&config)?;
     Ok(FlatPolicy::new(name, featuriser, vm, head, json))

@@ -6,4 +6,5 @@
 
 mod datasource;
 mod eval;
+mod fuzz;
 mod pipeline;

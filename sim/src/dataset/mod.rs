@@ -14,7 +14,13 @@
 //! config that made the data (JSON text), the episodes, then the FNV-1a 64 checksum of all
 //! preceding bytes and the end magic `DSEND\0\0\0`. A file is written to a temporary name and
 //! renamed into place, so a killed run never leaves a file under the final name; a partial,
-//! corrupt or foreign file is refused with an error that says which of these it is.
+//! corrupt or foreign file is refused with an error that says which of these it is. Behind a
+//! valid checksum the content is still checked (a writer bug or a crafted file): counts must
+//! fit in what is left of the file, positions must be finite and within the maps' range,
+//! every other value finite, sizes non-negative, an episode must have one state more than
+//! steps and a route of two distinct points at least, route indices must lie on the route,
+//! and nothing may follow the last episode; the error names the episode, state or step and
+//! the field, with the byte offset.
 //!
 //! **Indexing.** Episode `e` has `states.len() = actions.len() + 1` states: state `k` is the
 //! world before action `k`, the last state the world after the last action. Transition `k`
@@ -80,6 +86,19 @@ pub enum DatasetError {
         size: usize,
         /// What is missing.
         what: String,
+    },
+    /// Well-framed content that is wrong: an episode whose parts disagree, a value that is not
+    /// finite or out of range, a flag of an unknown value, bytes after the last episode.
+    #[error("{file}: invalid data at byte {offset}: {what}: {problem}")]
+    Invalid {
+        /// The file.
+        file: String,
+        /// Where in the file.
+        offset: usize,
+        /// The element, e.g. `episode 2, state 17, vehicle 3`.
+        what: String,
+        /// What is wrong with it.
+        problem: String,
     },
     /// The content does not match its checksum.
     #[error("{file}: corrupt: checksum {found:016x} does not match the recorded {expected:016x}")]
@@ -250,21 +269,37 @@ impl Dataset {
             });
         }
         let mut r = Reader::new(&body[12..]);
-        let parse = |r: &mut Reader| -> Result<Dataset, Truncated> {
-            let config = r.str()?;
-            let n = r.count(16)?;
+        let parse = |r: &mut Reader| -> Result<Dataset, Fault> {
+            let config = r.str().within(|| "the config".into())?;
+            let n = r.count(16).within(|| "the episode count".into())?;
             let mut episodes = Vec::with_capacity(n);
-            for _ in 0..n {
-                episodes.push(read_episode(r)?);
+            for e in 0..n {
+                episodes.push(read_episode(r).within(|| format!("episode {e}"))?);
+            }
+            let left = body.len() - 12 - r.offset();
+            if left > 0 {
+                return Err(Fault::bad(
+                    r.offset(),
+                    format!("{left} unread bytes after the last episode"),
+                )
+                .within_("the end of the episodes".into()));
             }
             Ok(Dataset { config, episodes })
         };
-        parse(&mut r).map_err(|t| {
-            truncated(&format!(
-                "the data at byte {} (needed {} more)",
-                t.offset + 12,
-                t.needed
-            ))
+        parse(&mut r).map_err(|f| {
+            let what = f.what.join(", ");
+            match f.needed {
+                Some(needed) => truncated(&format!(
+                    "{what} (at byte {}, {needed} more bytes needed)",
+                    f.at + 12
+                )),
+                None => DatasetError::Invalid {
+                    file: file.into(),
+                    offset: f.at + 12,
+                    what,
+                    problem: f.problem,
+                },
+            }
         })
     }
 
@@ -373,13 +408,104 @@ pub fn renderer_for(map: &std::sync::Arc<crate::map::LaneGraph>, config: BevConf
     BevRenderer::new(map, config)
 }
 
+/// Why parsing stopped: the data ended early (`needed` bytes more at `at`) or a value is
+/// wrong (`problem`), inside the elements `what` (outermost first).
+#[derive(Debug)]
+struct Fault {
+    at: usize,
+    needed: Option<usize>,
+    problem: String,
+    what: Vec<String>,
+}
+
+impl Fault {
+    fn bad(at: usize, problem: impl Into<String>) -> Self {
+        Self {
+            at,
+            needed: None,
+            problem: problem.into(),
+            what: Vec::new(),
+        }
+    }
+
+    fn within_(mut self, what: String) -> Self {
+        self.what.insert(0, what);
+        self
+    }
+}
+
+impl From<Truncated> for Fault {
+    fn from(t: Truncated) -> Self {
+        Self {
+            at: t.offset,
+            needed: Some(t.needed),
+            problem: String::new(),
+            what: Vec::new(),
+        }
+    }
+}
+
+/// Names the element a fault happened in.
+trait Within<T> {
+    fn within(self, what: impl FnOnce() -> String) -> Result<T, Fault>;
+}
+
+impl<T, E: Into<Fault>> Within<T> for Result<T, E> {
+    fn within(self, what: impl FnOnce() -> String) -> Result<T, Fault> {
+        self.map_err(|e| e.into().within_(what()))
+    }
+}
+
+/// A finite `f32`.
+fn finite(r: &mut Reader) -> Result<f32, Fault> {
+    let at = r.offset();
+    let x = r.f32()?;
+    if x.is_finite() {
+        Ok(x)
+    } else {
+        Err(Fault::bad(at, format!("{x} is not a finite number")))
+    }
+}
+
+/// A point within the maps' coordinate range ([`crate::map::MAX_COORDINATE`]).
+fn point(r: &mut Reader) -> Result<Vec2, Fault> {
+    let at = r.offset();
+    let p = r.vec2()?;
+    if crate::map::spec::in_range(p) {
+        Ok(p)
+    } else {
+        Err(Fault::bad(
+            at,
+            format!(
+                "({}, {}) is not a point within ±{} m",
+                p.x,
+                p.y,
+                crate::map::MAX_COORDINATE
+            ),
+        ))
+    }
+}
+
+/// A non-negative finite size [m].
+fn size(r: &mut Reader) -> Result<f32, Fault> {
+    let at = r.offset();
+    let x = finite(r)?;
+    if x >= 0.0 {
+        Ok(x)
+    } else {
+        Err(Fault::bad(at, format!("{x} is negative")))
+    }
+}
+
 fn write_pose(w: &mut Writer, p: &Pose) {
     w.vec2(p.pos);
     w.f32(p.yaw);
 }
 
-fn read_pose(r: &mut Reader) -> Result<Pose, Truncated> {
-    Ok(Pose::new(r.vec2()?, r.f32()?))
+fn read_pose(r: &mut Reader) -> Result<Pose, Fault> {
+    let pos = point(r).within(|| "position".into())?;
+    let yaw = finite(r).within(|| "heading".into())?;
+    Ok(Pose::new(pos, yaw))
 }
 
 fn write_boxes(w: &mut Writer, boxes: &[ActorBox]) {
@@ -391,15 +517,18 @@ fn write_boxes(w: &mut Writer, boxes: &[ActorBox]) {
     }
 }
 
-fn read_boxes(r: &mut Reader) -> Result<Vec<ActorBox>, Truncated> {
-    let n = r.count(20)?;
+fn read_boxes(r: &mut Reader, kind: &str) -> Result<Vec<ActorBox>, Fault> {
+    let n = r.count(20).within(|| format!("{kind} count"))?;
     (0..n)
-        .map(|_| {
-            Ok(ActorBox {
-                pose: read_pose(r)?,
-                half_length: r.f32()?,
-                half_width: r.f32()?,
-            })
+        .map(|i| {
+            let b = (|| {
+                Ok::<_, Fault>(ActorBox {
+                    pose: read_pose(r)?,
+                    half_length: size(r).within(|| "half length".into())?,
+                    half_width: size(r).within(|| "half width".into())?,
+                })
+            })();
+            b.within(|| format!("{kind} {i}"))
         })
         .collect()
 }
@@ -453,77 +582,141 @@ fn write_episode(w: &mut Writer, e: &Episode) {
     }
 }
 
-fn read_episode(r: &mut Reader) -> Result<Episode, Truncated> {
+fn read_episode(r: &mut Reader) -> Result<Episode, Fault> {
     let at = r.offset();
-    let meta_text = r.str()?;
-    // The checksum already passed, so unparsable metadata means a writer bug; report it as
-    // data that ends early at this point rather than panic.
-    let meta: EpisodeMeta = serde_json::from_str(&meta_text).map_err(|_| Truncated {
-        offset: at,
-        needed: meta_text.len(),
-    })?;
-    let n = r.count(8)?;
-    let route = (0..n).map(|_| r.vec2()).collect::<Result<Vec<_>, _>>()?;
-    let n = r.count(45)?;
-    let mut states = Vec::with_capacity(n);
-    for _ in 0..n {
-        let ego = read_pose(r)?;
-        let velocity = r.vec2()?;
-        let control = Control {
-            throttle: r.f32()?,
-            brake: r.f32()?,
-            steer: r.f32()?,
-        };
-        let route_index = r.u32()?;
-        let vehicles = read_boxes(r)?;
-        let walkers = read_boxes(r)?;
-        let nl = r.count(17)?;
-        let lights = (0..nl)
-            .map(|_| {
-                Ok(LightMark {
-                    a: r.vec2()?,
-                    b: r.vec2()?,
-                    value: r.u8()?,
-                })
-            })
-            .collect::<Result<Vec<_>, Truncated>>()?;
-        let stop_sign = if r.u8()? == 1 {
-            Some([r.vec2()?, r.vec2()?, r.vec2()?, r.vec2()?])
-        } else {
-            None
-        };
-        states.push(State {
-            ego,
-            velocity,
-            control,
-            route_index,
-            snapshot: Snapshot {
-                vehicles,
-                walkers,
-                lights,
-                stop_sign,
-            },
-        });
+    let meta_text = r.str().within(|| "metadata".into())?;
+    // The checksum already passed, so unparsable metadata means a writer bug.
+    let meta: EpisodeMeta = serde_json::from_str(&meta_text)
+        .map_err(|e| Fault::bad(at, format!("not the metadata JSON: {e}")))
+        .within(|| "metadata".into())?;
+    let at_route = r.offset();
+    let n = r.count(8).within(|| "route length".into())?;
+    let route = (0..n)
+        .map(|i| point(r).within(|| format!("route point {i}")))
+        .collect::<Result<Vec<_>, _>>()?;
+    if Polyline::new(route.clone()).is_none() {
+        return Err(Fault::bad(
+            at_route,
+            format!("{n} point(s), fewer than two distinct ones"),
+        )
+        .within_("route".into()));
     }
-    let n = r.count(22)?;
+    let at_states = r.offset();
+    let n = r.count(45).within(|| "state count".into())?;
+    let mut states = Vec::with_capacity(n);
+    for k in 0..n {
+        states.push(read_state(r, route.len()).within(|| format!("state {k}"))?);
+    }
+    let at_steps = r.offset();
+    let n = r.count(22).within(|| "step count".into())?;
     let mut steps = Vec::with_capacity(n);
-    for _ in 0..n {
-        let (ls, la, es, ea, reward) = (r.f32()?, r.f32()?, r.f32()?, r.f32()?, r.f32()?);
-        let flags = r.u8()?;
-        let infractions = r.u8()?;
-        steps.push(Step {
-            label: Action::new(ls, la),
-            executed: Action::new(es, ea),
-            reward,
-            terminal: flags & 1 != 0,
-            timeout: flags & 2 != 0,
-            infractions,
-        });
+    for k in 0..n {
+        let step = (|| {
+            let mut v = [0f32; 5];
+            for (x, what) in v.iter_mut().zip([
+                "label steer",
+                "label accel",
+                "executed steer",
+                "executed accel",
+                "reward",
+            ]) {
+                *x = finite(r).within(|| what.into())?;
+            }
+            let flags = r.u8()?;
+            let infractions = r.u8()?;
+            Ok::<_, Fault>(Step {
+                label: Action::new(v[0], v[1]),
+                executed: Action::new(v[2], v[3]),
+                reward: v[4],
+                terminal: flags & 1 != 0,
+                timeout: flags & 2 != 0,
+                infractions,
+            })
+        })();
+        steps.push(step.within(|| format!("step {k}"))?);
+    }
+    if states.len() != steps.len() + 1 {
+        return Err(Fault::bad(
+            at_states.min(at_steps),
+            format!(
+                "{} states for {} steps (an episode has one state more than steps)",
+                states.len(),
+                steps.len()
+            ),
+        )
+        .within_("state count".into()));
     }
     Ok(Episode {
         meta,
         route,
         states,
         steps,
+    })
+}
+
+fn read_state(r: &mut Reader, route_len: usize) -> Result<State, Fault> {
+    let ego = read_pose(r).within(|| "ego".into())?;
+    let velocity = {
+        let at = r.offset();
+        let v = r.vec2()?;
+        if !v.is_finite() {
+            return Err(Fault::bad(at, format!("{v} is not finite")).within_("velocity".into()));
+        }
+        v
+    };
+    let control = Control {
+        throttle: finite(r).within(|| "throttle".into())?,
+        brake: finite(r).within(|| "brake".into())?,
+        steer: finite(r).within(|| "steer".into())?,
+    };
+    let at = r.offset();
+    let route_index = r.u32()?;
+    if route_index as usize >= route_len {
+        return Err(Fault::bad(
+            at,
+            format!("{route_index} is past the route's {route_len} points"),
+        )
+        .within_("route index".into()));
+    }
+    let vehicles = read_boxes(r, "vehicle")?;
+    let walkers = read_boxes(r, "walker")?;
+    let nl = r.count(17).within(|| "light count".into())?;
+    let lights = (0..nl)
+        .map(|i| {
+            let l = (|| {
+                Ok::<_, Fault>(LightMark {
+                    a: point(r)?,
+                    b: point(r)?,
+                    value: r.u8()?,
+                })
+            })();
+            l.within(|| format!("light {i}"))
+        })
+        .collect::<Result<Vec<_>, Fault>>()?;
+    let at = r.offset();
+    let stop_sign = match r.u8().within(|| "stop-sign flag".into())? {
+        0 => None,
+        1 => {
+            let z = (|| Ok::<_, Fault>([point(r)?, point(r)?, point(r)?, point(r)?]))();
+            Some(z.within(|| "stop-sign zone".into())?)
+        }
+        f => {
+            return Err(
+                Fault::bad(at, format!("{f} is neither 0 (none) nor 1 (a zone)"))
+                    .within_("stop-sign flag".into()),
+            )
+        }
+    };
+    Ok(State {
+        ego,
+        velocity,
+        control,
+        route_index,
+        snapshot: Snapshot {
+            vehicles,
+            walkers,
+            lights,
+            stop_sign,
+        },
     })
 }

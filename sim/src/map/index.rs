@@ -12,6 +12,10 @@ use crate::geom::{wrap_angle, Projection};
 
 /// Cell size [m].
 const CELL: f32 = 10.0;
+/// The most cells the grid may have: a map wider than 10 km × 10 km gets larger cells (the
+/// queries' results do not depend on the cell size, only their cost does), so a map's extent
+/// can never size the grid beyond about 25 MB.
+const MAX_CELLS: usize = 1 << 20;
 
 /// A lane found by a spatial query.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -30,6 +34,8 @@ pub struct LaneHit {
 #[derive(Clone, Debug)]
 pub struct SpatialIndex {
     origin: Vec2,
+    /// Cell size [m]: [`CELL`], or a power-of-two multiple of it for very large maps.
+    cell: f32,
     cols: usize,
     rows: usize,
     cells: Vec<Vec<(LaneId, u32)>>,
@@ -47,16 +53,24 @@ impl SpatialIndex {
             }
         }
         let origin = lo - Vec2::splat(2.0 * CELL);
-        let cols = (((hi.x - origin.x) / CELL).ceil() as usize + 2).max(1);
-        let rows = (((hi.y - origin.y) / CELL).ceil() as usize + 2).max(1);
+        let dims = |cell: f32| {
+            let n = |extent: f32| ((extent / cell).ceil().min(1e9) as usize + 2).max(1);
+            (n(hi.x - origin.x), n(hi.y - origin.y))
+        };
+        let mut cell = CELL;
+        let (mut cols, mut rows) = dims(cell);
+        while cols.saturating_mul(rows) > MAX_CELLS {
+            cell *= 2.0;
+            (cols, rows) = dims(cell);
+        }
         let mut cells = vec![Vec::new(); cols * rows];
         for (li, l) in lanes.iter().enumerate() {
             let pad = l.width / 2.0;
             for (si, w) in l.centre.points().windows(2).enumerate() {
                 let a = w[0].min(w[1]) - Vec2::splat(pad);
                 let b = w[0].max(w[1]) + Vec2::splat(pad);
-                let (c0, r0) = Self::cell_of(origin, a);
-                let (c1, r1) = Self::cell_of(origin, b);
+                let (c0, r0) = Self::cell_of(origin, cell, a);
+                let (c1, r1) = Self::cell_of(origin, cell, b);
                 for r in r0..=r1.min(rows - 1) {
                     for c in c0..=c1.min(cols - 1) {
                         cells[r * cols + c].push((li as LaneId, si as u32));
@@ -66,22 +80,23 @@ impl SpatialIndex {
         }
         Self {
             origin,
+            cell,
             cols,
             rows,
             cells,
         }
     }
 
-    fn cell_of(origin: Vec2, p: Vec2) -> (usize, usize) {
-        let d = (p - origin) / CELL;
+    fn cell_of(origin: Vec2, cell: f32, p: Vec2) -> (usize, usize) {
+        let d = (p - origin) / cell;
         (d.x.max(0.0) as usize, d.y.max(0.0) as usize)
     }
 
     /// Calls `f` for every (lane, segment) registered in the cells overlapping the square of
     /// half-side `r` around `p`. A segment may be visited more than once.
     fn visit(&self, p: Vec2, r: f32, mut f: impl FnMut(LaneId, u32)) {
-        let (c0, r0) = Self::cell_of(self.origin, p - Vec2::splat(r));
-        let (c1, r1) = Self::cell_of(self.origin, p + Vec2::splat(r));
+        let (c0, r0) = Self::cell_of(self.origin, self.cell, p - Vec2::splat(r));
+        let (c1, r1) = Self::cell_of(self.origin, self.cell, p + Vec2::splat(r));
         if c0 >= self.cols || r0 >= self.rows {
             return;
         }
@@ -162,7 +177,7 @@ impl SpatialIndex {
     /// Whether `p` is within half a lane width of some lane's centre line.
     pub fn on_lane_strip(&self, lanes: &[Lane], p: Vec2) -> bool {
         let mut found = false;
-        let (col, row) = Self::cell_of(self.origin, p);
+        let (col, row) = Self::cell_of(self.origin, self.cell, p);
         if col >= self.cols || row >= self.rows {
             return false;
         }

@@ -24,6 +24,14 @@ pub use signals::LightState;
 pub use spec::{build_town, SpecError};
 pub use town::{load_embedded, RouteSpec, Town, TownError, EMBEDDED_TOWNS};
 
+/// The largest coordinate a map may have on either axis [m]: 100 km from the origin, where an
+/// `f32` still resolves 8 mm. Beyond it positions lose the precision the physics needs, and
+/// everything sized by the map's extent (the spatial index, lane samples) grows without bound.
+pub const MAX_COORDINATE: f32 = 1.0e5;
+
+/// The highest speed limit a lane may have [m/s] (360 km/h).
+pub const MAX_SPEED_LIMIT: f32 = 100.0;
+
 /// Index of a lane in [`LaneGraph::lanes`].
 pub type LaneId = u32;
 /// Index of a junction in [`LaneGraph::junctions`].
@@ -271,7 +279,7 @@ impl LaneGraph {
         if lanes.is_empty() {
             return Err(MapError::Empty(name));
         }
-        validate(&lanes, &junctions, &light_groups, &stop_signs)?;
+        validate(&lanes, &junctions, &light_groups, &stop_signs, &walk_paths)?;
         let n = lanes.len();
         for l in lanes.iter_mut() {
             l.predecessors.clear();
@@ -381,10 +389,17 @@ fn validate(
     junctions: &[Junction],
     groups: &[LightGroup],
     signs: &[StopSign],
+    walks: &[WalkPath],
 ) -> Result<(), MapError> {
     let n = lanes.len();
     for l in lanes {
         let what = || format!("lane '{}'", l.name);
+        if let Some(p) = first_out_of_range(l.centre.points()) {
+            return Err(MapError::Invalid {
+                what: what(),
+                problem: out_of_range(p),
+            });
+        }
         if !(l.width.is_finite() && l.width > 0.5 && l.width < 20.0) {
             return Err(MapError::Invalid {
                 what: what(),
@@ -395,6 +410,15 @@ fn validate(
             return Err(MapError::Invalid {
                 what: what(),
                 problem: format!("speed limit {} m/s is not positive", l.speed_limit),
+            });
+        }
+        if l.speed_limit > MAX_SPEED_LIMIT {
+            return Err(MapError::Invalid {
+                what: what(),
+                problem: format!(
+                    "speed limit {} m/s is above {MAX_SPEED_LIMIT} m/s",
+                    l.speed_limit
+                ),
             });
         }
         for &s in &l.successors {
@@ -433,6 +457,12 @@ fn validate(
         }
     }
     for j in junctions {
+        if let Some(p) = first_out_of_range(&j.polygon) {
+            return Err(MapError::Invalid {
+                what: format!("junction '{}'", j.name),
+                problem: format!("polygon: {}", out_of_range(p)),
+            });
+        }
         for &c in &j.connectors {
             if c as usize >= n {
                 return Err(bad_ref(format!("junction '{}'", j.name), "lane", c, n));
@@ -456,13 +486,59 @@ fn validate(
                 problem: "has a phase whose duration is not positive".into(),
             });
         }
+        if !(g.offset.is_finite() && g.cycle().is_finite()) {
+            return Err(MapError::Invalid {
+                what: what(),
+                problem: format!(
+                    "offset {} s or cycle {} s is not finite",
+                    g.offset,
+                    g.cycle()
+                ),
+            });
+        }
     }
     for (i, s) in signs.iter().enumerate() {
         if s.lane as usize >= n {
             return Err(bad_ref(format!("stop sign {i}"), "lane", s.lane, n));
         }
+        if let Some(p) = first_out_of_range(&s.zone) {
+            return Err(MapError::Invalid {
+                what: format!("stop sign {i}"),
+                problem: format!("zone: {}", out_of_range(p)),
+            });
+        }
+    }
+    for (i, w) in walks.iter().enumerate() {
+        let what = || format!("walk path {i}");
+        if let Some(p) = first_out_of_range(w.line.points()) {
+            return Err(MapError::Invalid {
+                what: what(),
+                problem: out_of_range(p),
+            });
+        }
+        if !(w.width.is_finite() && w.width > 0.0 && w.width < 20.0) {
+            return Err(MapError::Invalid {
+                what: what(),
+                problem: format!("width {} m is outside (0, 20)", w.width),
+            });
+        }
     }
     Ok(())
+}
+
+/// The first point that is not finite or lies beyond [`MAX_COORDINATE`] on an axis.
+fn first_out_of_range(points: &[Vec2]) -> Option<Vec2> {
+    points
+        .iter()
+        .copied()
+        .find(|p| !(p.is_finite() && p.abs().max_element() <= MAX_COORDINATE))
+}
+
+fn out_of_range(p: Vec2) -> String {
+    format!(
+        "point ({}, {}) is not within ±{MAX_COORDINATE} m of the origin",
+        p.x, p.y
+    )
 }
 
 /// Two connectors of one junction conflict when their centre lines cross or they merge into

@@ -29,6 +29,9 @@
 //!
 //! # Nodes
 //!
+//! Coordinates (nodes, `via` points, arc centres) must lie within ±[`MAX_COORDINATE`] of the
+//! origin, and a point is exactly `[x, y]` (a longer array is an error, not silently cut).
+//!
 //! A node used by exactly one road end is a dead end: lanes stop there. A node joining exactly
 //! two road ends whose lane counts match and that names no `control` is a plain continuation:
 //! the lanes are joined end to end with no junction (the lane offsets at the node use the
@@ -92,7 +95,7 @@ use serde::Deserialize;
 
 use super::{
     BoundaryKind, Junction, JunctionControl, Lane, LaneGraph, LaneId, LightGroup, LightState,
-    MapError, MapParts, Phase, SignalLink, StopSign, WalkPath,
+    MapError, MapParts, Phase, SignalLink, StopSign, WalkPath, MAX_COORDINATE,
 };
 use crate::geom::{wrap_angle, Polyline};
 
@@ -229,14 +232,14 @@ pub struct RoadSpec {
     #[serde(default = "default_one")]
     pub lanes_backward: u32,
     /// Interior shape points `[x, y]` [m]; corners are rounded with `corner_radius`.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "exact::point_list")]
     pub via: Vec<[f32; 2]>,
     /// Radius of the rounded corners at `via` points [m] (default from `[defaults]`).
     #[serde(default)]
     pub corner_radius: Option<f32>,
     /// Centre `[x, y]` of a circular arc from `from` to `to` (the shorter way round); excludes
     /// `via`.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "exact::option_point")]
     pub arc_center: Option<[f32; 2]>,
     /// Speed limit [km/h].
     #[serde(default)]
@@ -250,6 +253,47 @@ pub struct RoadSpec {
     /// Whether the road has sidewalks on both sides.
     #[serde(default = "default_true")]
     pub sidewalk: bool,
+}
+
+/// Serde helpers for `[x, y]` points that refuse arrays of another length: the `toml` crate
+/// fills a fixed-size array or a tuple from the first elements of a longer array and drops
+/// the rest without a word, so `start = [1.0, 2.0, 3.0]` would silently read as `[1, 2]`.
+pub mod exact {
+    use serde::de::Error;
+    use serde::{Deserialize, Deserializer};
+
+    fn check<E: Error>(v: Vec<f32>) -> Result<[f32; 2], E> {
+        <[f32; 2]>::try_from(v.as_slice())
+            .map_err(|_| E::invalid_length(v.len(), &"a point [x, y] of 2 numbers"))
+    }
+
+    /// A point `[x, y]`.
+    pub fn point<'de, D: Deserializer<'de>>(d: D) -> Result<[f32; 2], D::Error> {
+        check(Vec::<f32>::deserialize(d)?)
+    }
+
+    /// An optional point `[x, y]` (use with `#[serde(default)]`).
+    pub fn option_point<'de, D: Deserializer<'de>>(d: D) -> Result<Option<[f32; 2]>, D::Error> {
+        point(d).map(Some)
+    }
+
+    /// A list of points `[[x, y], ...]`.
+    pub fn point_list<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<[f32; 2]>, D::Error> {
+        Vec::<Vec<f32>>::deserialize(d)?
+            .into_iter()
+            .map(check)
+            .collect()
+    }
+
+    /// A pair `[a, b]` as a tuple.
+    pub fn pair<'de, D: Deserializer<'de>>(d: D) -> Result<(f32, f32), D::Error> {
+        point(d).map(|[a, b]| (a, b))
+    }
+}
+
+/// Whether `p` is finite and within [`MAX_COORDINATE`] of the origin on both axes.
+pub fn in_range(p: Vec2) -> bool {
+    p.is_finite() && p.abs().max_element() <= MAX_COORDINATE
 }
 
 /// A fault in a town spec or a routes file.
@@ -288,16 +332,27 @@ pub enum SpecError {
 }
 
 /// Converts a TOML error into a [`SpecError::Toml`] with line and column.
+/// The message ends with the offending line (up to 80 characters), which names the key:
+/// serde's own messages ("invalid length 3, expected ...") do not.
 pub fn toml_error(e: toml::de::Error, src: &str, file: &str) -> SpecError {
     let (line, column) = match e.span() {
         Some(span) => line_col(src, span.start),
         None => (0, 0),
     };
+    let mut message = e.message().trim().to_string();
+    if let Some(text) = line.checked_sub(1).and_then(|l| src.lines().nth(l)) {
+        let text = text.trim();
+        if !text.is_empty() {
+            let short: String = text.chars().take(80).collect();
+            let more = if short.len() < text.len() { "…" } else { "" };
+            message = format!("{message} (in `{short}{more}`)");
+        }
+    }
     SpecError::Toml {
         file: file.to_string(),
         line,
         column,
-        message: e.message().trim().to_string(),
+        message,
     }
 }
 
@@ -451,6 +506,16 @@ pub fn build_parts(spec: &TownSpec, file: &str) -> Result<MapParts, SpecError> {
         }
         if !(n.x.is_finite() && n.y.is_finite()) {
             return Err(invalid(file, item, "coordinates are not finite"));
+        }
+        if !in_range(Vec2::new(n.x, n.y)) {
+            return Err(invalid(
+                file,
+                item,
+                format!(
+                    "coordinates ({}, {}) are not within ±{MAX_COORDINATE} m",
+                    n.x, n.y
+                ),
+            ));
         }
     }
     let node_pos: Vec<Vec2> = spec.node.iter().map(|n| Vec2::new(n.x, n.y)).collect();
@@ -799,6 +864,12 @@ fn reference_line(r: &RoadSpec, a: Vec2, b: Vec2, radius: f32) -> Result<Polylin
             return Err("cannot have both `via` and `arc_center`".into());
         }
         let c = Vec2::from(c);
+        if !in_range(c) {
+            return Err(format!(
+                "arc_center ({}, {}) is not within ±{MAX_COORDINATE} m",
+                c.x, c.y
+            ));
+        }
         let (ra, rb) = (a.distance(c), b.distance(c));
         if ra < 1.0 || (ra - rb).abs() > 1.0 {
             return Err(format!(
@@ -827,6 +898,12 @@ fn reference_line(r: &RoadSpec, a: Vec2, b: Vec2, radius: f32) -> Result<Polylin
         let p = Vec2::from(*v);
         if !p.is_finite() {
             return Err("a via point is not finite".into());
+        }
+        if !in_range(p) {
+            return Err(format!(
+                "via point ({}, {}) is not within ±{MAX_COORDINATE} m",
+                p.x, p.y
+            ));
         }
         raw.push(p);
     }

@@ -58,7 +58,10 @@
 //!   first, actuated timing parameters, and any unknown element.
 //!
 //! Errors name the file and the element (`lane ':103_4_0'`, `connection from '-0' to '-1'`)
-//! and say what is wrong; a malformed or truncated file reports the XML position.
+//! and say what is wrong; a malformed, truncated or non-UTF-8 file reports the XML position.
+//! Limits keep a corrupt file from sizing anything: lane indices up to [`MAX_LANE_INDEX`],
+//! each index once per edge, coordinates within ±[`super::MAX_COORDINATE`], speeds up to
+//! [`super::MAX_SPEED_LIMIT`], walk paths narrower than 20 m.
 
 use std::collections::{HashMap, HashSet};
 use std::path::Path;
@@ -80,6 +83,12 @@ pub const DEFAULT_SPEED: f32 = 13.89;
 pub const STOP_ZONE_LENGTH: f32 = 4.0;
 /// Length a degenerate lane is padded to [m].
 const PAD_LENGTH: f32 = 0.1;
+/// The highest lane index an edge may have (SUMO numbers an edge's lanes from 0; no real road
+/// comes near this, and the importer sizes a table by the highest index).
+pub const MAX_LANE_INDEX: usize = 255;
+/// The widest a sidewalk, crossing or walking area may be to become a walk path [m] (the lane
+/// graph's limit).
+const MAX_WALK_WIDTH: f32 = 20.0;
 
 /// An error while importing a SUMO network.
 #[derive(Debug, thiserror::Error)]
@@ -127,9 +136,22 @@ pub enum SumoError {
 /// Reads and imports the SUMO network at `path`.
 pub fn load_net(path: &Path) -> Result<LaneGraph, SumoError> {
     let file = path.display().to_string();
-    let xml = std::fs::read_to_string(path).map_err(|source| SumoError::Io {
+    let bytes = std::fs::read(path).map_err(|source| SumoError::Io {
         file: file.clone(),
         source,
+    })?;
+    let xml = String::from_utf8(bytes).map_err(|e| {
+        // Say where, as for any other syntax error.
+        let valid = &e.as_bytes()[..e.utf8_error().valid_up_to()];
+        let text = std::str::from_utf8(valid).unwrap_or_default();
+        let line = text.matches('\n').count() as u32 + 1;
+        let column = text.rsplit('\n').next().map_or(0, |l| l.chars().count()) as u32 + 1;
+        SumoError::Xml {
+            file: file.clone(),
+            line,
+            column,
+            message: "invalid UTF-8 (a network file is UTF-8 text)".into(),
+        }
     })?;
     parse_net(&xml, &file)
 }
@@ -458,9 +480,21 @@ impl<'a> Importer<'a> {
             let lid = cx.attr(lane, &format!("lane of edge '{id}'"), "id")?;
             let el = format!("lane '{lid}'");
             let index = cx.index(lane, &el, "index")?;
+            if index > MAX_LANE_INDEX {
+                return Err(cx.err(
+                    el,
+                    format!("attribute 'index' = {index} is above the limit of {MAX_LANE_INDEX}"),
+                ));
+            }
             if by_index.len() <= index {
                 by_index.resize(index + 1, None);
                 driving.resize(index + 1, None);
+            }
+            if let Some(other) = by_index[index] {
+                return Err(cx.err(
+                    el,
+                    format!("index {index} is also the index of lane '{other}' of edge '{id}'"),
+                ));
             }
             by_index[index] = Some(lid);
             let (allow, disallow) = match (lane.attribute("allow"), lane.attribute("disallow")) {
@@ -513,11 +547,31 @@ impl<'a> Importer<'a> {
                     _ => None,
                 };
                 if let Some(crossing) = walk {
-                    let line = lane
-                        .attribute("shape")
-                        .and_then(|s| parse_shape(s).ok())
-                        .and_then(Polyline::new);
+                    // A walk lane's shape must read like any other (a degenerate one, as
+                    // netconvert writes for some walking areas, is skipped), and its width
+                    // must suit a walk path.
+                    let line = match lane.attribute("shape") {
+                        Some(_) => Polyline::new(cx.shape(lane, &el)?),
+                        None => None,
+                    };
+                    if width >= MAX_WALK_WIDTH {
+                        return Err(cx.err(
+                            el,
+                            format!(
+                                "width {width} m is too wide for a walk path (at most {MAX_WALK_WIDTH} m)"
+                            ),
+                        ));
+                    }
                     if let Some(line) = line {
+                        if !line.points().iter().all(|p| super::spec::in_range(*p)) {
+                            return Err(cx.err(
+                                el,
+                                format!(
+                                    "attribute 'shape': a point is not within ±{} m",
+                                    super::MAX_COORDINATE
+                                ),
+                            ));
+                        }
                         self.walk_paths.push(WalkPath {
                             line,
                             width,

@@ -16,7 +16,7 @@
 use glam::Vec2;
 use serde::Deserialize;
 
-use super::spec::{build_town, toml_error, SpecError};
+use super::spec::{build_town, exact, in_range, toml_error, SpecError};
 use super::{LaneGraph, Route, RouteError};
 
 /// A fixed evaluation route: where it starts (and facing which way) and where it ends.
@@ -154,8 +154,10 @@ struct RoutesFile {
 #[serde(deny_unknown_fields)]
 struct RouteEntry {
     name: String,
+    #[serde(deserialize_with = "exact::point")]
     start: [f32; 2],
     start_yaw_deg: f32,
+    #[serde(deserialize_with = "exact::point")]
     end: [f32; 2],
 }
 
@@ -176,6 +178,12 @@ pub fn parse_routes(src: &str, file: &str) -> Result<Vec<RouteSpec>, SpecError> 
         let (start, end) = (Vec2::from(r.start), Vec2::from(r.end));
         if !(start.is_finite() && end.is_finite() && r.start_yaw_deg.is_finite()) {
             return Err(bad("has a coordinate or heading that is not finite"));
+        }
+        if !(in_range(start) && in_range(end)) {
+            return Err(bad(&format!(
+                "start or end is not within ±{} m of the origin (no map reaches there)",
+                super::MAX_COORDINATE
+            )));
         }
         out.push(RouteSpec {
             name: r.name,

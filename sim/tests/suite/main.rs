@@ -10,6 +10,7 @@ mod dataset;
 mod determinism;
 mod env;
 mod expert;
+mod fuzz;
 mod lane_graph;
 mod reward;
 mod sumo;

@@ -7,6 +7,7 @@
 mod data;
 mod determinism;
 mod features;
+mod fuzz;
 mod losses;
 mod nn;
 mod optim;
