@@ -28,7 +28,7 @@
 //! # The harness
 //!
 //! [`run`] feeds each case to a worker thread and waits for it with a time budget
-//! ([`case_budget`], 2 s by default, `FUZZ_CASE_BUDGET_MS`): a panic (caught with
+//! ([`case_budget`], 10 s by default, `FUZZ_CASE_BUDGET_MS`): a panic (caught with
 //! `catch_unwind`), a case that runs past the budget (a hang) or a failed property is a
 //! failure, reported with the case number, its mutations and the input saved to a file. With
 //! [`TrackingAlloc`] as the test binary's global allocator, a case that asks for more than
@@ -77,9 +77,12 @@ pub fn base_seed() -> u64 {
         .unwrap_or(DEFAULT_SEED)
 }
 
-/// The time one case may take before it counts as a hang: `FUZZ_CASE_BUDGET_MS`, else 2 s.
+/// The time one case may take before it counts as a hang: `FUZZ_CASE_BUDGET_MS`, else 10 s.
+/// Cases take milliseconds (the slowest reader's 2,000 cases run in under 5 s); the margin
+/// keeps a loaded CI machine, where the test threads share two cores with other test
+/// binaries, from reading a slow case as a hang.
 pub fn case_budget() -> Duration {
-    Duration::from_millis(env_usize("FUZZ_CASE_BUDGET_MS").unwrap_or(2000) as u64)
+    Duration::from_millis(env_usize("FUZZ_CASE_BUDGET_MS").unwrap_or(10_000) as u64)
 }
 
 // ---- Allocation tracking -------------------------------------------------------------------
