@@ -99,12 +99,12 @@ impl ChunkConfig {
             && (chunk as u64 + 1)
                 .checked_mul(per)
                 .is_some_and(|n| n <= SEEDS_PER_TOWN);
-        anyhow::ensure!(
-            in_range,
-            "data seeds of {} chunk {chunk} leave the data seed range (at most {SEEDS_PER_TOWN} episodes per town, seeds ≤ {DATA_SEED_MAX})",
-            town.name
-        );
-        let first_seed = first_seed.expect("checked above");
+        let first_seed = first_seed.filter(|_| in_range).with_context(|| {
+            format!(
+                "data seeds of {} chunk {chunk} leave the data seed range (at most {SEEDS_PER_TOWN} episodes per town, seeds ≤ {DATA_SEED_MAX})",
+                town.name
+            )
+        })?;
         Ok(Self {
             town: town.name.clone(),
             chunk,

@@ -6,7 +6,8 @@
 //! indicatif) but prints it as one line per stage every [`LINE_INTERVAL`] and at every tenth of
 //! the stage, plus a line when it ends, so a log shows where a run is and how long is left.
 
-use std::sync::{Arc, Condvar, Mutex};
+use std::io::Write;
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -66,6 +67,19 @@ struct Watch {
     stop: bool,
 }
 
+/// The watch list, also after a panic elsewhere (the list stays consistent: every change is
+/// one push or one `retain_mut`).
+fn lock(watch: &Mutex<Watch>) -> MutexGuard<'_, Watch> {
+    watch
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// One line on stderr; a closed stderr (a log pipe gone) loses the line, not the run.
+fn line(text: String) {
+    let _ = writeln!(std::io::stderr(), "{text}");
+}
+
 /// The background thread of [`ProgressMode::Lines`].
 struct LineReporter {
     watch: Arc<(Mutex<Watch>, Condvar)>,
@@ -77,8 +91,8 @@ impl LineReporter {
         let watch = Arc::new((Mutex::new(Watch::default()), Condvar::new()));
         let shared = Arc::clone(&watch);
         let thread = std::thread::spawn(move || {
-            let (lock, wake) = &*shared;
-            let mut w = lock.lock().expect("the progress lock is never poisoned");
+            let (list, wake) = &*shared;
+            let mut w = lock(list);
             loop {
                 report(&mut w.stages, Instant::now());
                 if w.stop {
@@ -86,7 +100,7 @@ impl LineReporter {
                 }
                 w = wake
                     .wait_timeout(w, POLL)
-                    .expect("the progress lock is never poisoned")
+                    .unwrap_or_else(|poisoned| poisoned.into_inner())
                     .0;
             }
         });
@@ -98,36 +112,26 @@ impl LineReporter {
 
     fn watch(&self, bar: ProgressBar, unit: &str) {
         let now = Instant::now();
-        let (lock, _) = &*self.watch;
-        lock.lock()
-            .expect("the progress lock is never poisoned")
-            .stages
-            .push(Watched {
-                bar,
-                unit: unit.to_string(),
-                started: now,
-                last_line: now,
-                last_tenth: 0,
-                reported: false,
-            });
+        lock(&self.watch.0).stages.push(Watched {
+            bar,
+            unit: unit.to_string(),
+            started: now,
+            last_line: now,
+            last_tenth: 0,
+            reported: false,
+        });
     }
 
     /// Prints what is due now (before another line, so that the log stays in order).
     fn flush(&self) {
-        let (lock, _) = &*self.watch;
-        if let Ok(mut w) = lock.lock() {
-            report(&mut w.stages, Instant::now());
-        }
+        report(&mut lock(&self.watch.0).stages, Instant::now());
     }
 }
 
 impl Drop for LineReporter {
     fn drop(&mut self) {
-        let (lock, wake) = &*self.watch;
-        if let Ok(mut w) = lock.lock() {
-            w.stop = true;
-        }
-        wake.notify_all();
+        lock(&self.watch.0).stop = true;
+        self.watch.1.notify_all();
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -139,7 +143,7 @@ fn report(stages: &mut Vec<Watched>, now: Instant) {
     stages.retain_mut(|s| {
         if s.bar.is_finished() {
             if s.reported {
-                eprintln!("{}", finished_line(s, now));
+                line(finished_line(s, now));
             }
             return false;
         }
@@ -150,7 +154,7 @@ fn report(stages: &mut Vec<Watched>, now: Instant) {
             s.last_tenth = tenth;
             s.last_line = now;
             s.reported = true;
-            eprintln!("{}", running_line(s, now));
+            line(running_line(s, now));
         }
         true
     });
@@ -268,14 +272,14 @@ impl Bars {
     }
 
     /// Prints a line above the bars (or alone, without them).
-    pub fn log(&self, line: String) {
+    pub fn log(&self, text: String) {
         if let Some(lines) = &self.lines {
             lines.flush();
         }
         if self.multi.is_hidden() {
-            eprintln!("{line}");
+            line(text);
         } else {
-            self.multi.println(line).ok();
+            self.multi.println(text).ok();
         }
     }
 }
