@@ -1037,6 +1037,40 @@ impl Mutator {
     }
 }
 
+/// [`run`] for a reader of a folder (a checkpoint): each case mutates the `seed` set once or
+/// twice ([`Mutator::files`]), writes it into `work`, and runs `check(work, paths)` with the
+/// full paths of the set's files (one of which a rejection must name).
+pub fn run_on_folder(
+    target: &str,
+    cases: usize,
+    seed: &Files,
+    work: std::path::PathBuf,
+    check: impl Fn(&std::path::Path, &[String]) -> Result<Verdict, String> + Send + Sync + 'static,
+) -> Report {
+    let paths: Vec<String> = seed
+        .0
+        .iter()
+        .map(|(name, _)| work.join(name).display().to_string())
+        .collect();
+    run(
+        target,
+        cases,
+        |m, _| {
+            let mut f = m.files(seed);
+            for _ in 1..m.count(2) {
+                f = m.files(&f);
+            }
+            f.to_bytes()
+        },
+        move |input| {
+            Files::from_bytes(input)
+                .write_to(&work)
+                .map_err(|e| e.to_string())?;
+            check(&work, &paths)
+        },
+    )
+}
+
 /// A set of files (a checkpoint folder) as one fuzz input: (path relative to the folder,
 /// content or `None` for a missing file).
 #[derive(Clone, Debug, Default, PartialEq)]

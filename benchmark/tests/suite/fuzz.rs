@@ -315,29 +315,16 @@ fn fuzz_agent_checkpoints() {
             seed.0.iter().all(|(_, c)| c.is_some()),
             "{name}: a whole checkpoint"
         );
-        let dir = scratch_dir(&format!("bench-ckpt-{name}"));
-        let files: Vec<String> = CHECKPOINT_FILES
-            .iter()
-            .map(|n| dir.join(n).display().to_string())
-            .collect();
         let obs = obs.clone();
         let table = table.clone();
-        fuzzing::run(
+        fuzzing::run_on_folder(
             &format!("checkpoint-{name}"),
             cases(2000),
-            |m, _| {
-                let mut f = m.files(&seed);
-                for _ in 1..m.count(2) {
-                    f = m.files(&f);
-                }
-                f.to_bytes()
-            },
-            move |input| {
-                Files::from_bytes(input)
-                    .write_to(&dir)
-                    .map_err(|e| e.to_string())?;
+            &seed,
+            scratch_dir(&format!("bench-ckpt-{name}")),
+            move |dir, files| {
                 let algo = make(&table).map_err(|e| e.to_string())?;
-                match algo.load(&dir) {
+                match algo.load(dir) {
                     Ok(mut p) => {
                         let a = p
                             .act_batch(&obs)

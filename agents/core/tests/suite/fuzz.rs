@@ -106,34 +106,21 @@ fn fuzz_saved_encoders() {
     let seed_dir = scratch_dir("agent-encoder-seed");
     featuriser().save(&seed_dir).unwrap();
     let seed = Files::read(&seed_dir, ENCODER_FILES);
-    let work = scratch_dir("agent-encoder");
-    let files: Vec<String> = ENCODER_FILES
-        .iter()
-        .map(|n| work.join(n).display().to_string())
-        .collect();
     let obs = observations();
-    fuzzing::run(
+    fuzzing::run_on_folder(
         "checkpoint-encoder",
         cases(2000),
-        |m, _| {
-            let mut f = m.files(&seed);
-            for _ in 1..m.count(2) {
-                f = m.files(&f);
-            }
-            f.to_bytes()
-        },
-        move |input| {
-            Files::from_bytes(input)
-                .write_to(&work)
-                .map_err(|e| e.to_string())?;
-            match Featuriser::load(&work) {
+        &seed,
+        scratch_dir("agent-encoder"),
+        move |work, files| {
+            match Featuriser::load(work) {
                 Ok(f) => {
                     // Accepted: it encodes (the values may be anything finite weights give).
                     f.encode_observations(&obs)
                         .map_err(|e| format!("an accepted encoder does not encode: {e}"))?;
                     Ok(Verdict::Accepted)
                 }
-                Err(e) => check_error(&e, &files),
+                Err(e) => check_error(&e, files),
             }
         },
     );
@@ -152,42 +139,27 @@ fn fuzz_policy_checkpoints() {
     save_policy(&seed_dir);
     let seed = Files::read(&seed_dir, POLICY_FILES);
     assert!(seed.0.iter().all(|(_, c)| c.is_some()), "the seed is whole");
-    let work = scratch_dir("agent-policy");
-    let files: Vec<String> = POLICY_FILES
-        .iter()
-        .map(|n| work.join(n).display().to_string())
-        .collect();
     let obs = observations();
-    fuzzing::run(
+    fuzzing::run_on_folder(
         "checkpoint-policy",
         cases(2000),
-        |m, _| {
-            let mut f = m.files(&seed);
-            for _ in 1..m.count(2) {
-                f = m.files(&f);
-            }
-            f.to_bytes()
-        },
-        move |input| {
-            Files::from_bytes(input)
-                .write_to(&work)
-                .map_err(|e| e.to_string())?;
-            match load_flat_policy::<HeadConfig>("test", &work, head) {
-                Ok(mut p) => {
-                    let a = p
-                        .act_batch(&obs)
-                        .map_err(|e| format!("an accepted policy does not act: {e}"))?;
-                    if a.len() != obs.len() {
-                        return Err(format!(
-                            "{} actions for {} observations",
-                            a.len(),
-                            obs.len()
-                        ));
-                    }
-                    Ok(Verdict::Accepted)
+        &seed,
+        scratch_dir("agent-policy"),
+        move |work, files| match load_flat_policy::<HeadConfig>("test", work, head) {
+            Ok(mut p) => {
+                let a = p
+                    .act_batch(&obs)
+                    .map_err(|e| format!("an accepted policy does not act: {e}"))?;
+                if a.len() != obs.len() {
+                    return Err(format!(
+                        "{} actions for {} observations",
+                        a.len(),
+                        obs.len()
+                    ));
                 }
-                Err(e) => check_error(&e, &files),
+                Ok(Verdict::Accepted)
             }
+            Err(e) => check_error(&e, files),
         },
     );
 }
