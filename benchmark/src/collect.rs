@@ -16,10 +16,21 @@
 //! exact to one episode and still independent of the thread count.
 //!
 //! **Labels.** Each step stores the expert's clean action (the training label) and the executed,
-//! possibly perturbed, one; Roach's reward with its RL terminal term; `terminal` for a failed
-//! end (collision, route deviation, blocked) and `timeout` for a cut one (step cap, route
-//! timeout, or the route completed: the state after it is not absorbing for the task of driving
-//! on, so TD targets keep bootstrapping, as agent-core's contract asks).
+//! possibly perturbed, one (which produced the next state and the reward); Roach's reward with
+//! its RL terminal term; `terminal` for a failed end and `timeout` for a cut one (step cap,
+//! route timeout, or the route completed: the state after it is not absorbing for the task of
+//! driving on, so TD targets keep bootstrapping, as agent-core's contract asks).
+//!
+//! **Failures end data episodes.** Roach's terminal reward (−1, or −1 − v on an unsafe end) is
+//! the only signal against collisions and traffic-rule runs, and it fires only when an episode
+//! ends. Collection therefore ends an episode at the first collision (walker, vehicle or
+//! layout), red-light or stop-sign run, as well as at a route deviation or a block, with the
+//! terminal reward on that last transition and `terminal = true`; what came before is kept.
+//! Evaluation keeps LB1's rules (collisions and runs do not end a route), see [`crate::eval`].
+//!
+//! **One desired speed.** The chunk's `max_speed` is the scenario's v_max: the reward's speed
+//! cap and the expert's top speed (see `sim::reward`), so the data's demonstrator drives at the
+//! speed its reward asks for.
 
 use std::sync::Arc;
 
@@ -74,13 +85,15 @@ pub struct ChunkConfig {
     /// The expert's perception range [m] (absent: its own horizons).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub expert_perception_m: Option<f32>,
+    /// The reward's v_max and the expert's top speed [m/s] (the preset's `max_speed`).
+    pub max_speed: f32,
     /// The dataset format version.
     pub format_version: u32,
 }
 
 impl ChunkConfig {
     /// The config of chunk `chunk` of `town`.
-    pub fn new(data: &DataPreset, town: &DataTown, chunk: usize) -> Result<Self> {
+    pub fn new(data: &DataPreset, town: &DataTown, chunk: usize, max_speed: f32) -> Result<Self> {
         let (vehicles, walkers) = town.traffic();
         let idx = EMBEDDED_TOWNS
             .iter()
@@ -117,6 +130,7 @@ impl ChunkConfig {
             route_m: (data.route_min_m, data.route_max_m),
             noise: data.noise,
             expert_perception_m: data.expert_perception_m,
+            max_speed,
             format_version: sim::dataset::FORMAT_VERSION,
         })
     }
@@ -131,7 +145,11 @@ impl ChunkConfig {
 pub fn is_terminal(t: Termination) -> bool {
     matches!(
         t,
-        Termination::Collision | Termination::RouteDeviation | Termination::Blocked
+        Termination::Collision
+            | Termination::RedLight
+            | Termination::StopSign
+            | Termination::RouteDeviation
+            | Termination::Blocked
     )
 }
 
@@ -151,6 +169,9 @@ pub fn collect_episode(graph: &Arc<LaneGraph>, cfg: &ChunkConfig, k: usize) -> R
     let weather = cfg.weathers[index % cfg.weathers.len()];
     let mut sc = Scenario::new(route, weather, cfg.vehicles, cfg.walkers, seed);
     sc.max_steps = Some(cfg.max_episode_steps);
+    sc.max_speed = cfg.max_speed;
+    sc.criteria.terminate_on_collision = true;
+    sc.criteria.terminate_on_traffic_rule = true;
     let mut env = Env::new(graph.clone(), sc);
     let mut expert = Expert::new(ExpertConfig {
         noise: Some(cfg.noise.config()),
@@ -215,6 +236,34 @@ pub fn collect_chunk(
         config: cfg.json(),
         episodes,
     })
+}
+
+/// How a town's data episodes ended: `{town: {episodes, steps, hours, ended: {cause: n}}}`,
+/// causes as the episodes' `termination` names (`collision`, `red_light`, `stop_sign`,
+/// `route_deviation`, `blocked` are failures; `completed`, `step_limit`, `timeout` are not).
+/// Written beside the results as `data.json`, so a reader sees how much failure the data hold.
+pub fn data_summary<'a>(
+    towns: impl IntoIterator<Item = (&'a str, &'a Dataset)>,
+) -> serde_json::Value {
+    let mut out = serde_json::Map::new();
+    for (town, ds) in towns {
+        let mut ended: std::collections::BTreeMap<&str, u64> = Default::default();
+        let mut steps = 0u64;
+        for e in &ds.episodes {
+            *ended.entry(e.meta.termination.as_str()).or_default() += 1;
+            steps += e.steps.len() as u64;
+        }
+        out.insert(
+            town.to_string(),
+            serde_json::json!({
+                "episodes": ds.episodes.len(),
+                "steps": steps,
+                "hours": steps as f64 / STEPS_PER_HOUR,
+                "ended": ended,
+            }),
+        );
+    }
+    serde_json::Value::Object(out)
 }
 
 /// The step target of a town (None: an episode count).

@@ -193,6 +193,7 @@ impl DatasetSource {
         for &(e, t) in &at {
             let s = &self.episodes[e].1.steps[t];
             b.actions.extend_from_slice(&s.label.to_array());
+            b.executed.extend_from_slice(&s.executed.to_array());
             b.rewards.push(s.reward);
             b.terminals.push(if s.terminal { 1.0 } else { 0.0 });
             b.timeouts.push(if s.timeout { 1.0 } else { 0.0 });
@@ -247,10 +248,12 @@ impl BatchSource for DatasetSource {
             ..Default::default()
         };
         b.actions.reserve(indices.len() * c * ACTION_DIM);
+        b.executed.reserve(indices.len() * c * ACTION_DIM);
         for &(e, t) in &at {
             let steps = &self.episodes[e].1.steps[t..t + c];
             for s in steps {
                 b.actions.extend_from_slice(&s.label.to_array());
+                b.executed.extend_from_slice(&s.executed.to_array());
                 b.rewards.push(s.reward);
             }
             let last = &steps[c - 1];

@@ -172,6 +172,8 @@ pub struct EvalConfig {
     pub max_steps: Option<u32>,
     /// Leaderboard criteria.
     pub criteria: Criteria,
+    /// The reward's v_max and the expert's top speed [m/s] (see `sim::reward`).
+    pub max_speed: f32,
     /// Observations for learned policies (BEV at this size + measurements); None for
     /// policies that read the privileged state only.
     pub bev: Option<sim::BevConfig>,
@@ -192,6 +194,7 @@ impl EvalConfig {
             walkers,
             max_steps: None,
             criteria: Criteria::default(),
+            max_speed: sim::reward::V_MAX,
             bev: None,
         }
     }
@@ -319,6 +322,7 @@ impl Running {
         sc.terminal_reward = TerminalReward::None;
         sc.max_steps = cfg.max_steps;
         sc.criteria = cfg.criteria.clone();
+        sc.max_speed = cfg.max_speed;
         sc.bev = cfg.bev;
         Self {
             task,

@@ -291,7 +291,7 @@ fn collect_all(
         let mut made_steps = 0u64;
         let mut j = 0usize;
         loop {
-            let cfg = ChunkConfig::new(data, town, j)?;
+            let cfg = ChunkConfig::new(data, town, j, preset.max_speed)?;
             let key = cache::key(cache::DATA_STAGE, &cfg);
             let path = cache.path(
                 cache::DATA_STAGE,
@@ -402,6 +402,7 @@ fn eval_config(preset: &Preset, agent: &str, table: Table, seed: usize) -> Resul
     cfg.vehicles = t.vehicles.unwrap_or(v);
     cfg.walkers = t.walkers.unwrap_or(w);
     cfg.max_steps = t.max_steps;
+    cfg.max_speed = preset.max_speed;
     if agent != EXPERT {
         cfg.bev = Some(BevConfig::new(preset.bev_size));
     }
@@ -605,6 +606,13 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
 
     // 1. Data.
     let data = collect_all(preset, &opts.cache, &mut killer, &bars)?;
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("cannot create {}", opts.out.display()))?;
+    let summary = collect::data_summary(data.iter().map(|d| (d.town.as_str(), &d.dataset)));
+    cache::write_atomic(
+        &opts.out.join("data.json"),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )?;
     let train_keys: Vec<(&str, &Vec<String>)> = data
         .iter()
         .filter(|d| d.role == Role::Train)

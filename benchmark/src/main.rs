@@ -199,6 +199,10 @@ struct EvalArgs {
     /// Step limit per episode (default: none; the leaderboard timeout ends routes).
     #[arg(long)]
     max_steps: Option<u32>,
+    /// The reward's speed cap v_max, also the scripted expert's top speed [m/s] (default:
+    /// Roach's 6, as the presets).
+    #[arg(long)]
+    max_speed: Option<f32>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -559,6 +563,14 @@ fn run_eval(a: EvalArgs) -> Result<()> {
     cfg.vehicles = a.vehicles.unwrap_or(cfg.vehicles);
     cfg.walkers = a.walkers.unwrap_or(cfg.walkers);
     cfg.max_steps = a.max_steps;
+    if let Some(v) = a.max_speed {
+        anyhow::ensure!(
+            v.is_finite() && (1.0..=benchmark::preset::MAX_MAX_SPEED).contains(&v),
+            "--max-speed must be 1..={} m/s (got {v})",
+            benchmark::preset::MAX_MAX_SPEED
+        );
+        cfg.max_speed = v;
+    }
     let routes = if a.net.is_some() {
         eval::random_routes(&t.graph, a.routes.unwrap_or(20), cfg.seeds[0])?
     } else {

@@ -35,6 +35,10 @@ pub struct Preset {
     pub description: String,
     /// BEV side [px] for training and evaluation.
     pub bev_size: usize,
+    /// The reward's speed cap v_max, which is also the scripted expert's top speed, in the
+    /// data and in evaluation [m/s] (default Roach's 6; see `sim::reward`).
+    #[serde(default = "default_max_speed")]
+    pub max_speed: f32,
     /// Data collection.
     pub data: DataPreset,
     /// Training.
@@ -45,6 +49,14 @@ pub struct Preset {
     #[serde(default)]
     pub agents: BTreeMap<String, toml::Table>,
 }
+
+/// Roach's v_max, the default of [`Preset::max_speed`].
+fn default_max_speed() -> f32 {
+    sim::reward::V_MAX
+}
+
+/// The largest [`Preset::max_speed`] [m/s] (above every lane limit of the towns).
+pub const MAX_MAX_SPEED: f32 = 40.0;
 
 /// How the expert data is collected.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -302,6 +314,11 @@ impl Preset {
             "bev_size must be 16..={MAX_BEV_SIZE} px (got {})",
             self.bev_size
         );
+        anyhow::ensure!(
+            self.max_speed.is_finite() && self.max_speed >= 1.0 && self.max_speed <= MAX_MAX_SPEED,
+            "max_speed must be 1..={MAX_MAX_SPEED} m/s (got {})",
+            self.max_speed
+        );
         let d = &self.data;
         anyhow::ensure!(
             (1..=crate::collect::SEEDS_PER_TOWN as usize).contains(&d.episodes_per_chunk),
@@ -365,7 +382,7 @@ impl Preset {
                 .with_context(|| format!("data.towns '{}'", t.name))?;
             // The last chunk this amount may need must have data seeds of its own.
             let last = crate::collect::min_chunks(d, t) - 1;
-            crate::collect::ChunkConfig::new(d, t, last).with_context(|| {
+            crate::collect::ChunkConfig::new(d, t, last, self.max_speed).with_context(|| {
                 format!(
                     "data.towns '{}': the amount asked for needs at least {} chunk(s) of {} episodes",
                     t.name,

@@ -75,6 +75,9 @@ pub struct Scenario {
     pub seed: u64,
     /// The terminal term of the reward (Roach's RL terminal by default; evaluation uses none).
     pub terminal_reward: TerminalReward,
+    /// The reward's speed cap v_max, which is also the scripted expert's top speed [m/s]
+    /// (Roach's [`crate::reward::V_MAX`] = 6 by default; see [`crate::reward`]).
+    pub max_speed: f32,
     /// Leaderboard criteria.
     pub criteria: Criteria,
     /// Optional step limit (None: the criteria's timeout decides).
@@ -96,6 +99,7 @@ impl Scenario {
             walkers,
             seed,
             terminal_reward: TerminalReward::default(),
+            max_speed: crate::reward::V_MAX,
             criteria: Criteria::default(),
             max_steps: None,
             vehicle: VehicleParams::default(),

@@ -61,6 +61,8 @@ pub struct Criteria {
     pub progress_window: usize,
     /// Whether any collision ends the episode (data collection; LB1: false).
     pub terminate_on_collision: bool,
+    /// Whether a red-light or stop-sign run ends the episode (data collection; LB1: false).
+    pub terminate_on_traffic_rule: bool,
 }
 
 impl Default for Criteria {
@@ -82,6 +84,7 @@ impl Default for Criteria {
             collision_forget_distance: 5.0,
             progress_window: 10,
             terminate_on_collision: false,
+            terminate_on_traffic_rule: false,
         }
     }
 }
@@ -150,6 +153,10 @@ pub enum Termination {
     Timeout,
     /// Collided, with `Criteria::terminate_on_collision`.
     Collision,
+    /// Ran a red light, with `Criteria::terminate_on_traffic_rule`.
+    RedLight,
+    /// Ran a stop sign, with `Criteria::terminate_on_traffic_rule`.
+    StopSign,
     /// The scenario's step limit.
     StepLimit,
 }
@@ -407,6 +414,15 @@ impl Monitor {
         });
         if collided && c.terminate_on_collision {
             return Some(Termination::Collision);
+        }
+        if c.terminate_on_traffic_rule {
+            for e in &events[events_before..] {
+                match e.kind {
+                    InfractionKind::RedLight => return Some(Termination::RedLight),
+                    InfractionKind::StopSign => return Some(Termination::StopSign),
+                    _ => {}
+                }
+            }
         }
         None
     }

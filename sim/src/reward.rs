@@ -4,14 +4,14 @@
 //!
 //! | term | value | constants |
 //! |---|---|---|
-//! | r_speed | 1 − \|v − v_des\| / [`V_MAX`] | v_des = min([`V_MAX`], hazard ramps) |
+//! | r_speed | 1 − \|v − v_des\| / v_max | v_des = min(v_max, hazard ramps); v_max = [`Scenario::max_speed`](crate::Scenario::max_speed), Roach's [`V_MAX`] = 6 m/s by default |
 //! | r_position | −[`POSITION_WEIGHT`] · lateral distance to the route [m] | 0.5 per m |
 //! | r_rotation | −\|heading error\| [rad] | wrapped to [−π, π) |
 //! | r_action | −[`ACTION_PENALTY`] if \|steer_t − steer_{t−1}\| > [`STEER_CHANGE`] | 0.1, 0.01 |
 //! | r_terminal | −1 on a failed end, −1 − v on an unsafe one | see [`TerminalReward`] |
 //!
-//! Every hazard slows the desired speed along a linear ramp 6·clip(d − d₀, 0, 5)/5 (0 m/s at
-//! d₀, 6 m/s at d₀ + 5 m); [`detect_hazards`] applies Roach's detection gates:
+//! Every hazard slows the desired speed along a linear ramp v_max·clip(d − d₀, 0, 5)/5 (0 m/s at
+//! d₀, v_max at d₀ + 5 m); [`detect_hazards`] applies Roach's detection gates:
 //! - **vehicle** (d₀ = [`D0_VEHICLE`] = 8 m): among the 10 nearest vehicles within 15 m, the
 //!   first, by centre distance, within 9.5 m, with \|bearing\| < 45° and \|relative yaw\| ≤ 150°
 //!   (so oncoming traffic does not count);
@@ -21,14 +21,21 @@
 //!   (or of a successor lane shorter than 4 m: Roach's "lane 4 m before the stop line") within
 //!   18 m of a point 0.8 half-lengths behind the ego centre, the lane heading within 90° of the
 //!   ego's. Where several lines share a lane (a turn arrow beside a straight signal), the one
-//!   leading onto the route counts;
+//!   leading onto the route counts. As Roach's `TrafficLightHandler.get_light_state`, the
+//!   point behind the centre only finds the lane and gates the range: the distance the ramp
+//!   reads is from the ego *centre* to the stop-line waypoint (`loc_in_ev`, the waypoint in the
+//!   ego's own frame);
 //! - **stop sign** (d₀ = [`D0_STOP`] = 5 m): the distance to the trigger-zone centre of the
 //!   targeted, not yet completed sign: the ego or one of the next 20 route waypoints inside the
 //!   zone, the zone centre within 50 m, the lane heading within 90° of the ego's, and no stop
 //!   below the criteria's stop speed made inside that zone yet.
 //!
-//! Because the vehicle gate is 9.5 m, a detected vehicle caps v_des at 1.8 m/s, a walker at
-//! 4.2 m/s. The reference transform for the position and rotation terms is the last passed
+//! Because the vehicle gate is 9.5 m, a detected vehicle caps v_des at 0.3·v_max (1.8 m/s), a
+//! walker at 0.7·v_max (4.2 m/s).
+//!
+//! **One desired speed.** [`Hazards::desired_speed`] is also the scripted expert's speed target
+//! (see [`crate::expert`]): the demonstrator drives at the speed the reward asks for, as
+//! Roach's expert, trained on this reward, does. A scenario that raises v_max moves both. The reference transform for the position and rotation terms is the last passed
 //! route waypoint (the monitor's route index), its yaw pointing at the next waypoint, as in
 //! Roach's `get_route_transform`.
 //!
@@ -48,9 +55,10 @@ use crate::geom::{point_in_polygon, wrap_angle, Pose};
 use crate::infractions::{Infraction, InfractionKind, Termination};
 use crate::map::{LaneGraph, Route};
 
-/// Speed cap of the speed term and top of every hazard ramp [m/s] (Roach: 6).
+/// Roach's speed cap of the speed term and top of every hazard ramp [m/s] (`_maxium_speed`):
+/// the default of [`crate::Scenario::max_speed`].
 pub const V_MAX: f32 = 6.0;
-/// Length of a hazard ramp from 0 to [`V_MAX`] [m] (Roach: 5).
+/// Length of a hazard ramp from 0 to v_max [m] (Roach: 5).
 pub const RAMP: f32 = 5.0;
 /// Distance at which a vehicle ahead asks for a standstill [m] (Roach: 8).
 pub const D0_VEHICLE: f32 = 8.0;
@@ -120,7 +128,7 @@ impl TerminalCause {
         });
         match termination {
             Termination::Completed | Termination::StepLimit => Self::NotFailed,
-            Termination::Collision => Self::Unsafe,
+            Termination::Collision | Termination::RedLight | Termination::StopSign => Self::Unsafe,
             _ if unsafe_event => Self::Unsafe,
             Termination::RouteDeviation | Termination::Blocked | Termination::Timeout => {
                 Self::Failed
@@ -142,15 +150,15 @@ pub struct Hazards {
     pub stop_sign: Option<f32>,
 }
 
-/// A hazard ramp: 0 at `d0`, [`V_MAX`] at `d0` + [`RAMP`] [m/s].
-pub fn ramp(d: f32, d0: f32) -> f32 {
-    V_MAX * (d - d0).clamp(0.0, RAMP) / RAMP
+/// A hazard ramp: 0 at `d0`, `v_max` at `d0` + [`RAMP`] [m/s].
+pub fn ramp(d: f32, d0: f32, v_max: f32) -> f32 {
+    v_max * (d - d0).clamp(0.0, RAMP) / RAMP
 }
 
 impl Hazards {
-    /// v_des = min(V_MAX, each hazard's ramp) [m/s].
-    pub fn desired_speed(&self) -> f32 {
-        let mut v = V_MAX;
+    /// v_des = min(v_max, each hazard's ramp) [m/s].
+    pub fn desired_speed(&self, v_max: f32) -> f32 {
+        let mut v = v_max;
         for (d, d0) in [
             (self.vehicle, D0_VEHICLE),
             (self.walker, D0_WALKER),
@@ -158,7 +166,7 @@ impl Hazards {
             (self.stop_sign, D0_STOP),
         ] {
             if let Some(d) = d {
-                v = v.min(ramp(d, d0));
+                v = v.min(ramp(d, d0, v_max));
             }
         }
         v
@@ -172,6 +180,8 @@ pub struct RewardInput {
     pub speed: f32,
     /// Desired speed [m/s] (see [`Hazards::desired_speed`]).
     pub desired_speed: f32,
+    /// The speed cap v_max that scales the speed term [m/s] ([`V_MAX`] by default).
+    pub max_speed: f32,
     /// Lateral distance to the route reference line [m].
     pub lateral: f32,
     /// Heading error to the route reference [rad] (wrapped here).
@@ -189,7 +199,7 @@ pub struct RewardInput {
 pub struct Reward {
     /// The sum of the five terms.
     pub total: f32,
-    /// 1 − |v − v_des| / 6.
+    /// 1 − |v − v_des| / v_max.
     pub speed: f32,
     /// −0.5 · lateral distance.
     pub position: f32,
@@ -205,7 +215,7 @@ pub struct Reward {
 
 /// Roach's reward of one step.
 pub fn reward(input: &RewardInput, terminal: TerminalReward) -> Reward {
-    let speed = 1.0 - (input.speed - input.desired_speed).abs() / V_MAX;
+    let speed = 1.0 - (input.speed - input.desired_speed).abs() / input.max_speed;
     let position = -POSITION_WEIGHT * input.lateral.abs();
     let rotation = -wrap_angle(input.heading_error).abs();
     let action = if (input.steer - input.prev_steer).abs() > STEER_CHANGE {
@@ -296,8 +306,9 @@ pub fn detect_walker(
         .min_by(|a, b| a.total_cmp(b))
 }
 
-/// The distance from the ego's query point (0.8 half-lengths behind its centre) to the red or
-/// yellow stop line of its lane at time `t`, within 18 m (see the module docs).
+/// The distance from the ego centre to the red or yellow stop line of its lane at time `t`;
+/// the lane is found, and the 18 m range gated, at the query point 0.8 half-lengths behind the
+/// centre (see the module docs).
 pub fn detect_light(
     map: &LaneGraph,
     route: &Route,
@@ -345,11 +356,22 @@ pub fn detect_light(
         if !stop {
             continue;
         }
-        let d = lines
+        // The line of this lane nearest the query point gates the range; the ramp reads its
+        // distance from the centre.
+        let (gate, d) = lines
             .iter()
-            .map(|s| ((s.a + s.b) / 2.0).distance(q))
-            .fold(f32::INFINITY, f32::min);
-        if d <= LIGHT_RANGE {
+            .map(|s| {
+                let mid = (s.a + s.b) / 2.0;
+                (mid.distance(q), mid.distance(ego.pos))
+            })
+            .fold((f32::INFINITY, f32::INFINITY), |a, b| {
+                if b.0 < a.0 {
+                    b
+                } else {
+                    a
+                }
+            });
+        if gate <= LIGHT_RANGE {
             best = Some(best.map_or(d, |b| b.min(d)));
         }
     }
@@ -421,9 +443,11 @@ pub fn step_reward(
     let ego = env.ego_state();
     let reference = route_reference(&env.scenario().route, env.monitor().route_index());
     let (lateral, heading_error) = route_errors(&reference, &ego.pose);
+    let max_speed = env.scenario().max_speed;
     let input = RewardInput {
         speed: ego.speed,
-        desired_speed: detect_hazards(env).desired_speed(),
+        desired_speed: detect_hazards(env).desired_speed(max_speed),
+        max_speed,
         lateral,
         heading_error,
         steer,
@@ -441,6 +465,7 @@ mod tests {
         RewardInput {
             speed,
             desired_speed: desired,
+            max_speed: V_MAX,
             lateral: 0.0,
             heading_error: 0.0,
             steer: 0.2,
@@ -470,6 +495,10 @@ mod tests {
         // Speed: 3 m/s off the desired speed, either side, costs 0.5.
         close(reward(&input(3.0, 6.0), TerminalReward::None).speed, 0.5);
         close(reward(&input(9.0, 6.0), TerminalReward::None).speed, 0.5);
+        // A scenario's v_max scales the term: 4 m/s off with v_max 8 costs 0.5.
+        let mut i = input(4.0, 8.0);
+        i.max_speed = 8.0;
+        close(reward(&i, TerminalReward::None).speed, 0.5);
         // Position: 1 m off the route.
         let mut i = input(6.0, 6.0);
         i.lateral = 1.0;
@@ -513,6 +542,8 @@ mod tests {
         assert_eq!(C::of(Termination::Timeout, &[]), C::Failed);
         assert_eq!(C::of(Termination::RouteDeviation, &[]), C::Failed);
         assert_eq!(C::of(Termination::Collision, &[]), C::Unsafe);
+        assert_eq!(C::of(Termination::RedLight, &[]), C::Unsafe);
+        assert_eq!(C::of(Termination::StopSign, &[]), C::Unsafe);
         assert_eq!(
             C::of(Termination::Timeout, &[ev(InfractionKind::RedLight)]),
             C::Unsafe
@@ -527,14 +558,17 @@ mod tests {
             light,
             stop_sign,
         };
-        close(h(None, None, None, None).desired_speed(), 6.0);
-        close(h(Some(9.0), None, None, None).desired_speed(), 1.2);
-        close(h(None, Some(8.0), None, None).desired_speed(), 2.4);
-        close(h(None, None, Some(7.5), None).desired_speed(), 3.0);
-        close(h(None, None, None, Some(4.0)).desired_speed(), 0.0);
-        close(h(None, None, Some(30.0), None).desired_speed(), 6.0);
+        close(h(None, None, None, None).desired_speed(V_MAX), 6.0);
+        close(h(Some(9.0), None, None, None).desired_speed(V_MAX), 1.2);
+        close(h(None, Some(8.0), None, None).desired_speed(V_MAX), 2.4);
+        close(h(None, None, Some(7.5), None).desired_speed(V_MAX), 3.0);
+        close(h(None, None, None, Some(4.0)).desired_speed(V_MAX), 0.0);
+        close(h(None, None, Some(30.0), None).desired_speed(V_MAX), 6.0);
         // The minimum wins.
-        close(h(Some(9.0), None, Some(7.5), None).desired_speed(), 1.2);
+        close(
+            h(Some(9.0), None, Some(7.5), None).desired_speed(V_MAX),
+            1.2,
+        );
     }
 
     #[test]
@@ -549,7 +583,7 @@ mod tests {
                 vehicle: d,
                 ..Default::default()
             }
-            .desired_speed(),
+            .desired_speed(V_MAX),
             1.2,
         );
         // Too far, beside (bearing 90°), oncoming (180°), behind.

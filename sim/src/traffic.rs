@@ -401,6 +401,36 @@ impl Traffic {
                 }),
             );
         }
+        // The ego along the lanes ahead: the straight corridor above misses it on a curve
+        // until it is close, and a fast vehicle closing on a slow ego there brakes too late.
+        if ego.pose.pos.distance(pose.pos) < lookahead + ego.half_length {
+            let mut base = -me.s;
+            let lanes = std::iter::once(me.lane).chain(me.path.iter().copied());
+            for (k, lane) in lanes.enumerate() {
+                if base > lookahead {
+                    break;
+                }
+                let l = map.lane(lane);
+                let hit = l.centre.project(ego.pose.pos);
+                let aligned =
+                    crate::geom::wrap_angle(l.centre.heading_at(hit.s) - ego.pose.yaw).abs() < 1.3;
+                if (k > 0 || hit.s > me.s)
+                    && aligned
+                    && hit.distance < l.width / 2.0 + ego.half_width * 0.5
+                {
+                    let ego_long = ego.speed * (ego.pose.yaw - l.centre.heading_at(hit.s)).cos();
+                    best = nearer(
+                        best,
+                        Some(Obstacle {
+                            gap: base + hit.s - me.half_length - ego.half_length,
+                            speed: ego_long.max(0.0),
+                        }),
+                    );
+                    break;
+                }
+                base += l.length();
+            }
+        }
         // Any other vehicle close ahead in the corridor, heading roughly the same way: a
         // safety net for lanes that overlap or converge where the map's topology does not
         // say so (converted networks have some near junction corners).

@@ -49,6 +49,10 @@ pub struct BcConfig {
     pub action_weights: Vec<f64>,
     /// Cosine decay of the learning rate to 0 over `steps` (default: false, as CORL).
     pub cosine_decay: bool,
+    /// Which action the actor imitates: `label` (the expert's noise-free action) or
+    /// `executed` (what was applied where noise was injected) (default: label; see the
+    /// module docs).
+    pub imitate: agent_core::ActionSource,
     /// Metrics are averaged and reported every this many updates (default: 500).
     pub log_every: usize,
     /// The encoder trained end to end when the data are BEV rasters (default:
@@ -66,6 +70,7 @@ impl Default for BcConfig {
             grad_clip: None,
             action_weights: vec![1.0, 1.0],
             cosine_decay: false,
+            imitate: agent_core::ActionSource::Label,
             log_every: 500,
             encoder: EncoderConfig::default(),
         }
@@ -149,7 +154,7 @@ impl Learner for BcLearner {
         let pred = self.actor.forward(&f)?.tanh()?;
         let loss = agent_core::dist::weighted_mse(
             &pred,
-            &b.actions_tensor(&Device::Cpu)?,
+            &b.imitated_tensor(self.config.imitate, &Device::Cpu)?,
             &self.config.action_weights,
         )?;
         if self.config.cosine_decay {

@@ -18,7 +18,11 @@
 //!   cached encoder features (f32, F each), plus the raw measurement vector (f32, M each);
 //!   [`DataSpec`] says which. Normalise measurements with a [`crate::Normaliser`] fitted by
 //!   [`BatchSource::measurement_normaliser`].
-//! - Actions are `[steer, accel]` ∈ [−1, 1]² (sim's order), the expert's noise-free label.
+//! - Actions are `[steer, accel]` ∈ [−1, 1]² (sim's order), in two kinds: `actions`, the
+//!   expert's noise-free label, and `executed`, the action that was applied (perturbed where
+//!   noise was injected) and so produced rₜ and sₜ₊₁. Every TD target, Q-value and advantage
+//!   is computed for `executed`; what an actor or a BC term imitates is each agent's setting
+//!   ([`ActionSource`]). Sources without noise serve the same values in both.
 //! - Sampling is seeded: [`BatchSource::sample_transitions`] and
 //!   [`BatchSource::sample_windows`] draw indices uniformly with replacement from the caller's
 //!   [`AgentRng`], so the same seed gives the same batches.
@@ -90,6 +94,18 @@ impl StateBatch {
     }
 }
 
+/// Which of a transition's two actions an actor or a behaviour-cloning term imitates (the
+/// critics always read the executed one; see the module docs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionSource {
+    /// The expert's noise-free label: what the demonstrator meant.
+    #[default]
+    Label,
+    /// The action that was executed: what produced the reward and the next state.
+    Executed,
+}
+
 /// A batch of n transitions.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct TransitionBatch {
@@ -97,8 +113,10 @@ pub struct TransitionBatch {
     pub len: usize,
     /// sₜ.
     pub obs: StateBatch,
-    /// aₜ, n·2.
+    /// aₜ, the expert's label, n·2.
     pub actions: Vec<f32>,
+    /// The executed aₜ (which produced rₜ and sₜ₊₁), n·2.
+    pub executed: Vec<f32>,
     /// rₜ, n.
     pub rewards: Vec<f32>,
     /// sₜ₊₁.
@@ -110,9 +128,20 @@ pub struct TransitionBatch {
 }
 
 impl TransitionBatch {
-    /// Actions as (n, 2).
+    /// Label actions as (n, 2).
     pub fn actions_tensor(&self, device: &Device) -> Result<Tensor> {
         Tensor::from_vec(self.actions.clone(), (self.len, ACTION_DIM), device)
+    }
+    /// Executed actions as (n, 2): the actions every critic and TD target reads.
+    pub fn executed_tensor(&self, device: &Device) -> Result<Tensor> {
+        Tensor::from_vec(self.executed.clone(), (self.len, ACTION_DIM), device)
+    }
+    /// The actions an actor imitates, as (n, 2).
+    pub fn imitated_tensor(&self, source: ActionSource, device: &Device) -> Result<Tensor> {
+        match source {
+            ActionSource::Label => self.actions_tensor(device),
+            ActionSource::Executed => self.executed_tensor(device),
+        }
     }
     /// Rewards as (n, 1).
     pub fn rewards_tensor(&self, device: &Device) -> Result<Tensor> {
@@ -133,8 +162,10 @@ pub struct WindowBatch {
     pub steps: usize,
     /// sₜ … s_{t+c−1}, n·c states (window-major).
     pub obs: StateBatch,
-    /// aₜ … a_{t+c−1}, n·c·2.
+    /// aₜ … a_{t+c−1}, the labels, n·c·2.
     pub actions: Vec<f32>,
+    /// The executed aₜ … a_{t+c−1}, n·c·2.
+    pub executed: Vec<f32>,
     /// rₜ … r_{t+c−1}, n·c.
     pub rewards: Vec<f32>,
     /// s_{t+c}, n states.
@@ -215,8 +246,10 @@ pub trait BatchSource: Sync {
 pub struct Episode {
     /// T + 1 states.
     pub obs: StateBatch,
-    /// T actions, T·2.
+    /// T label actions, T·2.
     pub actions: Vec<f32>,
+    /// T executed actions, T·2; empty means "the same as `actions`" (data without noise).
+    pub executed: Vec<f32>,
     /// T rewards.
     pub rewards: Vec<f32>,
     /// Whether the final step was absorbing.
@@ -253,6 +286,10 @@ impl InMemoryDataset {
             let t = e.len();
             let n_obs = t + 1;
             assert_eq!(e.actions.len(), t * ACTION_DIM, "actions of an episode");
+            assert!(
+                e.executed.is_empty() || e.executed.len() == t * ACTION_DIM,
+                "executed actions of an episode"
+            );
             assert_eq!(
                 e.obs.measurements.len(),
                 n_obs * spec.measurement_dim,
@@ -272,6 +309,15 @@ impl InMemoryDataset {
             }
             starts.push(starts.last().unwrap() + t);
         }
+        let episodes = episodes
+            .into_iter()
+            .map(|mut e| {
+                if e.executed.is_empty() {
+                    e.executed = e.actions.clone();
+                }
+                e
+            })
+            .collect();
         Self {
             spec,
             episodes,
@@ -345,6 +391,8 @@ impl BatchSource for InMemoryDataset {
             self.push_state(&mut b.next_obs, e, t + 1);
             b.actions
                 .extend_from_slice(&ep.actions[t * ACTION_DIM..(t + 1) * ACTION_DIM]);
+            b.executed
+                .extend_from_slice(&ep.executed[t * ACTION_DIM..(t + 1) * ACTION_DIM]);
             b.rewards.push(ep.rewards[t]);
             b.terminals
                 .push(if last && ep.terminal { 1.0 } else { 0.0 });
@@ -375,6 +423,8 @@ impl BatchSource for InMemoryDataset {
             self.push_state(&mut b.next_obs, e, t + c);
             b.actions
                 .extend_from_slice(&ep.actions[t * ACTION_DIM..(t + c) * ACTION_DIM]);
+            b.executed
+                .extend_from_slice(&ep.executed[t * ACTION_DIM..(t + c) * ACTION_DIM]);
             b.rewards.extend_from_slice(&ep.rewards[t..t + c]);
             let last = t + c == ep.len();
             b.terminals

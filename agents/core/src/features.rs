@@ -530,6 +530,7 @@ impl CachedFeatures {
                 ep.obs.features.extend(f.flatten_all()?.to_vec1::<f32>()?);
                 ep.obs.measurements.extend_from_slice(&b.obs.measurements);
                 ep.actions.extend_from_slice(&b.actions);
+                ep.executed.extend_from_slice(&b.executed);
                 ep.rewards.extend_from_slice(&b.rewards);
                 if (k + 1) * chunk >= idx.len() {
                     // The observation after the final step.

@@ -50,8 +50,8 @@ pub use algorithm::{
     ProgressFn, SimPolicy, Trained,
 };
 pub use data::{
-    BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind, TransitionBatch,
-    WindowBatch, ACTION_DIM,
+    ActionSource, BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind,
+    TransitionBatch, WindowBatch, ACTION_DIM,
 };
 pub use encoder::{encoder_train_throughput, EncoderConfig, PatchLayout, StateEncoder, Throughput};
 pub use features::{pretrain_featuriser, CachedFeatures, Featuriser, PretrainConfig, StateInput};

@@ -433,7 +433,8 @@ impl Learner for CqlLearner {
         let dev = Device::Cpu;
         let c = self.config.clone();
         let (n, k) = (b.len, c.cql_n_actions);
-        let a_data = b.actions_tensor(&dev)?;
+        // The critics are fitted for the executed action: it produced r and s′.
+        let a_data = b.executed_tensor(&dev)?;
         let f = self.input.features(&b.obs, n)?;
         let f_sg = f.detach();
         let f_next = self.input.features(&b.next_obs, n)?.detach();

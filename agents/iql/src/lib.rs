@@ -78,6 +78,10 @@ pub struct IqlConfig {
     pub actor_cosine_decay: bool,
     /// Hidden widths of every MLP (default: [256, 256]).
     pub hidden: Vec<usize>,
+    /// Which action the actor imitates: `label` (the expert's noise-free action) or
+    /// `executed` (what was applied where noise was injected) (default: label; see the
+    /// module docs).
+    pub imitate: agent_core::ActionSource,
     /// Metrics are averaged and reported every this many updates (default: 500).
     pub log_every: usize,
     /// The encoder trained end to end on BEV data (default: `EncoderConfig::default()`).
@@ -97,6 +101,7 @@ impl Default for IqlConfig {
             tau: 0.005,
             actor_cosine_decay: true,
             hidden: vec![256, 256],
+            imitate: agent_core::ActionSource::Label,
             log_every: 500,
             encoder: EncoderConfig::default(),
         }
@@ -262,7 +267,9 @@ impl Learner for IqlLearner {
         let dev = Device::Cpu;
         let c = self.config.clone();
         let n = b.len;
-        let a = b.actions_tensor(&dev)?;
+        // Q, V and the advantage are for the executed action (it produced r and s′).
+        let a = b.executed_tensor(&dev)?;
+        let a_imitated = b.imitated_tensor(c.imitate, &dev)?;
         let f = self.input.features(&b.obs, n)?;
         let f_sg = f.detach();
         let f_next = self.input.features(&b.next_obs, n)?.detach();
@@ -283,7 +290,10 @@ impl Learner for IqlLearner {
         let w = (adv.detach() * c.beta)?
             .clamp(f64::NEG_INFINITY, c.weight_cap.ln())?
             .exp()?;
-        let actor_loss = w.mul(&self.actor.log_prob(&f_sg, &a)?)?.mean_all()?.neg()?;
+        let actor_loss = w
+            .mul(&self.actor.log_prob(&f_sg, &a_imitated)?)?
+            .mean_all()?
+            .neg()?;
 
         let gv = value_loss.backward()?;
         let gq = q_loss.backward()?;

@@ -80,6 +80,10 @@ pub struct MarwilConfig {
     pub hidden: Vec<usize>,
     /// Global-norm gradient clip (default: none, RLlib's `grad_clip`).
     pub grad_clip: Option<f64>,
+    /// Which action the policy imitates: `label` (the expert's noise-free action) or
+    /// `executed` (what was applied where noise was injected) (default: label; see the
+    /// module docs).
+    pub imitate: agent_core::ActionSource,
     /// Metrics are averaged and reported every this many updates (default: 500).
     pub log_every: usize,
     /// The encoder trained end to end on BEV data (default: `EncoderConfig::default()`).
@@ -101,6 +105,7 @@ impl Default for MarwilConfig {
             moving_average_start: 100.0,
             hidden: vec![256, 256],
             grad_clip: None,
+            imitate: agent_core::ActionSource::Label,
             log_every: 500,
             encoder: EncoderConfig::default(),
         }
@@ -281,8 +286,11 @@ impl Learner for MarwilLearner {
         let n = b.len;
         let f = self.input.features(&b.obs, n)?;
         let (mean, log_std) = self.nets.policy.forward(&f)?;
-        let log_prob =
-            agent_core::dist::gaussian_log_prob(&b.actions_tensor(&dev)?, &mean, &log_std)?;
+        let log_prob = agent_core::dist::gaussian_log_prob(
+            &b.imitated_tensor(c.imitate, &dev)?,
+            &mean,
+            &log_std,
+        )?;
         let bc_term = (log_std.mean(1)? * c.bc_logstd_coeff)?;
         let mut m = Metrics::new();
         let (policy_loss, total) = if c.beta == 0.0 {

@@ -33,7 +33,7 @@ fn windows_and_transitions_follow_the_contract() {
     let mut data = preset.data.clone();
     data.max_episode_steps = 40;
     data.episodes_per_chunk = 2;
-    let cfg = ChunkConfig::new(&data, town, 0).unwrap();
+    let cfg = ChunkConfig::new(&data, town, 0, preset.max_speed).unwrap();
     let graph = Arc::new(sim::map::town::load_embedded(&town.name).unwrap().graph);
     let a = collect_episode(&graph, &cfg, 0).unwrap();
     let b = collect_episode(&graph, &cfg, 1).unwrap();
@@ -80,6 +80,7 @@ fn windows_and_transitions_follow_the_contract() {
             agent_core::Episode {
                 obs,
                 actions: e.steps.iter().flat_map(|s| s.label.to_array()).collect(),
+                executed: e.steps.iter().flat_map(|s| s.executed.to_array()).collect(),
                 rewards: e.steps.iter().map(|s| s.reward).collect(),
                 terminal: last.terminal,
                 timeout: last.timeout,

@@ -43,6 +43,7 @@ fn smoke_results() -> PathBuf {
 const PRESET_LOCATORS: &[&str] = &[
     "line ",
     "bev_size",
+    "max_speed",
     "data.",
     "eval.",
     "training.",
@@ -81,7 +82,7 @@ fn check_preset(p: &Preset) -> Result<(), String> {
     for t in &p.data.towns {
         let n = benchmark::collect::min_chunks(&p.data, t);
         for chunk in [0, n - 1] {
-            let cfg = ChunkConfig::new(&p.data, t, chunk)
+            let cfg = ChunkConfig::new(&p.data, t, chunk, p.max_speed)
                 .map_err(|e| format!("town '{}' chunk {chunk}: {e:#}", t.name))?;
             let _ = cfg.json();
         }
@@ -367,7 +368,7 @@ fn fuzz_cached_chunks_and_export() {
     let mut data = preset.data.clone();
     data.max_episode_steps = 20;
     data.episodes_per_chunk = 2;
-    let cfg = ChunkConfig::new(&data, &town, 0).unwrap();
+    let cfg = ChunkConfig::new(&data, &town, 0, preset.max_speed).unwrap();
     let graph = Arc::new(sim::map::town::load_embedded(&town.name).unwrap().graph);
     let ds = collect_chunk(&graph, &cfg, &|_| {}).expect("a chunk");
     let seed = ds.to_bytes();

@@ -42,8 +42,10 @@ use crate::physics::Control;
 use crate::rng::Digest;
 use codec::{Reader, Truncated, Writer};
 
-/// Current file format version.
-pub const FORMAT_VERSION: u32 = 1;
+/// Current file format version. 2: data episodes end at their first failure (collision,
+/// red-light or stop-sign run) with Roach's terminal reward, and the expert drives at the
+/// reward's desired speed; version-1 files hold data of other semantics and are refused.
+pub const FORMAT_VERSION: u32 = 2;
 const MAGIC: &[u8; 8] = b"DRVSIMDS";
 const END_MAGIC: &[u8; 8] = b"DSEND\0\0\0";
 

@@ -19,7 +19,23 @@
 //! 3. **Target speed.** Over a horizon ahead, every waypoint caps the speed at the lane's limit
 //!    and at `sqrt(a_lat / κ)` (κ the route curvature, `a_lat` capped by a share of the
 //!    weather's friction); a cap `d` metres ahead allows `sqrt(v_cap² + 2 b d)` now, with `b`
-//!    a comfortable planning deceleration. The least of these is the target.
+//!    a comfortable planning deceleration. The least of these is the expert's own target.
+//!    **The reward's desired speed caps it**: [`crate::reward::Hazards::desired_speed`] — the
+//!    scenario's v_max (Roach's 6 m/s by default) and the same vehicle, walker, light and
+//!    stop-sign ramps the reward reads — so the demonstrator drives at the speed its reward
+//!    asks for, as Roach's expert (trained on that reward) does, and every reward-driven
+//!    learner is not pulled away from it by the speed term. Three exceptions keep it a
+//!    driver that finishes its routes, each documented at `reward_speed_cap`: the light ramp
+//!    only where the expert's own light logic stops, a creep speed ([`RAMP_CREEP`]) into a
+//!    stop-sign zone (the ramp reaches 0 before the zone), and a creep past a vehicle or
+//!    walker ramp that alone has held it still for the yield patience. The cap enters the
+//!    speed law only; the IDM terms keep the own target as their free speed.
+//!
+//!    Driving slower than the traffic needs two things the faster expert did without: a
+//!    *merge check* (a faster vehicle from behind whose lane the route enters — a lane change,
+//!    a merge — makes the ego wait before entering unless it is [`MERGE_MARGIN_S`] ahead of
+//!    it), and a wider look at walkers heading for a crossing's mouth (they may step onto it
+//!    when the ego, at walking-like speed, arrives).
 //! 4. **Longitudinal control.** Hazards become obstacles `(gap, speed)` ahead of the front
 //!    bumper and each gives an IDM acceleration; the command is the least of those and of a
 //!    proportional speed law towards the target. The acceleration is rate limited (jerk) when
@@ -65,6 +81,15 @@ pub use noise::NoiseConfig;
 
 /// The expert's command while it stands still and waits: a light brake that holds the car.
 pub const HOLD_BRAKE: f32 = -0.3;
+
+/// How far ahead in time a vehicle closing on the route from behind is checked [s].
+pub const MERGE_HORIZON_S: f32 = 4.0;
+/// The ego enters a faster vehicle's lane only this many seconds ahead of it [s].
+pub const MERGE_MARGIN_S: f32 = 2.5;
+
+/// The speed the expert keeps where a reward ramp would stop it short of where it must be
+/// (a stop-sign zone) or for ever (a vehicle that waits for it) [m/s].
+pub const RAMP_CREEP: f32 = 1.0;
 
 use std::collections::BTreeMap;
 
@@ -138,6 +163,10 @@ pub struct ExpertConfig {
     /// A walker on a crossing of the route, walking towards the route and closer than this
     /// to it, makes the ego stop before the crossing [m].
     pub crossing_watch: f32,
+    /// A walker on another path heading for a crossing of the route, closer than this to the
+    /// crossing's edge (beyond half its width and the ego's half width and margin), may step
+    /// onto it and makes the ego stop before the crossing too [m].
+    pub crossing_mouth: f32,
     /// Hazard look-ahead at standstill [m].
     pub hazard_range: f32,
     /// Extra hazard look-ahead per m/s of speed [s].
@@ -186,6 +215,7 @@ impl Default for ExpertConfig {
             walker_margin: 1.2,
             walker_horizon_s: 4.0,
             crossing_watch: 8.0,
+            crossing_mouth: 2.0,
             hazard_range: 25.0,
             hazard_time: 3.0,
             yellow_decel: 3.5,
@@ -248,6 +278,8 @@ struct Episode {
     accel: f32,
     signs_done: Vec<StopSignId>,
     yield_wait: f32,
+    /// Seconds stood still with only the reward's vehicle or walker ramp holding the ego.
+    ramp_wait: f32,
 }
 
 /// The scripted expert. Implements [`Policy`]: `act` returns the executed action;
@@ -423,7 +455,7 @@ impl Expert {
         let i1 = plan.index_at(s_c + look_h) + 1;
         let mut obstacles: Vec<Obstacle> = Vec::new();
         let veh_obs =
-            self.vehicle_obstacles(env, map, plan, pose, s_c, s_front, hw, look_h, i0, i1);
+            self.vehicle_obstacles(env, map, plan, pose, v, s_c, s_front, hw, look_h, i0, i1);
         obstacles.extend(veh_obs.iter().copied());
         self.walker_obstacles(
             env,
@@ -454,8 +486,13 @@ impl Expert {
             obstacles.retain(|o| o.gap <= range);
         }
 
+        // 4b. The reward's desired speed caps the target (one definition: see the module docs).
+        // The IDM terms keep the expert's own free speed: a ramp's cap enters through the speed
+        // law (at most the comfortable deceleration), not as an IDM emergency brake.
+        let v_goal = v_target.min(self.reward_speed_cap(env, v, &obstacles));
+
         // 5. Longitudinal control.
-        let mut a_des = (cfg.speed_gain * (v_target - v))
+        let mut a_des = (cfg.speed_gain * (v_goal - v))
             .min(a_profile)
             .clamp(-cfg.comfort_decel, cfg.max_accel);
         let mut hazard = None;
@@ -519,10 +556,60 @@ impl Expert {
         };
         (
             Action::new(steer, accel.clamp(-1.0, 1.0)),
-            v_target,
+            v_goal,
             hazard,
             cross_track,
         )
+    }
+
+    /// The reward's desired speed ([`crate::reward::Hazards::desired_speed`]) as a cap on the
+    /// expert's target, with three exceptions that keep the expert a driver who finishes its
+    /// routes (see the module docs): the light ramp applies only where the expert's own light
+    /// logic stops (a yellow it can no longer stop for is driven through, not braked into);
+    /// the stop-sign ramp is floored at [`RAMP_CREEP`] until the ego's centre is in the zone
+    /// (the ramp reaches 0 five metres before the zone centre, where the stop would not count);
+    /// and the vehicle and walker ramps are floored at [`RAMP_CREEP`] once they alone have held
+    /// the ego still for [`ExpertConfig::yield_patience_s`] (a vehicle that waits for the ego
+    /// at a junction would hold it for ever). The expert's obstacles still keep it safe.
+    fn reward_speed_cap(&mut self, env: &Env, v: f32, obstacles: &[Obstacle]) -> f32 {
+        let v_max = env.scenario().max_speed;
+        let hz = crate::reward::detect_hazards(env);
+        let own_light_stop = obstacles.iter().any(|o| o.hazard == Hazard::Light);
+        let only = |h: crate::reward::Hazards| h.desired_speed(v_max);
+        let light = if own_light_stop {
+            only(crate::reward::Hazards {
+                light: hz.light,
+                ..Default::default()
+            })
+        } else {
+            v_max
+        };
+        let stop = only(crate::reward::Hazards {
+            stop_sign: hz.stop_sign,
+            ..Default::default()
+        })
+        .max(if hz.stop_sign.is_some() {
+            RAMP_CREEP
+        } else {
+            0.0
+        });
+        let agents = only(crate::reward::Hazards {
+            vehicle: hz.vehicle,
+            walker: hz.walker,
+            ..Default::default()
+        });
+        let held_by_obstacle = obstacles.iter().any(|o| o.gap < 1.0);
+        if agents < 0.1 && v < 0.1 && !held_by_obstacle {
+            self.ep.ramp_wait += DT;
+        } else if agents >= 0.1 || v >= 0.1 {
+            self.ep.ramp_wait = 0.0;
+        }
+        let agents = if self.ep.ramp_wait >= self.cfg.yield_patience_s {
+            agents.max(RAMP_CREEP)
+        } else {
+            agents
+        };
+        v_max.min(light).min(stop).min(agents)
     }
 
     /// Vehicles whose box reaches into the corridor along the route ahead.
@@ -533,6 +620,7 @@ impl Expert {
         map: &LaneGraph,
         plan: &RoutePlan,
         pose: Pose,
+        v: f32,
         s_c: f32,
         s_front: f32,
         hw: f32,
@@ -544,7 +632,7 @@ impl Expert {
         let mut out = Vec::new();
         for veh in &env.traffic().vehicles {
             let vpose = veh.pose(map);
-            if vpose.pos.distance(pose.pos) > look + 6.0 {
+            if vpose.pos.distance(pose.pos) > (look + 6.0).max(veh.speed * MERGE_HORIZON_S + 10.0) {
                 continue;
             }
             let corners = box_corners(&vpose, veh.half_length, veh.half_width);
@@ -564,9 +652,69 @@ impl Expert {
                     time_gap: cfg.time_gap,
                     hazard: Hazard::Vehicle(veh.id),
                 });
+            } else if let Some(gap) =
+                self.merge_gap(plan, pose, v, s_c, s_front, hw, i0, i1, veh, vpose)
+            {
+                out.push(Obstacle {
+                    gap,
+                    speed: 0.0,
+                    s0: cfg.stop_gap,
+                    time_gap: cfg.stop_time_gap,
+                    hazard: Hazard::Vehicle(veh.id),
+                });
             }
         }
         out
+    }
+
+    /// A faster vehicle from behind or beside whose lane the route is about to enter (a lane
+    /// change, a merge): the gap to the first route point in its path, where the ego waits,
+    /// when the two would meet there within [`MERGE_HORIZON_S`]. At the reward's 6 m/s the
+    /// ego is often slower than the traffic it merges into, and a vehicle closing from behind
+    /// cannot be held off once the ego is in its lane. `None` once the ego's centre is in that
+    /// path already (committed), or without a conflict.
+    #[allow(clippy::too_many_arguments)]
+    fn merge_gap(
+        &self,
+        plan: &RoutePlan,
+        pose: Pose,
+        v_ego: f32,
+        s_c: f32,
+        s_front: f32,
+        hw: f32,
+        i0: usize,
+        i1: usize,
+        veh: &crate::traffic::Vehicle,
+        vpose: Pose,
+    ) -> Option<f32> {
+        let fwd = vpose.forward();
+        let rel = pose.pos - vpose.pos;
+        // Behind or beside the ego (ahead is the corridor's business) and faster than it.
+        if rel.dot(fwd) < -veh.half_length || veh.speed < v_ego + 1.0 {
+            return None;
+        }
+        let band = veh.half_width + hw + self.cfg.corridor_margin;
+        let lateral = |p: Vec2| fwd.perp_dot(p - vpose.pos).abs();
+        if lateral(pose.pos) < band - self.cfg.corridor_margin {
+            return None;
+        }
+        // The first route point ahead in the vehicle's path, within the horizon's reach.
+        let reach = veh.speed * MERGE_HORIZON_S;
+        let entry = (i0..=i1.min(plan.pts.len() - 1)).find(|&i| {
+            let p = plan.pts[i];
+            let ahead = (p - vpose.pos).dot(fwd);
+            plan.cum[i] > s_c && ahead > 0.0 && ahead < reach && lateral(p) < band
+        })?;
+        let s_entry = plan.cum[entry];
+        // Merging into its lane, not crossing it (junction crossings are the yield logic's).
+        if wrap_angle(vpose.yaw - plan.heading_at(s_entry)).abs() > 1.0 {
+            return None;
+        }
+        // The vehicle's time to the entry against the ego's (at its speed, at least 1 m/s).
+        let t_vehicle = (plan.pts[entry] - vpose.pos).dot(fwd) / veh.speed.max(0.1);
+        let t_ego = (s_entry - s_c) / v_ego.max(1.0);
+        // The ego needs to be well clear ahead of the vehicle when it arrives.
+        (t_vehicle < t_ego + MERGE_MARGIN_S).then_some((s_entry - s_front).max(0.0))
     }
 
     /// Walkers in, or predicted to walk into, the corridor ahead.
@@ -601,16 +749,24 @@ impl Expert {
                 }
             }
             // A walker on a crossing of the route, near the crossing point: stop before the
-            // crossing rather than on it, where the walker would walk into the ego.
+            // crossing rather than on it, where the walker would walk into the ego. A walker
+            // on a sidewalk heading for the crossing's mouth may turn onto it (its next path
+            // is its own random choice), so one within `crossing_mouth` of the crossing's
+            // edge counts too: at 6 m/s the ego reaches a crossing as slowly as a walker.
             if let WalkerMode::OnPath { path, .. } = w.mode {
                 for &(cp, s_x, p_x) in &plan.crossings {
-                    if cp != path || s_x < s_c || s_x - s_c > look {
+                    if s_x < s_c || s_x - s_c > look {
                         continue;
                     }
                     let half = env.map().walk_paths[cp as usize].width / 2.0;
                     let d = w.pose.pos.distance(p_x);
                     let towards = (p_x - w.pose.pos).dot(w.pose.forward()) > 0.0;
-                    if d < hw + cfg.walker_margin || (towards && d < cfg.crossing_watch) {
+                    let watch = if cp == path {
+                        d < hw + cfg.walker_margin || (towards && d < cfg.crossing_watch)
+                    } else {
+                        towards && d < half + hw + cfg.walker_margin + cfg.crossing_mouth
+                    };
+                    if watch {
                         let entry = s_x - half - 1.0;
                         if entry > s_front - 0.5 {
                             best = best.min(entry);

@@ -77,11 +77,25 @@ fn run(
     weather: Weather,
     cfg: ExpertConfig,
 ) -> Run {
+    run_at(t, g, route, traffic, seed, weather, cfg, sim::reward::V_MAX)
+}
+
+/// [`run`] with the scenario's v_max (the reward's speed cap and the expert's top speed).
+#[allow(clippy::too_many_arguments)]
+fn run_at(
+    t: &Town,
+    g: &Arc<LaneGraph>,
+    route: usize,
+    traffic: (usize, usize),
+    seed: u64,
+    weather: Weather,
+    cfg: ExpertConfig,
+    max_speed: f32,
+) -> Run {
     let r = t.plan(route).expect("route plans");
-    let mut env = Env::new(
-        g.clone(),
-        Scenario::new(r, weather, traffic.0, traffic.1, seed),
-    );
+    let mut sc = Scenario::new(r, weather, traffic.0, traffic.1, seed);
+    sc.max_speed = max_speed;
+    let mut env = Env::new(g.clone(), sc);
     let mut expert = Expert::new(cfg);
     expert.reset(seed);
     let mut out = Run {
@@ -252,7 +266,12 @@ fn a_perception_range_delays_the_reaction_to_lights_and_still_stops_for_them() {
     // The BEV shows ~28 m ahead of the front bumper: an expert limited to that reacts to red
     // lights later than with its own ~80 m horizon (summed over the routes: on one route the
     // binding hazard can switch a step earlier), changes its driving, and never runs a light.
+    // At Roach's 6 m/s the expert brakes within 10 m and a 28 m range changes nothing, so the
+    // scenario lets it drive at the lane limits (v_max 25 m/s), where the range matters.
     let (t, g) = town("downtown");
+    let run = |t: &Town, g: &Arc<LaneGraph>, route, traffic, seed, w, cfg| {
+        run_at(t, g, route, traffic, seed, w, cfg, 25.0)
+    };
     let limited = ExpertConfig {
         perception_range: Some(28.0),
         ..ExpertConfig::default()

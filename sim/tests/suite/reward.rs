@@ -30,9 +30,10 @@ fn red_light_seven_and_a_half_metres_ahead_halves_the_desired_speed() {
         .expect("a stop line at the end of a straight lane");
     let lane = map.lane(line.lane);
     let mid = (line.a + line.b) / 2.0;
-    // The query point (0.8 half-lengths behind the centre) 7.5 m before the line.
-    let s_q = lane.length() - 7.5 - lane.centre.point_at(lane.length()).distance(mid);
-    let pose = lane.centre.pose_at(s_q + 0.8 * HALF_LENGTH);
+    // The centre 7.5 m before the line (Roach's ramp reads the stop line in the ego's frame);
+    // the query point 0.8 half-lengths behind it only finds the lane and gates the range.
+    let s_c = lane.length() - 7.5 - lane.centre.point_at(lane.length()).distance(mid);
+    let pose = lane.centre.pose_at(s_c);
     let route = map
         .plan_between(line.lane, 0.0, line.connectors[0], 1.0)
         .expect("route through the connector");
@@ -48,7 +49,7 @@ fn red_light_seven_and_a_half_metres_ahead_halves_the_desired_speed() {
         light: Some(d),
         ..Default::default()
     }
-    .desired_speed();
+    .desired_speed(sim::reward::V_MAX);
     assert!((v - 3.0).abs() < 0.06, "v_des {v}");
     assert_eq!(
         detect_light(map, &route, &pose, HALF_LENGTH, at(LightState::Green)),
@@ -60,9 +61,10 @@ fn red_light_seven_and_a_half_metres_ahead_halves_the_desired_speed() {
         detect_light(map, &route, &back, HALF_LENGTH, at(LightState::Red)),
         None
     );
-    // Beyond 18 m: no hazard.
-    let far = lane.centre.pose_at(s_q - 12.0 + 0.8 * HALF_LENGTH);
-    if s_q > 12.0 {
+    // The range is gated at the query point: with the centre 17 m before the line the query
+    // point is 18.9 m from it, beyond Roach's 18 m, so no hazard.
+    let far = lane.centre.pose_at(s_c - 9.5);
+    if s_c > 9.5 {
         assert_eq!(
             detect_light(map, &route, &far, HALF_LENGTH, at(LightState::Red)),
             None
@@ -94,8 +96,15 @@ fn targeted_stop_sign_ramps_until_completed() {
         stop_sign: Some(d),
         ..Default::default()
     }
-    .desired_speed();
+    .desired_speed(sim::reward::V_MAX);
     assert!((v - 6.0 * (d - 5.0) / 5.0).abs() < 1e-4 && v < 6.0, "{v}");
+    // A higher v_max scales the whole ramp.
+    let v8 = Hazards {
+        stop_sign: Some(d),
+        ..Default::default()
+    }
+    .desired_speed(8.0);
+    assert!((v8 - v * 8.0 / 6.0).abs() < 1e-4, "{v8}");
     // Once the ego has stopped there, the sign no longer counts.
     assert_eq!(
         detect_stop_sign(map, &route, 0, &pose, Some(id as u32)),

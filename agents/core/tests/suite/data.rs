@@ -3,6 +3,8 @@
 use agent_core::*;
 
 /// Two feature episodes: lengths 5 (timeout) and 3 (terminal); feature = (episode, step).
+/// Episode 0 gives no executed actions (so they are its labels); episode 1's executed actions
+/// are its labels + 1 (noise injected everywhere).
 fn dataset() -> InMemoryDataset {
     let spec = DataSpec {
         state: StateKind::Features { dim: 2 },
@@ -17,6 +19,13 @@ fn dataset() -> InMemoryDataset {
         actions: (0..t)
             .flat_map(|k| [k as f32 / 10.0, -(k as f32) / 10.0])
             .collect(),
+        executed: if terminal {
+            (0..t)
+                .flat_map(|k| [k as f32 / 10.0 + 1.0, -(k as f32) / 10.0 + 1.0])
+                .collect()
+        } else {
+            Vec::new()
+        },
         rewards: (0..t).map(|k| (10 * e + k) as f32).collect(),
         terminal,
         timeout: !terminal,
@@ -40,6 +49,20 @@ fn transitions_follow_the_contract() {
         b.actions_tensor(&candle_core::Device::Cpu).unwrap().dims(),
         &[3, 2]
     );
+    // Labels and executed actions travel side by side; where none were given they agree.
+    assert_eq!(b.actions, [0.0, 0.0, 0.4, -0.4, 0.2, -0.2]);
+    assert_eq!(b.executed, [0.0, 0.0, 0.4, -0.4, 1.2, 0.8]);
+    let dev = candle_core::Device::Cpu;
+    let pick = |s| {
+        b.imitated_tensor(s, &dev)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    assert_eq!(pick(ActionSource::Label), b.actions);
+    assert_eq!(pick(ActionSource::Executed), b.executed);
 }
 
 #[test]
@@ -58,6 +81,9 @@ fn windows_stay_inside_episodes() {
     assert_eq!(&w.obs.features[12..14], &[1.0, 0.0]);
     assert_eq!(w.terminals, [0.0, 0.0, 1.0]);
     assert_eq!(w.timeouts, [0.0, 1.0, 0.0]);
+    assert_eq!(w.executed.len(), w.actions.len());
+    assert_eq!(&w.executed[12..14], &[1.0, 1.0]);
+    assert_eq!(&w.actions[12..14], &[0.0, 0.0]);
     // Σ γᵏ r: window 0 rewards (0, 1, 2) with γ = 0.5 → 0 + 0.5 + 0.5.
     assert_eq!(w.discounted_returns(0.5)[0], 1.0);
 }
