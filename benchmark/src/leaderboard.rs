@@ -496,7 +496,7 @@ fn training_source(
     preset: &Preset,
     bev: DatasetSource,
     train_keys: &[(&str, &Vec<String>)],
-    opts: &Options,
+    cache: &Cache,
     bars: &Bars,
 ) -> Result<Box<dyn agent_core::BatchSource>> {
     if preset.training.state == StateInputKind::Bev {
@@ -510,8 +510,8 @@ fn training_source(
             "config": cfg, "bev_size": preset.bev_size, "data": train_keys,
         }),
     );
-    let dir = opts.cache.path("train", &format!("encoder-{key}"));
-    let featuriser = if opts.cache.hit(&dir) {
+    let dir = cache.path("train", &format!("encoder-{key}"));
+    let featuriser = if cache.hit(&dir) {
         bars.log(format!("encoder: reused {}", dir.display()));
         Featuriser::load(&dir).with_context(|| format!("loading {}", dir.display()))?
     } else {
@@ -548,6 +548,30 @@ fn training_source(
         t0.elapsed().as_secs_f64()
     ));
     Ok(Box::new(cached))
+}
+
+/// The planners' training source of `preset` (its training towns' data and, in the feature
+/// mode, the shared encoder's features), collected, pre-trained or loaded from `cache` as a
+/// leaderboard run would: what `perf seeds` trains on.
+pub fn preset_training_source(
+    preset: &Preset,
+    cache: &Cache,
+    progress: ProgressMode,
+) -> Result<Box<dyn agent_core::BatchSource>> {
+    let data = collect_data(preset, cache, None, progress)?;
+    let train_keys: Vec<(&str, &Vec<String>)> = data
+        .iter()
+        .filter(|d| d.role == Role::Train)
+        .map(|d| (d.town.as_str(), &d.chunk_keys))
+        .collect();
+    let parts = data
+        .iter()
+        .filter(|d| d.role == Role::Train)
+        .map(|d| (d.graph.clone(), d.dataset.clone()))
+        .collect();
+    let bev = DatasetSource::new(parts, BevConfig::new(preset.bev_size));
+    let bars = Bars::new(progress, 1);
+    training_source(preset, bev, &train_keys, cache, &bars)
 }
 
 /// Seed of the shared encoder's pre-training (one encoder per dataset, whatever the agent).
@@ -624,7 +648,9 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
     cache::clean_partials(&train_dir);
     let mut source: Option<Box<dyn agent_core::BatchSource>> = None;
     let state_input = state_input_json(preset)?;
+    // Every run's key and folder first; the ones not cached are trained together below.
     let mut trained: Vec<((String, usize), PathBuf, String)> = Vec::new();
+    let mut todo: Vec<usize> = Vec::new();
     for (agent, s) in &trainings {
         let (_, factory) = AGENTS
             .iter()
@@ -642,51 +668,47 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         let dir = opts.cache.path("train", &format!("{agent}-s{s}-{key}"));
         if opts.cache.hit(&dir) {
             bars.log(format!("train {agent} seed {s}: reused {}", dir.display()));
+            bars.overall().inc(1);
         } else {
-            if source.is_none() {
-                let parts = data
-                    .iter()
-                    .filter(|d| d.role == Role::Train)
-                    .map(|d| (d.graph.clone(), d.dataset.clone()))
-                    .collect();
-                let bev = DatasetSource::new(parts, BevConfig::new(preset.bev_size));
-                source = Some(training_source(preset, bev, &train_keys, opts, &bars)?);
-            }
-            let src = source.as_deref().expect("made above");
-            let bar = bars.stage(format!("train {agent} seed {s}"), 1, "updates");
-            let t0 = Instant::now();
-            let mut progress = |p: &agent_core::Progress| {
-                bar.set_length(p.total as u64);
-                bar.set_position(p.step as u64);
-                bar.set_message(format!("train {agent} seed {s} ({})", p.phase));
-            };
-            let out = algo
-                .train(src, *s as u64, &mut progress)
-                .with_context(|| format!("training agent '{agent}' (seed {s})"))?;
-            cache::write_dir_atomic(&dir, |tmp| {
-                out.policy.save(tmp)?;
-                std::fs::write(
-                    tmp.join("metrics.json"),
-                    serde_json::to_string_pretty(&out.metrics)?,
-                )?;
-                let mut h = String::new();
-                for (step, m) in &out.history {
-                    h +=
-                        &serde_json::to_string(&serde_json::json!({ "step": step, "metrics": m }))?;
-                    h.push('\n');
-                }
-                std::fs::write(tmp.join("history.jsonl"), h)?;
-                Ok(())
-            })?;
-            bar.finish_and_clear();
-            bars.log(format!(
-                "train {agent} seed {s}: {:.1} s",
-                t0.elapsed().as_secs_f64()
-            ));
+            todo.push(trained.len());
+        }
+        trained.push(((agent.clone(), *s), dir, key));
+    }
+    if !todo.is_empty() {
+        if source.is_none() {
+            let parts = data
+                .iter()
+                .filter(|d| d.role == Role::Train)
+                .map(|d| (d.graph.clone(), d.dataset.clone()))
+                .collect();
+            let bev = DatasetSource::new(parts, BevConfig::new(preset.bev_size));
+            source = Some(training_source(
+                preset,
+                bev,
+                &train_keys,
+                &opts.cache,
+                &bars,
+            )?);
+        }
+        let src = source.as_deref().expect("made above");
+        let runs: Vec<(&str, usize, &Path)> = todo
+            .iter()
+            .map(|&i| {
+                let ((agent, s), dir, _) = &trained[i];
+                (agent.as_str(), *s, dir.as_path())
+            })
+            .collect();
+        let t0 = Instant::now();
+        let times = train_together(preset, src, &runs, &bars)?;
+        let sum: f64 = times.iter().sum();
+        bars.log(format!(
+            "trained {} run(s) together in {:.1} s (the runs' own times add up to {sum:.1} s)",
+            runs.len(),
+            t0.elapsed().as_secs_f64()
+        ));
+        for _ in &runs {
             killer.finished(Stage::Train);
         }
-        bars.overall().inc(1);
-        trained.push(((agent.clone(), *s), dir, key));
     }
     drop(source);
 
@@ -925,8 +947,19 @@ pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job]) -> Str
         town: t.town.clone(),
         paper_table,
     };
+    let spread = if preset.training.seeds > 1 {
+        format!(
+            "mean ± std over {} seeds, each a training run evaluated with its own evaluation seed, \
+             so the ± covers training and evaluation",
+            preset.training.seeds
+        )
+    } else {
+        "mean ± std over evaluation seeds of one training run per planner, so the ± covers \
+         evaluation only"
+            .to_string()
+    };
     let mut s = format!(
-        "# Leaderboard: preset `{}`\n\n{}. BEV {} px. Metrics in % except the normalised reward; mean ± std over evaluation seeds; \
+        "# Leaderboard: preset `{}`\n\n{}. BEV {} px. Metrics in % except the normalised reward; {spread}; \
          \"(paper)\" columns are HsO-VP's Tables I and II.\n\n",
         preset.name, preset.description, preset.bev_size
     );
@@ -944,6 +977,67 @@ pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job]) -> Str
     s.push('\n');
     s += tables::NOTE;
     s
+}
+
+/// Trains `runs` (agent, training seed, checkpoint folder) on `src`, several at once: the
+/// planners' networks are small and their updates bound by per-operation overhead, so on a
+/// CPU one run per core does more work per second than one run spread over all cores (BC:
+/// 756 updates/s on one thread against 595 on two). rayon hands the runs to its threads; the
+/// bits of each run do not depend on that (the training is thread-count independent, see
+/// `agent_core::numerics`), which `tests/suite/pipeline.rs` checks against a run alone.
+/// Returns each run's wall time [s], in order; every checkpoint is written atomically as soon
+/// as its run ends, so a killed batch keeps the runs that finished.
+pub fn train_together(
+    preset: &Preset,
+    src: &dyn agent_core::BatchSource,
+    runs: &[(&str, usize, &Path)],
+    bars: &Bars,
+) -> Result<Vec<f64>> {
+    use rayon::prelude::*;
+    runs.par_iter()
+        .map(|&(agent, s, dir)| -> Result<f64> {
+            let (_, factory) = AGENTS
+                .iter()
+                .find(|(n, _)| *n == agent)
+                .with_context(|| format!("agent '{agent}' is not registered"))?;
+            let algo = factory(&preset.agent_table(agent))
+                .with_context(|| format!("configuring agent '{agent}'"))?;
+            let bar = bars.stage(format!("train {agent} seed {s}"), 1, "updates");
+            let t0 = Instant::now();
+            let mut progress = |p: &agent_core::Progress| {
+                bar.set_length(p.total as u64);
+                bar.set_position(p.step as u64);
+                bar.set_message(format!("train {agent} seed {s} ({})", p.phase));
+            };
+            let out = algo
+                .train(src, s as u64, &mut progress)
+                .with_context(|| format!("training agent '{agent}' (seed {s})"))?;
+            save_trained(dir, &out)?;
+            bar.finish_and_clear();
+            let secs = t0.elapsed().as_secs_f64();
+            bars.log(format!("train {agent} seed {s}: {secs:.1} s"));
+            bars.overall().inc(1);
+            Ok(secs)
+        })
+        .collect()
+}
+
+/// Writes a trained policy, its final metrics and its history into `dir` (atomically).
+fn save_trained(dir: &Path, out: &agent_core::Trained) -> Result<()> {
+    cache::write_dir_atomic(dir, |tmp| {
+        out.policy.save(tmp)?;
+        std::fs::write(
+            tmp.join("metrics.json"),
+            serde_json::to_string_pretty(&out.metrics)?,
+        )?;
+        let mut h = String::new();
+        for (step, m) in &out.history {
+            h += &serde_json::to_string(&serde_json::json!({ "step": step, "metrics": m }))?;
+            h.push('\n');
+        }
+        std::fs::write(tmp.join("history.jsonl"), h)?;
+        Ok(())
+    })
 }
 
 fn write_results(

@@ -255,6 +255,10 @@ enum PerfCommand {
     },
     /// Training throughput: encoder images/s and updates/s per agent.
     Train(perf_train::PerfTrainArgs),
+    /// Training seeds one after another against together (one per core) on the preset's own
+    /// training data (collected, pre-trained or loaded from the cache first), with a check
+    /// that both give the same bits.
+    Seeds(perf_train::PerfSeedsArgs),
     /// Dataset rendering: BEV frames/s of the preset's training data (collected or loaded
     /// from the cache first), as training batches render them.
     Data {
@@ -475,6 +479,30 @@ fn run(cli: Cli) -> Result<()> {
         Some(Command::Perf {
             what: PerfCommand::Train(args),
         }) => perf_train::run(&args),
+        Some(Command::Perf {
+            what: PerfCommand::Seeds(args),
+        }) => {
+            let preset = cli.run.preset()?;
+            let r = perf_train::seeds(&preset, &cli.run.cache(), cli.run.progress(), &args)?;
+            if args.json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{} × {} seeds, {} updates each, preset {}, {} threads: one after another \
+                     {:.1} s, together {:.1} s ({:.2}×); weights identical: {}",
+                    r.agent,
+                    r.seeds,
+                    r.steps,
+                    preset.name,
+                    r.threads,
+                    r.one_after_another_s,
+                    r.together_s,
+                    r.one_after_another_s / r.together_s.max(1e-9),
+                    r.identical
+                );
+            }
+            Ok(())
+        }
         Some(Command::Perf {
             what:
                 PerfCommand::Data {

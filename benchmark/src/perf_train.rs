@@ -161,3 +161,119 @@ pub fn run(args: &PerfTrainArgs) -> Result<()> {
     }
     Ok(())
 }
+
+/// `perf seeds`: what training seeds together saves.
+#[derive(clap::Args, Debug)]
+pub struct PerfSeedsArgs {
+    /// The registered agent to train.
+    #[arg(long, default_value = "bc")]
+    pub agent: String,
+    /// Training seeds (0, 1, ...).
+    #[arg(long, default_value_t = 3)]
+    pub seeds: usize,
+    /// Updates per run (default: the preset's).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Seeds one after another against seeds together, on the preset's own training source.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SeedsReport {
+    /// The agent.
+    pub agent: String,
+    /// Runs timed.
+    pub seeds: usize,
+    /// Updates per run.
+    pub steps: usize,
+    /// rayon threads.
+    pub threads: usize,
+    /// Wall time of the seeds one after another, each with every thread [s].
+    pub one_after_another_s: f64,
+    /// Wall time of the seeds trained together, one per thread [s].
+    pub together_s: f64,
+    /// Whether every run's weights were bit-identical both ways.
+    pub identical: bool,
+}
+
+/// Runs `perf seeds` for `preset` with its data and encoder from `cache`.
+pub fn seeds(
+    preset: &crate::preset::Preset,
+    cache: &crate::cache::Cache,
+    progress: crate::progress::ProgressMode,
+    args: &PerfSeedsArgs,
+) -> anyhow::Result<SeedsReport> {
+    use anyhow::Context;
+    anyhow::ensure!(args.seeds >= 1, "--seeds must be at least 1");
+    let mut preset = preset.clone();
+    let agent = args.agent.as_str();
+    crate::leaderboard::selected_agents(Some(std::slice::from_ref(&args.agent)))?;
+    if let Some(n) = args.steps {
+        anyhow::ensure!(n >= 1, "--steps must be at least 1");
+        preset
+            .agents
+            .entry(agent.to_string())
+            .or_default()
+            .insert("steps".into(), toml::Value::Integer(n as i64));
+    }
+    let steps = preset
+        .agent_table(agent)
+        .get("steps")
+        .and_then(|v| v.as_integer())
+        .unwrap_or(0) as usize;
+    let src = crate::leaderboard::preset_training_source(&preset, cache, progress)?;
+    let root = std::env::temp_dir().join(format!("perf-seeds-{}", std::process::id()));
+    let dirs = |tag: &str| -> Vec<std::path::PathBuf> {
+        (0..args.seeds)
+            .map(|s| root.join(format!("{tag}-{s}")))
+            .collect()
+    };
+    let (alone, together) = (dirs("alone"), dirs("together"));
+    let bars = crate::progress::Bars::new(progress, 1);
+    let t0 = Instant::now();
+    for (s, d) in alone.iter().enumerate() {
+        crate::leaderboard::train_together(
+            &preset,
+            src.as_ref(),
+            &[(agent, s, d.as_path())],
+            &bars,
+        )?;
+    }
+    let one_after_another_s = t0.elapsed().as_secs_f64();
+    let runs: Vec<(&str, usize, &std::path::Path)> = together
+        .iter()
+        .enumerate()
+        .map(|(s, d)| (agent, s, d.as_path()))
+        .collect();
+    let t1 = Instant::now();
+    crate::leaderboard::train_together(&preset, src.as_ref(), &runs, &bars)?;
+    let together_s = t1.elapsed().as_secs_f64();
+    let weights = |d: &std::path::Path| -> anyhow::Result<Vec<Vec<u8>>> {
+        let mut files: Vec<_> = std::fs::read_dir(d)
+            .with_context(|| format!("reading {}", d.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+            .collect();
+        files.sort();
+        files
+            .iter()
+            .map(|p| std::fs::read(p).with_context(|| format!("reading {}", p.display())))
+            .collect()
+    };
+    let mut identical = true;
+    for (a, b) in alone.iter().zip(&together) {
+        identical &= weights(a)? == weights(b)?;
+    }
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(SeedsReport {
+        agent: agent.to_string(),
+        seeds: args.seeds,
+        steps,
+        threads: rayon::current_num_threads(),
+        one_after_another_s,
+        together_s,
+        identical,
+    })
+}

@@ -8,3 +8,4 @@ mod datasource;
 mod eval;
 mod fuzz;
 mod pipeline;
+mod seeds;
