@@ -39,11 +39,13 @@ use sim::BevConfig;
 
 use crate::agents::AGENTS;
 use crate::cache::{self, Cache};
+use crate::charts;
 use crate::collect::{self, ChunkConfig};
 use crate::datasource::DatasetSource;
 use crate::eval::{self, EpisodeRow, EvalConfig};
 use crate::preset::{EvalTown, Preset, Role, StateInputKind};
 use crate::progress::{Bars, ProgressMode};
+use crate::stats::{self, Stats};
 use crate::tables::{self, TableSpec};
 use agent_core::{pretrain_featuriser, BatchSource, CachedFeatures, Featuriser, PretrainConfig};
 
@@ -809,7 +811,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         routes: (routes[0].len(), routes[1].len()),
         preset: preset.to_toml(),
     };
-    write_results(
+    let stats_s = write_results(
         &opts.out,
         preset,
         &rows,
@@ -817,6 +819,12 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         &revision,
         opts.shard.is_none(),
     )?;
+    if let Some(t) = stats_s {
+        bars.log(format!(
+            "statistics: {} bootstrap resamples per interval in {t:.2} s",
+            stats::RESAMPLES
+        ));
+    }
     bars.log(format!(
         "wrote {} ({} rows) in {:.1} s; computed {} chunk(s), {} training run(s), {} evaluation job(s)",
         opts.out.display(),
@@ -891,14 +899,73 @@ pub fn rows_csv(rows: &[EpisodeRow]) -> Result<String> {
     Ok(s)
 }
 
-/// The leaderboard markdown of a complete set of rows.
-pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job]) -> String {
+/// The policies of a job list, in its order (registry order, the Expert last).
+fn job_policies(jobs: &[Job]) -> Vec<String> {
     let mut policies: Vec<String> = Vec::new();
     for j in jobs {
         if !policies.contains(&j.agent) {
             policies.push(j.agent.clone());
         }
     }
+    policies
+}
+
+/// The statistics of a complete set of rows ([`crate::stats`]): Table I and Table II, every
+/// policy of the job list, `resamples` bootstrap resamples per interval.
+pub fn leaderboard_stats(
+    preset: &Preset,
+    rows: &[EpisodeRow],
+    jobs: &[Job],
+    resamples: usize,
+) -> Stats {
+    let tables = [
+        stats::TableInput {
+            title: "Table I".into(),
+            town: preset.eval.train_town.town.clone(),
+        },
+        stats::TableInput {
+            title: "Table II".into(),
+            town: preset.eval.test_town.town.clone(),
+        },
+    ];
+    let label = |id: &str| {
+        tables::paper_row(id)
+            .map(|r| r.1.to_string())
+            .unwrap_or_else(|| id.to_string())
+    };
+    stats::compute(rows, &tables, &job_policies(jobs), &label, resamples)
+}
+
+/// The chart of `stats` (`stats.png`): per table, each planner's IQM and its interval.
+pub fn stats_chart(stats: &Stats) -> Result<Vec<u8>> {
+    let panels: Vec<charts::IntervalPanel> = stats
+        .tables
+        .iter()
+        .map(|t| charts::IntervalPanel {
+            title: format!("{} ({})", t.table, t.town),
+            items: t
+                .planners
+                .iter()
+                .map(|p| charts::Interval {
+                    label: p.label.clone(),
+                    point: p.iqm.point,
+                    lo: p.iqm.lo,
+                    hi: p.iqm.hi,
+                })
+                .collect(),
+        })
+        .collect();
+    charts::intervals_png(
+        &panels,
+        (0.0, 102.0),
+        "IQM driving score (%), 95 % stratified-bootstrap CI",
+        (900, 360),
+    )
+}
+
+/// The leaderboard markdown of a complete set of rows, with their statistics.
+pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job], stats: &Stats) -> String {
+    let policies = job_policies(jobs);
     let t1 = &preset.eval.train_town;
     let t2 = &preset.eval.test_town;
     let spec = |title: &str, t: &EvalTown, paper_table: usize, what: &str| TableSpec {
@@ -934,10 +1001,14 @@ pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job]) -> Str
         &policies,
     );
     s.push('\n');
+    s += &stats::markdown(stats, Some("stats.png"));
+    s.push('\n');
     s += tables::NOTE;
     s
 }
 
+/// Writes the rows, CSV, config, revision and job list to `out`, and with `tables` the
+/// statistics and `leaderboard.md`; returns the seconds the statistics took, if made.
 fn write_results(
     out: &Path,
     preset: &Preset,
@@ -945,7 +1016,7 @@ fn write_results(
     info: &PartInfo,
     revision: &str,
     tables: bool,
-) -> Result<()> {
+) -> Result<Option<f64>> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let mut buf = Vec::new();
     eval::write_jsonl(rows, &mut buf)?;
@@ -961,12 +1032,21 @@ fn write_results(
         serde_json::to_string_pretty(info)?.as_bytes(),
     )?;
     if tables {
+        let t0 = Instant::now();
+        let stats = leaderboard_stats(preset, rows, &info.jobs, stats::RESAMPLES);
+        let seconds = t0.elapsed().as_secs_f64();
+        cache::write_atomic(
+            &out.join("stats.json"),
+            (serde_json::to_string_pretty(&stats)? + "\n").as_bytes(),
+        )?;
+        cache::write_atomic(&out.join("stats.png"), &stats_chart(&stats)?)?;
         cache::write_atomic(
             &out.join("leaderboard.md"),
-            leaderboard_md(preset, rows, &info.jobs).as_bytes(),
+            leaderboard_md(preset, rows, &info.jobs, &stats).as_bytes(),
         )?;
+        return Ok(Some(seconds));
     }
-    Ok(())
+    Ok(None)
 }
 
 /// `merge DIR...`: joins the rows of shard folders, checks them against the job list (an error

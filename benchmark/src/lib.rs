@@ -6,10 +6,13 @@
 //! pipeline's modules, one job each: [`preset`] (the run's TOML), [`collect`] (expert data),
 //! [`datasource`] (batches for training), [`export`] (arrays for Python), [`agents`] (the
 //! registry), [`cache`] (keys, atomic writes), [`leaderboard`] (the stages, shards, merge),
-//! [`tables`] (the paper's tables from rows), [`progress`] (bars on a terminal, lines in a log).
+//! [`tables`] (the paper's tables from rows), [`stats`] (IQM, bootstrap intervals and
+//! probabilities of improvement from rows), [`charts`] (PNG charts), [`progress`] (bars on a
+//! terminal, lines in a log).
 
 pub mod agents;
 pub mod cache;
+pub mod charts;
 pub mod collect;
 pub mod datasource;
 pub mod eval;
@@ -23,4 +26,5 @@ pub mod preset;
 pub mod progress;
 pub mod render;
 pub mod source;
+pub mod stats;
 pub mod tables;

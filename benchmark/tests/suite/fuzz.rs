@@ -26,7 +26,9 @@ use benchmark::agents::AGENTS;
 use benchmark::collect::{collect_chunk, ChunkConfig};
 use benchmark::eval;
 use benchmark::export::export_town;
-use benchmark::leaderboard::{job_list, leaderboard_md, read_parts, rows_csv, TownData};
+use benchmark::leaderboard::{
+    job_list, leaderboard_md, leaderboard_stats, read_parts, rows_csv, TownData,
+};
 use benchmark::preset::{Preset, Role, PRESETS};
 use sim::dataset::Dataset;
 use sim::fuzzing::{self, cases, named_error, scratch_dir, Files, Mutator, Verdict};
@@ -134,7 +136,9 @@ const ROWS_LOCATORS: &[&str] = &[
 
 /// Tables and CSV of accepted rows (what `merge` and the pipeline write from them).
 fn check_rows(p: &Preset, rows: &[eval::EpisodeRow], jobs: &[benchmark::leaderboard::Job]) {
-    let _ = leaderboard_md(p, rows, jobs);
+    // Few resamples: the statistics' code paths, not their precision, are under test here.
+    let stats = leaderboard_stats(p, rows, jobs, 20);
+    let _ = leaderboard_md(p, rows, jobs, &stats);
     let _ = rows_csv(rows);
 }
 

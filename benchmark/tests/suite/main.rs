@@ -1,4 +1,5 @@
-//! The benchmark's integration tests: the data source, the evaluation harness and the pipeline.
+//! The benchmark's integration tests: the data source, the evaluation harness, the pipeline and
+//! the statistics.
 //!
 //! One test binary for the whole crate (each file below is one module): one link instead of
 //! one per file keeps CI's build short. Run one part with a filter, e.g.
@@ -8,3 +9,4 @@ mod datasource;
 mod eval;
 mod fuzz;
 mod pipeline;
+mod stats;

@@ -83,9 +83,27 @@ fn smoke_equals_the_committed_rows_and_writes_every_output() {
         "78.7 ± 1.1",
         "85.5 ± 2.6",
         "What differs from CARLA",
+        "## Statistics: IQM and probability of improvement",
+        "| Expert | ",
+        "**Table II, P(row > column)**",
+        "**Rank stability, Table I.** Orderings that hold",
     ] {
         assert!(md.contains(s), "leaderboard.md lacks '{s}'");
     }
+    // The statistics: every policy in both tables, the intervals around the points.
+    let stats: benchmark::stats::Stats =
+        serde_json::from_str(&read(&out.join("stats.json"))).expect("stats.json parses");
+    assert_eq!(stats.method.resamples, benchmark::stats::RESAMPLES);
+    assert_eq!(stats.tables.len(), 2);
+    for t in &stats.tables {
+        assert_eq!(t.planners.len(), 1 + benchmark::agents::AGENTS.len());
+        for p in &t.planners {
+            assert!(p.iqm.lo <= p.iqm.point && p.iqm.point <= p.iqm.hi, "{p:?}");
+            assert_eq!(p.episodes, 6, "2 routes × 3 seeds");
+        }
+    }
+    let png = std::fs::read(out.join("stats.png")).expect("stats.png");
+    assert!(png.starts_with(b"\x89PNG"));
     let csv = read(&out.join("runs.csv"));
     assert!(csv.starts_with("policy,town,route,route_name,weather,seed,episode_seed,"));
     assert_eq!(csv.lines().count(), ours.lines().count() + 1);
@@ -195,6 +213,15 @@ fn shards_merge_to_the_single_run() {
     assert_eq!(
         read(&merged.join("runs.csv")),
         read(&reference_out.join("runs.csv"))
+    );
+    assert_eq!(
+        read(&merged.join("stats.json")),
+        read(&reference_out.join("stats.json"))
+    );
+    assert!(
+        std::fs::read(merged.join("stats.png")).unwrap()
+            == std::fs::read(reference_out.join("stats.png")).unwrap(),
+        "the merged stats.png differs from the single run's"
     );
     let e = failed(&bench(&["merge", p1, p1, p2, "--into", m], None));
     assert!(e.contains("duplicate row"), "{e}");
