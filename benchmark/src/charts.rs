@@ -314,17 +314,33 @@ fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
-/// Short tick labels: 3 significant digits, exponent form outside [1e-3, 1e5).
-fn tick(v: &f64) -> String {
-    let a = v.abs();
-    if a == 0.0 {
-        "0".into()
-    } else if !(1e-3..1e5).contains(&a) {
-        format!("{v:.1e}")
+/// Labels for ascending tick values: as many decimals as their spacing needs, exponent form
+/// for very large or very small spacings, values within rounding of zero shown as 0.
+fn tick_labels(values: &[f64]) -> Vec<String> {
+    let step = values
+        .windows(2)
+        .map(|w| (w[1] - w[0]).abs())
+        .fold(f64::INFINITY, f64::min);
+    let step = if step.is_finite() && step > 0.0 {
+        step
     } else {
-        let digits = (2 - a.log10().floor() as i32).max(0) as usize;
-        format!("{v:.digits$}")
-    }
+        values.iter().map(|v| v.abs()).fold(1.0, f64::max)
+    };
+    let big = values.iter().any(|v| v.abs() >= 1e5);
+    values
+        .iter()
+        .map(|&v| {
+            let v = if v.abs() < step * 1e-6 { 0.0 } else { v };
+            if v == 0.0 {
+                "0".into()
+            } else if big || step < 1e-4 {
+                format!("{v:.1e}")
+            } else {
+                let digits = (-step.log10().floor()).clamp(0.0, 8.0) as usize;
+                format!("{v:.digits$}")
+            }
+        })
+        .collect()
 }
 
 /// A grid of line panels under one `title`, `columns` wide, with a legend of the series
@@ -394,13 +410,15 @@ pub fn lines_png(
                 13.0,
                 Align::Centre,
             ));
-            for v in ticks(xs, 4) {
-                let (px, py) = chart.backend_coord(&(v, ys.0));
-                labels.push(Label::new(tick(&v), (px, py + 11), 10.0, Align::Centre));
+            let xt = ticks(xs, 4);
+            for (v, t) in xt.iter().zip(tick_labels(&xt)) {
+                let (px, py) = chart.backend_coord(&(*v, ys.0));
+                labels.push(Label::new(t, (px, py + 11), 10.0, Align::Centre));
             }
-            for v in ticks(ys, 4) {
-                let (px, py) = chart.backend_coord(&(xs.0, v));
-                labels.push(Label::new(tick(&v), (px - 6, py), 10.0, Align::Right));
+            let yt = ticks(ys, 4);
+            for (v, t) in yt.iter().zip(tick_labels(&yt)) {
+                let (px, py) = chart.backend_coord(&(xs.0, *v));
+                labels.push(Label::new(t, (px - 6, py), 10.0, Align::Right));
             }
             for (i, s) in panel.series.iter().enumerate() {
                 let pts: Vec<(f64, f64)> = s

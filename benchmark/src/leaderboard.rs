@@ -41,6 +41,7 @@ use crate::agents::AGENTS;
 use crate::cache::{self, Cache};
 use crate::charts;
 use crate::collect::{self, ChunkConfig};
+use crate::curves;
 use crate::datasource::DatasetSource;
 use crate::eval::{self, EpisodeRow, EvalConfig};
 use crate::preset::{EvalTown, Preset, Role, StateInputKind};
@@ -490,6 +491,61 @@ fn state_input_json(preset: &Preset) -> Result<serde_json::Value> {
     })
 }
 
+/// The cache folder of the shared encoder (`state = "features"`; `None` for `"bev"`), keyed
+/// by the data and its config.
+fn encoder_dir(
+    preset: &Preset,
+    train_keys: &[(&str, &Vec<String>)],
+    opts: &Options,
+) -> Result<Option<PathBuf>> {
+    if preset.training.state == StateInputKind::Bev {
+        return Ok(None);
+    }
+    let cfg: PretrainConfig = agent_core::config_from_toml(&preset.training.pretrain)
+        .context("preset [training.pretrain]")?;
+    let key = cache::key(
+        "encoder",
+        &serde_json::json!({
+            "config": cfg, "bev_size": preset.bev_size, "data": train_keys,
+        }),
+    );
+    Ok(Some(opts.cache.path("train", &format!("encoder-{key}"))))
+}
+
+/// The learning curves of this run's training: every planner run it trained or reused and,
+/// when some were, the shared encoder's pre-training. A cached run without a history (made
+/// before histories were kept) is left out with a log line.
+fn training_histories(
+    trained: &[((String, usize), PathBuf, String)],
+    encoder: Option<PathBuf>,
+    bars: &Bars,
+) -> Result<Vec<curves::History>> {
+    let mut runs = Vec::new();
+    let encoder = encoder
+        .filter(|_| !trained.is_empty())
+        .map(|d| ("encoder".to_string(), ENCODER_SEED, d));
+    let planners = trained
+        .iter()
+        .map(|((agent, s), dir, _)| (agent.clone(), *s as u64, dir.clone()));
+    for (agent, seed, dir) in planners.chain(encoder) {
+        let path = dir.join(curves::HISTORY_FILE);
+        if !path.exists() {
+            bars.log(format!(
+                "curves: {agent} seed {seed}: no {} in {} (left out)",
+                curves::HISTORY_FILE,
+                dir.display()
+            ));
+            continue;
+        }
+        runs.push(curves::History {
+            agent,
+            seed,
+            points: curves::read_history(&path)?,
+        });
+    }
+    Ok(runs)
+}
+
 /// What the planners train on: the BEV source itself (`state = "bev"`), or the features of
 /// one encoder pre-trained on it, frozen and cached (`state = "features"`). The encoder is
 /// a cached stage of its own, keyed by the data and its config.
@@ -505,22 +561,19 @@ fn training_source(
     }
     let cfg: PretrainConfig = agent_core::config_from_toml(&preset.training.pretrain)
         .context("preset [training.pretrain]")?;
-    let key = cache::key(
-        "encoder",
-        &serde_json::json!({
-            "config": cfg, "bev_size": preset.bev_size, "data": train_keys,
-        }),
-    );
-    let dir = opts.cache.path("train", &format!("encoder-{key}"));
+    let dir = encoder_dir(preset, train_keys, opts)?.expect("state = features");
     let featuriser = if opts.cache.hit(&dir) {
         bars.log(format!("encoder: reused {}", dir.display()));
         Featuriser::load(&dir).with_context(|| format!("loading {}", dir.display()))?
     } else {
         let bar = bars.stage("pre-train encoder".to_string(), cfg.steps as u64, "updates");
         let t0 = Instant::now();
+        // The progress reports are the logged averages: kept as the learning curve.
+        let mut history: Vec<(usize, curves::Metrics)> = Vec::new();
         let mut progress = |p: &agent_core::Progress| {
             bar.set_length(p.total as u64);
             bar.set_position(p.step as u64);
+            history.push((p.step, p.metrics.clone()));
         };
         let (f, metrics) = pretrain_featuriser(&bev, &cfg, ENCODER_SEED, &mut progress)
             .context("pre-training the shared encoder")?;
@@ -529,6 +582,10 @@ fn training_source(
             std::fs::write(
                 tmp.join("metrics.json"),
                 serde_json::to_string_pretty(&metrics)?,
+            )?;
+            std::fs::write(
+                tmp.join(curves::HISTORY_FILE),
+                curves::history_jsonl(&history)?,
             )?;
             Ok(())
         })?;
@@ -663,13 +720,10 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
                     tmp.join("metrics.json"),
                     serde_json::to_string_pretty(&out.metrics)?,
                 )?;
-                let mut h = String::new();
-                for (step, m) in &out.history {
-                    h +=
-                        &serde_json::to_string(&serde_json::json!({ "step": step, "metrics": m }))?;
-                    h.push('\n');
-                }
-                std::fs::write(tmp.join("history.jsonl"), h)?;
+                std::fs::write(
+                    tmp.join(curves::HISTORY_FILE),
+                    curves::history_jsonl(&out.history)?,
+                )?;
                 Ok(())
             })?;
             bar.finish_and_clear();
@@ -683,6 +737,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         trained.push(((agent.clone(), *s), dir, key));
     }
     drop(source);
+    let histories = training_histories(&trained, encoder_dir(preset, &train_keys, opts)?, &bars)?;
 
     // 3. Evaluation.
     let eval_dir = opts.cache.root().join("eval");
@@ -819,6 +874,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         &revision,
         opts.shard.is_none(),
     )?;
+    curves::write(&opts.out, &histories)?;
     if let Some(t) = stats_s {
         bars.log(format!(
             "statistics: {} bootstrap resamples per interval in {t:.2} s",
@@ -1055,6 +1111,13 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
     let revision = git_revision();
     let (merged, preset, rows) = read_parts(parts)?;
     write_results(out, &preset, &rows, &merged, &revision, true)?;
+    // The parts' learning curves, one copy of each agent × seed (a run trained by two shards
+    // is the same run).
+    let mut runs = Vec::new();
+    for dir in parts {
+        runs.extend(curves::read_dir(dir).context("merge: learning curves")?);
+    }
+    curves::write(out, &runs)?;
     Ok(rows)
 }
 

@@ -7,13 +7,14 @@
 //! [`datasource`] (batches for training), [`export`] (arrays for Python), [`agents`] (the
 //! registry), [`cache`] (keys, atomic writes), [`leaderboard`] (the stages, shards, merge),
 //! [`tables`] (the paper's tables from rows), [`stats`] (IQM, bootstrap intervals and
-//! probabilities of improvement from rows), [`charts`] (PNG charts), [`progress`] (bars on a
-//! terminal, lines in a log).
+//! probabilities of improvement from rows), [`charts`] (PNG charts), [`curves`] (learning
+//! curves from the training histories), [`progress`] (bars on a terminal, lines in a log).
 
 pub mod agents;
 pub mod cache;
 pub mod charts;
 pub mod collect;
+pub mod curves;
 pub mod datasource;
 pub mod eval;
 pub mod export;

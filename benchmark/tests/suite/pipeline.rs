@@ -104,6 +104,32 @@ fn smoke_equals_the_committed_rows_and_writes_every_output() {
     }
     let png = std::fs::read(out.join("stats.png")).expect("stats.png");
     assert!(png.starts_with(b"\x89PNG"));
+    // Learning curves of every registered agent and of the shared encoder (the smoke preset
+    // trains on its features), read back from the CSV beside each chart.
+    let runs = benchmark::curves::read_dir(out).expect("curves/*.csv parse");
+    let names: Vec<&str> = benchmark::agents::AGENTS
+        .iter()
+        .map(|(n, _)| *n)
+        .chain(["encoder"])
+        .collect();
+    for name in &names {
+        let png = std::fs::read(out.join(format!("curves/{name}.png")))
+            .unwrap_or_else(|e| panic!("curves/{name}.png: {e}"));
+        assert!(png.starts_with(b"\x89PNG"));
+        let run = runs
+            .iter()
+            .find(|h| h.agent == *name)
+            .expect("a run per agent");
+        assert!(
+            !run.points.is_empty() && !run.points[0].1.is_empty(),
+            "{name}"
+        );
+    }
+    assert_eq!(
+        runs.len(),
+        names.len(),
+        "one training seed per agent in smoke"
+    );
     let csv = read(&out.join("runs.csv"));
     assert!(csv.starts_with("policy,town,route,route_name,weather,seed,episode_seed,"));
     assert_eq!(csv.lines().count(), ours.lines().count() + 1);
@@ -223,6 +249,16 @@ fn shards_merge_to_the_single_run() {
             == std::fs::read(reference_out.join("stats.png")).unwrap(),
         "the merged stats.png differs from the single run's"
     );
+    // The learning curves the shards drew, joined: those of the single run.
+    for e in std::fs::read_dir(reference_out.join("curves")).unwrap() {
+        let name = e.unwrap().file_name();
+        assert!(
+            std::fs::read(merged.join("curves").join(&name)).ok()
+                == std::fs::read(reference_out.join("curves").join(&name)).ok(),
+            "merged curves/{} differs from the single run's",
+            name.to_string_lossy()
+        );
+    }
     let e = failed(&bench(&["merge", p1, p1, p2, "--into", m], None));
     assert!(e.contains("duplicate row"), "{e}");
     let e = failed(&bench(&["merge", p1, "--into", m], None));
