@@ -39,11 +39,14 @@ use sim::BevConfig;
 
 use crate::agents::AGENTS;
 use crate::cache::{self, Cache};
+use crate::charts;
 use crate::collect::{self, ChunkConfig};
+use crate::curves;
 use crate::datasource::DatasetSource;
 use crate::eval::{self, EpisodeRow, EvalConfig};
 use crate::preset::{EvalTown, Preset, Role, StateInputKind};
 use crate::progress::{Bars, ProgressMode};
+use crate::stats::{self, Stats};
 use crate::tables::{self, TableSpec};
 use agent_core::{pretrain_featuriser, BatchSource, CachedFeatures, Featuriser, PretrainConfig};
 
@@ -489,6 +492,61 @@ fn state_input_json(preset: &Preset) -> Result<serde_json::Value> {
     })
 }
 
+/// The cache folder of the shared encoder (`state = "features"`; `None` for `"bev"`), keyed
+/// by the data and its config.
+fn encoder_dir(
+    preset: &Preset,
+    train_keys: &[(&str, &Vec<String>)],
+    cache: &Cache,
+) -> Result<Option<PathBuf>> {
+    if preset.training.state == StateInputKind::Bev {
+        return Ok(None);
+    }
+    let cfg: PretrainConfig = agent_core::config_from_toml(&preset.training.pretrain)
+        .context("preset [training.pretrain]")?;
+    let key = cache::key(
+        "encoder",
+        &serde_json::json!({
+            "config": cfg, "bev_size": preset.bev_size, "data": train_keys,
+        }),
+    );
+    Ok(Some(cache.path("train", &format!("encoder-{key}"))))
+}
+
+/// The learning curves of this run's training: every planner run it trained or reused and,
+/// when some were, the shared encoder's pre-training. A cached run without a history (made
+/// before histories were kept) is left out with a log line.
+fn training_histories(
+    trained: &[((String, usize), PathBuf, String)],
+    encoder: Option<PathBuf>,
+    bars: &Bars,
+) -> Result<Vec<curves::History>> {
+    let mut runs = Vec::new();
+    let encoder = encoder
+        .filter(|_| !trained.is_empty())
+        .map(|d| ("encoder".to_string(), ENCODER_SEED, d));
+    let planners = trained
+        .iter()
+        .map(|((agent, s), dir, _)| (agent.clone(), *s as u64, dir.clone()));
+    for (agent, seed, dir) in planners.chain(encoder) {
+        let path = dir.join(curves::HISTORY_FILE);
+        if !path.exists() {
+            bars.log(format!(
+                "curves: {agent} seed {seed}: no {} in {} (left out)",
+                curves::HISTORY_FILE,
+                dir.display()
+            ));
+            continue;
+        }
+        runs.push(curves::History {
+            agent,
+            seed,
+            points: curves::read_history(&path)?,
+        });
+    }
+    Ok(runs)
+}
+
 /// What the planners train on: the BEV source itself (`state = "bev"`), or the features of
 /// one encoder pre-trained on it, frozen and cached (`state = "features"`). The encoder is
 /// a cached stage of its own, keyed by the data and its config.
@@ -504,22 +562,19 @@ fn training_source(
     }
     let cfg: PretrainConfig = agent_core::config_from_toml(&preset.training.pretrain)
         .context("preset [training.pretrain]")?;
-    let key = cache::key(
-        "encoder",
-        &serde_json::json!({
-            "config": cfg, "bev_size": preset.bev_size, "data": train_keys,
-        }),
-    );
-    let dir = cache.path("train", &format!("encoder-{key}"));
+    let dir = encoder_dir(preset, train_keys, cache)?.expect("state = features");
     let featuriser = if cache.hit(&dir) {
         bars.log(format!("encoder: reused {}", dir.display()));
         Featuriser::load(&dir).with_context(|| format!("loading {}", dir.display()))?
     } else {
         let bar = bars.stage("pre-train encoder".to_string(), cfg.steps as u64, "updates");
         let t0 = Instant::now();
+        // The progress reports are the logged averages: kept as the learning curve.
+        let mut history: Vec<(usize, curves::Metrics)> = Vec::new();
         let mut progress = |p: &agent_core::Progress| {
             bar.set_length(p.total as u64);
             bar.set_position(p.step as u64);
+            history.push((p.step, p.metrics.clone()));
         };
         let (f, metrics) = pretrain_featuriser(&bev, &cfg, ENCODER_SEED, &mut progress)
             .context("pre-training the shared encoder")?;
@@ -528,6 +583,10 @@ fn training_source(
             std::fs::write(
                 tmp.join("metrics.json"),
                 serde_json::to_string_pretty(&metrics)?,
+            )?;
+            std::fs::write(
+                tmp.join(curves::HISTORY_FILE),
+                curves::history_jsonl(&history)?,
             )?;
             Ok(())
         })?;
@@ -711,6 +770,11 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         }
     }
     drop(source);
+    let histories = training_histories(
+        &trained,
+        encoder_dir(preset, &train_keys, &opts.cache)?,
+        &bars,
+    )?;
 
     // 3. Evaluation.
     let eval_dir = opts.cache.root().join("eval");
@@ -839,7 +903,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         routes: (routes[0].len(), routes[1].len()),
         preset: preset.to_toml(),
     };
-    write_results(
+    let stats_s = write_results(
         &opts.out,
         preset,
         &rows,
@@ -847,6 +911,13 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         &revision,
         opts.shard.is_none(),
     )?;
+    curves::write(&opts.out, &histories)?;
+    if let Some(t) = stats_s {
+        bars.log(format!(
+            "statistics: {} bootstrap resamples per interval in {t:.2} s",
+            stats::RESAMPLES
+        ));
+    }
     bars.log(format!(
         "wrote {} ({} rows) in {:.1} s; computed {} chunk(s), {} training run(s), {} evaluation job(s)",
         opts.out.display(),
@@ -921,14 +992,73 @@ pub fn rows_csv(rows: &[EpisodeRow]) -> Result<String> {
     Ok(s)
 }
 
-/// The leaderboard markdown of a complete set of rows.
-pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job]) -> String {
+/// The policies of a job list, in its order (registry order, the Expert last).
+fn job_policies(jobs: &[Job]) -> Vec<String> {
     let mut policies: Vec<String> = Vec::new();
     for j in jobs {
         if !policies.contains(&j.agent) {
             policies.push(j.agent.clone());
         }
     }
+    policies
+}
+
+/// The statistics of a complete set of rows ([`crate::stats`]): Table I and Table II, every
+/// policy of the job list, `resamples` bootstrap resamples per interval.
+pub fn leaderboard_stats(
+    preset: &Preset,
+    rows: &[EpisodeRow],
+    jobs: &[Job],
+    resamples: usize,
+) -> Stats {
+    let tables = [
+        stats::TableInput {
+            title: "Table I".into(),
+            town: preset.eval.train_town.town.clone(),
+        },
+        stats::TableInput {
+            title: "Table II".into(),
+            town: preset.eval.test_town.town.clone(),
+        },
+    ];
+    let label = |id: &str| {
+        tables::paper_row(id)
+            .map(|r| r.1.to_string())
+            .unwrap_or_else(|| id.to_string())
+    };
+    stats::compute(rows, &tables, &job_policies(jobs), &label, resamples)
+}
+
+/// The chart of `stats` (`stats.png`): per table, each planner's IQM and its interval.
+pub fn stats_chart(stats: &Stats) -> Result<Vec<u8>> {
+    let panels: Vec<charts::IntervalPanel> = stats
+        .tables
+        .iter()
+        .map(|t| charts::IntervalPanel {
+            title: format!("{} ({})", t.table, t.town),
+            items: t
+                .planners
+                .iter()
+                .map(|p| charts::Interval {
+                    label: p.label.clone(),
+                    point: p.iqm.point,
+                    lo: p.iqm.lo,
+                    hi: p.iqm.hi,
+                })
+                .collect(),
+        })
+        .collect();
+    charts::intervals_png(
+        &panels,
+        (0.0, 102.0),
+        "IQM driving score (%), 95 % stratified-bootstrap CI",
+        (900, 360),
+    )
+}
+
+/// The leaderboard markdown of a complete set of rows, with their statistics.
+pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job], stats: &Stats) -> String {
+    let policies = job_policies(jobs);
     let t1 = &preset.eval.train_town;
     let t2 = &preset.eval.test_town;
     let spec = |title: &str, t: &EvalTown, paper_table: usize, what: &str| TableSpec {
@@ -975,6 +1105,8 @@ pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job]) -> Str
         &policies,
     );
     s.push('\n');
+    s += &stats::markdown(stats, Some("stats.png"));
+    s.push('\n');
     s += tables::NOTE;
     s
 }
@@ -984,7 +1116,7 @@ pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job]) -> Str
 /// CPU one run per core does more work per second than one run spread over all cores (BC:
 /// 756 updates/s on one thread against 595 on two). rayon hands the runs to its threads; the
 /// bits of each run do not depend on that (the training is thread-count independent, see
-/// `agent_core::numerics`), which `tests/suite/pipeline.rs` checks against a run alone.
+/// `agent_core::numerics`), which `tests/suite/seeds.rs` checks against a run alone.
 /// Returns each run's wall time [s], in order; every checkpoint is written atomically as soon
 /// as its run ends, so a killed batch keeps the runs that finished.
 pub fn train_together(
@@ -1030,16 +1162,16 @@ fn save_trained(dir: &Path, out: &agent_core::Trained) -> Result<()> {
             tmp.join("metrics.json"),
             serde_json::to_string_pretty(&out.metrics)?,
         )?;
-        let mut h = String::new();
-        for (step, m) in &out.history {
-            h += &serde_json::to_string(&serde_json::json!({ "step": step, "metrics": m }))?;
-            h.push('\n');
-        }
-        std::fs::write(tmp.join("history.jsonl"), h)?;
+        std::fs::write(
+            tmp.join(curves::HISTORY_FILE),
+            curves::history_jsonl(&out.history)?,
+        )?;
         Ok(())
     })
 }
 
+/// Writes the rows, CSV, config, revision and job list to `out`, and with `tables` the
+/// statistics and `leaderboard.md`; returns the seconds the statistics took, if made.
 fn write_results(
     out: &Path,
     preset: &Preset,
@@ -1047,7 +1179,7 @@ fn write_results(
     info: &PartInfo,
     revision: &str,
     tables: bool,
-) -> Result<()> {
+) -> Result<Option<f64>> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let mut buf = Vec::new();
     eval::write_jsonl(rows, &mut buf)?;
@@ -1063,12 +1195,21 @@ fn write_results(
         serde_json::to_string_pretty(info)?.as_bytes(),
     )?;
     if tables {
+        let t0 = Instant::now();
+        let stats = leaderboard_stats(preset, rows, &info.jobs, stats::RESAMPLES);
+        let seconds = t0.elapsed().as_secs_f64();
+        cache::write_atomic(
+            &out.join("stats.json"),
+            (serde_json::to_string_pretty(&stats)? + "\n").as_bytes(),
+        )?;
+        cache::write_atomic(&out.join("stats.png"), &stats_chart(&stats)?)?;
         cache::write_atomic(
             &out.join("leaderboard.md"),
-            leaderboard_md(preset, rows, &info.jobs).as_bytes(),
+            leaderboard_md(preset, rows, &info.jobs, &stats).as_bytes(),
         )?;
+        return Ok(Some(seconds));
     }
-    Ok(())
+    Ok(None)
 }
 
 /// `merge DIR...`: joins the rows of shard folders, checks them against the job list (an error
@@ -1077,6 +1218,13 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
     let revision = git_revision();
     let (merged, preset, rows) = read_parts(parts)?;
     write_results(out, &preset, &rows, &merged, &revision, true)?;
+    // The parts' learning curves, one copy of each agent × seed (a run trained by two shards
+    // is the same run).
+    let mut runs = Vec::new();
+    for dir in parts {
+        runs.extend(curves::read_dir(dir).context("merge: learning curves")?);
+    }
+    curves::write(out, &runs)?;
     Ok(rows)
 }
 
