@@ -1163,8 +1163,8 @@ pub fn scratch_dir(what: &str) -> std::path::PathBuf {
 // ---- Dataset files ------------------------------------------------------------------------
 
 /// Offsets of the length and count fields (and stop-sign flags) of an encoded dataset
-/// ([`crate::dataset`], the byte layout of format versions 1 and 2), read from it: where a corrupt value hurts
-/// most. `data` must be a well-formed file.
+/// ([`crate::dataset`], the byte layout of format versions 1 and 2), read from it: where a
+/// corrupt value hurts most. `data` must be a well-formed file.
 pub fn dataset_fields(data: &[u8]) -> Vec<(usize, &'static str)> {
     let mut out = Vec::new();
     let rd = |at: usize| u32::from_le_bytes(data[at..at + 4].try_into().expect("4 bytes")) as usize;
