@@ -284,3 +284,82 @@ fn driving_into_a_vehicle_gives_one_collision_event_naming_it() {
     }
     assert!(env.background_contacts().vehicle_vehicle == 0);
 }
+
+#[test]
+fn data_criteria_end_an_episode_at_its_first_red_light_or_stop_sign_run_with_roach_terminal() {
+    // The blind route follower runs every red light. With the data-collection criteria its
+    // episode ends at the first run, as `Termination::RedLight` or `StopSign`, with Roach's
+    // unsafe terminal (−1 − v) on that step; with LB1's criteria the same drive goes on.
+    use sim::pilot::RouteFollowerPolicy;
+    use sim::policy::{Policy, PolicyInput};
+    let town = sim::map::load_embedded("downtown").expect("town");
+    let graph = Arc::new(town.graph.clone());
+    // Steps until the end and the end's (termination, ego speed, terminal term, events).
+    let drive = |route: usize, data: bool| {
+        let mut sc = Scenario::new(
+            town.plan(route).expect("route"),
+            Weather::ClearNoon,
+            0,
+            0,
+            11,
+        );
+        sc.criteria.terminate_on_traffic_rule = data;
+        let mut env = Env::new(graph.clone(), sc);
+        let mut pilot = RouteFollowerPolicy::default();
+        pilot.reset(11);
+        let mut runs = Vec::new();
+        loop {
+            let a = pilot.act(&PolicyInput::new(&env));
+            let r = env.step(a);
+            runs.extend(
+                r.events
+                    .iter()
+                    .filter(|e| {
+                        matches!(e.kind, InfractionKind::RedLight | InfractionKind::StopSign)
+                    })
+                    .map(|e| (env.steps(), e.kind)),
+            );
+            if let Some(t) = r.termination {
+                return (env.steps(), t, r.ego.speed, r.reward.terminal, runs);
+            }
+        }
+    };
+    let mut ended = 0;
+    for route in 0..4 {
+        let (steps, t, v, terminal, runs) = drive(route, true);
+        if !matches!(t, Termination::RedLight | Termination::StopSign) {
+            assert!(
+                runs.is_empty(),
+                "route {route}: a run did not end the episode"
+            );
+            continue;
+        }
+        ended += 1;
+        assert_eq!(runs.len(), 1, "route {route}: {runs:?}");
+        let kind = if t == Termination::RedLight {
+            InfractionKind::RedLight
+        } else {
+            InfractionKind::StopSign
+        };
+        assert_eq!(
+            runs[0],
+            (steps, kind),
+            "route {route}: the run is the last step"
+        );
+        assert!(
+            (terminal - (-1.0 - v)).abs() < 1e-5,
+            "route {route}: terminal {terminal} at {v} m/s"
+        );
+        // LB1's criteria: the run is scored and the route goes on.
+        let (lb_steps, _, _, _, lb_runs) = drive(route, false);
+        assert!(
+            lb_steps > steps,
+            "route {route}: LB1 ended the route at the run"
+        );
+        assert_eq!(lb_runs[0], runs[0], "route {route}: the same first run");
+    }
+    assert!(
+        ended > 0,
+        "the follower ran no light or sign on four routes"
+    );
+}
