@@ -40,7 +40,7 @@ use serde::Serialize;
 use sim::dataset::record::{infraction_bits, EpisodeRecorder};
 use sim::dataset::{Dataset, Episode, EpisodeMeta, Step};
 use sim::expert::{Expert, ExpertConfig};
-use sim::infractions::Termination;
+use sim::infractions::{InfractionKind, Termination};
 use sim::map::town::EMBEDDED_TOWNS;
 use sim::map::LaneGraph;
 use sim::policy::{Policy, PolicyInput};
@@ -239,7 +239,8 @@ pub fn collect_chunk(
 }
 
 /// How a town's data episodes ended: `{town: {episodes, steps, hours, ended: {cause: n}}}`,
-/// causes as the episodes' `termination` names (`collision`, `red_light`, `stop_sign`,
+/// causes as the episodes' `termination` names, a collision named by what was hit
+/// (`collision_walker`, `collision_vehicle`, `collision_layout`, `red_light`, `stop_sign`,
 /// `route_deviation`, `blocked` are failures; `completed`, `step_limit`, `timeout` are not).
 /// Written beside the results as `data.json`, so a reader sees how much failure the data hold.
 pub fn data_summary<'a>(
@@ -250,7 +251,16 @@ pub fn data_summary<'a>(
         let mut ended: std::collections::BTreeMap<&str, u64> = Default::default();
         let mut steps = 0u64;
         for e in &ds.episodes {
-            *ended.entry(e.meta.termination.as_str()).or_default() += 1;
+            // A collision is named by what was hit: the last step's infraction bits.
+            let last = e.steps.last().map_or(0, |s| s.infractions);
+            let hit = |k: InfractionKind| last & (1 << k as u8) != 0;
+            let cause = match e.meta.termination.as_str() {
+                "collision" if hit(InfractionKind::CollisionWalker) => "collision_walker",
+                "collision" if hit(InfractionKind::CollisionVehicle) => "collision_vehicle",
+                "collision" if hit(InfractionKind::CollisionLayout) => "collision_layout",
+                other => other,
+            };
+            *ended.entry(cause).or_default() += 1;
             steps += e.steps.len() as u64;
         }
         out.insert(
@@ -356,6 +366,26 @@ mod tests {
             vehicles: None,
             walkers: None,
         }
+    }
+
+    #[test]
+    fn the_data_summary_names_each_end_and_what_a_collision_hit() {
+        let mut d = ds(&[10, 20, 30, 40]);
+        let ends = ["collision", "collision", "red_light", "step_limit"];
+        for (e, end) in d.episodes.iter_mut().zip(ends) {
+            e.meta.termination = end.into();
+        }
+        d.episodes[0].steps[9].infractions = 1 << InfractionKind::CollisionVehicle as u8;
+        d.episodes[1].steps[19].infractions = 1 << InfractionKind::CollisionLayout as u8;
+        let s = data_summary([("t", &d)]);
+        assert_eq!(s["t"]["episodes"], 4);
+        assert_eq!(s["t"]["steps"], 100);
+        assert_eq!(
+            s["t"]["ended"],
+            serde_json::json!({
+                "collision_vehicle": 1, "collision_layout": 1, "red_light": 1, "step_limit": 1
+            })
+        );
     }
 
     #[test]

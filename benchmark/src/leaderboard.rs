@@ -816,6 +816,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
                 "agent": job.agent, "train": train_key, "table": job.table,
                 "town": eval_town(preset, job.table), "seed": job.seed, "bev_size": preset.bev_size,
                 "expert_perception_m": preset.data.expert_perception_m,
+                "max_speed": preset.max_speed,
             }),
         );
         let path = opts.cache.path(
