@@ -79,6 +79,21 @@ impl Label {
     }
 }
 
+/// Draws `text` in `colour`, `px` high, left-aligned with its vertical centre at `at`, into
+/// the RGB buffer `rgb` of `size` pixels: captions on rendered frames (`render`).
+pub fn draw_text(
+    rgb: &mut [u8],
+    size: (u32, u32),
+    text: &str,
+    at: (i32, i32),
+    px: f32,
+    colour: (u8, u8, u8),
+) -> Result<()> {
+    let mut l = Label::new(text, at, px, Align::Left);
+    l.colour = RGBColor(colour.0, colour.1, colour.2);
+    rasterise(rgb, size, &[l])
+}
+
 /// The embedded font, parsed.
 fn font_ref() -> Result<FontRef<'static>> {
     FontRef::try_from_slice(FONT).map_err(|_| anyhow!("the embedded chart font does not parse"))

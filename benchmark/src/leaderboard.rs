@@ -492,6 +492,151 @@ fn state_input_json(preset: &Preset) -> Result<serde_json::Value> {
     })
 }
 
+/// The cache key and folder of training run `s` of `agent`: its config, seed, BEV size, state
+/// input and the training data's chunk keys.
+fn train_run_key(
+    preset: &Preset,
+    cache: &Cache,
+    agent: &str,
+    s: usize,
+    train_keys: &[(&str, &Vec<String>)],
+    state_input: &serde_json::Value,
+) -> Result<(String, PathBuf)> {
+    let (_, factory) = AGENTS
+        .iter()
+        .find(|(n, _)| *n == agent)
+        .with_context(|| format!("agent '{agent}' is not registered"))?;
+    let algo = factory(&preset.agent_table(agent))
+        .with_context(|| format!("configuring agent '{agent}'"))?;
+    let key = cache::key(
+        "train",
+        &serde_json::json!({
+            "agent": agent, "config": algo.config_json(), "seed": s,
+            "bev_size": preset.bev_size, "data": train_keys, "state": state_input,
+        }),
+    );
+    let dir = cache.path("train", &format!("{agent}-s{s}-{key}"));
+    Ok((key, dir))
+}
+
+/// Training run `seed` of `agent` in `preset`, loaded from `cache` as a leaderboard run would
+/// find it; if it is not there it is trained first (alone, with a line saying so), with the
+/// data and the encoder collected, pre-trained or loaded on the way. For `render --agent` and
+/// `eval --agent`. Returns the policy and its checkpoint folder.
+pub fn trained_planner(
+    preset: &Preset,
+    cache: &Cache,
+    agent: &str,
+    seed: usize,
+    progress: ProgressMode,
+) -> Result<(Box<dyn agent_core::LearnedPolicy>, PathBuf)> {
+    anyhow::ensure!(
+        AGENTS.iter().any(|(n, _)| *n == agent),
+        "no registered agent named '{agent}' (registered: {})",
+        crate::agents::agent_names().join(", ")
+    );
+    anyhow::ensure!(
+        seed < preset.training.seeds,
+        "training seed {seed} does not exist: preset '{}' trains {} seed(s) (0..{})",
+        preset.name,
+        preset.training.seeds,
+        preset.training.seeds
+    );
+    let data = collect_data(preset, cache, None, progress)?;
+    let train_keys: Vec<(&str, &Vec<String>)> = data
+        .iter()
+        .filter(|d| d.role == Role::Train)
+        .map(|d| (d.town.as_str(), &d.chunk_keys))
+        .collect();
+    let (_, dir) = train_run_key(
+        preset,
+        cache,
+        agent,
+        seed,
+        &train_keys,
+        &state_input_json(preset)?,
+    )?;
+    let bars = Bars::new(progress, 1);
+    if cache.hit(&dir) {
+        bars.log(format!("{agent} seed {seed}: loaded {}", dir.display()));
+    } else {
+        bars.log(format!(
+            "{agent} seed {seed} is not in the cache ({}): training it first",
+            dir.display()
+        ));
+        let parts = data
+            .iter()
+            .filter(|d| d.role == Role::Train)
+            .map(|d| (d.graph.clone(), d.dataset.clone()))
+            .collect();
+        let bev = DatasetSource::new(parts, BevConfig::new(preset.bev_size));
+        let src = training_source(preset, bev, &train_keys, cache, &bars)?;
+        train_together(preset, src.as_ref(), &[(agent, seed, dir.as_path())], &bars)?;
+    }
+    let (_, factory) = AGENTS
+        .iter()
+        .find(|(n, _)| *n == agent)
+        .expect("checked above");
+    let policy = factory(&preset.agent_table(agent))?
+        .load(&dir)
+        .with_context(|| format!("loading {}", dir.display()))?;
+    Ok((policy, dir))
+}
+
+/// Evaluates the checkpoint in `dir` of `agent` on `routes` with `cfg` (the scenario's `bev`
+/// set): a stateless policy acts for every episode in lockstep (one batched pass per step),
+/// a stateful one gets a fresh copy per episode. The rows do not depend on `threads`.
+#[allow(clippy::too_many_arguments)]
+pub fn run_planner_grid(
+    preset: &Preset,
+    agent: &str,
+    dir: &Path,
+    graph: Arc<LaneGraph>,
+    routes: &[eval::EvalRoute],
+    cfg: &EvalConfig,
+    threads: Option<usize>,
+    bar: &indicatif::ProgressBar,
+) -> Result<Vec<EpisodeRow>> {
+    let (_, factory) = AGENTS
+        .iter()
+        .find(|(n, _)| *n == agent)
+        .with_context(|| format!("agent '{agent}' is not registered"))?;
+    let algo = factory(&preset.agent_table(agent))?;
+    let load = || {
+        algo.load(dir)
+            .with_context(|| format!("loading {}", dir.display()))
+    };
+    let mut first = load()?;
+    if first.stateless() {
+        // One instance acts for every episode, one batched pass per step.
+        return eval::run_grid_lockstep(graph, routes, cfg, threads, bar, first.as_mut(), &observe);
+    }
+    // `Algorithm` is not `Sync`, so the checkpoints (one fresh copy per episode, as registry
+    // policies are made fresh) are loaded here and handed out to the episode threads.
+    let mut loaded = vec![first];
+    for _ in 1..eval::grid(cfg, routes.len()).len() {
+        loaded.push(load()?);
+    }
+    let pool = std::sync::Mutex::new(loaded);
+    let make = || -> Result<Box<dyn sim::policy::Policy>> {
+        let p = pool
+            .lock()
+            .expect("not poisoned")
+            .pop()
+            .context("one checkpoint per episode")?;
+        Ok(planner_as_policy(p))
+    };
+    eval::run_grid_with(graph, routes, cfg, threads, bar, &make)
+}
+
+/// A loaded planner as a simulator policy that acts on the observation the environment
+/// renders (the scenario must have `bev` set, at the preset's size).
+pub fn planner_as_policy(
+    policy: Box<dyn agent_core::LearnedPolicy>,
+) -> Box<dyn sim::policy::Policy> {
+    Box::new(agent_core::SimPolicy::new(Boxed(policy), observe))
+}
+
 /// The cache folder of the shared encoder (`state = "features"`; `None` for `"bev"`), keyed
 /// by the data and its config.
 fn encoder_dir(
@@ -711,20 +856,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
     let mut trained: Vec<((String, usize), PathBuf, String)> = Vec::new();
     let mut todo: Vec<usize> = Vec::new();
     for (agent, s) in &trainings {
-        let (_, factory) = AGENTS
-            .iter()
-            .find(|(n, _)| n == agent)
-            .expect("a registered agent");
-        let table = preset.agent_table(agent);
-        let algo = factory(&table).with_context(|| format!("configuring agent '{agent}'"))?;
-        let key = cache::key(
-            "train",
-            &serde_json::json!({
-                "agent": agent, "config": algo.config_json(), "seed": s,
-                "bev_size": preset.bev_size, "data": train_keys, "state": state_input,
-            }),
-        );
-        let dir = opts.cache.path("train", &format!("{agent}-s{s}-{key}"));
+        let (key, dir) = train_run_key(preset, &opts.cache, agent, *s, &train_keys, &state_input)?;
         if opts.cache.hit(&dir) {
             bars.log(format!("train {agent} seed {s}: reused {}", dir.display()));
             bars.overall().inc(1);
@@ -843,48 +975,16 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
                     };
                     per_episode(&|| Ok(Box::new(sim::expert::Expert::new(expert))))?
                 }
-                Some(dir) => {
-                    let (_, factory) = AGENTS
-                        .iter()
-                        .find(|(n, _)| *n == job.agent)
-                        .expect("registered");
-                    let algo = factory(&preset.agent_table(&job.agent))?;
-                    let load = || {
-                        algo.load(dir)
-                            .with_context(|| format!("loading {}", dir.display()))
-                    };
-                    let mut first = load()?;
-                    if first.stateless() {
-                        // One instance acts for every episode, one batched pass per step.
-                        eval::run_grid_lockstep(
-                            graphs[ti].clone(),
-                            &routes[ti],
-                            &cfg,
-                            threads,
-                            &bar,
-                            first.as_mut(),
-                            &observe,
-                        )?
-                    } else {
-                        // `Algorithm` is not `Sync`, so the checkpoints (one fresh copy per
-                        // episode, as registry policies are made fresh) are loaded here and
-                        // handed out to the episode threads.
-                        let mut loaded = vec![first];
-                        for _ in 1..eval::grid(&cfg, routes[ti].len()).len() {
-                            loaded.push(load()?);
-                        }
-                        let pool = std::sync::Mutex::new(loaded);
-                        let make = || -> Result<Box<dyn sim::policy::Policy>> {
-                            let p = pool
-                                .lock()
-                                .expect("not poisoned")
-                                .pop()
-                                .context("one checkpoint per episode")?;
-                            Ok(Box::new(agent_core::SimPolicy::new(Boxed(p), observe)))
-                        };
-                        per_episode(&make)?
-                    }
-                }
+                Some(dir) => run_planner_grid(
+                    preset,
+                    &job.agent,
+                    dir,
+                    graphs[ti].clone(),
+                    &routes[ti],
+                    &cfg,
+                    threads,
+                    &bar,
+                )?,
             };
             let mut buf = Vec::new();
             eval::write_jsonl(&rows, &mut buf)?;

@@ -116,8 +116,9 @@ enum Command {
         #[arg(long, default_value_t = 0.0)]
         time: f32,
     },
-    /// Render the BEV observation of an episode (the scripted expert drives) to a PNG (last
-    /// frame) or an animated GIF (every frame, 10 per second), in Roach's debug palette.
+    /// Render the BEV observation of an episode (the scripted expert drives, or with `--agent`
+    /// a trained planner) to a PNG (last frame) or an animated GIF (every frame, 10 per
+    /// second), in Roach's debug palette, each infraction marked and captioned.
     Render {
         /// An embedded town.
         #[arg(long, default_value = "downtown")]
@@ -131,9 +132,18 @@ enum Command {
         /// Output file: .png (last frame) or .gif (the episode).
         #[arg(long)]
         out: PathBuf,
-        /// BEV side [px]; the field of view is 38.4 m at any size.
-        #[arg(long, default_value_t = 192)]
-        size: usize,
+        /// A registered planner drives instead of the scripted expert: the preset's trained
+        /// run, loaded from the cache (trained first if it is not there). Infractions get a
+        /// marker and a caption, and their frames a PNG strip beside the output.
+        #[arg(long)]
+        agent: Option<String>,
+        /// The planner's training seed (0 .. the preset's `training.seeds`).
+        #[arg(long, default_value_t = 0)]
+        train_seed: usize,
+        /// BEV side [px]; the field of view is 38.4 m at any size (default 192; with
+        /// `--agent`, the preset's size, which the planner was trained on).
+        #[arg(long)]
+        size: Option<usize>,
         /// Steps to drive (the episode may end earlier).
         #[arg(long, default_value_t = 300)]
         steps: u32,
@@ -160,8 +170,15 @@ enum Command {
 #[derive(clap::Args, Debug)]
 struct EvalArgs {
     /// Policy to evaluate (see the registry in `benchmark::policies`).
+    #[arg(long, required_unless_present = "agent", conflicts_with = "agent")]
+    policy: Option<String>,
+    /// A registered planner to evaluate instead: the preset's trained run (`--preset`),
+    /// loaded from the cache, trained first if it is not there; it sees the preset's BEV.
     #[arg(long)]
-    policy: String,
+    agent: Option<String>,
+    /// The planner's training seed (0 .. the preset's `training.seeds`).
+    #[arg(long, default_value_t = 0)]
+    train_seed: usize,
     /// An embedded town.
     #[arg(long, conflicts_with = "net")]
     town: Option<String>,
@@ -355,7 +372,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Some(Command::Towns) => towns(),
-        Some(Command::Eval(args)) => run_eval(args),
+        Some(Command::Eval(args)) => run_eval(args, &cli.run),
         Some(Command::Map {
             town,
             net,
@@ -395,15 +412,36 @@ fn run(cli: Cli) -> Result<()> {
             route,
             seed,
             out,
+            agent,
+            train_seed,
             size,
             steps,
             scale,
             vehicles,
             walkers,
         }) => {
-            anyhow::ensure!(size >= 16, "--size must be at least 16 px");
+            let ext = out
+                .extension()
+                .and_then(|e| e.to_str())
+                .unwrap_or("")
+                .to_ascii_lowercase();
+            anyhow::ensure!(
+                ext == "png" || ext == "gif",
+                "--out must end in .png or .gif"
+            );
             let t = source::embedded_town(&town)?;
             let (dv, dw) = sim::map::town::default_traffic(&town);
+            let preset = cli.run.preset()?;
+            let size = match (&agent, size) {
+                (Some(a), Some(s)) if s != preset.bev_size => anyhow::bail!(
+                    "--size {s}: planner '{a}' of preset '{}' reads {} px BEVs",
+                    preset.name,
+                    preset.bev_size
+                ),
+                (Some(_), _) => preset.bev_size,
+                (None, s) => s.unwrap_or(192),
+            };
+            anyhow::ensure!(size >= 16, "--size must be at least 16 px");
             let opt = render::RenderOptions {
                 route,
                 seed,
@@ -411,22 +449,53 @@ fn run(cli: Cli) -> Result<()> {
                 walkers: walkers.unwrap_or(dw),
                 bev: sim::BevConfig::new(size),
                 steps,
+                max_speed: preset.max_speed,
             };
-            let frames = render::episode_frames(&t, &opt)?;
+            let mut policy: Box<dyn sim::policy::Policy> = match &agent {
+                None => Box::new(sim::expert::Expert::default()),
+                Some(a) => {
+                    let (p, dir) = leaderboard::trained_planner(
+                        &preset,
+                        &cli.run.cache(),
+                        a,
+                        train_seed,
+                        cli.run.progress(),
+                    )?;
+                    eprintln!("{a} seed {train_seed} from {}", dir.display());
+                    leaderboard::planner_as_policy(p)
+                }
+            };
+            let ep = render::drive(&t, &opt, policy.as_mut())?;
             let scale = scale.unwrap_or((192 / size).max(1));
-            let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("");
-            match ext.to_ascii_lowercase().as_str() {
-                "png" => render::write_png(&out, frames.last().expect("a frame"), size, scale)?,
-                "gif" => render::write_gif(&out, &frames, size, scale)?,
-                _ => anyhow::bail!("--out must end in .png or .gif"),
+            let bev = opt.bev;
+            let last = ep.frames.len() - 1;
+            match ext.as_str() {
+                "png" => render::annotated(&ep, last, bev, scale)?
+                    .save(&out)
+                    .with_context(|| format!("cannot write {}", out.display()))?,
+                _ => render::write_annotated_gif(&out, &ep, bev, scale)?,
             }
             eprintln!(
-                "wrote {} ({} frame(s) of {size} px ×{scale}, {town} route {route}, seed {seed}, {} vehicles, {} walkers)",
+                "wrote {} ({} frame(s) of {size} px ×{scale}, {town} route {route}, seed {seed}, {} vehicles, {} walkers, driven by {})",
                 out.display(),
-                if ext == "png" { 1 } else { frames.len() },
+                if ext == "png" { 1 } else { ep.frames.len() },
                 opt.vehicles,
-                opt.walkers
+                opt.walkers,
+                agent.as_deref().unwrap_or("the expert")
             );
+            for m in &ep.moments {
+                eprintln!(
+                    "  {:.1} s: {} at ({:.1}, {:.1})",
+                    m.event.time,
+                    render::kind_name(m.event.kind),
+                    m.event.position[0],
+                    m.event.position[1]
+                );
+            }
+            let strip = out.with_extension("infractions.png");
+            if let Some(n) = render::write_infraction_strip(&strip, &ep, bev, scale, 8)? {
+                eprintln!("wrote {} ({n} infraction frame(s))", strip.display());
+            }
             Ok(())
         }
         Some(Command::Perf {
@@ -558,8 +627,30 @@ fn towns() -> Result<()> {
     Ok(())
 }
 
-fn run_eval(a: EvalArgs) -> Result<()> {
-    policies::policy_factory(&a.policy)?;
+fn run_eval(a: EvalArgs, run: &RunArgs) -> Result<()> {
+    // A planner comes with its preset (its BEV size and v_max); a registry policy with none.
+    let planner = match &a.agent {
+        Some(agent) => {
+            let preset = run.preset()?;
+            let (_, dir) = leaderboard::trained_planner(
+                &preset,
+                &run.cache(),
+                agent,
+                a.train_seed,
+                run.progress(),
+            )?;
+            Some((preset, agent.clone(), dir))
+        }
+        None => None,
+    };
+    let name = match (&a.policy, &planner) {
+        (Some(p), _) => {
+            policies::policy_factory(p)?;
+            p.clone()
+        }
+        (None, Some((_, agent, _))) => agent.clone(),
+        (None, None) => anyhow::bail!("give --policy or --agent"),
+    };
     anyhow::ensure!(a.seeds >= 1, "--seeds must be at least 1");
     anyhow::ensure!(a.threads != Some(0), "--threads must be at least 1");
     let weathers = a
@@ -581,7 +672,11 @@ fn run_eval(a: EvalArgs) -> Result<()> {
             .unwrap_or_else(|| t.graph.name.clone()),
         _ => unreachable!("town_from needs one of them"),
     };
-    let mut cfg = eval::EvalConfig::new(&a.policy, &town_name, a.seeds);
+    let mut cfg = eval::EvalConfig::new(&name, &town_name, a.seeds);
+    if let Some((preset, _, _)) = &planner {
+        cfg.bev = Some(sim::BevConfig::new(preset.bev_size));
+        cfg.max_speed = preset.max_speed;
+    }
     if let Some(w) = weathers {
         cfg.weathers = w;
     }
@@ -612,7 +707,19 @@ fn run_eval(a: EvalArgs) -> Result<()> {
     };
     let bars = Bars::new(mode, 1);
     let bar = bars.stage(format!("{} in {}", cfg.policy, cfg.town), n, "episodes");
-    let rows = eval::run_grid(source::shared_graph(&t), &routes, &cfg, a.threads, &bar)?;
+    let rows = match &planner {
+        None => eval::run_grid(source::shared_graph(&t), &routes, &cfg, a.threads, &bar)?,
+        Some((preset, agent, dir)) => leaderboard::run_planner_grid(
+            preset,
+            agent,
+            dir,
+            source::shared_graph(&t),
+            &routes,
+            &cfg,
+            a.threads,
+            &bar,
+        )?,
+    };
     bar.finish_and_clear();
     if let Some(path) = &a.out {
         let f = std::fs::File::create(path)
