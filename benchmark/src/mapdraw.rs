@@ -1,5 +1,5 @@
-//! Pictures of whole maps: lanes, boundaries, junctions, signals, stop signs, walk paths and
-//! routes, drawn top-down (north up) to an RGB image.
+//! Pictures of whole maps: lanes, boundaries, junctions, signals, stop signs, walk paths, the
+//! building line (the static layout the ego can collide with) and routes, drawn top-down (north up) to an RGB image.
 //!
 //! The drawing reuses the simulator's scan-line rasteriser (`sim::raster`), so a map picture
 //! and the bird's-eye view agree on what is inside a shape.
@@ -18,6 +18,7 @@ mod palette {
     pub const JUNCTION: [u8; 3] = [84, 90, 92];
     pub const SOLID: [u8; 3] = [235, 235, 235];
     pub const BROKEN: [u8; 3] = [150, 150, 150];
+    pub const BUILDING_LINE: [u8; 3] = [200, 120, 40];
     pub const STOP_SIGN: [u8; 3] = [200, 40, 160];
     pub const GREEN: [u8; 3] = [0, 220, 0];
     pub const YELLOW: [u8; 3] = [240, 220, 0];
@@ -147,6 +148,9 @@ pub fn draw_map(map: &LaneGraph, routes: &[Route], opt: &DrawOptions) -> RgbImag
                 BoundaryKind::None => {}
             }
         }
+    }
+    for l in map.building_line().loops() {
+        cv.line(l, line_px, palette::BUILDING_LINE);
     }
     for (k, r) in routes.iter().enumerate() {
         cv.line(

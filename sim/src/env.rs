@@ -234,6 +234,9 @@ impl Env {
                 WALKER_HALF_EXTENT,
             );
         }
+        if let Some(shape) = self.map.building_line().shape() {
+            self.physics.set_layout(shape);
+        }
         self.monitor = Monitor::new(&sc.route, sc.criteria.clone());
         self.time = 0.0;
         self.steps = 0;

@@ -13,6 +13,7 @@ pub mod expert;
 pub mod fuzzing;
 pub mod geom;
 pub mod infractions;
+pub mod layout;
 pub mod map;
 pub mod physics;
 pub mod reward;

@@ -14,10 +14,13 @@ pub mod spec;
 pub mod sumo;
 pub mod town;
 
+use std::sync::{Arc, OnceLock};
+
 use glam::Vec2;
 use serde::{Deserialize, Serialize};
 
 use crate::geom::{point_in_polygon, segments_intersect, Polyline};
+use crate::layout::BuildingLine;
 pub use index::{LaneHit, SpatialIndex};
 pub use route::{Route, RouteError, RouteStep};
 pub use signals::LightState;
@@ -257,12 +260,14 @@ pub struct LaneGraph {
     pub index: SpatialIndex,
     /// Bounding box of all lanes: (min, max) [m].
     pub bounds: (Vec2, Vec2),
+    /// The building line, traced on first use (see [`LaneGraph::building_line`]).
+    building_line: OnceLock<Arc<BuildingLine>>,
 }
 
 /// Width of a sidewalk derived from road edges when the source has none [m].
-const EDGE_WALK_WIDTH: f32 = 2.0;
+const EDGE_WALK_WIDTH: f32 = spec::SIDEWALK_WIDTH;
 /// Distance beyond the outer lane edge at which derived sidewalks run [m].
-const EDGE_WALK_GAP: f32 = 1.5;
+const EDGE_WALK_GAP: f32 = spec::SIDEWALK_GAP;
 
 impl LaneGraph {
     /// Validates the parts and derives predecessors, stop lines, junction conflicts, walker
@@ -318,6 +323,7 @@ impl LaneGraph {
             walk_paths,
             index,
             bounds: (lo, hi),
+            building_line: OnceLock::new(),
         })
     }
 
@@ -358,6 +364,14 @@ impl LaneGraph {
         self.junctions
             .iter()
             .any(|j| point_in_polygon(p, &j.polygon))
+    }
+
+    /// The static layout's building line ([`crate::layout`]), traced on the first call and
+    /// kept (clones share it). A graph whose public fields are edited after that keeps the
+    /// line of the graph as it was.
+    pub fn building_line(&self) -> &BuildingLine {
+        self.building_line
+            .get_or_init(|| Arc::new(BuildingLine::of(self)))
     }
 
     /// Total length of all lanes outside junctions [m].

@@ -11,6 +11,12 @@
 //!   and push the ego if it hits them (a kinematic body has infinite mass). Contacts between
 //!   two kinematic bodies are detected too (`KINEMATIC_KINEMATIC`), except walker–walker pairs,
 //!   which crowds would make noisy and which nobody scores.
+//! * **The static layout** is one *fixed* body ([`Physics::set_layout`]): the map's building
+//!   line ([`crate::layout`]) as a parry polyline. Only the ego collides with it (collision
+//!   groups), solidly, so a car driven into it stops as it would at a CARLA wall, and the
+//!   contact is reported like any other ([`BodyKind::Layout`]). It is inserted after the
+//!   other bodies and adds no constraint until the ego touches it, so episodes that never
+//!   reach it are bit for bit those of a world without it.
 //! * **Contact events**: [`Physics::step`] returns the contacts that *started* during the
 //!   control step (rapier `CollisionEvent::Started`, which fires within rapier's 2 cm
 //!   prediction distance), once per pair, sorted. A pair that stays in contact is not reported
@@ -84,7 +90,8 @@ use rapier2d::prelude::*;
 
 use crate::geom::{wrap_angle, Pose};
 
-/// Who a body is: the ego, or a background vehicle or walker with a caller-given id.
+/// Who a body is: the ego, a background vehicle or walker with a caller-given id, or the
+/// static layout.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum BodyKind {
     /// The ego vehicle (the dynamic body).
@@ -93,6 +100,8 @@ pub enum BodyKind {
     Vehicle(u32),
     /// A walker (kinematic).
     Walker(u32),
+    /// The static layout (fixed; [`Physics::set_layout`]), which only the ego touches.
+    Layout,
 }
 
 impl BodyKind {
@@ -101,6 +110,7 @@ impl BodyKind {
             BodyKind::Ego => 0,
             BodyKind::Vehicle(id) => (1u128 << 32) | id as u128,
             BodyKind::Walker(id) => (2u128 << 32) | id as u128,
+            BodyKind::Layout => 3u128 << 32,
         }
     }
     fn decode(v: u128) -> Option<Self> {
@@ -109,6 +119,7 @@ impl BodyKind {
             0 => Some(BodyKind::Ego),
             1 => Some(BodyKind::Vehicle(id)),
             2 => Some(BodyKind::Walker(id)),
+            3 => Some(BodyKind::Layout),
             _ => None,
         }
     }
@@ -279,6 +290,7 @@ impl EventHandler for Collector {
 const GROUP_EGO: Group = Group::GROUP_1;
 const GROUP_VEHICLE: Group = Group::GROUP_2;
 const GROUP_WALKER: Group = Group::GROUP_3;
+const GROUP_LAYOUT: Group = Group::GROUP_4;
 
 /// The physics world: one dynamic ego and any number of kinematic vehicles and walkers.
 pub struct Physics {
@@ -286,6 +298,7 @@ pub struct Physics {
     params: PhysicsParams,
     ego: Option<Ego>,
     kinematics: BTreeMap<BodyKind, Kinematic>,
+    layout: Option<RigidBodyHandle>,
     collector: Collector,
     /// Pairs in contact now (by rapier's started/stopped events).
     touching: BTreeSet<(BodyKind, BodyKind)>,
@@ -330,6 +343,7 @@ impl Physics {
             params,
             ego: None,
             kinematics: BTreeMap::new(),
+            layout: None,
             collector: Collector::default(),
             touching: BTreeSet::new(),
             released: BTreeMap::new(),
@@ -382,8 +396,8 @@ impl Physics {
     }
 
     /// Adds a kinematic vehicle or walker box (half extents [m]) at `pose`, replacing one with
-    /// the same kind. Returns `false` (and does nothing) for [`BodyKind::Ego`], a non-finite
-    /// pose or non-positive extents.
+    /// the same kind. Returns `false` (and does nothing) for [`BodyKind::Ego`] or
+    /// [`BodyKind::Layout`], a non-finite pose or non-positive extents.
     pub fn add_kinematic(
         &mut self,
         kind: BodyKind,
@@ -392,7 +406,7 @@ impl Physics {
         half_width: f32,
     ) -> bool {
         let valid = |v: f32| v.is_finite() && v > 0.0;
-        if kind == BodyKind::Ego
+        if matches!(kind, BodyKind::Ego | BodyKind::Layout)
             || !pose_is_finite(&pose)
             || !valid(half_length)
             || !valid(half_width)
@@ -443,10 +457,29 @@ impl Physics {
         }
     }
 
-    /// Removes a body (the ego too). Returns whether it existed.
+    /// Sets the static layout: `shape` (world coordinates, e.g. the map's building line) as
+    /// a fixed, solid collider that only the ego collides with, its contacts reported as
+    /// [`BodyKind::Layout`]. Replaces any previous layout.
+    pub fn set_layout(&mut self, shape: SharedShape) {
+        self.remove(BodyKind::Layout);
+        let collider = ColliderBuilder::new(shape)
+            .friction(self.params.body_friction)
+            .restitution(0.0)
+            .user_data(BodyKind::Layout.encode())
+            .collision_groups(InteractionGroups::new(
+                GROUP_LAYOUT,
+                GROUP_EGO,
+                InteractionTestMode::And,
+            ));
+        let (body, _) = self.world.insert(RigidBodyBuilder::fixed(), collider);
+        self.layout = Some(body);
+    }
+
+    /// Removes a body (the ego and the layout too). Returns whether it existed.
     pub fn remove(&mut self, kind: BodyKind) -> bool {
         let handle = match kind {
             BodyKind::Ego => self.ego.take().map(|e| e.body),
+            BodyKind::Layout => self.layout.take(),
             _ => self.kinematics.remove(&kind).map(|k| k.body),
         };
         self.touching.retain(|&(a, b)| a != kind && b != kind);

@@ -9,13 +9,13 @@
 //! `env.rs`.
 
 use glam::Vec2;
-use sim::geom::{segments_intersect, Pose};
+use sim::geom::{segments_intersect, wrap_angle, Pose};
 use sim::infractions::{
-    Criteria, EgoSample, Infraction, InfractionKind, Monitor, Party, Termination,
+    Criteria, EgoSample, Infraction, InfractionKind, Monitor, Party, Termination, TAIL_NEAR_SHARE,
 };
 use sim::map::town::{load_embedded, Town, EMBEDDED_TOWNS};
 use sim::map::{LaneGraph, LightState, Route};
-use sim::physics::BodyKind;
+use sim::physics::{BodyKind, Control, Physics, PhysicsParams, VehicleParams};
 
 /// The ego's half extents [m] (the simulator's car).
 const HALF_LENGTH: f32 = 2.4;
@@ -194,40 +194,112 @@ fn walker_contacts_are_collisions_naming_the_walker_once_per_encounter() {
     assert_eq!(d.ended, Some(Termination::Collision));
 }
 
-#[test]
-fn crossing_a_red_stop_line_is_a_red_light_run_and_a_green_one_is_not() {
-    let (map, route, line, s_line) = route_through_a_light();
-    let speed = 8.0;
-    // Arrive with the front bumper at the line at a time when the light is red throughout.
-    let lead = (s_line - HALF_LENGTH) / speed;
-    let t_red = first_time(&map, &line, lead + 1.0, |l| l == LightState::Red);
-    let mut d = Drive::new(&map, &route, Criteria::default(), t_red - lead);
-    d.along(0.0, s_line + 15.0, speed, 0.0);
-    let reds: Vec<_> = d
-        .events
+/// The first time ≥ `from` (on the 0.1 s grid) at which the light turns from yellow to red.
+fn yellow_to_red(map: &LaneGraph, line: &sim::map::StopLine, from: f32) -> f32 {
+    let mut t = from;
+    loop {
+        let state = |t: f32| map.signal_state(line.signal, t);
+        if state(t - 0.1) == LightState::Yellow && state(t) == LightState::Red {
+            return t;
+        }
+        t += 0.1;
+        assert!(t < from + 600.0, "no yellow-to-red change within 10 min");
+    }
+}
+
+/// Arc length of the ego centre when LB1's tail segment (its near end 0.8 half lengths
+/// behind the centre) reaches the stop line at `s_line`.
+fn tail_at_line(s_line: f32) -> f32 {
+    s_line + TAIL_NEAR_SHARE * HALF_LENGTH
+}
+
+fn red_runs(d: &Drive) -> Vec<Infraction> {
+    d.events
         .iter()
         .filter(|e| e.kind == InfractionKind::RedLight)
-        .collect();
-    assert_eq!(reds.len(), 1, "{:?}", d.events);
+        .copied()
+        .collect()
+}
+
+#[test]
+fn the_tail_segment_crossing_a_red_stop_line_is_a_run_at_that_step() {
+    let (map, route, line, s_line) = route_through_a_light();
+    let speed = 8.0;
+    // Arrive with the tail's near end at the line 0.35 s into a second that is red throughout.
+    let lead = tail_at_line(s_line) / speed;
+    let t_red = first_time(&map, &line, lead + 1.0, |l| l == LightState::Red);
+    let t_cross = t_red + 0.35;
+    let mut d = Drive::new(&map, &route, Criteria::default(), t_cross - lead);
+    d.along(0.0, s_line + 15.0, speed, 0.0);
+    let reds = red_runs(&d);
+    assert_eq!(reds.len(), 1, "one run, counted once: {:?}", d.events);
     let mid = (line.a + line.b) / 2.0;
     assert!(
-        Vec2::from(reds[0].position).distance(mid) < 2.0,
-        "the run is placed at the line: {:?} vs {mid}",
+        Vec2::from(reds[0].position).distance(mid) < 1e-3,
+        "the run is placed at the light's stop line: {:?} vs {mid}",
         reds[0].position
     );
     assert!(
-        (reds[0].time - t_red).abs() <= 0.3,
-        "the run is timed at the crossing: {} vs {t_red}",
+        reds[0].time >= t_cross - 1e-3 && reds[0].time < t_cross + 0.1 + 1e-3,
+        "the run is the step in which the tail reaches the line: {} vs {t_cross}",
         reds[0].time
     );
     // The same drive at green: nothing.
     let t_green = first_time(&map, &line, lead + 1.0, |l| l == LightState::Green);
-    let mut d = Drive::new(&map, &route, Criteria::default(), t_green - lead);
+    let mut d = Drive::new(&map, &route, Criteria::default(), t_green + 0.35 - lead);
     d.along(0.0, s_line + 15.0, speed, 0.0);
+    assert!(red_runs(&d).is_empty(), "{:?}", d.events);
+}
+
+#[test]
+fn stopping_with_the_nose_over_a_red_line_is_not_a_run() {
+    let (map, route, line, s_line) = route_through_a_light();
+    let speed = 5.0;
+    // The front bumper crosses the line at red and stops 1.5 m past it (the old front-sweep
+    // rule's run); the tail's near end stays 2.8 m before it while the ego stands out the red.
+    let stop = s_line - HALF_LENGTH + 1.5;
+    let lead = (s_line - HALF_LENGTH) / speed;
+    let t_red = first_time(&map, &line, lead + 1.0, |l| l == LightState::Red);
+    let t_front = t_red + 0.1;
+    let mut d = Drive::new(&map, &route, Criteria::default(), t_front - lead);
+    d.along(0.0, stop, speed, 0.0);
+    assert_eq!(map.signal_state(line.signal, t_front), LightState::Red);
     assert!(
-        !d.kinds().contains(&InfractionKind::RedLight),
-        "{:?}",
-        d.events
+        crossing(&route, line.a, line.b).is_some_and(|s| s < stop + HALF_LENGTH),
+        "the nose is over the line"
+    );
+    let mut standing = 0;
+    while map.signal_state(line.signal, d.time + DT) == LightState::Red {
+        d.step(route.line.pose_at(stop), 0.0, &[]);
+        standing += 1;
+    }
+    assert!(standing >= 10, "stood {standing} steps at red");
+    assert!(red_runs(&d).is_empty(), "{:?}", d.events);
+}
+
+#[test]
+fn entering_on_late_yellow_and_crossing_at_red_is_a_run() {
+    let (map, route, line, s_line) = route_through_a_light();
+    let speed = 8.0;
+    // The front bumper crosses the line 0.15 s before the light turns red; the tail's near
+    // end, 1.8 half lengths further back, crosses 0.55 s later, at red.
+    let t_change = yellow_to_red(&map, &line, 60.0);
+    let t_front = t_change - 0.15;
+    let lead = (s_line - HALF_LENGTH) / speed;
+    let mut d = Drive::new(&map, &route, Criteria::default(), t_front - lead);
+    d.along(0.0, s_line + 15.0, speed, 0.0);
+    assert_eq!(
+        map.signal_state(line.signal, t_front),
+        LightState::Yellow,
+        "the ego enters on yellow"
+    );
+    let t_tail = t_front + (1.0 + TAIL_NEAR_SHARE) * HALF_LENGTH / speed;
+    let reds = red_runs(&d);
+    assert_eq!(reds.len(), 1, "{:?}", d.events);
+    assert!(
+        (reds[0].time - t_tail).abs() <= 0.1 + 1e-3,
+        "counted when the tail crosses: {} vs {t_tail}",
+        reds[0].time
     );
 }
 
@@ -393,4 +465,183 @@ fn progress_against_the_lane_direction_counts_as_outside_route_lanes() {
         }
     }
     panic!("no embedded route runs beside an opposite lane");
+}
+
+/// The ego in the physics world with the town's building line, from `start` at `speed`,
+/// wheels straight and the throttle holding the speed, watched by a monitor on `route`
+/// through the physics' own contact events. Returns the events and the pose after each step.
+fn physics_drive(
+    map: &LaneGraph,
+    route: &Route,
+    start: Pose,
+    speed: f32,
+    steps: usize,
+) -> (Vec<Infraction>, Monitor, Vec<(f32, Pose)>) {
+    let mut physics = Physics::new(PhysicsParams::default());
+    physics.spawn_ego(start, speed, VehicleParams::default());
+    physics.set_layout(
+        map.building_line()
+            .shape()
+            .expect("the town has a building line"),
+    );
+    let mut monitor = Monitor::new(route, Criteria::default());
+    let (mut events, mut poses) = (Vec::new(), Vec::new());
+    let mut prev = start;
+    for k in 1..=steps {
+        let v = physics.ego().unwrap().speed();
+        let control = Control {
+            throttle: ((speed - v) * 0.5).clamp(0.0, 1.0),
+            brake: 0.0,
+            steer: 0.0,
+        };
+        let parties: Vec<BodyKind> = physics
+            .step(DT, control, 1.0)
+            .iter()
+            .filter(|c| c.a == BodyKind::Ego)
+            .map(|c| c.b)
+            .collect();
+        let now = physics.ego().unwrap();
+        let time = k as f32 * DT;
+        let ego = EgoSample {
+            pose: now.pose,
+            prev_pose: prev,
+            speed: now.speed(),
+            half_length: HALF_LENGTH,
+            half_width: HALF_WIDTH,
+            time,
+            dt: DT,
+        };
+        monitor.observe(map, route, &ego, &parties, &mut events);
+        poses.push((time, now.pose));
+        prev = now.pose;
+    }
+    (events, monitor, poses)
+}
+
+/// A straight 40 m stretch of a downtown route with the building line to its right at one
+/// distance: (the map, a route from the stretch's start, the start pose, that distance).
+fn beside_a_building_line() -> (LaneGraph, Route, Pose, f32) {
+    let town = load_embedded("downtown").unwrap();
+    let map = town.graph.clone();
+    for i in 0..town.routes.len() {
+        let planned = town.plan(i).unwrap();
+        let Ok(s0) = std::panic::catch_unwind(|| straight_stretch(&map, &planned, 40.0)) else {
+            continue;
+        };
+        let right = |s: f32| {
+            let p = planned.line.pose_at(s);
+            map.building_line().cast(p.pos, -p.left(), 20.0)
+        };
+        let Some(d0) = right(s0) else { continue };
+        let straight = (0..=40).all(|k| {
+            let p = planned.line.pose_at(s0 + k as f32);
+            (wrap_angle(p.yaw - planned.line.pose_at(s0).yaw)).abs() < 1e-3
+                && right(s0 + k as f32).is_some_and(|d| (d - d0).abs() < 0.05)
+        });
+        if straight {
+            let start = planned.line.pose_at(s0);
+            let goal = planned.line.point_at(s0 + 40.0);
+            let route = map.plan_route(start.pos, start.yaw, goal).unwrap();
+            return (map, route, start, d0);
+        }
+    }
+    panic!("no straight downtown stretch beside a building line");
+}
+
+#[test]
+fn crossing_the_building_line_is_a_layout_contact_where_and_when_it_is_reached() {
+    let (map, route, road, d_line) = beside_a_building_line();
+    let start = road;
+    // Head 20° to the right of the lane at 6 m/s, across the lanes and the sidewalk.
+    let heading = start.yaw - 20f32.to_radians();
+    let start = Pose::new(start.pos, heading);
+    let speed = 6.0;
+    // Where the box first meets the line, by parry ray casts from its corners.
+    let dir = start.forward();
+    let reach = sim::geom::box_corners(&start, HALF_LENGTH, HALF_WIDTH)
+        .iter()
+        .filter_map(|c| map.building_line().cast(*c, dir, 60.0))
+        .fold(f32::INFINITY, f32::min);
+    assert!(
+        reach.is_finite() && reach > 5.0,
+        "the line is {reach} m ahead"
+    );
+    let t_reach = reach / speed;
+    let (events, _, poses) = physics_drive(&map, &route, start, speed, 60);
+    let layout: Vec<_> = events
+        .iter()
+        .filter(|e| e.kind == InfractionKind::CollisionLayout)
+        .collect();
+    assert_eq!(layout.len(), 1, "{events:?}");
+    let e = layout[0];
+    assert_eq!(e.other, Some(Party::Layout));
+    assert!(
+        e.time >= t_reach - 0.05 && e.time <= t_reach + 0.15,
+        "the contact at {} s, the line reached at {t_reach} s",
+        e.time
+    );
+    let expected = start.pos + dir * reach;
+    assert!(
+        Vec2::from(e.position).distance(expected) < speed * DT + 0.2,
+        "the contact at {:?}, expected about {expected}",
+        e.position
+    );
+    // Lanes and sidewalk before it were no collision; after it the wall held the ego.
+    assert!(
+        events.iter().all(|e| !matches!(
+            e.kind,
+            InfractionKind::CollisionVehicle | InfractionKind::CollisionWalker
+        )),
+        "{events:?}"
+    );
+    let right = -road.left();
+    let deepest = poses
+        .iter()
+        .flat_map(|(_, p)| sim::geom::box_corners(p, HALF_LENGTH, HALF_WIDTH))
+        .map(|c| (c - road.pos).dot(right))
+        .fold(f32::NEG_INFINITY, f32::max);
+    assert!(
+        deepest < d_line + 0.1,
+        "a corner got {deepest} m right of the road's start, the line is at {d_line} m"
+    );
+}
+
+#[test]
+fn driving_on_the_sidewalk_is_outside_the_lanes_but_no_layout_contact() {
+    let (map, route, start, d_line) = beside_a_building_line();
+    // The ego's outer side 0.1 m short of the building line, along the road for 30 m.
+    let offset = d_line - HALF_WIDTH - 0.1;
+    let on_walk = Pose::new(start.pos - start.left() * offset, start.yaw);
+    let hit = map.nearest_lane(on_walk.pos, 30.0).unwrap();
+    assert!(
+        hit.distance > map.lane(hit.lane).width / 2.0 + 1.3,
+        "the ego centre is off every lane: {} m from '{}'",
+        hit.distance,
+        map.lane(hit.lane).name
+    );
+    assert!(
+        !map.is_drivable(on_walk.pos),
+        "the ego is on the sidewalk, off the road"
+    );
+    let (events, monitor, _) = physics_drive(&map, &route, on_walk, 5.0, 60);
+    assert!(
+        !events
+            .iter()
+            .any(|e| e.kind == InfractionKind::CollisionLayout),
+        "{events:?}"
+    );
+    let p = monitor.progress();
+    let share = p.outside_lanes_m / (p.completion / 100.0 * p.route_length);
+    assert!(p.outside_lanes_m > 25.0 && share > 0.95, "{p:?}");
+    // Control: 0.2 m further out the same drive scrapes the building line at once.
+    let beyond = Pose::new(on_walk.pos - start.left() * 0.2, start.yaw);
+    let (events, _, _) = physics_drive(&map, &route, beyond, 5.0, 10);
+    let layout: Vec<_> = events
+        .iter()
+        .filter(|e| e.kind == InfractionKind::CollisionLayout)
+        .collect();
+    assert!(
+        layout.len() == 1 && layout[0].time <= 0.1 + 1e-3,
+        "{events:?}"
+    );
 }

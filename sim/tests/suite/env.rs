@@ -181,30 +181,51 @@ fn standing_still_ends_as_blocked_and_timeout_is_set_by_length() {
 }
 
 #[test]
-fn leaving_the_road_is_a_layout_collision_and_deviation_ends_the_route() {
+fn leaving_the_road_is_outside_the_lanes_and_the_building_line_is_a_layout_collision() {
     let map = Arc::new(ring());
-    let mut env = Env::new(map, scenario(&ring(), 0, 4));
-    // Drive straight north off the ring (the route curves left).
-    let mut kinds = Vec::new();
-    let mut end = None;
+    let sc = scenario(&ring(), 0, 4);
+    let (hl, hw) = (sc.vehicle.length / 2.0, sc.vehicle.width / 2.0);
+    let mut env = Env::new(map.clone(), sc);
+    // Drive straight north off the ring (the route curves left). The outer lane's edge is at
+    // r = 83.5 m and the building line 2.5 m beyond it, at r = 86 m.
+    let mut events = Vec::new();
+    // Per step: the time and the largest radius of the ego's corners.
+    let mut reach = Vec::new();
     for _ in 0..600 {
         let r = env.step(Action::new(0.0, 0.6));
-        kinds.extend(r.events.iter().map(|e| e.kind));
-        if let Some(t) = r.termination {
-            end = Some(t);
+        events.extend(r.events.iter().copied());
+        let corners = sim::geom::box_corners(&r.ego.pose, hl, hw);
+        reach.push((
+            env.time(),
+            corners.iter().map(|c| c.length()).fold(0.0, f32::max),
+        ));
+        if r.termination.is_some() {
             break;
         }
     }
-    assert_eq!(
-        kinds
-            .iter()
-            .filter(|k| **k == InfractionKind::CollisionLayout)
-            .count(),
-        1,
-        "{kinds:?}"
+    let layout: Vec<_> = events
+        .iter()
+        .filter(|e| e.kind == InfractionKind::CollisionLayout)
+        .collect();
+    assert_eq!(layout.len(), 1, "{events:?}");
+    assert_eq!(layout[0].other, Some(sim::infractions::Party::Layout));
+    let t_hit = layout[0].time;
+    let reach_at = |t: f32| reach.iter().find(|(s, _)| (s - t).abs() < 1e-3).unwrap().1;
+    assert!(
+        (85.8..86.1).contains(&reach_at(t_hit)),
+        "the contact is at the building line: a corner at r = {}",
+        reach_at(t_hit)
     );
-    assert_eq!(end, Some(Termination::RouteDeviation));
-    assert_eq!(*kinds.last().unwrap(), InfractionKind::RouteDeviation);
+    // The ego had left the road (and crossed the sidewalk) well before, with no collision.
+    let off_road = reach.iter().find(|(_, r)| *r > 83.5).unwrap().0;
+    assert!(
+        t_hit - off_road > 1.0,
+        "left the road at {off_road} s, hit at {t_hit} s"
+    );
+    assert!(env.monitor().progress().outside_lanes_m > 0.0);
+    // The building line is solid: the ego never gets through it.
+    let deepest = reach.iter().map(|(_, r)| *r).fold(0.0, f32::max);
+    assert!(deepest < 86.1, "a corner reached r = {deepest}");
 }
 
 #[test]

@@ -163,3 +163,40 @@ fn bad_parts_are_refused() {
         "a lane with one point is not a polyline"
     );
 }
+
+#[test]
+fn the_building_line_runs_a_sidewalk_beyond_the_road_edges() {
+    let g = graph();
+    let reach = sim::layout::SIDEWALK_REACH;
+    assert_eq!(reach, 2.5, "1.5 m gap and half of a 2 m sidewalk");
+    let line = g.building_line();
+    // One loop round the road (y from −7 to 0, x from 0 to 300), one round the island lane.
+    assert_eq!(line.loops().len(), 2, "{line:?}");
+    for l in line.loops() {
+        assert_eq!(l.first(), l.last(), "loops are closed");
+    }
+    // Along the two-lane part: 2.5 m beyond both edges, to a few centimetres.
+    let (north, south) = (reach, -7.0 - reach);
+    for p in line.loops().iter().flatten() {
+        if (5.0..195.0).contains(&p.x) && p.y < 100.0 {
+            assert!(
+                (p.y - north).abs() < 0.03 || (p.y - south).abs() < 0.03,
+                "a building line point at {p}"
+            );
+        }
+    }
+    // Parry ray casts from the road's middle meet it there, and at the rounded end, 4.25 m
+    // from lane 2's end point (300, −5.25).
+    let mid = Vec2::new(100.0, -3.5);
+    let cast = |dir: Vec2| line.cast(mid, dir, 400.0).expect("the ray meets the line");
+    assert!((cast(Vec2::Y) - (north - mid.y)).abs() < 0.03);
+    assert!((cast(-Vec2::Y) - (mid.y - south)).abs() < 0.03);
+    let end = 300.0 + ((1.75 + reach).powi(2) - 1.75f32.powi(2)).sqrt();
+    assert!(
+        (cast(Vec2::X) - (end - 100.0)).abs() < 0.05,
+        "{}",
+        cast(Vec2::X)
+    );
+    // The same map gives the same line, bit for bit.
+    assert_eq!(graph().building_line().loops(), line.loops());
+}

@@ -4,13 +4,17 @@
 //! the field docs); [`Monitor`] watches the ego each step and emits [`Infraction`]s with the
 //! time, the position and the other party, and decides when a route ends.
 //!
-//! Choices where a 2D world differs from CARLA's:
-//! - *Layout collisions* are the ego leaving the drivable area (any body corner off every
-//!   lane strip and junction), since the world has no kerbs or walls. One event per excursion,
-//!   with the leaderboard's 3 m / 5 m de-duplication.
-//! - *Red light*: the ego's front crossing a stop line while its signal is red, heading along
-//!   the lane. When several signals share a stop line's lane (a turn arrow beside a straight
-//!   green), the connector the ego then takes decides.
+//! Choices where a 2D world differs from CARLA's, and where we follow it:
+//! - *Collisions* of every kind come from the physics' contact events, as LB1's
+//!   `CollisionTest` reads CARLA's collision sensor: with walkers, vehicles and the static
+//!   layout, which is the building line beyond the sidewalk ([`crate::layout`]), never the
+//!   sidewalk, the kerb or a lane line (LB1 skips `static.sidewalk` by name). Leaving the
+//!   lanes is scored by the outside-lanes rule alone. De-duplication is LB1's: the same actor
+//!   within 5 s, or within 3 m of a registered collision (measured at the ego's position,
+//!   as LB1 does; the layout counts as one actor only for the 3 m rule).
+//! - *Red light* is LB1's `RunningRedLightTest` ([`red_light`]): the segment behind the ego's
+//!   centre crossing a red stop line of its own lane, swept over the step because we run at
+//!   10 Hz where LB1 runs at 20.
 //! - *Route progress* looks up to [`Criteria::progress_window`] waypoints ahead, not the
 //!   leaderboard's 3: it runs at 20 Hz, we at 10 Hz, and highway speeds pass more than one 1 m
 //!   waypoint a step.
@@ -21,9 +25,14 @@
 use glam::Vec2;
 use serde::{Deserialize, Serialize};
 
-use crate::geom::{box_corners, point_in_polygon, segments_intersect, wrap_angle, Pose};
-use crate::map::{LaneGraph, LightState, Route, StopSignId};
+use crate::geom::{point_in_polygon, wrap_angle, Pose};
+use crate::map::{LaneGraph, Route, StopSignId};
 use crate::physics::BodyKind;
+
+mod red_light;
+
+use red_light::RedLightTest;
+pub use red_light::{RED_LIGHT_DISTANCE, TAIL_FAR_MARGIN, TAIL_NEAR_SHARE};
 
 /// Leaderboard 1.0 criteria parameters.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -97,7 +106,7 @@ pub enum Party {
     Walker(u32),
     /// A background vehicle, by id.
     Vehicle(u32),
-    /// The static layout (left the drivable area).
+    /// The static layout (the building line beyond the sidewalk).
     Layout,
 }
 
@@ -173,14 +182,6 @@ pub struct EgoSample {
     pub dt: f32,
 }
 
-#[derive(Clone, Debug)]
-struct PendingRed {
-    time: f32,
-    position: Vec2,
-    lane: u32,
-    waited: u32,
-}
-
 /// Watches the ego along its route.
 #[derive(Clone, Debug)]
 pub struct Monitor {
@@ -198,9 +199,7 @@ pub struct Monitor {
     standing_for: f32,
     timeout: f32,
     collisions: Vec<(Party, f32, Vec2)>,
-    off_layout: bool,
-    last_red_lane: Option<u32>,
-    pending_red: Option<PendingRed>,
+    red_light: RedLightTest,
     stop_affected: Option<(StopSignId, f32)>,
     /// The stop sign ahead on the route (Roach's "targeted" sign) and whether the ego has
     /// completed its stop there.
@@ -243,9 +242,7 @@ impl Monitor {
             standing_for: 0.0,
             timeout: timeout.floor(),
             collisions: Vec::new(),
-            off_layout: false,
-            last_red_lane: None,
-            pending_red: None,
+            red_light: RedLightTest::default(),
             stop_affected: None,
             stop_targeted: None,
             completed: false,
@@ -298,44 +295,22 @@ impl Monitor {
         };
         let events_before = events.len();
 
-        // Collisions with actors.
+        // Collisions: the physics' contact events with other actors and the static layout.
         self.collisions
             .retain(|(_, _, p)| p.distance(pos) <= c.collision_forget_distance);
         for other in contacts {
-            let party = match *other {
-                BodyKind::Vehicle(id) => Party::Vehicle(id),
-                BodyKind::Walker(id) => Party::Walker(id),
+            let (party, kind) = match *other {
+                BodyKind::Vehicle(id) => (Party::Vehicle(id), InfractionKind::CollisionVehicle),
+                BodyKind::Walker(id) => (Party::Walker(id), InfractionKind::CollisionWalker),
+                BodyKind::Layout => (Party::Layout, InfractionKind::CollisionLayout),
                 BodyKind::Ego => continue,
             };
             if self.register_collision(party, t, pos) {
-                let kind = if matches!(party, Party::Walker(_)) {
-                    InfractionKind::CollisionWalker
-                } else {
-                    InfractionKind::CollisionVehicle
-                };
                 events.push(at(kind, Some(party)));
             }
         }
-        // Layout: any corner off the drivable area.
-        let corners = box_corners(&ego.pose, ego.half_length, ego.half_width);
-        let off = corners.iter().find(|p| !map.is_drivable(**p)).copied();
-        match off {
-            Some(p) if !self.off_layout => {
-                self.off_layout = true;
-                if self.register_collision(Party::Layout, t, p) {
-                    events.push(Infraction {
-                        kind: InfractionKind::CollisionLayout,
-                        time: t,
-                        position: [p.x, p.y],
-                        other: Some(Party::Layout),
-                    });
-                }
-            }
-            None => self.off_layout = false,
-            _ => {}
-        }
 
-        self.red_lights(map, ego, t, events);
+        self.red_light.observe(map, ego, events);
         self.target_stop_sign(map, route, ego);
         self.stop_signs(map, ego, t, events);
 
@@ -459,82 +434,6 @@ impl Monitor {
             lane.width / 2.0 + 0.01,
         );
         aligned.is_none()
-    }
-
-    fn red_lights(
-        &mut self,
-        map: &LaneGraph,
-        ego: &EgoSample,
-        t: f32,
-        events: &mut Vec<Infraction>,
-    ) {
-        let front = ego.pose.pos + ego.pose.forward() * ego.half_length;
-        let prev_front = ego.prev_pose.pos + ego.prev_pose.forward() * ego.half_length;
-        // Resolve a pending crossing by the connector the ego took.
-        if let Some(p) = self.pending_red.as_mut() {
-            p.waited += 1;
-            let lane_now = map
-                .nearest_lane_aligned(ego.pose.pos, ego.pose.yaw, 1.0, 3.0)
-                .map(|h| h.lane);
-            let lines: Vec<_> = map.stop_lines.iter().filter(|l| l.lane == p.lane).collect();
-            let taken = lines
-                .iter()
-                .find(|l| lane_now.is_some_and(|ln| l.connectors.contains(&ln)));
-            let decided = taken.map(|l| map.signal_state(l.signal, p.time) == LightState::Red);
-            let decided = decided.or(if p.waited > 30 { Some(false) } else { None });
-            if let Some(red) = decided {
-                let p = self.pending_red.take().expect("pending is set");
-                if red {
-                    self.last_red_lane = Some(p.lane);
-                    events.push(Infraction {
-                        kind: InfractionKind::RedLight,
-                        time: p.time,
-                        position: [p.position.x, p.position.y],
-                        other: None,
-                    });
-                }
-            }
-        }
-        if front.distance(prev_front) < 1e-4 {
-            return;
-        }
-        let mut crossed_lane = None;
-        let (mut reds, mut total) = (0, 0);
-        for line in &map.stop_lines {
-            if !segments_intersect(prev_front, front, line.a, line.b) {
-                continue;
-            }
-            let lane = map.lane(line.lane);
-            let lane_yaw = lane.centre.heading_at(lane.length());
-            if wrap_angle(lane_yaw - ego.pose.yaw).abs() > std::f32::consts::FRAC_PI_2 {
-                continue;
-            }
-            crossed_lane = Some(line.lane);
-            total += 1;
-            if map.signal_state(line.signal, t) == LightState::Red {
-                reds += 1;
-            }
-        }
-        let Some(lane) = crossed_lane else { return };
-        if self.last_red_lane == Some(lane) && reds > 0 {
-            return;
-        }
-        if reds == total && reds > 0 {
-            self.last_red_lane = Some(lane);
-            events.push(Infraction {
-                kind: InfractionKind::RedLight,
-                time: t,
-                position: [front.x, front.y],
-                other: None,
-            });
-        } else if reds > 0 {
-            self.pending_red = Some(PendingRed {
-                time: t,
-                position: front,
-                lane,
-                waited: 0,
-            });
-        }
     }
 
     fn stop_signs(
