@@ -40,7 +40,9 @@
 //!   crossing gets walked into.
 //! - *Lights*: the stop line of each junction entry on the route (the end of the approach
 //!   lane) is a standing obstacle while the route's connector shows red, or yellow when the
-//!   ego can still stop at a comfortable deceleration.
+//!   ego can still stop at a comfortable deceleration. Past the line with the nose (pushed
+//!   there, or rolled), a red still holds the ego while it can stop before LB1's tail segment
+//!   reaches the line, which is what the leaderboard scores as a run.
 //! - *Stop signs*: an obstacle just past the line (so the ego's centre stops inside the sign's
 //!   4 m zone) until the ego has stood still (below 0.05 m/s) inside the zone; then it goes.
 //! - *Junction yielding*: before entering a run of connectors, the ego checks every connector
@@ -240,6 +242,10 @@ struct Obstacle {
     time_gap: f32,
     hazard: Hazard,
 }
+
+/// How far before the stop line the tail's tested segment stops when the nose is already
+/// over it at red [m].
+const TAIL_STOP_MARGIN: f32 = 0.3;
 
 /// Per-episode state.
 #[derive(Clone, Debug, Default)]
@@ -676,17 +682,26 @@ impl Expert {
             let committed = s_front
                 > e.s - cfg.line_margin * 0.5 + if e.stop_sign.is_some() { 1.5 } else { 0.0 };
             if let Some(sig) = e.signal {
-                if s_front < e.s {
-                    let state = map.signal_state(sig, t);
-                    let must = match state {
-                        crate::map::LightState::Red => true,
-                        crate::map::LightState::Yellow => {
-                            line_gap > v * v / (2.0 * cfg.yellow_decel) - 0.5
+                // LB1 scores a run when the segment behind the centre crosses the line at red
+                // (`infractions::red_light`), so a red binds until that segment's near end
+                // reaches the line: a car with its nose over the line (pushed, or rolled
+                // there) waits at red if it can stop before its tail crosses.
+                let tail = s_c - crate::infractions::TAIL_NEAR_SHARE * hl;
+                if tail < e.s {
+                    let can_stop = |gap: f32| gap > v * v / (2.0 * cfg.yellow_decel) - 0.5;
+                    let (gap, must) = match map.signal_state(sig, t) {
+                        crate::map::LightState::Red if s_front < e.s => (line_gap, true),
+                        crate::map::LightState::Red => {
+                            let gap = e.s - tail - TAIL_STOP_MARGIN;
+                            (gap, can_stop(gap))
                         }
-                        _ => false,
+                        crate::map::LightState::Yellow if s_front < e.s => {
+                            (line_gap, can_stop(line_gap))
+                        }
+                        _ => (line_gap, false),
                     };
                     if must {
-                        out.push(stop(line_gap, Hazard::Light));
+                        out.push(stop(gap, Hazard::Light));
                         return;
                     }
                 }

@@ -28,6 +28,9 @@ struct Run {
     perturbed: usize,
     /// The first step at which a light was the binding hazard.
     first_light_step: Option<usize>,
+    /// Steps after which a corner of the ego's box was off the drivable area (no infraction
+    /// under LB1's rules, unless it reaches the building line, but not how the expert drives).
+    off_road_steps: usize,
 }
 
 fn town(name: &str) -> (Town, Arc<LaneGraph>) {
@@ -93,6 +96,7 @@ fn run(
         sign_stops: 0,
         perturbed: 0,
         first_light_step: None,
+        off_road_steps: 0,
     };
     loop {
         let a = expert.act(&PolicyInput::new(&env));
@@ -115,6 +119,11 @@ fn run(
         out.actions.push(a);
         let res = env.step(a);
         out.events.extend(res.events.iter().copied());
+        let vp = env.scenario().vehicle;
+        let corners = sim::geom::box_corners(&res.ego.pose, vp.length / 2.0, vp.width / 2.0);
+        if corners.iter().any(|c| !env.map().is_drivable(*c)) {
+            out.off_road_steps += 1;
+        }
         if let Some(term) = res.termination {
             out.termination = term;
             out.score = RouteScore::new(&res.progress, &out.events, Some(term));
@@ -206,6 +215,10 @@ fn stays_on_the_drivable_area_on_every_route() {
                 r.events.is_empty(),
                 "{name} route {route} ({w:?}): {:?}",
                 r.events
+            );
+            assert_eq!(
+                r.off_road_steps, 0,
+                "{name} route {route} ({w:?}): a corner off the drivable area"
             );
             assert_eq!(
                 r.termination,
@@ -451,4 +464,61 @@ fn the_first_label_after_a_light_turns_green_says_go() {
         });
     }
     assert!(starts > 0, "the expert never waited at a red light");
+}
+
+#[test]
+fn with_its_nose_over_a_red_line_the_expert_waits_until_green() {
+    // LB1 scores a run when the segment behind the centre crosses a red line; a car whose
+    // nose is already over it (pushed there, say) must wait, not drive on.
+    let (t, g) = town("downtown");
+    let map = &t.graph;
+    let red_from_start =
+        |sig| (0..80).all(|k| map.signal_state(sig, k as f32 * 0.1) == sim::map::LightState::Red);
+    let line = map
+        .stop_lines
+        .iter()
+        .find(|l| {
+            red_from_start(l.signal)
+                && map.stop_lines.iter().filter(|m| m.lane == l.lane).count() == 1
+        })
+        .expect("a light red for the first 8 s");
+    let lane = map.lane(line.lane);
+    let end = lane.centre.pose_at(lane.length());
+    let hl = sim::physics::VehicleParams::default().length / 2.0;
+    let start = end.pos - end.forward() * (hl - 1.0);
+    let exit = map.lane(map.lane(line.connectors[0]).successors[0]);
+    let goal = exit.centre.point_at(exit.length().min(30.0));
+    let route = map.plan_route(start, end.yaw, goal).expect("plans");
+    let mut env = Env::new(g.clone(), Scenario::new(route, Weather::ClearNoon, 0, 0, 0));
+    let mut expert = Expert::new(ExpertConfig::default());
+    expert.reset(0);
+    let mid = (line.a + line.b) / 2.0;
+    let mut events = Vec::new();
+    let mut crossed_at = None;
+    for _ in 0..600 {
+        let a = expert.act(&PolicyInput::new(&env));
+        let r = env.step(a);
+        events.extend(r.events.iter().copied());
+        let near_tail = r.ego.pose.pos - r.ego.pose.forward() * (0.8 * hl);
+        if crossed_at.is_none() && (near_tail - mid).dot(end.forward()) > 0.0 {
+            crossed_at = Some(env.time());
+        }
+        if r.termination.is_some() {
+            break;
+        }
+    }
+    let crossed_at = crossed_at.expect("the expert goes on at green");
+    assert_ne!(
+        map.signal_state(line.signal, crossed_at),
+        sim::map::LightState::Red,
+        "its tail crossed at {crossed_at} s, at red"
+    );
+    assert!(
+        crossed_at > 8.0,
+        "it waited out the red: crossed at {crossed_at} s"
+    );
+    assert!(
+        !kinds(&events).contains(&InfractionKind::RedLight),
+        "{events:?}"
+    );
 }
