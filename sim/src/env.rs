@@ -234,9 +234,7 @@ impl Env {
                 WALKER_HALF_EXTENT,
             );
         }
-        if let Some(shape) = self.map.building_line().shape() {
-            self.physics.set_layout(shape);
-        }
+        self.physics.set_layout(self.map.building_line().shapes());
         self.monitor = Monitor::new(&sc.route, sc.criteria.clone());
         self.time = 0.0;
         self.steps = 0;

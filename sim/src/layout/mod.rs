@@ -23,9 +23,10 @@
 //! The union is sampled as a distance field on a 0.25 m grid ([`field`], coarser only for
 //! very large maps) and its zero contour traced by marching squares into closed loops
 //! ([`contour`]), simplified to 5 cm. That gives one rule for every map source, with corners
-//! rounded by the dilation instead of gaps where two roads' edges meet. The loops become one
-//! `parry2d` polyline ([`BuildingLine::shape`], through rapier's re-export so there is one
-//! copy of parry), which the physics world holds as a fixed collider that only the ego hits:
+//! rounded by the dilation instead of gaps where two roads' edges meet. The loops become
+//! `parry2d` polylines ([`BuildingLine::shapes`], one per loop, through rapier's re-export so
+//! there is one copy of parry), which the physics world holds as the colliders of one fixed
+//! body that only the ego hits:
 //! a layout contact is a rapier contact event like a vehicle or walker contact, the ego is
 //! stopped by the wall as CARLA's would be, and the monitor scores it as LB1 does.
 
@@ -55,9 +56,9 @@ const SIMPLIFY_TOLERANCE: f32 = 0.05;
 #[derive(Clone)]
 pub struct BuildingLine {
     loops: Vec<Vec<Vec2>>,
-    /// The concrete polyline (a `SharedShape` holds a `dyn Shape`, which would make every
-    /// `LaneGraph` lose `RefUnwindSafe`).
-    polyline: Option<Arc<Polyline>>,
+    /// The loops as concrete polylines (a `SharedShape` holds a `dyn Shape`, which would
+    /// make every `LaneGraph` lose `RefUnwindSafe`).
+    pieces: Vec<Arc<Polyline>>,
 }
 
 impl fmt::Debug for BuildingLine {
@@ -109,16 +110,12 @@ impl BuildingLine {
 
     /// A building line made of the given closed loops (each ending on its first point).
     pub fn from_loops(loops: Vec<Vec<Vec2>>) -> Self {
-        let mut vertices = Vec::new();
-        let mut indices = Vec::new();
-        for l in &loops {
-            let base = vertices.len() as u32;
-            vertices.extend_from_slice(l);
-            indices.extend((1..l.len() as u32).map(|k| [base + k - 1, base + k]));
-        }
-        let polyline =
-            (!indices.is_empty()).then(|| Arc::new(Polyline::new(vertices, Some(indices))));
-        Self { loops, polyline }
+        let pieces = loops
+            .iter()
+            .filter(|l| l.len() >= 2)
+            .map(|l| Arc::new(Polyline::new(l.clone(), None)))
+            .collect();
+        Self { loops, pieces }
     }
 
     /// The closed loops, each ending on its first point.
@@ -126,17 +123,24 @@ impl BuildingLine {
         &self.loops
     }
 
-    /// The loops as one parry polyline in world coordinates (shared, not copied), or `None`
-    /// for a map without any.
-    pub fn shape(&self) -> Option<SharedShape> {
-        let p: Arc<Polyline> = self.polyline.clone()?;
-        Some(SharedShape(p))
+    /// The loops as parry polylines in world coordinates, one per loop (shared, not copied).
+    /// One per loop, not shorter pieces: pieces of 16 segments cost about 10 % more CPU a
+    /// step in `perf sim` than one polyline, whose own BVH already finds the wall near the
+    /// ego.
+    pub fn shapes(&self) -> impl Iterator<Item = SharedShape> + '_ {
+        self.pieces.iter().map(|p| {
+            let p: Arc<Polyline> = p.clone();
+            SharedShape(p)
+        })
     }
 
     /// The distance from `origin` along the unit vector `dir` to the first point of the
     /// building line within `max` [m] (a parry ray cast).
     pub fn cast(&self, origin: Vec2, dir: Vec2, max: f32) -> Option<f32> {
-        let polyline = self.polyline.as_ref()?;
-        polyline.cast_local_ray(&Ray::new(origin, dir), max, false)
+        let ray = Ray::new(origin, dir);
+        self.pieces
+            .iter()
+            .filter_map(|p| p.cast_local_ray(&ray, max, false))
+            .min_by(f32::total_cmp)
     }
 }

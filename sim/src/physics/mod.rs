@@ -11,12 +11,13 @@
 //!   and push the ego if it hits them (a kinematic body has infinite mass). Contacts between
 //!   two kinematic bodies are detected too (`KINEMATIC_KINEMATIC`), except walker–walker pairs,
 //!   which crowds would make noisy and which nobody scores.
-//! * **The static layout** is one *fixed* body ([`Physics::set_layout`]): the map's building
-//!   line ([`crate::layout`]) as a parry polyline. Only the ego collides with it (collision
-//!   groups), solidly, so a car driven into it stops as it would at a CARLA wall, and the
-//!   contact is reported like any other ([`BodyKind::Layout`]). It is inserted after the
-//!   other bodies and adds no constraint until the ego touches it, so episodes that never
-//!   reach it are bit for bit those of a world without it.
+//! * **The static layout** is one *fixed* body ([`Physics::set_layout`]) whose colliders are
+//!   the map's building line ([`crate::layout`]) as parry polylines. Only the ego collides
+//!   with it (collision groups, which rapier's broad phase applies before making a pair),
+//!   solidly, so a car driven into it stops as it would at a CARLA wall, and the contact is
+//!   reported like any other ([`BodyKind::Layout`]; once while any of its colliders touches).
+//!   It is inserted after the other bodies and adds no constraint until the ego touches it,
+//!   so episodes that never reach it are bit for bit those of a world without it.
 //! * **Contact events**: [`Physics::step`] returns the contacts that *started* during the
 //!   control step (rapier `CollisionEvent::Started`, which fires within rapier's 2 cm
 //!   prediction distance), once per pair, sorted. A pair that stays in contact is not reported
@@ -82,7 +83,7 @@ mod tests;
 
 pub use vehicle::{VehicleParams, GRAVITY};
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 use std::sync::Mutex;
 
 use glam::Vec2;
@@ -300,8 +301,9 @@ pub struct Physics {
     kinematics: BTreeMap<BodyKind, Kinematic>,
     layout: Option<RigidBodyHandle>,
     collector: Collector,
-    /// Pairs in contact now (by rapier's started/stopped events).
-    touching: BTreeSet<(BodyKind, BodyKind)>,
+    /// Pairs in contact now, with how many of their collider pairs touch (by rapier's
+    /// started/stopped events; the layout is several colliders).
+    touching: BTreeMap<(BodyKind, BodyKind), u32>,
     /// Pairs that separated recently, with the control step at which they did.
     released: BTreeMap<(BodyKind, BodyKind), u64>,
     /// Control steps done.
@@ -345,7 +347,7 @@ impl Physics {
             kinematics: BTreeMap::new(),
             layout: None,
             collector: Collector::default(),
-            touching: BTreeSet::new(),
+            touching: BTreeMap::new(),
             released: BTreeMap::new(),
             step_count: 0,
         }
@@ -457,21 +459,25 @@ impl Physics {
         }
     }
 
-    /// Sets the static layout: `shape` (world coordinates, e.g. the map's building line) as
-    /// a fixed, solid collider that only the ego collides with, its contacts reported as
-    /// [`BodyKind::Layout`]. Replaces any previous layout.
-    pub fn set_layout(&mut self, shape: SharedShape) {
+    /// Sets the static layout: `shapes` (world coordinates, e.g. the pieces of the map's
+    /// building line) as the colliders of one fixed body, solid, that only the ego collides
+    /// with; its contacts are reported as [`BodyKind::Layout`], once while any piece touches.
+    /// Replaces any previous layout.
+    pub fn set_layout(&mut self, shapes: impl IntoIterator<Item = SharedShape>) {
         self.remove(BodyKind::Layout);
-        let collider = ColliderBuilder::new(shape)
-            .friction(self.params.body_friction)
-            .restitution(0.0)
-            .user_data(BodyKind::Layout.encode())
-            .collision_groups(InteractionGroups::new(
-                GROUP_LAYOUT,
-                GROUP_EGO,
-                InteractionTestMode::And,
-            ));
-        let (body, _) = self.world.insert(RigidBodyBuilder::fixed(), collider);
+        let body = self.world.insert_body(RigidBodyBuilder::fixed());
+        for shape in shapes {
+            let collider = ColliderBuilder::new(shape)
+                .friction(self.params.body_friction)
+                .restitution(0.0)
+                .user_data(BodyKind::Layout.encode())
+                .collision_groups(InteractionGroups::new(
+                    GROUP_LAYOUT,
+                    GROUP_EGO,
+                    InteractionTestMode::And,
+                ));
+            self.world.insert_collider(collider, Some(body));
+        }
         self.layout = Some(body);
     }
 
@@ -482,7 +488,7 @@ impl Physics {
             BodyKind::Layout => self.layout.take(),
             _ => self.kinematics.remove(&kind).map(|k| k.body),
         };
-        self.touching.retain(|&(a, b)| a != kind && b != kind);
+        self.touching.retain(|&(a, b), _| a != kind && b != kind);
         self.released.retain(|&(a, b), _| a != kind && b != kind);
         match handle {
             Some(h) => {
@@ -566,11 +572,17 @@ impl Physics {
             let pair = (a, b);
             if started {
                 let armed = self.released.get(&pair).is_none_or(|&t| now - t > rearm);
-                if self.touching.insert(pair) && armed && !out.iter().any(|c| (c.a, c.b) == pair) {
+                let count = self.touching.entry(pair).or_insert(0);
+                *count += 1;
+                if *count == 1 && armed && !out.iter().any(|c| (c.a, c.b) == pair) {
                     out.push(Contact { a, b, point });
                 }
-            } else if self.touching.remove(&pair) {
-                self.released.insert(pair, now);
+            } else if let Some(count) = self.touching.get_mut(&pair) {
+                *count -= 1;
+                if *count == 0 {
+                    self.touching.remove(&pair);
+                    self.released.insert(pair, now);
+                }
             }
         }
         self.released.retain(|_, t| now - *t <= rearm);

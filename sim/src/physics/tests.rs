@@ -410,3 +410,33 @@ fn physics_kinematic_vehicle_pushes_braked_ego() {
         "{s:?}"
     );
 }
+
+#[test]
+fn physics_the_layout_stops_the_ego_reports_one_contact_and_ignores_traffic() {
+    let mut p = world_with_ego(5.0);
+    // A wall 10 m ahead of the ego's front, in two overlapping pieces that the front meets
+    // together; a background car drives through it.
+    let seg = |y0: f32, y1: f32| {
+        SharedShape::polyline(vec![Vec2::new(12.45, y0), Vec2::new(12.45, y1)], None)
+    };
+    p.set_layout([seg(-5.0, 0.3), seg(-0.3, 5.0)]);
+    let car = BodyKind::Vehicle(1);
+    assert!(p.add_kinematic(car, Pose::new(Vec2::new(12.45, 20.0), 0.0), 2.4, 1.0));
+    let mut contacts = Vec::new();
+    for k in 1..=40 {
+        p.set_kinematic_target(car, Pose::new(Vec2::new(12.45 + 0.5 * k as f32, 20.0), 0.0));
+        // Hold 5 m/s.
+        let control = Control {
+            throttle: ((5.0 - ego(&p).speed()) * 0.5).clamp(0.0, 1.0),
+            brake: 0.0,
+            steer: 0.0,
+        };
+        contacts.extend(p.step(DT, control, 1.0).into_iter().map(|c| (k, c.a, c.b)));
+    }
+    assert_eq!(contacts.len(), 1, "{contacts:?}");
+    let (k, a, b) = contacts[0];
+    assert_eq!((a, b), (BodyKind::Ego, BodyKind::Layout));
+    assert!((19..=21).contains(&k), "10 m at 5 m/s: step {k}");
+    let front = ego(&p).pose.pos.x + VehicleParams::default().length / 2.0;
+    assert!(front < 12.5, "the wall held the ego: front at {front}");
+}

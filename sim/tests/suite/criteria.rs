@@ -479,11 +479,8 @@ fn physics_drive(
 ) -> (Vec<Infraction>, Monitor, Vec<(f32, Pose)>) {
     let mut physics = Physics::new(PhysicsParams::default());
     physics.spawn_ego(start, speed, VehicleParams::default());
-    physics.set_layout(
-        map.building_line()
-            .shape()
-            .expect("the town has a building line"),
-    );
+    assert!(!map.building_line().loops().is_empty());
+    physics.set_layout(map.building_line().shapes());
     let mut monitor = Monitor::new(route, Criteria::default());
     let (mut events, mut poses) = (Vec::new(), Vec::new());
     let mut prev = start;
