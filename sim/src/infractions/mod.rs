@@ -11,7 +11,8 @@
 //!   sidewalk, the kerb or a lane line (LB1 skips `static.sidewalk` by name). Leaving the
 //!   lanes is scored by the outside-lanes rule alone. De-duplication is LB1's: the same actor
 //!   within 5 s, or within 3 m of a registered collision (measured at the ego's position,
-//!   as LB1 does; the layout counts as one actor only for the 3 m rule).
+//!   as LB1 does). Layout contacts skip the same-actor rule, since CARLA's layout is many
+//!   actors and ours is one body, and are de-duplicated by the 3 m rule alone.
 //! - *Red light* is LB1's `RunningRedLightTest` ([`red_light`]): the segment behind the ego's
 //!   centre crossing a red stop line of its own lane, swept over the step because we run at
 //!   10 Hz where LB1 runs at 20.
