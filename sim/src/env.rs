@@ -238,6 +238,7 @@ impl Env {
                 WALKER_HALF_EXTENT,
             );
         }
+        self.physics.set_layout(self.map.building_line().shapes());
         self.monitor = Monitor::new(&sc.route, sc.criteria.clone());
         self.time = 0.0;
         self.steps = 0;

@@ -11,6 +11,13 @@
 //!   and push the ego if it hits them (a kinematic body has infinite mass). Contacts between
 //!   two kinematic bodies are detected too (`KINEMATIC_KINEMATIC`), except walker–walker pairs,
 //!   which crowds would make noisy and which nobody scores.
+//! * **The static layout** is one *fixed* body ([`Physics::set_layout`]) whose colliders are
+//!   the map's building line ([`crate::layout`]) as parry polylines. Only the ego collides
+//!   with it (collision groups, which rapier's broad phase applies before making a pair),
+//!   solidly, so a car driven into it stops as it would at a CARLA wall, and the contact is
+//!   reported like any other ([`BodyKind::Layout`]; once while any of its colliders touches).
+//!   It is inserted after the other bodies and adds no constraint until the ego touches it,
+//!   so episodes that never reach it are bit for bit those of a world without it.
 //! * **Contact events**: [`Physics::step`] returns the contacts that *started* during the
 //!   control step (rapier `CollisionEvent::Started`, which fires within rapier's 2 cm
 //!   prediction distance), once per pair, sorted. A pair that stays in contact is not reported
@@ -76,7 +83,7 @@ mod tests;
 
 pub use vehicle::{VehicleParams, GRAVITY};
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 use std::sync::Mutex;
 
 use glam::Vec2;
@@ -84,7 +91,8 @@ use rapier2d::prelude::*;
 
 use crate::geom::{wrap_angle, Pose};
 
-/// Who a body is: the ego, or a background vehicle or walker with a caller-given id.
+/// Who a body is: the ego, a background vehicle or walker with a caller-given id, or the
+/// static layout.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum BodyKind {
     /// The ego vehicle (the dynamic body).
@@ -93,6 +101,8 @@ pub enum BodyKind {
     Vehicle(u32),
     /// A walker (kinematic).
     Walker(u32),
+    /// The static layout (fixed; [`Physics::set_layout`]), which only the ego touches.
+    Layout,
 }
 
 impl BodyKind {
@@ -101,6 +111,7 @@ impl BodyKind {
             BodyKind::Ego => 0,
             BodyKind::Vehicle(id) => (1u128 << 32) | id as u128,
             BodyKind::Walker(id) => (2u128 << 32) | id as u128,
+            BodyKind::Layout => 3u128 << 32,
         }
     }
     fn decode(v: u128) -> Option<Self> {
@@ -109,6 +120,7 @@ impl BodyKind {
             0 => Some(BodyKind::Ego),
             1 => Some(BodyKind::Vehicle(id)),
             2 => Some(BodyKind::Walker(id)),
+            3 => Some(BodyKind::Layout),
             _ => None,
         }
     }
@@ -279,6 +291,7 @@ impl EventHandler for Collector {
 const GROUP_EGO: Group = Group::GROUP_1;
 const GROUP_VEHICLE: Group = Group::GROUP_2;
 const GROUP_WALKER: Group = Group::GROUP_3;
+const GROUP_LAYOUT: Group = Group::GROUP_4;
 
 /// The physics world: one dynamic ego and any number of kinematic vehicles and walkers.
 pub struct Physics {
@@ -286,9 +299,11 @@ pub struct Physics {
     params: PhysicsParams,
     ego: Option<Ego>,
     kinematics: BTreeMap<BodyKind, Kinematic>,
+    layout: Option<RigidBodyHandle>,
     collector: Collector,
-    /// Pairs in contact now (by rapier's started/stopped events).
-    touching: BTreeSet<(BodyKind, BodyKind)>,
+    /// Pairs in contact now, with how many of their collider pairs touch (by rapier's
+    /// started/stopped events; the layout is several colliders).
+    touching: BTreeMap<(BodyKind, BodyKind), u32>,
     /// Pairs that separated recently, with the control step at which they did.
     released: BTreeMap<(BodyKind, BodyKind), u64>,
     /// Control steps done.
@@ -330,8 +345,9 @@ impl Physics {
             params,
             ego: None,
             kinematics: BTreeMap::new(),
+            layout: None,
             collector: Collector::default(),
-            touching: BTreeSet::new(),
+            touching: BTreeMap::new(),
             released: BTreeMap::new(),
             step_count: 0,
         }
@@ -382,8 +398,8 @@ impl Physics {
     }
 
     /// Adds a kinematic vehicle or walker box (half extents [m]) at `pose`, replacing one with
-    /// the same kind. Returns `false` (and does nothing) for [`BodyKind::Ego`], a non-finite
-    /// pose or non-positive extents.
+    /// the same kind. Returns `false` (and does nothing) for [`BodyKind::Ego`] or
+    /// [`BodyKind::Layout`], a non-finite pose or non-positive extents.
     pub fn add_kinematic(
         &mut self,
         kind: BodyKind,
@@ -392,7 +408,7 @@ impl Physics {
         half_width: f32,
     ) -> bool {
         let valid = |v: f32| v.is_finite() && v > 0.0;
-        if kind == BodyKind::Ego
+        if matches!(kind, BodyKind::Ego | BodyKind::Layout)
             || !pose_is_finite(&pose)
             || !valid(half_length)
             || !valid(half_width)
@@ -443,13 +459,36 @@ impl Physics {
         }
     }
 
-    /// Removes a body (the ego too). Returns whether it existed.
+    /// Sets the static layout: `shapes` (world coordinates, e.g. the pieces of the map's
+    /// building line) as the colliders of one fixed body, solid, that only the ego collides
+    /// with; its contacts are reported as [`BodyKind::Layout`], once while any piece touches.
+    /// Replaces any previous layout.
+    pub fn set_layout(&mut self, shapes: impl IntoIterator<Item = SharedShape>) {
+        self.remove(BodyKind::Layout);
+        let body = self.world.insert_body(RigidBodyBuilder::fixed());
+        for shape in shapes {
+            let collider = ColliderBuilder::new(shape)
+                .friction(self.params.body_friction)
+                .restitution(0.0)
+                .user_data(BodyKind::Layout.encode())
+                .collision_groups(InteractionGroups::new(
+                    GROUP_LAYOUT,
+                    GROUP_EGO,
+                    InteractionTestMode::And,
+                ));
+            self.world.insert_collider(collider, Some(body));
+        }
+        self.layout = Some(body);
+    }
+
+    /// Removes a body (the ego and the layout too). Returns whether it existed.
     pub fn remove(&mut self, kind: BodyKind) -> bool {
         let handle = match kind {
             BodyKind::Ego => self.ego.take().map(|e| e.body),
+            BodyKind::Layout => self.layout.take(),
             _ => self.kinematics.remove(&kind).map(|k| k.body),
         };
-        self.touching.retain(|&(a, b)| a != kind && b != kind);
+        self.touching.retain(|&(a, b), _| a != kind && b != kind);
         self.released.retain(|&(a, b), _| a != kind && b != kind);
         match handle {
             Some(h) => {
@@ -533,11 +572,17 @@ impl Physics {
             let pair = (a, b);
             if started {
                 let armed = self.released.get(&pair).is_none_or(|&t| now - t > rearm);
-                if self.touching.insert(pair) && armed && !out.iter().any(|c| (c.a, c.b) == pair) {
+                let count = self.touching.entry(pair).or_insert(0);
+                *count += 1;
+                if *count == 1 && armed && !out.iter().any(|c| (c.a, c.b) == pair) {
                     out.push(Contact { a, b, point });
                 }
-            } else if self.touching.remove(&pair) {
-                self.released.insert(pair, now);
+            } else if let Some(count) = self.touching.get_mut(&pair) {
+                *count -= 1;
+                if *count == 0 {
+                    self.touching.remove(&pair);
+                    self.released.insert(pair, now);
+                }
             }
         }
         self.released.retain(|_, t| now - *t <= rearm);
