@@ -21,9 +21,9 @@ use agent_core::candle_nn::VarMap;
 use agent_core::rng::derive_seed;
 use agent_core::train::scalar;
 use agent_core::{
-    agent_rng, flat_algorithm, Activation, Adam, AdamConfig, Algorithm, BatchSource, EncoderConfig,
-    FlatAgent, FlatAlgorithm, FlatPolicy, HeadFn, Learner, Metrics, Mlp, ParamBuilder, Schedule,
-    StateBatch, StateInput, TransitionBatch,
+    agent_rng, flat_algorithm, Activation, Adam, Algorithm, BatchSource, EncoderConfig, FlatAgent,
+    FlatAlgorithm, HeadFn, Learner, Metrics, Mlp, ParamBuilder, PolicyParts, StateBatch,
+    StateInput, TransitionBatch,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -116,15 +116,7 @@ impl BcLearner {
         let actor_vm = VarMap::new();
         let pb = ParamBuilder::new(&actor_vm, agent_rng(derive_seed(seed, 1)), &Device::Cpu);
         let actor = build_actor(&pb, input.dim(), config)?;
-        let mut maps = vec![&actor_vm];
-        maps.extend(input.trainable());
-        let adam = Adam::over(
-            &maps,
-            AdamConfig {
-                lr: config.lr,
-                ..Default::default()
-            },
-        )?;
+        let adam = input.adam_with_encoder(&[&actor_vm], config.lr)?;
         Ok(Self {
             config: config.clone(),
             input,
@@ -133,17 +125,6 @@ impl BcLearner {
             adam,
             step: 0,
         })
-    }
-
-    /// The evaluation policy.
-    pub fn policy(&self) -> Result<FlatPolicy> {
-        Ok(FlatPolicy::new(
-            NAME,
-            self.input.featuriser()?,
-            self.actor_vm.clone(),
-            head(self.actor.clone()),
-            serde_json::to_value(&self.config)?,
-        ))
     }
 }
 
@@ -176,9 +157,7 @@ impl Learner for BcLearner {
     }
 
     fn varmaps(&self) -> Vec<(&str, &VarMap)> {
-        let mut v = vec![("actor", &self.actor_vm)];
-        v.extend(self.input.trainable().map(|m| ("encoder", m)));
-        v
+        self.input.with_encoder(vec![("actor", &self.actor_vm)])
     }
 
     fn reads_next_states(&self) -> bool {
@@ -194,20 +173,16 @@ impl FlatAgent for BcConfig {
         BcLearner::new(self, data, seed)
     }
 
-    fn policy(learner: &BcLearner) -> Result<FlatPolicy> {
-        learner.policy()
+    fn policy_parts(l: &BcLearner) -> PolicyParts<'_> {
+        PolicyParts {
+            input: &l.input,
+            weights: &l.actor_vm,
+            head: head(l.actor.clone()),
+        }
     }
 
     fn head(&self, pb: &ParamBuilder, feature_dim: usize) -> Result<HeadFn> {
         Ok(head(build_actor(pb, feature_dim, self)?))
-    }
-
-    fn schedule(&self) -> Schedule {
-        Schedule {
-            steps: self.steps,
-            batch: self.batch,
-            log_every: self.log_every,
-        }
     }
 }
 

@@ -148,6 +148,15 @@ pub fn td_target(
     r + (mask.mul(next_value)? * gamma)?
 }
 
+/// Advantage weights min(exp(scale·sg(adv)), cap), same shape as `adv`: IQL's AWR weights
+/// (scale β) and MARWIL's (scale β/(√c² + 1e-8)). The exponent is clamped at ln(cap) before
+/// the exp, so nothing overflows on the way to the cap.
+pub fn capped_exp_weights(adv: &Tensor, scale: f64, cap: f64) -> Result<Tensor> {
+    (adv.detach() * scale)?
+        .clamp(f64::NEG_INFINITY, cap.ln())?
+        .exp()
+}
+
 /// Mean squared error over all elements.
 pub fn mse(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
     (pred - target)?.sqr()?.mean_all()

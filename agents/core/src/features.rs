@@ -641,6 +641,24 @@ impl StateInput {
         }
     }
 
+    /// Adam at learning rate `lr` over `maps` followed by the encoder's weights when they are
+    /// trained: the optimiser of the loss that trains the encoder end to end.
+    pub fn adam_with_encoder(&self, maps: &[&VarMap], lr: f64) -> anyhow::Result<crate::Adam> {
+        let mut all = maps.to_vec();
+        all.extend(self.trainable());
+        Ok(crate::Adam::with_lr(&all, lr)?)
+    }
+
+    /// A learner's named weight maps: `named`, then `("encoder", …)` when the encoder is
+    /// trained ([`crate::Learner::varmaps`]).
+    pub fn with_encoder<'a>(
+        &'a self,
+        mut named: Vec<(&'a str, &'a VarMap)>,
+    ) -> Vec<(&'a str, &'a VarMap)> {
+        named.extend(self.trainable().map(|m| ("encoder", m)));
+        named
+    }
+
     /// The encoder a policy runs at evaluation.
     pub fn featuriser(&self) -> anyhow::Result<Featuriser> {
         match self {

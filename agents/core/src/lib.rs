@@ -8,9 +8,10 @@
 //! - [`obs`]: observation → tensor (u8 BEV → f32/255, measurement [`Normaliser`]);
 //! - [`encoder`]: the fast BEV encoder + measurement MLP → 256-d feature, and its throughput
 //!   benchmark;
-//! - [`nn`]: seeded parameter builder, linear / MLP / Gaussian / tanh-Gaussian heads,
-//!   GRU, bidirectional and stacked GRU;
-//! - [`dist`]: log-probs, KLs, expectile loss, Gumbel-softmax;
+//! - [`nn`]: seeded parameter builder, linear / MLP / Gaussian / tanh-Gaussian heads, twin
+//!   critics, GRU, bidirectional and stacked GRU;
+//! - [`dist`]: log-probs, KLs, expectile loss, capped exponential advantage weights, TD
+//!   targets, Gumbel-softmax;
 //! - [`optim`]: Adam (weight decay 0 unless asked), gradient clipping, Polyak targets,
 //!   weight digests;
 //! - [`rng`]: the seeded generator and noise tensors (candle's CPU generator cannot be seeded);
@@ -55,10 +56,10 @@ pub use data::{
 };
 pub use encoder::{encoder_train_throughput, EncoderConfig, PatchLayout, StateEncoder, Throughput};
 pub use features::{pretrain_featuriser, CachedFeatures, Featuriser, PretrainConfig, StateInput};
-pub use flat::{flat_algorithm, FlatAgent, FlatAlgorithm, Schedule};
+pub use flat::{flat_algorithm, FlatAgent, FlatAlgorithm, PolicyParts, Schedule};
 pub use nn::{
     Activation, BiGru, GaussianHead, Gru, Init, Linear, Mlp, ParamBuilder, StackedGru,
-    TanhGaussianHead,
+    TanhGaussianHead, TwinQ,
 };
 pub use obs::{Normaliser, Observation};
 pub use optim::{

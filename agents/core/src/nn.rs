@@ -377,8 +377,73 @@ pub fn set_var(varmap: &VarMap, name: &str, value: &Tensor) -> Result<()> {
     }
 }
 
-/// The smallest and largest log σ a Gaussian head emits (CORL IQL's clamp, [−20, 2]).
+/// The smallest and largest log σ a [`GaussianHead`] emits (CORL's SAC-style clamp,
+/// [−20, 2]); an agent with another documented range passes its own to [`clamp_log_std`].
 pub const LOG_STD_RANGE: (f32, f32) = (-20.0, 2.0);
+
+/// log σ clamped to `range` (lowest, highest): the one place every Gaussian policy bounds its
+/// spread.
+pub fn clamp_log_std(log_std: &Tensor, range: (f32, f32)) -> Result<Tensor> {
+    log_std.clamp(range.0, range.1)
+}
+
+/// Twin critics Q₁, Q₂ on concat(f, a) (CQL, IQL, TD3+BC), variables `q1.l{i}`, `q2.l{i}`.
+#[derive(Clone, Debug)]
+pub struct TwinQ {
+    q1: Mlp,
+    q2: Mlp,
+}
+
+impl TwinQ {
+    /// Two MLPs `state_dim + action_dim → hidden → 1`, Q₁ first; with `small_output`, each
+    /// last layer starts at U(±scale/√in) and zero bias ([`Mlp::small_output`]).
+    pub fn new(
+        pb: &ParamBuilder,
+        state_dim: usize,
+        action_dim: usize,
+        hidden: &[usize],
+        small_output: Option<f32>,
+    ) -> Result<Self> {
+        let q = |name: &str| -> Result<Mlp> {
+            let p = pb.pp(name);
+            let mlp = Mlp::new(&p, state_dim + action_dim, hidden, 1, Activation::Relu)?;
+            match small_output {
+                Some(scale) => mlp.small_output(&p, scale),
+                None => Ok(mlp),
+            }
+        };
+        Ok(Self {
+            q1: q("q1")?,
+            q2: q("q2")?,
+        })
+    }
+
+    /// (Q₁, Q₂)(f, a), each (n,).
+    pub fn both(&self, f: &Tensor, a: &Tensor) -> Result<(Tensor, Tensor)> {
+        let x = Tensor::cat(&[f, a], 1)?;
+        Ok((
+            self.q1.forward(&x)?.squeeze(1)?,
+            self.q2.forward(&x)?.squeeze(1)?,
+        ))
+    }
+
+    /// min(Q₁, Q₂)(f, a), (n,).
+    pub fn min(&self, f: &Tensor, a: &Tensor) -> Result<Tensor> {
+        let (q1, q2) = self.both(f, a)?;
+        q1.minimum(&q2)
+    }
+
+    /// (Q₁, Q₂) of k actions per state, each (n, k): `a` is (n·k, |A|), row i·k + j for
+    /// state i; the states' share of the first layer is computed once per state
+    /// ([`Mlp::forward_repeated`]).
+    pub fn many(&self, f: &Tensor, a: &Tensor, k: usize) -> Result<(Tensor, Tensor)> {
+        let n = f.dim(0)?;
+        Ok((
+            self.q1.forward_repeated(f, a, k)?.reshape((n, k))?,
+            self.q2.forward_repeated(f, a, k)?.reshape((n, k))?,
+        ))
+    }
+}
 
 /// A diagonal-Gaussian head: features → (μ, log σ), with log σ clamped to [`LOG_STD_RANGE`].
 ///
@@ -423,7 +488,7 @@ impl GaussianHead {
                 out.narrow(D::Minus1, self.dim, self.dim)?,
             ),
         };
-        Ok((mean, log_std.clamp(LOG_STD_RANGE.0, LOG_STD_RANGE.1)?))
+        Ok((mean, clamp_log_std(&log_std, LOG_STD_RANGE)?))
     }
 
     /// log N(x; μ, σ) summed over the last dimension, (B,).

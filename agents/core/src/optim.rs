@@ -57,6 +57,18 @@ pub struct Adam {
 }
 
 impl Adam {
+    /// Adam at learning rate `lr` (the other hyperparameters torch's defaults) over every
+    /// variable of `varmaps`: the set-up of every planner's optimisers.
+    pub fn with_lr(varmaps: &[&VarMap], lr: f64) -> Result<Self> {
+        Self::over(
+            varmaps,
+            AdamConfig {
+                lr,
+                ..Default::default()
+            },
+        )
+    }
+
     /// Adam over every variable of `varmap` (sorted by name so the order is fixed).
     pub fn new(varmap: &VarMap, config: AdamConfig) -> Result<Self> {
         let data = varmap.data().lock().unwrap();

@@ -437,3 +437,39 @@ pub fn check_config_keys(
     }
     Ok(())
 }
+
+/// The four checks every agent's tests run, as one call ([`AgentChecks::run`]): it learns
+/// (`loss` falls below 0.6 of its start over `learn_steps` updates on the feature task, and
+/// the policy's error to a* below 0.3 of its start), same seed → same weights
+/// ([`check_same_seed_same_weights`]), save + load → same actions ([`check_save_load`]) and
+/// unknown config keys refused ([`check_config_keys`]).
+pub struct AgentChecks<'a> {
+    /// The learner of the learning and reproducibility checks.
+    pub make: MakeLearner<'a>,
+    /// The agent as an algorithm, for the checkpoint check.
+    pub algorithm: &'a dyn crate::Algorithm,
+    /// Its registry entry, for the config check.
+    pub factory: fn(&toml::Table) -> anyhow::Result<Box<dyn crate::Algorithm>>,
+    /// A TOML table the registry entry accepts.
+    pub good_toml: &'a str,
+    /// The logged metric that must fall: the agent's own objective.
+    pub loss: &'a str,
+    /// Updates of the learning check (batch 64).
+    pub learn_steps: usize,
+}
+
+impl AgentChecks<'_> {
+    /// Runs the four checks in turn; the error names the one that failed.
+    pub fn run(&self) -> anyhow::Result<()> {
+        use anyhow::Context;
+        let task = features_task(16);
+        let data = task.dataset(1, 6, 50);
+        let r = learn_check(self.make, &task, &data, self.learn_steps, 64, 3)?;
+        let (l0, l1) = (r.first[self.loss], r.last[self.loss]);
+        anyhow::ensure!(l1 < 0.6 * l0, "{} {l0} → {l1}: {r:?}", self.loss);
+        anyhow::ensure!(r.error_after < 0.3 * r.error_before, "a* not learnt: {r:?}");
+        check_same_seed_same_weights(self.make).context("same seed, same weights")?;
+        check_save_load(self.algorithm).context("save + load")?;
+        check_config_keys(self.factory, self.good_toml).context("config keys")
+    }
+}

@@ -53,16 +53,21 @@ use agent_core::candle_nn::VarMap;
 use agent_core::rng::{derive_seed, normal_tensor, uniform_tensor};
 use agent_core::train::scalar;
 use agent_core::{
-    agent_rng, flat_algorithm, polyak_update, target_copy, Activation, Adam, AdamConfig, AgentRng,
-    Algorithm, BatchSource, EncoderConfig, FlatAgent, FlatAlgorithm, FlatPolicy, HeadFn, Init,
-    Learner, Metrics, Mlp, ParamBuilder, Schedule, StateBatch, StateInput, TransitionBatch,
-    ACTION_DIM,
+    agent_rng, flat_algorithm, polyak_update, target_copy, Activation, Adam, AgentRng, Algorithm,
+    BatchSource, EncoderConfig, FlatAgent, FlatAlgorithm, HeadFn, Init, Learner, Metrics, Mlp,
+    ParamBuilder, PolicyParts, StateBatch, StateInput, TransitionBatch, TwinQ, ACTION_DIM,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
 /// The algorithm's id.
 pub const NAME: &str = "cql";
+
+/// The actor's log σ range (CORL's CQL clamp).
+pub const LOG_STD_RANGE: (f32, f32) = (-20.0, 2.0);
+
+/// The scale of the actor's and critics' small last-layer initialisation (see the module docs).
+const SMALL_OUTPUT: f32 = 1e-2;
 
 /// CQL's hyperparameters (CORL names).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -215,7 +220,7 @@ impl Actor {
             2 * ACTION_DIM,
             Activation::Relu,
         )?
-        .small_output(&pb.pp("mlp"), 1e-2)?;
+        .small_output(&pb.pp("mlp"), SMALL_OUTPUT)?;
         Ok(Self {
             mlp,
             log_std_multiplier: pb.get(
@@ -238,8 +243,8 @@ impl Actor {
         let raw = out.narrow(1, ACTION_DIM, ACTION_DIM)?;
         let log_std = raw
             .broadcast_mul(&self.log_std_multiplier)?
-            .broadcast_add(&self.log_std_offset)?
-            .clamp(-20.0, 2.0)?;
+            .broadcast_add(&self.log_std_offset)?;
+        let log_std = agent_core::nn::clamp_log_std(&log_std, LOG_STD_RANGE)?;
         Ok((mean, log_std))
     }
 
@@ -269,47 +274,6 @@ impl Actor {
     /// tanh(μ).
     pub fn mode(&self, f: &Tensor) -> candle_core::Result<Tensor> {
         self.forward(f)?.0.tanh()
-    }
-}
-
-/// Twin critics on concat(f, a).
-#[derive(Clone, Debug)]
-pub struct TwinQ {
-    q1: Mlp,
-    q2: Mlp,
-}
-
-impl TwinQ {
-    fn new(pb: &ParamBuilder, fdim: usize, hidden: &[usize]) -> Result<Self> {
-        let q = |name: &str| -> Result<Mlp> {
-            let p = pb.pp(name);
-            Ok(
-                Mlp::new(&p, fdim + ACTION_DIM, hidden, 1, Activation::Relu)?
-                    .small_output(&p, 1e-2)?,
-            )
-        };
-        Ok(Self {
-            q1: q("q1")?,
-            q2: q("q2")?,
-        })
-    }
-
-    fn both(&self, f: &Tensor, a: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
-        let x = Tensor::cat(&[f, a], 1)?;
-        Ok((
-            self.q1.forward(&x)?.squeeze(1)?,
-            self.q2.forward(&x)?.squeeze(1)?,
-        ))
-    }
-
-    /// (Q₁, Q₂) of k actions per state, each (n, k): `a` is (n·k, |A|), row i·k + j for
-    /// state i; the states' share of the first layer is computed once per state.
-    fn many(&self, f: &Tensor, a: &Tensor, k: usize) -> candle_core::Result<(Tensor, Tensor)> {
-        let n = f.dim(0)?;
-        Ok((
-            self.q1.forward_repeated(f, a, k)?.reshape((n, k))?,
-            self.q2.forward_repeated(f, a, k)?.reshape((n, k))?,
-        ))
     }
 }
 
@@ -361,13 +325,12 @@ impl CqlLearner {
             config,
         )?;
         let cpb = ParamBuilder::new(&critic_vm, agent_rng(derive_seed(seed, 3)), &dev);
-        let critic = TwinQ::new(&cpb.pp("critic"), fdim, &config.hidden)?;
+        let twin = |pb: &ParamBuilder| {
+            TwinQ::new(pb, fdim, ACTION_DIM, &config.hidden, Some(SMALL_OUTPUT))
+        };
+        let critic = twin(&cpb.pp("critic"))?;
         let target_vm = target_copy(&critic_vm)?;
-        let target = TwinQ::new(
-            &ParamBuilder::new(&target_vm, agent_rng(0), &dev).pp("critic"),
-            fdim,
-            &config.hidden,
-        )?;
+        let target = twin(&ParamBuilder::new(&target_vm, agent_rng(0), &dev).pp("critic"))?;
         let log_alpha = ParamBuilder::new(&alpha_vm, agent_rng(0), &dev).get(
             &[1],
             "log_alpha",
@@ -378,22 +341,11 @@ impl CqlLearner {
             "log_alpha_prime",
             Init::Const(1.0),
         )?;
-        let adam = |maps: &[&VarMap], lr: f64| {
-            Adam::over(
-                maps,
-                AdamConfig {
-                    lr,
-                    ..Default::default()
-                },
-            )
-        };
-        let mut critic_maps = vec![&critic_vm];
-        critic_maps.extend(input.trainable());
         Ok(Self {
-            actor_adam: adam(&[&actor_vm], config.policy_lr)?,
-            critic_adam: adam(&critic_maps, config.qf_lr)?,
-            alpha_adam: adam(&[&alpha_vm], config.policy_lr)?,
-            alpha_prime_adam: adam(&[&alpha_prime_vm], config.qf_lr)?,
+            actor_adam: Adam::with_lr(&[&actor_vm], config.policy_lr)?,
+            critic_adam: input.adam_with_encoder(&[&critic_vm], config.qf_lr)?,
+            alpha_adam: Adam::with_lr(&[&alpha_vm], config.policy_lr)?,
+            alpha_prime_adam: Adam::with_lr(&[&alpha_prime_vm], config.qf_lr)?,
             config: config.clone(),
             input,
             actor_vm,
@@ -409,17 +361,6 @@ impl CqlLearner {
             noise: agent_rng(derive_seed(seed, 5)),
             step: 0,
         })
-    }
-
-    /// The evaluation policy.
-    pub fn policy(&self) -> Result<FlatPolicy> {
-        Ok(FlatPolicy::new(
-            NAME,
-            self.input.featuriser()?,
-            self.actor_vm.clone(),
-            head(self.actor.clone()),
-            serde_json::to_value(&self.config)?,
-        ))
     }
 
     fn eps(&mut self, rows: usize) -> candle_core::Result<Tensor> {
@@ -464,15 +405,13 @@ impl Learner for CqlLearner {
             };
             ((&log_pi * alpha)? - logp_data)?.mean_all()?
         } else {
-            let (q1n, q2n) = self.critic.both(&f_sg, &new_a)?;
-            ((&log_pi * alpha)? - q1n.minimum(&q2n)?)?.mean_all()?
+            ((&log_pi * alpha)? - self.critic.min(&f_sg, &new_a)?)?.mean_all()?
         };
 
         // 4–5. TD targets and losses.
         let eps = self.eps(n)?;
         let (next_a, next_logp) = self.actor.sample(&f_next, &eps)?;
-        let (t1, t2) = self.target.both(&f_next, &next_a.detach())?;
-        let mut target_q = t1.minimum(&t2)?.detach();
+        let mut target_q = self.target.min(&f_next, &next_a.detach())?.detach();
         if c.backup_entropy {
             target_q = (target_q - (next_logp.detach() * alpha)?)?;
         }
@@ -591,15 +530,13 @@ impl Learner for CqlLearner {
     }
 
     fn varmaps(&self) -> Vec<(&str, &VarMap)> {
-        let mut v = vec![
+        self.input.with_encoder(vec![
             ("actor", &self.actor_vm),
             ("critic", &self.critic_vm),
             ("target", &self.target_vm),
             ("alpha", &self.alpha_vm),
             ("alpha_prime", &self.alpha_prime_vm),
-        ];
-        v.extend(self.input.trainable().map(|m| ("encoder", m)));
-        v
+        ])
     }
 }
 
@@ -611,20 +548,16 @@ impl FlatAgent for CqlConfig {
         CqlLearner::new(self, data, seed)
     }
 
-    fn policy(learner: &CqlLearner) -> Result<FlatPolicy> {
-        learner.policy()
+    fn policy_parts(l: &CqlLearner) -> PolicyParts<'_> {
+        PolicyParts {
+            input: &l.input,
+            weights: &l.actor_vm,
+            head: head(l.actor.clone()),
+        }
     }
 
     fn head(&self, pb: &ParamBuilder, feature_dim: usize) -> Result<HeadFn> {
         Ok(head(Actor::new(pb, feature_dim, self)?))
-    }
-
-    fn schedule(&self) -> Schedule {
-        Schedule {
-            steps: self.steps,
-            batch: self.batch,
-            log_every: self.log_every,
-        }
     }
 }
 

@@ -1,7 +1,7 @@
 //! Cql: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
 //! save + load → same actions (end to end on rasters and on cached frozen features).
 
-use agent_core::testing::{features_task, learn_check, tiny_encoder};
+use agent_core::testing::tiny_encoder;
 use agent_core::{BatchSource, Learner};
 use agent_cql::{Cql, CqlConfig, CqlLearner};
 
@@ -22,31 +22,21 @@ fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
     Ok(Box::new(CqlLearner::new(&config(), d, seed)?))
 }
 
+/// The four checks of every agent: it learns a* with `cql_diff` falling, same seed → same
+/// weights, save + load → same actions, unknown config keys refused.
 #[test]
-fn loss_falls_and_policy_learns_the_target() {
-    let task = features_task(16);
-    let data = task.dataset(1, 6, 50);
-    let r = learn_check(&make, &task, &data, 400, 64, 3).unwrap();
+fn common_agent_checks() {
     // CQL's own objective: the conservative gap (weighted by cql_alpha) falls.
-    let (l0, l1) = (r.first["cql_diff"], r.last["cql_diff"]);
-    assert!(l1 < 0.6 * l0, "cql_diff {l0} → {l1}: {r:?}");
-    assert!(r.error_after < 0.3 * r.error_before, "{r:?}");
-}
-
-#[test]
-fn same_seed_same_weights() {
-    agent_core::testing::check_same_seed_same_weights(&make).unwrap();
-}
-
-#[test]
-fn save_load_gives_identical_actions() {
-    agent_core::testing::check_save_load(&Cql { config: config() }).unwrap();
-}
-
-#[test]
-fn config_rejects_unknown_keys() {
-    agent_core::testing::check_config_keys(agent_cql::algorithm, "policy_lr = 3e-4\nbatch = 32")
-        .unwrap();
+    agent_core::testing::AgentChecks {
+        make: &make,
+        algorithm: &Cql { config: config() },
+        factory: agent_cql::algorithm,
+        good_toml: "policy_lr = 3e-4\nbatch = 32",
+        loss: "cql_diff",
+        learn_steps: 400,
+    }
+    .run()
+    .unwrap();
 }
 
 /// CORL `_q_loss`: with importance sampling,

@@ -38,9 +38,9 @@ use agent_core::candle_nn::VarMap;
 use agent_core::rng::derive_seed;
 use agent_core::train::scalar;
 use agent_core::{
-    agent_rng, flat_algorithm, polyak_update, target_copy, Activation, Adam, AdamConfig, Algorithm,
-    BatchSource, EncoderConfig, FlatAgent, FlatAlgorithm, FlatPolicy, HeadFn, Init, Learner,
-    Metrics, Mlp, ParamBuilder, Schedule, StateBatch, StateInput, TransitionBatch,
+    agent_rng, flat_algorithm, polyak_update, target_copy, Activation, Adam, Algorithm,
+    BatchSource, EncoderConfig, FlatAgent, FlatAlgorithm, HeadFn, Init, Learner, Metrics, Mlp,
+    ParamBuilder, PolicyParts, StateBatch, StateInput, TransitionBatch, TwinQ, ACTION_DIM,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -51,8 +51,8 @@ pub const NAME: &str = "iql";
 /// The cap on the advantage weights (official `EXP_ADV_MAX`).
 pub const EXP_ADV_MAX: f64 = 100.0;
 
-/// The official actor's log σ range.
-pub const LOG_STD_RANGE: (f64, f64) = (-5.0, 2.0);
+/// The official actor's log σ range (CORL's port uses [−20, 2], agent-core's default).
+pub const LOG_STD_RANGE: (f32, f32) = (-5.0, 2.0);
 
 /// IQL's hyperparameters.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -134,48 +134,11 @@ impl Actor {
     /// log π(a|f) summed over action dims, (n,).
     pub fn log_prob(&self, f: &Tensor, a: &Tensor) -> agent_core::candle_core::Result<Tensor> {
         let mean = self.mean(f)?;
-        let log_std = self
-            .log_std
-            .clamp(LOG_STD_RANGE.0, LOG_STD_RANGE.1)?
+        let log_std = agent_core::nn::clamp_log_std(&self.log_std, LOG_STD_RANGE)?
             .unsqueeze(0)?
             .broadcast_as(mean.shape())?
             .contiguous()?;
         agent_core::dist::gaussian_log_prob(a, &mean, &log_std)
-    }
-}
-
-/// Twin Q on concat(f, a).
-#[derive(Clone, Debug)]
-pub struct TwinQ {
-    q1: Mlp,
-    q2: Mlp,
-}
-
-impl TwinQ {
-    fn new(pb: &ParamBuilder, fdim: usize, hidden: &[usize]) -> Result<Self> {
-        Ok(Self {
-            q1: Mlp::new(&pb.pp("q1"), fdim + 2, hidden, 1, Activation::Relu)?,
-            q2: Mlp::new(&pb.pp("q2"), fdim + 2, hidden, 1, Activation::Relu)?,
-        })
-    }
-
-    /// (Q₁, Q₂), each (n,).
-    pub fn both(
-        &self,
-        f: &Tensor,
-        a: &Tensor,
-    ) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
-        let x = Tensor::cat(&[f, a], 1)?;
-        Ok((
-            self.q1.forward(&x)?.squeeze(1)?,
-            self.q2.forward(&x)?.squeeze(1)?,
-        ))
-    }
-
-    /// min(Q₁, Q₂), (n,).
-    pub fn min(&self, f: &Tensor, a: &Tensor) -> agent_core::candle_core::Result<Tensor> {
-        let (a, b) = self.both(f, a)?;
-        a.minimum(&b)
     }
 }
 
@@ -214,27 +177,16 @@ impl IqlLearner {
             config,
         )?;
         let cpb = ParamBuilder::new(&critic_vm, agent_rng(derive_seed(seed, 3)), &dev);
-        let critic = TwinQ::new(&cpb.pp("critic"), fdim, &config.hidden)?;
+        let critic = TwinQ::new(&cpb.pp("critic"), fdim, ACTION_DIM, &config.hidden, None)?;
         let vpb = ParamBuilder::new(&value_vm, agent_rng(derive_seed(seed, 4)), &dev);
         let value = Mlp::new(&vpb.pp("value"), fdim, &config.hidden, 1, Activation::Relu)?;
         let target_vm = target_copy(&critic_vm)?;
         let tpb = ParamBuilder::new(&target_vm, agent_rng(0), &dev);
-        let target = TwinQ::new(&tpb.pp("critic"), fdim, &config.hidden)?;
-        let adam = |maps: &[&VarMap]| {
-            Adam::over(
-                maps,
-                AdamConfig {
-                    lr: config.lr,
-                    ..Default::default()
-                },
-            )
-        };
-        let mut critic_maps = vec![&critic_vm];
-        critic_maps.extend(input.trainable());
+        let target = TwinQ::new(&tpb.pp("critic"), fdim, ACTION_DIM, &config.hidden, None)?;
         Ok(Self {
-            actor_adam: adam(&[&actor_vm])?,
-            critic_adam: adam(&critic_maps)?,
-            value_adam: adam(&[&value_vm])?,
+            actor_adam: Adam::with_lr(&[&actor_vm], config.lr)?,
+            critic_adam: input.adam_with_encoder(&[&critic_vm], config.lr)?,
+            value_adam: Adam::with_lr(&[&value_vm], config.lr)?,
             config: config.clone(),
             input,
             actor_vm,
@@ -247,17 +199,6 @@ impl IqlLearner {
             value,
             step: 0,
         })
-    }
-
-    /// The evaluation policy.
-    pub fn policy(&self) -> Result<FlatPolicy> {
-        Ok(FlatPolicy::new(
-            NAME,
-            self.input.featuriser()?,
-            self.actor_vm.clone(),
-            head(self.actor.clone()),
-            serde_json::to_value(&self.config)?,
-        ))
     }
 }
 
@@ -287,9 +228,7 @@ impl Learner for IqlLearner {
         let q_loss = ((agent_core::dist::mse(&q1, &y)? + agent_core::dist::mse(&q2, &y)?)? * 0.5)?;
 
         // Actor: advantage-weighted regression with the capped weights.
-        let w = (adv.detach() * c.beta)?
-            .clamp(f64::NEG_INFINITY, c.weight_cap.ln())?
-            .exp()?;
+        let w = agent_core::dist::capped_exp_weights(&adv, c.beta, c.weight_cap)?;
         let actor_loss = w
             .mul(&self.actor.log_prob(&f_sg, &a_imitated)?)?
             .mean_all()?
@@ -328,14 +267,12 @@ impl Learner for IqlLearner {
     }
 
     fn varmaps(&self) -> Vec<(&str, &VarMap)> {
-        let mut v = vec![
+        self.input.with_encoder(vec![
             ("actor", &self.actor_vm),
             ("critic", &self.critic_vm),
             ("target", &self.target_vm),
             ("value", &self.value_vm),
-        ];
-        v.extend(self.input.trainable().map(|m| ("encoder", m)));
-        v
+        ])
     }
 }
 
@@ -347,20 +284,16 @@ impl FlatAgent for IqlConfig {
         IqlLearner::new(self, data, seed)
     }
 
-    fn policy(learner: &IqlLearner) -> Result<FlatPolicy> {
-        learner.policy()
+    fn policy_parts(l: &IqlLearner) -> PolicyParts<'_> {
+        PolicyParts {
+            input: &l.input,
+            weights: &l.actor_vm,
+            head: head(l.actor.clone()),
+        }
     }
 
     fn head(&self, pb: &ParamBuilder, feature_dim: usize) -> Result<HeadFn> {
         Ok(head(Actor::new(pb, feature_dim, self)?))
-    }
-
-    fn schedule(&self) -> Schedule {
-        Schedule {
-            steps: self.steps,
-            batch: self.batch,
-            log_every: self.log_every,
-        }
     }
 }
 

@@ -39,9 +39,9 @@ use agent_core::candle_nn::VarMap;
 use agent_core::rng::derive_seed;
 use agent_core::train::scalar;
 use agent_core::{
-    agent_rng, flat_algorithm, Activation, Adam, AdamConfig, Algorithm, BatchSource, EncoderConfig,
-    FlatAgent, FlatAlgorithm, FlatPolicy, GaussianHead, HeadFn, Learner, Metrics, Mlp,
-    ParamBuilder, Schedule, StateBatch, StateInput, TransitionBatch,
+    agent_rng, flat_algorithm, Activation, Adam, Algorithm, BatchSource, EncoderConfig, FlatAgent,
+    FlatAlgorithm, GaussianHead, HeadFn, Learner, Metrics, Mlp, ParamBuilder, PolicyParts,
+    StateBatch, StateInput, TransitionBatch,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -138,11 +138,7 @@ pub fn marwil_weights(
     sq_norm: f64,
     cap: f64,
 ) -> agent_core::candle_core::Result<Tensor> {
-    let scale = beta / (sq_norm.sqrt() + 1e-8);
-    // Clamp the exponent, not the exp, so nothing overflows before the cap.
-    (adv.detach() * scale)?
-        .clamp(f64::NEG_INFINITY, cap.ln())?
-        .exp()
+    agent_core::dist::capped_exp_weights(adv, beta / (sq_norm.sqrt() + 1e-8), cap)
 }
 
 /// Discounted returns of one episode's rewards: Σ_{k<T−t} γᵏ r_{t+k}, and the bootstrap
@@ -218,15 +214,7 @@ impl MarwilLearner {
             1,
             Activation::Relu,
         )?;
-        let mut maps = vec![&policy_vm, &value_vm];
-        maps.extend(input.trainable());
-        let adam = Adam::over(
-            &maps,
-            AdamConfig {
-                lr: config.lr,
-                ..Default::default()
-            },
-        )?;
+        let adam = input.adam_with_encoder(&[&policy_vm, &value_vm], config.lr)?;
         let (mut returns, mut boot, mut episode_of, mut finals) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (e, range) in data.episodes().into_iter().enumerate() {
@@ -259,17 +247,6 @@ impl MarwilLearner {
             episode_of,
             finals,
         })
-    }
-
-    /// The evaluation policy.
-    pub fn policy(&self) -> Result<FlatPolicy> {
-        Ok(FlatPolicy::new(
-            NAME,
-            self.input.featuriser()?,
-            self.policy_vm.clone(),
-            head(self.nets.policy.clone()),
-            serde_json::to_value(&self.config)?,
-        ))
     }
 
     /// The current squared-advantage norm c².
@@ -344,9 +321,8 @@ impl Learner for MarwilLearner {
     }
 
     fn varmaps(&self) -> Vec<(&str, &VarMap)> {
-        let mut v = vec![("policy", &self.policy_vm), ("value", &self.value_vm)];
-        v.extend(self.input.trainable().map(|m| ("encoder", m)));
-        v
+        self.input
+            .with_encoder(vec![("policy", &self.policy_vm), ("value", &self.value_vm)])
     }
 
     fn reads_next_states(&self) -> bool {
@@ -362,20 +338,16 @@ impl FlatAgent for MarwilConfig {
         MarwilLearner::new(self, data, seed)
     }
 
-    fn policy(learner: &MarwilLearner) -> Result<FlatPolicy> {
-        learner.policy()
+    fn policy_parts(l: &MarwilLearner) -> PolicyParts<'_> {
+        PolicyParts {
+            input: &l.input,
+            weights: &l.policy_vm,
+            head: head(l.nets.policy.clone()),
+        }
     }
 
     fn head(&self, pb: &ParamBuilder, feature_dim: usize) -> Result<HeadFn> {
         Ok(head(build_policy(pb, feature_dim, self)?))
-    }
-
-    fn schedule(&self) -> Schedule {
-        Schedule {
-            steps: self.steps,
-            batch: self.batch,
-            log_every: self.log_every,
-        }
     }
 }
 

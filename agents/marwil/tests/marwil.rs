@@ -1,7 +1,7 @@
 //! Marwil: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
 //! save + load → same actions (end to end on rasters and on cached frozen features).
 
-use agent_core::testing::{features_task, learn_check, tiny_encoder};
+use agent_core::testing::tiny_encoder;
 use agent_core::{BatchSource, Learner};
 use agent_marwil::{Marwil, MarwilConfig, MarwilLearner};
 
@@ -20,30 +20,20 @@ fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
     Ok(Box::new(MarwilLearner::new(&config(), d, seed)?))
 }
 
+/// The four checks of every agent: it learns a* with `vf_loss` falling, same seed → same
+/// weights, save + load → same actions, unknown config keys refused.
 #[test]
-fn loss_falls_and_policy_learns_the_target() {
-    let task = features_task(16);
-    let data = task.dataset(1, 6, 50);
-    let r = learn_check(&make, &task, &data, 600, 64, 3).unwrap();
-    let (l0, l1) = (r.first["vf_loss"], r.last["vf_loss"]);
-    assert!(l1 < 0.6 * l0, "loss {l0} → {l1}");
-    assert!(r.error_after < 0.3 * r.error_before, "{r:?}");
-}
-
-#[test]
-fn same_seed_same_weights() {
-    agent_core::testing::check_same_seed_same_weights(&make).unwrap();
-}
-
-#[test]
-fn save_load_gives_identical_actions() {
-    agent_core::testing::check_save_load(&Marwil { config: config() }).unwrap();
-}
-
-#[test]
-fn config_rejects_unknown_keys() {
-    agent_core::testing::check_config_keys(agent_marwil::algorithm, "lr = 3e-4\nbatch = 32")
-        .unwrap();
+fn common_agent_checks() {
+    agent_core::testing::AgentChecks {
+        make: &make,
+        algorithm: &Marwil { config: config() },
+        factory: agent_marwil::algorithm,
+        good_toml: "lr = 3e-4\nbatch = 32",
+        loss: "vf_loss",
+        learn_steps: 600,
+    }
+    .run()
+    .unwrap();
 }
 
 /// RLlib `marwil_torch_learner.py`: c² ← c² + ρ(mean(Â²) − c²), then
