@@ -1,9 +1,11 @@
-//! BC: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
-//! save + load → same actions (end to end on rasters and on cached frozen features).
+//! BC: the checks every agent runs (`agent_core::testing::AgentChecks`: the loss falls and the
+//! policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end to
+//! end and on cached frozen features, unknown config keys refused), its action-weight validation,
+//! and on mostly poor data it imitates the behaviour's mean.
+//! Run: `cargo test --release -p agent-bc`.
 
 use agent_bc::{Bc, BcConfig, BcLearner};
-use agent_core::testing::{features_task, tiny_encoder};
-use agent_core::{BatchSource, Learner};
+use agent_core::testing::{features_task, flat_learner, tiny_encoder};
 
 fn config() -> BcConfig {
     BcConfig {
@@ -15,16 +17,12 @@ fn config() -> BcConfig {
     }
 }
 
-fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
-    Ok(Box::new(BcLearner::new(&config(), d, seed)?))
-}
-
 /// The four checks of every agent: it learns a* with `loss` falling, same seed → same
 /// weights, save + load → same actions, unknown config keys refused.
 #[test]
 fn common_agent_checks() {
     agent_core::testing::AgentChecks {
-        make: &make,
+        make: &flat_learner(config()),
         algorithm: &Bc { config: config() },
         factory: agent_bc::algorithm,
         good_toml: "lr = 3e-4\nbatch = 32",
@@ -55,5 +53,5 @@ fn action_weights_need_one_value_per_action_dimension() {
 /// run the same check and must beat this by a wide margin.
 #[test]
 fn on_mostly_poor_data_bc_imitates_the_mean_behaviour() {
-    agent_core::testing::check_imitates_poor_data(&make, "BC").unwrap();
+    agent_core::testing::check_imitates_poor_data(&flat_learner(config()), "BC").unwrap();
 }

@@ -224,6 +224,17 @@ pub fn action_error(actions: &candle_core::Tensor, targets: &[f32]) -> f64 {
 pub type MakeLearner<'a> =
     &'a dyn Fn(&dyn crate::BatchSource, u64) -> anyhow::Result<Box<dyn crate::Learner>>;
 
+/// The [`MakeLearner`] of a flat planner: `config`'s own learner ([`crate::FlatAgent::learner`]),
+/// boxed.
+pub fn flat_learner<C: crate::FlatAgent>(
+    config: C,
+) -> impl Fn(&dyn crate::BatchSource, u64) -> anyhow::Result<Box<dyn crate::Learner>>
+where
+    C::Learner: 'static,
+{
+    move |data, seed| Ok(Box::new(config.learner(data, seed)?))
+}
+
 /// What [`learn_check`] measured.
 #[derive(Clone, Debug)]
 pub struct LearnCheck {

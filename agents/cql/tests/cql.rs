@@ -1,9 +1,11 @@
-//! Cql: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
-//! save + load → same actions (end to end on rasters and on cached frozen features).
+//! CQL: the checks every agent runs (`agent_core::testing::AgentChecks`: the loss falls and the
+//! policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end to
+//! end and on cached frozen features, unknown config keys refused), its conservative term against
+//! known values, and on mostly poor data the rewards beat imitation.
+//! Run: `cargo test --release -p agent-cql`.
 
-use agent_core::testing::tiny_encoder;
-use agent_core::{BatchSource, Learner};
-use agent_cql::{Cql, CqlConfig, CqlLearner};
+use agent_core::testing::{flat_learner, tiny_encoder};
+use agent_cql::{Cql, CqlConfig};
 
 fn config() -> CqlConfig {
     CqlConfig {
@@ -18,17 +20,13 @@ fn config() -> CqlConfig {
     }
 }
 
-fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
-    Ok(Box::new(CqlLearner::new(&config(), d, seed)?))
-}
-
 /// The four checks of every agent: it learns a* with `cql_diff` falling, same seed → same
 /// weights, save + load → same actions, unknown config keys refused.
 #[test]
 fn common_agent_checks() {
     // CQL's own objective: the conservative gap (weighted by cql_alpha) falls.
     agent_core::testing::AgentChecks {
-        make: &make,
+        make: &flat_learner(config()),
         algorithm: &Cql { config: config() },
         factory: agent_cql::algorithm,
         good_toml: "policy_lr = 3e-4\nbatch = 32",
@@ -119,12 +117,9 @@ fn conservative_term_known_values() {
 /// into imitation of the behaviour's mode, as CQL's analysis predicts for large α.
 #[test]
 fn on_mostly_poor_data_the_rewards_beat_imitation() {
-    let make = |d: &dyn BatchSource, seed: u64| -> anyhow::Result<Box<dyn Learner>> {
-        let cfg = CqlConfig {
-            cql_alpha: 1.0,
-            ..config()
-        };
-        Ok(Box::new(CqlLearner::new(&cfg, d, seed)?))
-    };
+    let make = flat_learner(CqlConfig {
+        cql_alpha: 1.0,
+        ..config()
+    });
     agent_core::testing::check_rewards_beat_imitation(&make, "CQL").unwrap();
 }

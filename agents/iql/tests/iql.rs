@@ -1,9 +1,11 @@
-//! Iql: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
-//! save + load → same actions (end to end on rasters and on cached frozen features).
+//! IQL: the checks every agent runs (`agent_core::testing::AgentChecks`: the loss falls and the
+//! policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end to
+//! end and on cached frozen features, unknown config keys refused), and on mostly poor data the
+//! rewards beat imitation.
+//! Run: `cargo test --release -p agent-iql`.
 
-use agent_core::testing::tiny_encoder;
-use agent_core::{BatchSource, Learner};
-use agent_iql::{Iql, IqlConfig, IqlLearner};
+use agent_core::testing::{flat_learner, tiny_encoder};
+use agent_iql::{Iql, IqlConfig};
 
 fn config() -> IqlConfig {
     IqlConfig {
@@ -16,13 +18,13 @@ fn config() -> IqlConfig {
     }
 }
 
-fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
-    // The actor's cosine decay runs over `steps`: match the 600 updates of the learning test.
-    let cfg = IqlConfig {
+/// The learner of the learning checks: the actor's cosine decay runs over `steps`, so they
+/// match the 600 updates of the learning test.
+fn learning_config() -> IqlConfig {
+    IqlConfig {
         steps: 600,
         ..config()
-    };
-    Ok(Box::new(IqlLearner::new(&cfg, d, seed)?))
+    }
 }
 
 /// The four checks of every agent: it learns a* with `q_loss` falling, same seed → same
@@ -30,7 +32,7 @@ fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
 #[test]
 fn common_agent_checks() {
     agent_core::testing::AgentChecks {
-        make: &make,
+        make: &flat_learner(learning_config()),
         algorithm: &Iql { config: config() },
         factory: agent_iql::algorithm,
         good_toml: "lr = 3e-4\nbatch = 32",
@@ -47,5 +49,6 @@ fn common_agent_checks() {
 /// BC (checked with the weights or the critic term switched off).
 #[test]
 fn on_mostly_poor_data_the_rewards_beat_imitation() {
-    agent_core::testing::check_rewards_beat_imitation(&make, "IQL").unwrap();
+    agent_core::testing::check_rewards_beat_imitation(&flat_learner(learning_config()), "IQL")
+        .unwrap();
 }

@@ -1,9 +1,11 @@
-//! Marwil: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
-//! save + load → same actions (end to end on rasters and on cached frozen features).
+//! MARWIL: the checks every agent runs (`agent_core::testing::AgentChecks`: the loss falls and the
+//! policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end to
+//! end and on cached frozen features, unknown config keys refused), its weights, normaliser and
+//! returns against known values, and on mostly poor data the rewards beat imitation.
+//! Run: `cargo test --release -p agent-marwil`.
 
-use agent_core::testing::tiny_encoder;
-use agent_core::{BatchSource, Learner};
-use agent_marwil::{Marwil, MarwilConfig, MarwilLearner};
+use agent_core::testing::{flat_learner, tiny_encoder};
+use agent_marwil::{Marwil, MarwilConfig};
 
 fn config() -> MarwilConfig {
     MarwilConfig {
@@ -16,16 +18,12 @@ fn config() -> MarwilConfig {
     }
 }
 
-fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
-    Ok(Box::new(MarwilLearner::new(&config(), d, seed)?))
-}
-
 /// The four checks of every agent: it learns a* with `vf_loss` falling, same seed → same
 /// weights, save + load → same actions, unknown config keys refused.
 #[test]
 fn common_agent_checks() {
     agent_core::testing::AgentChecks {
-        make: &make,
+        make: &flat_learner(config()),
         algorithm: &Marwil { config: config() },
         factory: agent_marwil::algorithm,
         good_toml: "lr = 3e-4\nbatch = 32",
@@ -87,13 +85,10 @@ fn weights_and_normaliser_known_values() {
 /// advantages of about 3, and MARWIL stays BC (error 0.88 against the imitator's 0.68).
 #[test]
 fn on_mostly_poor_data_the_rewards_beat_imitation() {
-    let make = |d: &dyn BatchSource, seed: u64| -> anyhow::Result<Box<dyn Learner>> {
-        let cfg = MarwilConfig {
-            moving_average_rate: 0.01,
-            moving_average_start: 1.0,
-            ..config()
-        };
-        Ok(Box::new(MarwilLearner::new(&cfg, d, seed)?))
-    };
+    let make = flat_learner(MarwilConfig {
+        moving_average_rate: 0.01,
+        moving_average_start: 1.0,
+        ..config()
+    });
     agent_core::testing::check_rewards_beat_imitation(&make, "MARWIL").unwrap();
 }
