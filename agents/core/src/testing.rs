@@ -476,7 +476,12 @@ impl AgentChecks<'_> {
         let task = features_task(16);
         let data = task.dataset(1, 6, 50);
         let r = learn_check(self.make, &task, &data, self.learn_steps, 64, 3)?;
-        let (l0, l1) = (r.first[self.loss], r.last[self.loss]);
+        let metric = |m: &crate::Metrics| {
+            m.get(self.loss)
+                .copied()
+                .with_context(|| format!("no logged metric {}: {m:?}", self.loss))
+        };
+        let (l0, l1) = (metric(&r.first)?, metric(&r.last)?);
         anyhow::ensure!(l1 < 0.6 * l0, "{} {l0} → {l1}: {r:?}", self.loss);
         anyhow::ensure!(r.error_after < 0.3 * r.error_before, "a* not learnt: {r:?}");
         check_same_seed_same_weights(self.make).context("same seed, same weights")?;
