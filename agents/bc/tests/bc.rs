@@ -1,11 +1,11 @@
-//! BC: the checks every agent runs (`agent_core::testing::AgentChecks`: the loss falls and the
-//! policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end to
-//! end and on cached frozen features, unknown config keys refused), its action-weight validation,
-//! and on mostly poor data it imitates the behaviour's mean.
+//! BC: the checks every agent runs (`agent_core::testing::check_flat_agent`: the loss falls and
+//! the policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end
+//! to end and on cached frozen features, unknown config keys refused), its action-weight
+//! validation, and on mostly poor data it imitates the behaviour's mean.
 //! Run: `cargo test --release -p agent-bc`.
 
-use agent_bc::{Bc, BcConfig, BcLearner};
-use agent_core::testing::{features_task, flat_learner, tiny_encoder};
+use agent_bc::{BcConfig, BcLearner};
+use agent_core::testing::{check_flat_agent, features_task, flat_learner, tiny_encoder};
 
 fn config() -> BcConfig {
     BcConfig {
@@ -21,16 +21,7 @@ fn config() -> BcConfig {
 /// weights, save + load → same actions, unknown config keys refused.
 #[test]
 fn common_agent_checks() {
-    agent_core::testing::AgentChecks {
-        make: &flat_learner(config()),
-        algorithm: &Bc { config: config() },
-        factory: agent_bc::algorithm,
-        good_toml: "lr = 3e-4\nbatch = 32",
-        loss: "loss",
-        learn_steps: 600,
-    }
-    .run()
-    .unwrap();
+    check_flat_agent(config(), config(), "loss", 600).unwrap();
 }
 
 #[test]

@@ -489,3 +489,28 @@ impl AgentChecks<'_> {
         check_config_keys(self.factory, self.good_toml).context("config keys")
     }
 }
+
+/// [`AgentChecks`] of the flat planner `C`, the one call of every flat agent's tests: learning
+/// and reproducibility with `learn_config`'s learner, the checkpoint check with `config` (keep
+/// it small: it trains end to end on rasters), the config check on its registry entry
+/// ([`crate::flat_algorithm`]) with the schedule keys every flat config has; `loss` must fall
+/// over `learn_steps` updates.
+pub fn check_flat_agent<C: crate::FlatAgent + 'static>(
+    config: C,
+    learn_config: C,
+    loss: &str,
+    learn_steps: usize,
+) -> anyhow::Result<()>
+where
+    C::Learner: 'static,
+{
+    AgentChecks {
+        make: &flat_learner(learn_config),
+        algorithm: &crate::FlatAlgorithm { config },
+        factory: crate::flat_algorithm::<C>,
+        good_toml: "batch = 32\nsteps = 5\nlog_every = 5",
+        loss,
+        learn_steps,
+    }
+    .run()
+}

@@ -1,11 +1,11 @@
-//! CQL: the checks every agent runs (`agent_core::testing::AgentChecks`: the loss falls and the
-//! policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end to
-//! end and on cached frozen features, unknown config keys refused), its conservative term against
-//! known values, and on mostly poor data the rewards beat imitation.
+//! CQL: the checks every agent runs (`agent_core::testing::check_flat_agent`: the loss falls and
+//! the policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end
+//! to end and on cached frozen features, unknown config keys refused), its conservative term
+//! against known values, and on mostly poor data the rewards beat imitation.
 //! Run: `cargo test --release -p agent-cql`.
 
-use agent_core::testing::{flat_learner, tiny_encoder};
-use agent_cql::{Cql, CqlConfig};
+use agent_core::testing::{check_flat_agent, flat_learner, tiny_encoder};
+use agent_cql::CqlConfig;
 
 fn config() -> CqlConfig {
     CqlConfig {
@@ -25,16 +25,7 @@ fn config() -> CqlConfig {
 #[test]
 fn common_agent_checks() {
     // CQL's own objective: the conservative gap (weighted by cql_alpha) falls.
-    agent_core::testing::AgentChecks {
-        make: &flat_learner(config()),
-        algorithm: &Cql { config: config() },
-        factory: agent_cql::algorithm,
-        good_toml: "policy_lr = 3e-4\nbatch = 32",
-        loss: "cql_diff",
-        learn_steps: 400,
-    }
-    .run()
-    .unwrap();
+    check_flat_agent(config(), config(), "cql_diff", 400).unwrap();
 }
 
 /// CORL `_q_loss`: with importance sampling,

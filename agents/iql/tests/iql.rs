@@ -1,11 +1,11 @@
-//! IQL: the checks every agent runs (`agent_core::testing::AgentChecks`: the loss falls and the
-//! policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end to
-//! end and on cached frozen features, unknown config keys refused), and on mostly poor data the
+//! IQL: the checks every agent runs (`agent_core::testing::check_flat_agent`: the loss falls and
+//! the policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end
+//! to end and on cached frozen features, unknown config keys refused), and on mostly poor data the
 //! rewards beat imitation.
 //! Run: `cargo test --release -p agent-iql`.
 
-use agent_core::testing::{flat_learner, tiny_encoder};
-use agent_iql::{Iql, IqlConfig};
+use agent_core::testing::{check_flat_agent, flat_learner, tiny_encoder};
+use agent_iql::IqlConfig;
 
 fn config() -> IqlConfig {
     IqlConfig {
@@ -31,16 +31,7 @@ fn learning_config() -> IqlConfig {
 /// weights, save + load → same actions, unknown config keys refused.
 #[test]
 fn common_agent_checks() {
-    agent_core::testing::AgentChecks {
-        make: &flat_learner(learning_config()),
-        algorithm: &Iql { config: config() },
-        factory: agent_iql::algorithm,
-        good_toml: "lr = 3e-4\nbatch = 32",
-        loss: "q_loss",
-        learn_steps: 600,
-    }
-    .run()
-    .unwrap();
+    check_flat_agent(config(), learning_config(), "q_loss", 600).unwrap();
 }
 
 /// On mostly poor data (30 % good actions, 70 % their mirror image, rewards that tell them

@@ -1,11 +1,11 @@
-//! MARWIL: the checks every agent runs (`agent_core::testing::AgentChecks`: the loss falls and the
-//! policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end to
-//! end and on cached frozen features, unknown config keys refused), its weights, normaliser and
-//! returns against known values, and on mostly poor data the rewards beat imitation.
+//! MARWIL: the checks every agent runs (`agent_core::testing::check_flat_agent`: the loss falls
+//! and the policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions
+//! end to end and on cached frozen features, unknown config keys refused), its weights, normaliser
+//! and returns against known values, and on mostly poor data the rewards beat imitation.
 //! Run: `cargo test --release -p agent-marwil`.
 
-use agent_core::testing::{flat_learner, tiny_encoder};
-use agent_marwil::{Marwil, MarwilConfig};
+use agent_core::testing::{check_flat_agent, flat_learner, tiny_encoder};
+use agent_marwil::MarwilConfig;
 
 fn config() -> MarwilConfig {
     MarwilConfig {
@@ -22,16 +22,7 @@ fn config() -> MarwilConfig {
 /// weights, save + load → same actions, unknown config keys refused.
 #[test]
 fn common_agent_checks() {
-    agent_core::testing::AgentChecks {
-        make: &flat_learner(config()),
-        algorithm: &Marwil { config: config() },
-        factory: agent_marwil::algorithm,
-        good_toml: "lr = 3e-4\nbatch = 32",
-        loss: "vf_loss",
-        learn_steps: 600,
-    }
-    .run()
-    .unwrap();
+    check_flat_agent(config(), config(), "vf_loss", 600).unwrap();
 }
 
 /// RLlib `marwil_torch_learner.py`: c² ← c² + ρ(mean(Â²) − c²), then
