@@ -1,9 +1,11 @@
-//! BC: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
-//! save + load → same actions (end to end on rasters and on cached frozen features).
+//! BC: the checks every agent runs (`agent_core::testing::check_flat_agent`: the loss falls and
+//! the policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end
+//! to end and on cached frozen features, unknown config keys refused), its action-weight
+//! validation, and on mostly poor data it imitates the behaviour's mean.
+//! Run: `cargo test --release -p agent-bc`.
 
-use agent_bc::{Bc, BcConfig, BcLearner};
-use agent_core::testing::{features_task, learn_check, tiny_encoder};
-use agent_core::{BatchSource, Learner};
+use agent_bc::{BcConfig, BcLearner};
+use agent_core::testing::{check_flat_agent, features_task, flat_learner, tiny_encoder};
 
 fn config() -> BcConfig {
     BcConfig {
@@ -15,33 +17,11 @@ fn config() -> BcConfig {
     }
 }
 
-fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
-    Ok(Box::new(BcLearner::new(&config(), d, seed)?))
-}
-
+/// The four checks of every agent: it learns a* with `loss` falling, same seed → same
+/// weights, save + load → same actions, unknown config keys refused.
 #[test]
-fn loss_falls_and_policy_learns_the_target() {
-    let task = features_task(16);
-    let data = task.dataset(1, 6, 50);
-    let r = learn_check(&make, &task, &data, 600, 64, 3).unwrap();
-    let (l0, l1) = (r.first["loss"], r.last["loss"]);
-    assert!(l1 < 0.6 * l0, "loss {l0} → {l1}");
-    assert!(r.error_after < 0.3 * r.error_before, "{r:?}");
-}
-
-#[test]
-fn same_seed_same_weights() {
-    agent_core::testing::check_same_seed_same_weights(&make).unwrap();
-}
-
-#[test]
-fn save_load_gives_identical_actions() {
-    agent_core::testing::check_save_load(&Bc { config: config() }).unwrap();
-}
-
-#[test]
-fn config_rejects_unknown_keys() {
-    agent_core::testing::check_config_keys(agent_bc::algorithm, "lr = 3e-4\nbatch = 32").unwrap();
+fn common_agent_checks() {
+    check_flat_agent(config(), config(), "loss", 600).unwrap();
 }
 
 #[test]
@@ -64,5 +44,5 @@ fn action_weights_need_one_value_per_action_dimension() {
 /// run the same check and must beat this by a wide margin.
 #[test]
 fn on_mostly_poor_data_bc_imitates_the_mean_behaviour() {
-    agent_core::testing::check_imitates_poor_data(&make, "BC").unwrap();
+    agent_core::testing::check_imitates_poor_data(&flat_learner(config()), "BC").unwrap();
 }

@@ -224,6 +224,17 @@ pub fn action_error(actions: &candle_core::Tensor, targets: &[f32]) -> f64 {
 pub type MakeLearner<'a> =
     &'a dyn Fn(&dyn crate::BatchSource, u64) -> anyhow::Result<Box<dyn crate::Learner>>;
 
+/// The [`MakeLearner`] of a flat planner: `config`'s own learner ([`crate::FlatAgent::learner`]),
+/// boxed.
+pub fn flat_learner<C: crate::FlatAgent>(
+    config: C,
+) -> impl Fn(&dyn crate::BatchSource, u64) -> anyhow::Result<Box<dyn crate::Learner>>
+where
+    C::Learner: 'static,
+{
+    move |data, seed| Ok(Box::new(config.learner(data, seed)?))
+}
+
 /// What [`learn_check`] measured.
 #[derive(Clone, Debug)]
 pub struct LearnCheck {
@@ -436,4 +447,70 @@ pub fn check_config_keys(
         ),
     }
     Ok(())
+}
+
+/// The four checks every agent's tests run, as one call ([`AgentChecks::run`]): it learns
+/// (`loss` falls below 0.6 of its start over `learn_steps` updates on the feature task, and
+/// the policy's error to a* below 0.3 of its start), same seed → same weights
+/// ([`check_same_seed_same_weights`]), save + load → same actions ([`check_save_load`]) and
+/// unknown config keys refused ([`check_config_keys`]).
+pub struct AgentChecks<'a> {
+    /// The learner of the learning and reproducibility checks.
+    pub make: MakeLearner<'a>,
+    /// The agent as an algorithm, for the checkpoint check.
+    pub algorithm: &'a dyn crate::Algorithm,
+    /// Its registry entry, for the config check.
+    pub factory: fn(&toml::Table) -> anyhow::Result<Box<dyn crate::Algorithm>>,
+    /// A TOML table the registry entry accepts.
+    pub good_toml: &'a str,
+    /// The logged metric that must fall: the agent's own objective.
+    pub loss: &'a str,
+    /// Updates of the learning check (batch 64).
+    pub learn_steps: usize,
+}
+
+impl AgentChecks<'_> {
+    /// Runs the four checks in turn; the error names the one that failed.
+    pub fn run(&self) -> anyhow::Result<()> {
+        use anyhow::Context;
+        let task = features_task(16);
+        let data = task.dataset(1, 6, 50);
+        let r = learn_check(self.make, &task, &data, self.learn_steps, 64, 3)?;
+        let metric = |m: &crate::Metrics| {
+            m.get(self.loss)
+                .copied()
+                .with_context(|| format!("no logged metric {}: {m:?}", self.loss))
+        };
+        let (l0, l1) = (metric(&r.first)?, metric(&r.last)?);
+        anyhow::ensure!(l1 < 0.6 * l0, "{} {l0} → {l1}: {r:?}", self.loss);
+        anyhow::ensure!(r.error_after < 0.3 * r.error_before, "a* not learnt: {r:?}");
+        check_same_seed_same_weights(self.make).context("same seed, same weights")?;
+        check_save_load(self.algorithm).context("save + load")?;
+        check_config_keys(self.factory, self.good_toml).context("config keys")
+    }
+}
+
+/// [`AgentChecks`] of the flat planner `C`, the one call of every flat agent's tests: learning
+/// and reproducibility with `learn_config`'s learner, the checkpoint check with `config` (keep
+/// it small: it trains end to end on rasters), the config check on its registry entry
+/// ([`crate::flat_algorithm`]) with the schedule keys every flat config has; `loss` must fall
+/// over `learn_steps` updates.
+pub fn check_flat_agent<C: crate::FlatAgent + 'static>(
+    config: C,
+    learn_config: C,
+    loss: &str,
+    learn_steps: usize,
+) -> anyhow::Result<()>
+where
+    C::Learner: 'static,
+{
+    AgentChecks {
+        make: &flat_learner(learn_config),
+        algorithm: &crate::FlatAlgorithm { config },
+        factory: crate::flat_algorithm::<C>,
+        good_toml: "batch = 32\nsteps = 5\nlog_every = 5",
+        loss,
+        learn_steps,
+    }
+    .run()
 }

@@ -1,9 +1,11 @@
-//! Cql: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
-//! save + load → same actions (end to end on rasters and on cached frozen features).
+//! CQL: the checks every agent runs (`agent_core::testing::check_flat_agent`: the loss falls and
+//! the policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end
+//! to end and on cached frozen features, unknown config keys refused), its conservative term
+//! against known values, and on mostly poor data the rewards beat imitation.
+//! Run: `cargo test --release -p agent-cql`.
 
-use agent_core::testing::{features_task, learn_check, tiny_encoder};
-use agent_core::{BatchSource, Learner};
-use agent_cql::{Cql, CqlConfig, CqlLearner};
+use agent_core::testing::{check_flat_agent, flat_learner, tiny_encoder};
+use agent_cql::CqlConfig;
 
 fn config() -> CqlConfig {
     CqlConfig {
@@ -18,35 +20,12 @@ fn config() -> CqlConfig {
     }
 }
 
-fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
-    Ok(Box::new(CqlLearner::new(&config(), d, seed)?))
-}
-
+/// The four checks of every agent: it learns a* with `cql_diff` falling, same seed → same
+/// weights, save + load → same actions, unknown config keys refused.
 #[test]
-fn loss_falls_and_policy_learns_the_target() {
-    let task = features_task(16);
-    let data = task.dataset(1, 6, 50);
-    let r = learn_check(&make, &task, &data, 400, 64, 3).unwrap();
+fn common_agent_checks() {
     // CQL's own objective: the conservative gap (weighted by cql_alpha) falls.
-    let (l0, l1) = (r.first["cql_diff"], r.last["cql_diff"]);
-    assert!(l1 < 0.6 * l0, "cql_diff {l0} → {l1}: {r:?}");
-    assert!(r.error_after < 0.3 * r.error_before, "{r:?}");
-}
-
-#[test]
-fn same_seed_same_weights() {
-    agent_core::testing::check_same_seed_same_weights(&make).unwrap();
-}
-
-#[test]
-fn save_load_gives_identical_actions() {
-    agent_core::testing::check_save_load(&Cql { config: config() }).unwrap();
-}
-
-#[test]
-fn config_rejects_unknown_keys() {
-    agent_core::testing::check_config_keys(agent_cql::algorithm, "policy_lr = 3e-4\nbatch = 32")
-        .unwrap();
+    check_flat_agent(config(), config(), "cql_diff", 400).unwrap();
 }
 
 /// CORL `_q_loss`: with importance sampling,
@@ -129,12 +108,9 @@ fn conservative_term_known_values() {
 /// into imitation of the behaviour's mode, as CQL's analysis predicts for large α.
 #[test]
 fn on_mostly_poor_data_the_rewards_beat_imitation() {
-    let make = |d: &dyn BatchSource, seed: u64| -> anyhow::Result<Box<dyn Learner>> {
-        let cfg = CqlConfig {
-            cql_alpha: 1.0,
-            ..config()
-        };
-        Ok(Box::new(CqlLearner::new(&cfg, d, seed)?))
-    };
+    let make = flat_learner(CqlConfig {
+        cql_alpha: 1.0,
+        ..config()
+    });
     agent_core::testing::check_rewards_beat_imitation(&make, "CQL").unwrap();
 }

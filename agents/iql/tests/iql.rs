@@ -1,9 +1,11 @@
-//! Iql: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
-//! save + load → same actions (end to end on rasters and on cached frozen features).
+//! IQL: the checks every agent runs (`agent_core::testing::check_flat_agent`: the loss falls and
+//! the policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end
+//! to end and on cached frozen features, unknown config keys refused), and on mostly poor data the
+//! rewards beat imitation.
+//! Run: `cargo test --release -p agent-iql`.
 
-use agent_core::testing::{features_task, learn_check, tiny_encoder};
-use agent_core::{BatchSource, Learner};
-use agent_iql::{Iql, IqlConfig, IqlLearner};
+use agent_core::testing::{check_flat_agent, flat_learner, tiny_encoder};
+use agent_iql::IqlConfig;
 
 fn config() -> IqlConfig {
     IqlConfig {
@@ -16,38 +18,20 @@ fn config() -> IqlConfig {
     }
 }
 
-fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
-    // The actor's cosine decay runs over `steps`: match the 600 updates of the learning test.
-    let cfg = IqlConfig {
+/// The learner of the learning checks: the actor's cosine decay runs over `steps`, so they
+/// match the 600 updates of the learning test.
+fn learning_config() -> IqlConfig {
+    IqlConfig {
         steps: 600,
         ..config()
-    };
-    Ok(Box::new(IqlLearner::new(&cfg, d, seed)?))
+    }
 }
 
+/// The four checks of every agent: it learns a* with `q_loss` falling, same seed → same
+/// weights, save + load → same actions, unknown config keys refused.
 #[test]
-fn loss_falls_and_policy_learns_the_target() {
-    let task = features_task(16);
-    let data = task.dataset(1, 6, 50);
-    let r = learn_check(&make, &task, &data, 600, 64, 3).unwrap();
-    let (l0, l1) = (r.first["q_loss"], r.last["q_loss"]);
-    assert!(l1 < 0.6 * l0, "loss {l0} → {l1}");
-    assert!(r.error_after < 0.3 * r.error_before, "{r:?}");
-}
-
-#[test]
-fn same_seed_same_weights() {
-    agent_core::testing::check_same_seed_same_weights(&make).unwrap();
-}
-
-#[test]
-fn save_load_gives_identical_actions() {
-    agent_core::testing::check_save_load(&Iql { config: config() }).unwrap();
-}
-
-#[test]
-fn config_rejects_unknown_keys() {
-    agent_core::testing::check_config_keys(agent_iql::algorithm, "lr = 3e-4\nbatch = 32").unwrap();
+fn common_agent_checks() {
+    check_flat_agent(config(), learning_config(), "q_loss", 600).unwrap();
 }
 
 /// On mostly poor data (30 % good actions, 70 % their mirror image, rewards that tell them
@@ -56,5 +40,6 @@ fn config_rejects_unknown_keys() {
 /// BC (checked with the weights or the critic term switched off).
 #[test]
 fn on_mostly_poor_data_the_rewards_beat_imitation() {
-    agent_core::testing::check_rewards_beat_imitation(&make, "IQL").unwrap();
+    agent_core::testing::check_rewards_beat_imitation(&flat_learner(learning_config()), "IQL")
+        .unwrap();
 }

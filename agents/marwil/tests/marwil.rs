@@ -1,9 +1,11 @@
-//! Marwil: the loss falls and the policy finds a* on a tiny dataset, same seed → same weights,
-//! save + load → same actions (end to end on rasters and on cached frozen features).
+//! MARWIL: the checks every agent runs (`agent_core::testing::check_flat_agent`: the loss falls
+//! and the policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions
+//! end to end and on cached frozen features, unknown config keys refused), its weights, normaliser
+//! and returns against known values, and on mostly poor data the rewards beat imitation.
+//! Run: `cargo test --release -p agent-marwil`.
 
-use agent_core::testing::{features_task, learn_check, tiny_encoder};
-use agent_core::{BatchSource, Learner};
-use agent_marwil::{Marwil, MarwilConfig, MarwilLearner};
+use agent_core::testing::{check_flat_agent, flat_learner, tiny_encoder};
+use agent_marwil::MarwilConfig;
 
 fn config() -> MarwilConfig {
     MarwilConfig {
@@ -16,34 +18,11 @@ fn config() -> MarwilConfig {
     }
 }
 
-fn make(d: &dyn BatchSource, seed: u64) -> anyhow::Result<Box<dyn Learner>> {
-    Ok(Box::new(MarwilLearner::new(&config(), d, seed)?))
-}
-
+/// The four checks of every agent: it learns a* with `vf_loss` falling, same seed → same
+/// weights, save + load → same actions, unknown config keys refused.
 #[test]
-fn loss_falls_and_policy_learns_the_target() {
-    let task = features_task(16);
-    let data = task.dataset(1, 6, 50);
-    let r = learn_check(&make, &task, &data, 600, 64, 3).unwrap();
-    let (l0, l1) = (r.first["vf_loss"], r.last["vf_loss"]);
-    assert!(l1 < 0.6 * l0, "loss {l0} → {l1}");
-    assert!(r.error_after < 0.3 * r.error_before, "{r:?}");
-}
-
-#[test]
-fn same_seed_same_weights() {
-    agent_core::testing::check_same_seed_same_weights(&make).unwrap();
-}
-
-#[test]
-fn save_load_gives_identical_actions() {
-    agent_core::testing::check_save_load(&Marwil { config: config() }).unwrap();
-}
-
-#[test]
-fn config_rejects_unknown_keys() {
-    agent_core::testing::check_config_keys(agent_marwil::algorithm, "lr = 3e-4\nbatch = 32")
-        .unwrap();
+fn common_agent_checks() {
+    check_flat_agent(config(), config(), "vf_loss", 600).unwrap();
 }
 
 /// RLlib `marwil_torch_learner.py`: c² ← c² + ρ(mean(Â²) − c²), then
@@ -97,13 +76,10 @@ fn weights_and_normaliser_known_values() {
 /// advantages of about 3, and MARWIL stays BC (error 0.88 against the imitator's 0.68).
 #[test]
 fn on_mostly_poor_data_the_rewards_beat_imitation() {
-    let make = |d: &dyn BatchSource, seed: u64| -> anyhow::Result<Box<dyn Learner>> {
-        let cfg = MarwilConfig {
-            moving_average_rate: 0.01,
-            moving_average_start: 1.0,
-            ..config()
-        };
-        Ok(Box::new(MarwilLearner::new(&cfg, d, seed)?))
-    };
+    let make = flat_learner(MarwilConfig {
+        moving_average_rate: 0.01,
+        moving_average_start: 1.0,
+        ..config()
+    });
     agent_core::testing::check_rewards_beat_imitation(&make, "MARWIL").unwrap();
 }
