@@ -18,16 +18,18 @@ use sim::rng::Digest;
 use sim::weather::Weather;
 use sim::{Env, Scenario};
 
-/// Pinned chained digests (ego, vehicles, walkers) of episodes 0, 1, 2.
+/// Pinned chained digests (ego, vehicles, walkers) of episodes 0, 1, 2. The vehicles digests
+/// of episodes 0 and 1 moved when background traffic began to see the ego along its lanes
+/// (`sim::traffic`), not only in a straight corridor ahead.
 const GOLDEN: [[u64; 3]; 3] = [
     [
         10919583156613693456,
-        7036512984072201362,
+        7501792529841206864,
         7376672668653141589,
     ],
     [
         8823423997558740478,
-        6545975216045754366,
+        7702645277155299155,
         18332707272231980970,
     ],
     [
