@@ -1215,8 +1215,11 @@ pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job], stats:
 /// Trains `runs` (agent, training seed, checkpoint folder) on `src`, several at once: the
 /// planners' networks are small and their updates bound by per-operation overhead, so on a
 /// CPU one run per core does more work per second than one run spread over all cores (BC:
-/// 756 updates/s on one thread against 595 on two). rayon hands the runs to its threads; the
-/// bits of each run do not depend on that (the training is thread-count independent, see
+/// 756 updates/s on one thread against 595 on two). Each of `rayon::current_num_threads()`
+/// workers owns a one-thread rayon pool and takes the next run from the list, so a run's
+/// matmuls never split across cores: nested in one shared pool the runs wait on each other's
+/// work (measured: BC beside CQL made 120 updates/s, a quarter of its rate alone). The bits of
+/// each run do not depend on that (the training is thread-count independent, see
 /// `agent_core::numerics`), which `tests/suite/seeds.rs` checks against a run alone.
 /// Returns each run's wall time [s], in order; every checkpoint is written atomically as soon
 /// as its run ends, so a killed batch keeps the runs that finished.
@@ -1226,33 +1229,80 @@ pub fn train_together(
     runs: &[(&str, usize, &Path)],
     bars: &Bars,
 ) -> Result<Vec<f64>> {
-    use rayon::prelude::*;
-    runs.par_iter()
-        .map(|&(agent, s, dir)| -> Result<f64> {
-            let (_, factory) = AGENTS
-                .iter()
-                .find(|(n, _)| *n == agent)
-                .with_context(|| format!("agent '{agent}' is not registered"))?;
-            let algo = factory(&preset.agent_table(agent))
-                .with_context(|| format!("configuring agent '{agent}'"))?;
-            let bar = bars.stage(format!("train {agent} seed {s}"), 1, "updates");
-            let t0 = Instant::now();
-            let mut progress = |p: &agent_core::Progress| {
-                bar.set_length(p.total as u64);
-                bar.set_position(p.step as u64);
-                bar.set_message(format!("train {agent} seed {s} ({})", p.phase));
-            };
-            let out = algo
-                .train(src, s as u64, &mut progress)
-                .with_context(|| format!("training agent '{agent}' (seed {s})"))?;
-            save_trained(dir, &out)?;
-            bar.finish_and_clear();
-            let secs = t0.elapsed().as_secs_f64();
-            bars.log(format!("train {agent} seed {s}: {secs:.1} s"));
-            bars.overall().inc(1);
-            Ok(secs)
-        })
-        .collect()
+    let workers = rayon::current_num_threads().clamp(1, runs.len().max(1));
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<std::sync::Mutex<Option<Result<f64>>>> =
+        runs.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    std::thread::scope(|scope| -> Result<()> {
+        let mut handles = Vec::new();
+        for _ in 0..workers {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+            let (next, results) = (&next, &results);
+            handles.push(scope.spawn(move || loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                let Some(&(agent, s, dir)) = runs.get(i) else {
+                    break;
+                };
+                let r = pool.install(|| train_one(preset, src, agent, s, dir, bars));
+                let failed = r.is_err();
+                *results[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
+                if failed {
+                    // Let the other workers finish their run; take no new one.
+                    next.store(runs.len(), std::sync::atomic::Ordering::SeqCst);
+                    break;
+                }
+            }));
+        }
+        for h in handles {
+            h.join()
+                .map_err(|_| anyhow::anyhow!("a training worker panicked"))?;
+        }
+        Ok(())
+    })?;
+    let mut times = Vec::with_capacity(runs.len());
+    for (r, &(agent, s, _)) in results.into_iter().zip(runs) {
+        match r.into_inner().unwrap_or_else(|e| e.into_inner()) {
+            Some(Ok(t)) => times.push(t),
+            Some(Err(e)) => return Err(e),
+            None => anyhow::bail!(
+                "training agent '{agent}' (seed {s}) did not run: an earlier run failed"
+            ),
+        }
+    }
+    Ok(times)
+}
+
+/// One training run of [`train_together`]: trains, saves into `dir`, returns its wall time.
+fn train_one(
+    preset: &Preset,
+    src: &dyn agent_core::BatchSource,
+    agent: &str,
+    s: usize,
+    dir: &Path,
+    bars: &Bars,
+) -> Result<f64> {
+    let (_, factory) = AGENTS
+        .iter()
+        .find(|(n, _)| *n == agent)
+        .with_context(|| format!("agent '{agent}' is not registered"))?;
+    let algo = factory(&preset.agent_table(agent))
+        .with_context(|| format!("configuring agent '{agent}'"))?;
+    let bar = bars.stage(format!("train {agent} seed {s}"), 1, "updates");
+    let t0 = Instant::now();
+    let mut progress = |p: &agent_core::Progress| {
+        bar.set_length(p.total as u64);
+        bar.set_position(p.step as u64);
+        bar.set_message(format!("train {agent} seed {s} ({})", p.phase));
+    };
+    let out = algo
+        .train(src, s as u64, &mut progress)
+        .with_context(|| format!("training agent '{agent}' (seed {s})"))?;
+    save_trained(dir, &out)?;
+    bar.finish_and_clear();
+    let secs = t0.elapsed().as_secs_f64();
+    bars.log(format!("train {agent} seed {s}: {secs:.1} s"));
+    bars.overall().inc(1);
+    Ok(secs)
 }
 
 /// Writes a trained policy, its final metrics and its history into `dir` (atomically).

@@ -292,6 +292,10 @@ enum PerfCommand {
 }
 
 fn main() {
+    // candle's elementwise ops on the calling thread, not its global spinning barrier pool:
+    // that pool halved the encoder's step on 2 cores, and runs trained together (one per core)
+    // contended for it (BC beside CQL made a quarter of its rate alone). Matmuls keep rayon.
+    agent_core::rng::configure_cpu_threads();
     if let Err(e) = run(Cli::parse()) {
         eprintln!("error: {e:#}");
         std::process::exit(1);
