@@ -276,6 +276,10 @@ enum PerfCommand {
     /// training data (collected, pre-trained or loaded from the cache first), with a check
     /// that both give the same bits.
     Seeds(perf_train::PerfSeedsArgs),
+    /// Seed-updates per second of the planners' actor MLP three ways: one network per seed
+    /// one after another, one per seed on the cores at once, and one network with a seed axis
+    /// (every layer one batched matmul over the seeds).
+    SeedAxis(perf_train::PerfSeedAxisArgs),
     /// Dataset rendering: BEV frames/s of the preset's training data (collected or loaded
     /// from the cache first), as training batches render them.
     Data {
@@ -552,6 +556,27 @@ fn run(cli: Cli) -> Result<()> {
         Some(Command::Perf {
             what: PerfCommand::Train(args),
         }) => perf_train::run(&args),
+        Some(Command::Perf {
+            what: PerfCommand::SeedAxis(args),
+        }) => {
+            let r = perf_train::seed_axis(&args)?;
+            if args.json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{} seeds, batch {}, {} threads, seed-updates/s of the 256-256-256-2 actor: \
+                     one network per seed one after another {:.0}, together (one per core) {:.0}, \
+                     one network with a seed axis {:.0}",
+                    r.seeds,
+                    r.batch,
+                    r.threads,
+                    r.separate_one_after_another,
+                    r.separate_together,
+                    r.seed_axis
+                );
+            }
+            Ok(())
+        }
         Some(Command::Perf {
             what: PerfCommand::Seeds(args),
         }) => {

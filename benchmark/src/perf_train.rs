@@ -277,3 +277,139 @@ pub fn seeds(
         identical,
     })
 }
+
+/// `perf seed-axis`: the two ways of training seeds together, on the planners' actor shape.
+#[derive(clap::Args, Debug)]
+pub struct PerfSeedAxisArgs {
+    /// Seeds trained together.
+    #[arg(long, default_value_t = 3)]
+    pub seeds: usize,
+    /// Batch size.
+    #[arg(long, default_value_t = 64)]
+    pub batch: usize,
+    /// Timed updates per variant (after 10 warm-up updates).
+    #[arg(long, default_value_t = 300)]
+    pub steps: usize,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Seed-updates per second (one seed's network updated once = one) of a 256 → 256 → 256 → 2
+/// tanh MLP with MSE and Adam, the planners' actor shape, three ways.
+#[derive(Clone, Debug, Serialize)]
+pub struct SeedAxisReport {
+    /// Seeds.
+    pub seeds: usize,
+    /// Batch size.
+    pub batch: usize,
+    /// rayon threads.
+    pub threads: usize,
+    /// One network per seed, updated one after another (every thread for each).
+    pub separate_one_after_another: f64,
+    /// One network per seed, the seeds on rayon's threads at once (one per core).
+    pub separate_together: f64,
+    /// One network with a seed axis: every layer one batched matmul over all seeds (as
+    /// `vmap` over seeds), one optimiser step for all.
+    pub seed_axis: f64,
+}
+
+/// The per-seed MLP of `perf seed-axis` and its optimiser.
+struct SeedNet {
+    mlp: Mlp,
+    adam: Adam,
+    x: agent_core::candle_core::Tensor,
+    y: agent_core::candle_core::Tensor,
+}
+
+impl SeedNet {
+    fn new(batch: usize, seed: u64) -> Result<Self> {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let pb = ParamBuilder::new(&vm, agent_rng(seed), &dev);
+        let mlp = Mlp::new(&pb, 256, &[256, 256], 2, Activation::Relu)?;
+        let adam = Adam::new(&vm, AdamConfig::default())?;
+        let mut r = agent_rng(seed ^ 2);
+        let x = rng::normal_tensor(&mut r, (batch, 256), &dev)?;
+        let y = rng::uniform_tensor(&mut r, (batch, 2), -1.0, 1.0, &dev)?;
+        Ok(Self { mlp, adam, x, y })
+    }
+    fn update(&mut self) -> Result<()> {
+        let loss = agent_core::dist::mse(&self.mlp.forward(&self.x)?.tanh()?, &self.y)?;
+        self.adam.backward_step(&loss, None)?;
+        Ok(())
+    }
+}
+
+/// Runs `perf seed-axis`.
+pub fn seed_axis(args: &PerfSeedAxisArgs) -> Result<SeedAxisReport> {
+    use agent_core::candle_core::{Tensor, Var};
+    use agent_core::candle_nn::Optimizer;
+    use rayon::prelude::*;
+    anyhow::ensure!(args.seeds >= 1, "--seeds must be at least 1");
+    let (s, b, steps) = (args.seeds, args.batch, args.steps);
+    let rate = |run: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
+        for _ in 0..10 {
+            run()?;
+        }
+        let t0 = Instant::now();
+        for _ in 0..steps {
+            run()?;
+        }
+        Ok((steps * s) as f64 / t0.elapsed().as_secs_f64())
+    };
+    let mut nets = (0..s)
+        .map(|k| SeedNet::new(b, k as u64 + 1))
+        .collect::<Result<Vec<_>>>()?;
+    let separate_one_after_another = rate(&mut || nets.iter_mut().try_for_each(SeedNet::update))?;
+    let separate_together = rate(&mut || nets.par_iter_mut().try_for_each(SeedNet::update))?;
+
+    // The seed axis: weights (S, in, out), inputs (S, B, in).
+    let dev = Device::Cpu;
+    let mut r = agent_rng(0x5eed);
+    let widths = [256usize, 256, 256, 2];
+    let mut vars = Vec::new();
+    for w in widths.windows(2) {
+        let scale = (1.0 / w[0] as f64).sqrt();
+        let weight = (rng::normal_tensor(&mut r, (s, w[0], w[1]), &dev)? * scale)?;
+        vars.push(Var::from_tensor(&weight)?);
+        vars.push(Var::from_tensor(&Tensor::zeros(
+            (s, 1, w[1]),
+            agent_core::candle_core::DType::F32,
+            &dev,
+        )?)?);
+    }
+    let x = rng::normal_tensor(&mut r, (s, b, 256), &dev)?;
+    let y = rng::uniform_tensor(&mut r, (s, b, 2), -1.0, 1.0, &dev)?;
+    let mut opt = agent_core::candle_nn::AdamW::new(
+        vars.clone(),
+        agent_core::candle_nn::ParamsAdamW {
+            lr: 1e-4,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+    let seed_axis = rate(&mut || {
+        let mut h = x.clone();
+        for (i, pair) in vars.chunks(2).enumerate() {
+            h = h
+                .matmul(pair[0].as_tensor())?
+                .broadcast_add(pair[1].as_tensor())?;
+            if i + 1 < vars.len() / 2 {
+                h = h.relu()?;
+            }
+        }
+        // Each seed's mean squared error, summed over seeds: the seeds' gradients stay apart.
+        let loss = ((h.tanh()? - &y)?.sqr()?.mean_all()? * s as f64)?;
+        opt.backward_step(&loss)?;
+        Ok(())
+    })?;
+    Ok(SeedAxisReport {
+        seeds: s,
+        batch: b,
+        threads: rayon::current_num_threads(),
+        separate_one_after_another,
+        separate_together,
+        seed_axis,
+    })
+}
