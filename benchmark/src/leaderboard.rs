@@ -492,6 +492,24 @@ fn state_input_json(preset: &Preset) -> Result<serde_json::Value> {
     })
 }
 
+/// The chunk keys of the training towns' data (part of every training key).
+fn training_keys(data: &[TownData]) -> Vec<(&str, &Vec<String>)> {
+    data.iter()
+        .filter(|d| d.role == Role::Train)
+        .map(|d| (d.town.as_str(), &d.chunk_keys))
+        .collect()
+}
+
+/// The BEV source over the training towns' episodes, at the preset's size.
+fn training_bev(preset: &Preset, data: &[TownData]) -> DatasetSource {
+    let parts = data
+        .iter()
+        .filter(|d| d.role == Role::Train)
+        .map(|d| (d.graph.clone(), d.dataset.clone()))
+        .collect();
+    DatasetSource::new(parts, BevConfig::new(preset.bev_size))
+}
+
 /// The cache key and folder of training run `s` of `agent`: its config, seed, BEV size, state
 /// input and the training data's chunk keys.
 fn train_run_key(
@@ -543,11 +561,7 @@ pub fn trained_planner(
         preset.training.seeds
     );
     let data = collect_data(preset, cache, None, progress)?;
-    let train_keys: Vec<(&str, &Vec<String>)> = data
-        .iter()
-        .filter(|d| d.role == Role::Train)
-        .map(|d| (d.town.as_str(), &d.chunk_keys))
-        .collect();
+    let train_keys = training_keys(&data);
     let (_, dir) = train_run_key(
         preset,
         cache,
@@ -564,12 +578,7 @@ pub fn trained_planner(
             "{agent} seed {seed} is not in the cache ({}): training it first",
             dir.display()
         ));
-        let parts = data
-            .iter()
-            .filter(|d| d.role == Role::Train)
-            .map(|d| (d.graph.clone(), d.dataset.clone()))
-            .collect();
-        let bev = DatasetSource::new(parts, BevConfig::new(preset.bev_size));
+        let bev = training_bev(preset, &data);
         let src = training_source(preset, bev, &train_keys, cache, &bars)?;
         train_together(preset, src.as_ref(), &[(agent, seed, dir.as_path())], &bars)?;
     }
@@ -763,17 +772,8 @@ pub fn preset_training_source(
     progress: ProgressMode,
 ) -> Result<Box<dyn agent_core::BatchSource>> {
     let data = collect_data(preset, cache, None, progress)?;
-    let train_keys: Vec<(&str, &Vec<String>)> = data
-        .iter()
-        .filter(|d| d.role == Role::Train)
-        .map(|d| (d.town.as_str(), &d.chunk_keys))
-        .collect();
-    let parts = data
-        .iter()
-        .filter(|d| d.role == Role::Train)
-        .map(|d| (d.graph.clone(), d.dataset.clone()))
-        .collect();
-    let bev = DatasetSource::new(parts, BevConfig::new(preset.bev_size));
+    let train_keys = training_keys(&data);
+    let bev = training_bev(preset, &data);
     let bars = Bars::new(progress, 1);
     training_source(preset, bev, &train_keys, cache, &bars)
 }
@@ -841,11 +841,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         &opts.out.join("data.json"),
         serde_json::to_string_pretty(&summary)?.as_bytes(),
     )?;
-    let train_keys: Vec<(&str, &Vec<String>)> = data
-        .iter()
-        .filter(|d| d.role == Role::Train)
-        .map(|d| (d.town.as_str(), &d.chunk_keys))
-        .collect();
+    let train_keys = training_keys(&data);
 
     // 2. Training.
     let train_dir = opts.cache.root().join("train");
@@ -867,12 +863,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
     }
     if !todo.is_empty() {
         if source.is_none() {
-            let parts = data
-                .iter()
-                .filter(|d| d.role == Role::Train)
-                .map(|d| (d.graph.clone(), d.dataset.clone()))
-                .collect();
-            let bev = DatasetSource::new(parts, BevConfig::new(preset.bev_size));
+            let bev = training_bev(preset, &data);
             source = Some(training_source(
                 preset,
                 bev,
