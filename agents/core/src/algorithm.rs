@@ -64,7 +64,108 @@ pub trait Algorithm {
     ) -> Result<Trained>;
     /// Loads a policy saved by [`LearnedPolicy::save`].
     fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>>;
+
+    /// The data this algorithm reads besides the training towns' data (default: none): the
+    /// traffic-free skill data, or the test town's transfer data in place of the training
+    /// towns'. The runner serves them through [`TrainingData`] to [`Algorithm::train_on`].
+    fn needs(&self) -> DataNeeds {
+        DataNeeds::default()
+    }
+
+    /// Trains on every data role it [`Algorithm::needs`], sharing cached stages through
+    /// `data.stages`. Default: [`Algorithm::train`] on `data.main`.
+    fn train_on(
+        &self,
+        data: &TrainingData<'_>,
+        seed: u64,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<Trained> {
+        self.train(data.main, seed, progress)
+    }
 }
+
+/// Which data roles an algorithm reads ([`Algorithm::needs`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct DataNeeds {
+    /// The traffic-free collection of the training towns (skill extraction, HsO-VP §V-A).
+    pub skills: bool,
+    /// Whether the downstream learner trains on the test town's `transfer` data instead of
+    /// the training towns' (a transfer row: evaluated in Table II only, paper §V-D).
+    pub transfer: bool,
+}
+
+/// What [`Algorithm::train_on`] reads.
+pub struct TrainingData<'a> {
+    /// The data the row's downstream learner trains on: the training towns', or the test
+    /// town's transfer data for a transfer row.
+    pub main: &'a dyn BatchSource,
+    /// The training towns' data (the same as `main` unless this is a transfer row).
+    pub train: &'a dyn BatchSource,
+    /// The traffic-free data for skill extraction, when the algorithm needs it and the preset
+    /// has it.
+    pub skills: Option<&'a dyn BatchSource>,
+    /// Where shared stages (a skill model several rows reuse) are cached.
+    pub stages: &'a dyn StageStore,
+}
+
+/// A cache of shared training stages (a skill model trained once and read by every row that
+/// shares it), keyed by the stage's name and config; the store adds what identifies the data.
+pub trait StageStore: Sync {
+    /// The folder of stage `name` with `key`, made by `make` (which writes into the folder it
+    /// is given) if it is not there yet. Callers asking for the same stage at the same time
+    /// wait for the first; a stage is written atomically, so a killed run leaves none half
+    /// made.
+    fn get_or_make(
+        &self,
+        name: &str,
+        key: &serde_json::Value,
+        make: &mut dyn FnMut(&Path) -> Result<()>,
+    ) -> Result<std::path::PathBuf>;
+}
+
+/// A [`StageStore`] in a folder of its own (tests, one-off training): stages are shared by
+/// the calls on one store, written atomically, and kept until the folder is removed.
+pub struct FolderStages {
+    root: std::path::PathBuf,
+    lock: std::sync::Mutex<()>,
+}
+
+impl FolderStages {
+    /// Stages under `root` (created when needed).
+    pub fn new(root: impl Into<std::path::PathBuf>) -> Self {
+        Self {
+            root: root.into(),
+            lock: std::sync::Mutex::new(()),
+        }
+    }
+}
+
+impl StageStore for FolderStages {
+    fn get_or_make(
+        &self,
+        name: &str,
+        key: &serde_json::Value,
+        make: &mut dyn FnMut(&Path) -> Result<()>,
+    ) -> Result<std::path::PathBuf> {
+        let _held = self.lock.lock().unwrap_or_else(|e| e.into_inner());
+        let digest = crate::checkpoint::json_digest(key);
+        let dir = self.root.join(format!("{name}-{digest:016x}"));
+        if dir.join(STAGE_DONE).exists() {
+            return Ok(dir);
+        }
+        let tmp = self.root.join(format!(".{name}-{digest:016x}.partial"));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp)?;
+        make(&tmp)?;
+        std::fs::write(tmp.join(STAGE_DONE), b"")?;
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::rename(&tmp, &dir)?;
+        Ok(dir)
+    }
+}
+
+/// The marker file a finished stage folder holds.
+pub const STAGE_DONE: &str = "stage.done";
 
 /// A trained network that drives from observations.
 pub trait LearnedPolicy: Send {
@@ -83,9 +184,32 @@ pub trait LearnedPolicy: Send {
     fn save(&self, dir: &Path) -> Result<()>;
     /// Whether the policy keeps no state between calls, so one instance may act for many
     /// episodes at once (lockstep evaluation). Default: false (a policy holding a skill or a
-    /// recurrent state is evaluated one episode per instance).
+    /// recurrent state is evaluated one episode per instance, unless it implements
+    /// [`LearnedPolicy::act_episodes`]).
     fn stateless(&self) -> bool {
         false
+    }
+
+    /// Whether one instance can act for many episodes at once, keeping each one's state
+    /// apart ([`LearnedPolicy::begin_episodes`], [`LearnedPolicy::act_episodes`]): lockstep
+    /// evaluation. Default: [`LearnedPolicy::stateless`].
+    fn lockstep(&self) -> bool {
+        self.stateless()
+    }
+
+    /// Starts one episode per seed, in slots `0..seeds.len()`, for
+    /// [`LearnedPolicy::act_episodes`]. Default: [`LearnedPolicy::reset`] with the first seed
+    /// (a stateless policy has nothing per episode).
+    fn begin_episodes(&mut self, seeds: &[u64]) {
+        self.reset(seeds.first().copied().unwrap_or(0));
+    }
+
+    /// Actions for the running episodes `slots` (each a slot of the last
+    /// [`LearnedPolicy::begin_episodes`]), `obs[i]` the observation of slot `slots[i]`, in
+    /// one batched call. Default: [`LearnedPolicy::act_batch`] (the state-free case).
+    fn act_episodes(&mut self, obs: &[Observation], slots: &[usize]) -> Result<Vec<Action>> {
+        let _ = slots;
+        self.act_batch(obs)
     }
 }
 

@@ -113,3 +113,13 @@ pub fn load_parts(dir: &Path, parts: &mut [(&str, &mut VarMap)]) -> Result<()> {
     }
     Ok(())
 }
+
+/// FNV-1a over the compact JSON text of `value`: a stable name for a config (stage folders).
+pub fn json_digest(value: &serde_json::Value) -> u64 {
+    let text = value.to_string();
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in text.bytes() {
+        h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}

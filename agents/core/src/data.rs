@@ -13,7 +13,11 @@
 //!   across a boundary; episodes shorter than c give none). Window j covers steps
 //!   t … t+c−1 of one episode; its next state is s_{t+c}, and its `terminal` / `timeout` are
 //!   those of step t+c−1. Since a terminal can only be an episode's last step, no window
-//!   holds a terminal before its end.
+//!   holds a terminal before its end: the window that ends at a terminal carries done = 1
+//!   and the windows that would run past an episode's end are dropped (their return would
+//!   be truncated and their next state missing), so every window return Σγᵗrₜ has c terms.
+//!   [`window_starts`] maps windows to their first transition; [`BatchSource::window_actions`]
+//!   is the actions-only view.
 //! - **States** are either BEV rasters (u8, C·S·S each, channel-major, Roach's layout) or
 //!   cached encoder features (f32, F each), plus the raw measurement vector (f32, M each);
 //!   [`DataSpec`] says which. Normalise measurements with a [`crate::Normaliser`] fitted by
@@ -128,13 +132,18 @@ pub struct TransitionBatch {
 }
 
 impl TransitionBatch {
-    /// Label actions as (n, 2).
-    pub fn actions_tensor(&self, device: &Device) -> Result<Tensor> {
-        Tensor::from_vec(self.actions.clone(), (self.len, ACTION_DIM), device)
+    /// The width of an action: 2 for `[steer, accel]`, d_z for a source of latent skills
+    /// ([`BatchSource::action_dim`]).
+    pub fn action_dim(&self) -> usize {
+        self.actions.len().checked_div(self.len).unwrap_or(ACTION_DIM)
     }
-    /// Executed actions as (n, 2): the actions every critic and TD target reads.
+    /// Label actions as (n, |A|).
+    pub fn actions_tensor(&self, device: &Device) -> Result<Tensor> {
+        Tensor::from_vec(self.actions.clone(), (self.len, self.action_dim()), device)
+    }
+    /// Executed actions as (n, |A|): the actions every critic and TD target reads.
     pub fn executed_tensor(&self, device: &Device) -> Result<Tensor> {
-        Tensor::from_vec(self.executed.clone(), (self.len, ACTION_DIM), device)
+        Tensor::from_vec(self.executed.clone(), (self.len, self.action_dim()), device)
     }
     /// The actions an actor imitates, as (n, 2).
     pub fn imitated_tensor(&self, source: ActionSource, device: &Device) -> Result<Tensor> {
@@ -215,6 +224,18 @@ pub trait BatchSource: Sync {
     /// Raw measurements of every transition's sₜ (n·M), to fit the normaliser.
     fn all_measurements(&self) -> Vec<f32>;
 
+    /// The width of the actions it serves (default: [`ACTION_DIM`]; a source of relabelled
+    /// skills serves d_z-dimensional latent actions).
+    fn action_dim(&self) -> usize {
+        ACTION_DIM
+    }
+    /// The label actions of the c-step windows at `indices`, n·c·|A| (window-major), without
+    /// any state: the actions-only view for filtering and clustering. Default: the actions of
+    /// [`BatchSource::windows`]; a source that renders its states overrides it.
+    fn window_actions(&self, indices: &[usize], c: usize) -> Vec<f32> {
+        self.windows(indices, c).actions
+    }
+
     /// As [`BatchSource::transitions`], but `next_obs` may be left empty: for learners that
     /// never read sₜ₊₁ (behaviour cloning, the encoder's pre-training), so that a source that
     /// renders its states renders half as many. Default: [`BatchSource::transitions`].
@@ -238,6 +259,19 @@ pub trait BatchSource: Sync {
     fn frozen_encoder(&self) -> Option<&crate::features::Featuriser> {
         None
     }
+}
+
+/// The transition index of the first step of every c-step window of `data`, in window order
+/// (window j covers transitions `starts[j] .. starts[j] + c`, all in one episode; see the
+/// module docs): what relabelling uses to serve a window's first and next state as one
+/// transition's.
+pub fn window_starts(data: &dyn BatchSource, c: usize) -> Vec<usize> {
+    let mut starts = Vec::with_capacity(data.num_windows(c));
+    for ep in data.episodes() {
+        let n = (ep.len() + 1).saturating_sub(c.max(1));
+        starts.extend((0..n).map(|k| ep.start + k));
+    }
+    starts
 }
 
 /// One episode for [`InMemoryDataset`]: T steps and T + 1 observations (the last is the

@@ -20,6 +20,8 @@
 //!   (the patched reduction blocking), and the check of this machine's class;
 //! - [`features`]: the planners' state input (own encoder end to end, or the `default`
 //!   preset's pre-trained frozen encoder and its cached features);
+//! - [`skills`]: the hierarchical planners' machinery: the window loop, relabelled latent
+//!   data, the stateful lockstep [`skills::SkillPolicy`];
 //! - [`train`]: the shared [`Learner`] loop; [`policy`]: [`FlatPolicy`] (encoder → head);
 //!   [`flat`]: [`FlatAlgorithm`], the `Algorithm` plumbing of every flat planner;
 //! - [`testing`]: small synthetic datasets with a learnable signal, for agents' tests.
@@ -43,17 +45,19 @@ pub mod obs;
 pub mod optim;
 pub mod policy;
 pub mod rng;
+pub mod skills;
 pub mod testing;
 pub mod train;
 
 pub use algorithm::{
-    config_from_toml, config_from_toml_str, Algorithm, LearnedPolicy, Metrics, Progress,
-    ProgressFn, SimPolicy, Trained,
+    config_from_toml, config_from_toml_str, Algorithm, DataNeeds, FolderStages, LearnedPolicy,
+    Metrics, Progress, ProgressFn, SimPolicy, StageStore, Trained, TrainingData,
 };
 pub use data::{
     ActionSource, BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind,
     TransitionBatch, WindowBatch, ACTION_DIM,
 };
+pub use skills::{fit_windows, relabel, LatentDataset, SkillPolicy, SkillShape, WindowLearner};
 pub use encoder::{encoder_train_throughput, EncoderConfig, PatchLayout, StateEncoder, Throughput};
 pub use features::{pretrain_featuriser, CachedFeatures, Featuriser, PretrainConfig, StateInput};
 pub use flat::{flat_algorithm, FlatAgent, FlatAlgorithm, PolicyParts, Schedule};

@@ -514,3 +514,102 @@ where
     }
     .run()
 }
+
+/// The synthetic skill task: episodes made of segments of `c` steps, each segment one of a
+/// few known primitives (a constant action plus N(0, `noise`²) per step), so that a skill
+/// model's tests can fail. States are standard-normal features that say nothing about the
+/// primitive, so an action can be reconstructed only through the skill; the reward of a step
+/// is the primitive's own (`rewards`), so a high level that reads returns prefers one.
+#[derive(Clone, Debug)]
+pub struct SkillTask {
+    /// Feature width F.
+    pub dim: usize,
+    /// Segment (skill) length c.
+    pub c: usize,
+    /// The primitives' actions `[steer, accel]`.
+    pub primitives: Vec<[f32; 2]>,
+    /// The primitives' per-step rewards.
+    pub rewards: Vec<f32>,
+    /// Action noise σ.
+    pub noise: f32,
+}
+
+/// Four primitives: left turn, right turn, cruise, stop; cruising pays best.
+pub fn skill_task(dim: usize, c: usize) -> SkillTask {
+    SkillTask {
+        dim,
+        c,
+        primitives: vec![[-0.6, 0.2], [0.6, 0.2], [0.0, 0.7], [0.0, -0.8]],
+        rewards: vec![0.2, 0.2, 1.0, 0.0],
+        noise: 0.05,
+    }
+}
+
+impl SkillTask {
+    /// The data spec (features, one measurement).
+    pub fn spec(&self) -> DataSpec {
+        DataSpec {
+            state: StateKind::Features { dim: self.dim },
+            measurement_dim: 1,
+        }
+    }
+
+    /// `episodes` episodes of `segments` segments from `seed`, with each segment's primitive
+    /// (per episode, in order). Every episode ends in a timeout.
+    pub fn dataset(
+        &self,
+        seed: u64,
+        episodes: usize,
+        segments: usize,
+    ) -> (InMemoryDataset, Vec<Vec<usize>>) {
+        let mut rng = agent_rng(seed ^ 0x5c111);
+        let mut eps = Vec::new();
+        let mut labels = Vec::new();
+        for _ in 0..episodes {
+            let mut e = Episode {
+                timeout: true,
+                ..Default::default()
+            };
+            let mut ep_labels = Vec::new();
+            for _ in 0..segments {
+                let k = rng.random_range(0..self.primitives.len());
+                ep_labels.push(k);
+                for _ in 0..self.c {
+                    e.obs
+                        .features
+                        .extend((0..self.dim).map(|_| standard_normal(&mut rng)));
+                    e.obs.measurements.push(standard_normal(&mut rng));
+                    for &p in &self.primitives[k] {
+                        e.actions
+                            .push((p + self.noise * standard_normal(&mut rng)).clamp(-1.0, 1.0));
+                    }
+                    e.rewards.push(self.rewards[k]);
+                }
+            }
+            e.obs
+                .features
+                .extend((0..self.dim).map(|_| standard_normal(&mut rng)));
+            e.obs.measurements.push(standard_normal(&mut rng));
+            eps.push(e);
+            labels.push(ep_labels);
+        }
+        (InMemoryDataset::new(self.spec(), eps), labels)
+    }
+
+    /// The windows that cover exactly one segment (they start at a segment's first step), as
+    /// window indices of `data` (made by [`SkillTask::dataset`] with these `labels`), with
+    /// their primitive.
+    pub fn aligned_windows(&self, labels: &[Vec<usize>]) -> (Vec<usize>, Vec<usize>) {
+        let (mut idx, mut lab) = (Vec::new(), Vec::new());
+        let mut offset = 0;
+        for ep in labels {
+            let steps = ep.len() * self.c;
+            for (k, &l) in ep.iter().enumerate() {
+                idx.push(offset + k * self.c);
+                lab.push(l);
+            }
+            offset += steps + 1 - self.c;
+        }
+        (idx, lab)
+    }
+}

@@ -66,6 +66,24 @@ pub fn fit(
     phase: &str,
     progress: &mut ProgressFn<'_>,
 ) -> Result<(Metrics, Vec<(usize, Metrics)>)> {
+    run_updates(steps, log_every, phase, progress, &mut || {
+        let idx = sample_indices(rng, data.len(), batch);
+        let b = batch_for(learner, data, &idx);
+        learner.update(&b, &idx)
+    })
+}
+
+/// The loop of [`fit`] and [`crate::skills::fit_windows`]: `steps` calls of `update`, the
+/// metrics averaged over every `log_every` of them reported to `progress` (phase `phase`) and
+/// kept as the history; returns the last average (plus `updates` and `train_seconds`) and
+/// the history.
+pub fn run_updates(
+    steps: usize,
+    log_every: usize,
+    phase: &str,
+    progress: &mut ProgressFn<'_>,
+    update: &mut dyn FnMut() -> Result<Metrics>,
+) -> Result<(Metrics, Vec<(usize, Metrics)>)> {
     let log_every = log_every.max(1);
     let start = Instant::now();
     let mut history = Vec::new();
@@ -73,9 +91,7 @@ pub fn fit(
     let mut count = 0usize;
     let mut last = Metrics::new();
     for step in 1..=steps {
-        let idx = sample_indices(rng, data.len(), batch);
-        let b = batch_for(learner, data, &idx);
-        let m = learner.update(&b, &idx)?;
+        let m = update()?;
         for (k, v) in m {
             *sum.entry(k).or_insert(0.0) += v;
         }

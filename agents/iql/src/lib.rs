@@ -16,6 +16,11 @@
 //!
 //! Evaluation acts with clip(μ(s), −1, 1).
 //!
+//! The same learner serves any action width ([`BatchSource::action_dim`]): 2-d driving
+//! actions, and the d_z-dimensional latent skills of a relabelled source
+//! ([`agent_core::LatentDataset`]) for the hierarchical planners' high level, with
+//! `actor_mean = "linear"` since latents are unbounded.
+//!
 //! Logged metrics: `value_loss`, `q_loss`, `actor_loss`, `adv_mean`, `weight_mean`, `q_mean`,
 //! `v_mean`, `actor_lr`.
 //!
@@ -82,6 +87,10 @@ pub struct IqlConfig {
     /// `executed` (what was applied where noise was injected) (default: label; see the
     /// module docs).
     pub imitate: agent_core::ActionSource,
+    /// The actor's mean: `tanh` (μ = tanh(MLP(s)), for actions in [−1, 1], the official
+    /// one) or `linear` (μ = MLP(s), for unbounded latent skills, where a tanh would cap the
+    /// skill space at ±1) (default: tanh).
+    pub actor_mean: ActorMean,
     /// Metrics are averaged and reported every this many updates (default: 500).
     pub log_every: usize,
     /// The encoder trained end to end on BEV data (default: `EncoderConfig::default()`).
@@ -102,6 +111,7 @@ impl Default for IqlConfig {
             actor_cosine_decay: true,
             hidden: vec![256, 256],
             imitate: agent_core::ActionSource::Label,
+            actor_mean: ActorMean::Tanh,
             log_every: 500,
             encoder: EncoderConfig::default(),
         }
@@ -110,25 +120,45 @@ impl Default for IqlConfig {
 
 // ALGO LOGIC: networks.
 
-/// The Gaussian actor: μ = tanh(MLP(f)), state-independent log σ.
+/// How the actor's mean is bounded ([`IqlConfig::actor_mean`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActorMean {
+    /// μ = tanh(MLP(s)): actions in [−1, 1].
+    #[default]
+    Tanh,
+    /// μ = MLP(s): unbounded actions (latent skills).
+    Linear,
+}
+
+/// The Gaussian actor: μ = tanh(MLP(f)) (or MLP(f), [`ActorMean::Linear`]), state-independent
+/// log σ, over actions of any width.
 #[derive(Clone, Debug)]
 pub struct Actor {
     mlp: Mlp,
     log_std: Tensor,
+    mean_kind: ActorMean,
 }
 
 impl Actor {
-    fn new(pb: &ParamBuilder, fdim: usize, cfg: &IqlConfig) -> Result<Self> {
+    /// The actor of `cfg` for features of width `fdim` and actions of width `adim`, its
+    /// variables under `actor.` in `pb`.
+    pub fn new(pb: &ParamBuilder, fdim: usize, adim: usize, cfg: &IqlConfig) -> Result<Self> {
         let pb = pb.pp("actor");
         Ok(Self {
-            mlp: Mlp::new(&pb.pp("mlp"), fdim, &cfg.hidden, 2, Activation::Relu)?,
-            log_std: pb.get(&[2], "log_std", Init::Const(0.0))?,
+            mlp: Mlp::new(&pb.pp("mlp"), fdim, &cfg.hidden, adim, Activation::Relu)?,
+            log_std: pb.get(&[adim], "log_std", Init::Const(0.0))?,
+            mean_kind: cfg.actor_mean,
         })
     }
 
-    /// μ(f), (n, 2).
+    /// μ(f), (n, |A|).
     pub fn mean(&self, f: &Tensor) -> agent_core::candle_core::Result<Tensor> {
-        self.mlp.forward(f)?.tanh()
+        let out = self.mlp.forward(f)?;
+        match self.mean_kind {
+            ActorMean::Tanh => out.tanh(),
+            ActorMean::Linear => Ok(out),
+        }
     }
 
     /// log π(a|f) summed over action dims, (n,).
@@ -170,19 +200,22 @@ impl IqlLearner {
         let dev = Device::Cpu;
         let input = StateInput::for_source(data, &config.encoder, derive_seed(seed, 0))?;
         let fdim = input.dim();
+        // 2 for driving actions, d_z for a relabelled skill source.
+        let adim = data.action_dim();
         let (actor_vm, critic_vm, value_vm) = (VarMap::new(), VarMap::new(), VarMap::new());
         let actor = Actor::new(
             &ParamBuilder::new(&actor_vm, agent_rng(derive_seed(seed, 1)), &dev),
             fdim,
+            adim,
             config,
         )?;
         let cpb = ParamBuilder::new(&critic_vm, agent_rng(derive_seed(seed, 3)), &dev);
-        let critic = TwinQ::new(&cpb.pp("critic"), fdim, ACTION_DIM, &config.hidden, None)?;
+        let critic = TwinQ::new(&cpb.pp("critic"), fdim, adim, &config.hidden, None)?;
         let vpb = ParamBuilder::new(&value_vm, agent_rng(derive_seed(seed, 4)), &dev);
         let value = Mlp::new(&vpb.pp("value"), fdim, &config.hidden, 1, Activation::Relu)?;
         let target_vm = target_copy(&critic_vm)?;
         let tpb = ParamBuilder::new(&target_vm, agent_rng(0), &dev);
-        let target = TwinQ::new(&tpb.pp("critic"), fdim, ACTION_DIM, &config.hidden, None)?;
+        let target = TwinQ::new(&tpb.pp("critic"), fdim, adim, &config.hidden, None)?;
         Ok(Self {
             actor_adam: Adam::with_lr(&[&actor_vm], config.lr)?,
             critic_adam: input.adam_with_encoder(&[&critic_vm], config.lr)?,
@@ -199,6 +232,18 @@ impl IqlLearner {
             value,
             step: 0,
         })
+    }
+}
+
+impl IqlLearner {
+    /// The actor (for a hierarchical planner's high level).
+    pub fn actor(&self) -> &Actor {
+        &self.actor
+    }
+
+    /// The actor's weights.
+    pub fn actor_weights(&self) -> &VarMap {
+        &self.actor_vm
     }
 }
 
@@ -293,7 +338,7 @@ impl FlatAgent for IqlConfig {
     }
 
     fn head(&self, pb: &ParamBuilder, feature_dim: usize) -> Result<HeadFn> {
-        Ok(head(Actor::new(pb, feature_dim, self)?))
+        Ok(head(Actor::new(pb, feature_dim, ACTION_DIM, self)?))
     }
 }
 

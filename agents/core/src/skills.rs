@@ -1,0 +1,496 @@
+//! The skill machinery of the hierarchical planners (OPAL, HsO-VP, IRIS), written once.
+//!
+//! - **Windows.** A skill model learns from c-step windows τ = (s₀, a₀, r₀, …, s_{c−1},
+//!   a_{c−1}, r_{c−1}, s_c) of one episode, stride 1 ([`crate::data`] states the contract:
+//!   windows never cross an episode boundary, the window that ends at a terminal carries
+//!   done = 1, windows that would run past an episode's end are dropped). [`fit_windows`] is
+//!   the training loop over them, beside [`crate::fit`] and sharing its loop
+//!   ([`crate::train::run_updates`]): the same seeded draws (uniform with replacement), the
+//!   same averaged progress reports and history.
+//! - **Relabelling.** [`relabel`] runs a trained skill encoder over every window of a source
+//!   and gives a [`LatentDataset`]: the high level's transitions (s₀, z, Σ_{t<c} γᵗ rₜ, s_c,
+//!   done), a [`BatchSource`] whose actions are d_z wide, so the flat learners (IQL) train on
+//!   latent actions unchanged. Its states are served by the source it relabels (transition
+//!   t₀'s state is s₀, transition t₀ + c − 1's next state is s_c), so it works on cached
+//!   features and on rendered rasters alike, and it stores nothing per state.
+//! - **Acting.** [`SkillPolicy`] is the evaluation policy of every hierarchical planner: a
+//!   high level that picks a latent skill (or a goal) every c steps and a recurrent low level
+//!   that acts at every step from the current state, the skill and its hidden state. It keeps
+//!   that state per episode slot ([`crate::LearnedPolicy::act_episodes`]), so one instance
+//!   acts for all running episodes of a lockstep evaluation in one batched pass: the encoder
+//!   once, the high level on the episodes whose skill ends, the low level on all.
+
+use std::ops::Range;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
+use sim::env::Action;
+
+use crate::algorithm::{LearnedPolicy, Metrics, ProgressFn};
+use crate::checkpoint::save_checkpoint;
+use crate::data::{
+    window_starts, BatchSource, DataSpec, TransitionBatch, WindowBatch,
+};
+use crate::features::{Featuriser, StateInput};
+use crate::obs::Observation;
+use crate::rng::{sample_indices, AgentRng};
+use crate::train::run_updates;
+
+/// The skill length c of the paper (10 steps = 1 s at 10 Hz).
+pub const SKILL_LEN: usize = 10;
+
+/// A skill model's networks and optimisers, one gradient update at a time on c-step windows.
+pub trait WindowLearner {
+    /// One update on a batch of windows; returns the losses and diagnostics.
+    fn update(&mut self, batch: &WindowBatch) -> Result<Metrics>;
+    /// Every weight map, named.
+    fn varmaps(&self) -> Vec<(&str, &VarMap)>;
+}
+
+/// Runs `steps` updates of `learner` on batches of `batch` windows of `c` steps drawn
+/// uniformly with replacement from `rng`; reports and returns as [`crate::fit`] does.
+#[allow(clippy::too_many_arguments)]
+pub fn fit_windows(
+    learner: &mut dyn WindowLearner,
+    data: &dyn BatchSource,
+    rng: &mut AgentRng,
+    steps: usize,
+    batch: usize,
+    c: usize,
+    log_every: usize,
+    phase: &str,
+    progress: &mut ProgressFn<'_>,
+) -> Result<(Metrics, Vec<(usize, Metrics)>)> {
+    let n = data.num_windows(c);
+    anyhow::ensure!(
+        n > 0,
+        "no window of {c} steps in the data: every episode is shorter than {c} steps"
+    );
+    run_updates(steps, log_every, phase, progress, &mut || {
+        let idx = sample_indices(rng, n, batch);
+        learner.update(&data.windows(&idx, c))
+    })
+}
+
+/// The states of a window batch as features, (n, c, F), through `input` (cached features,
+/// or the encoder trained end to end).
+pub fn window_features(input: &StateInput, b: &WindowBatch) -> candle_core::Result<Tensor> {
+    let f = input.features(&b.obs, b.len * b.steps)?;
+    let dim = f.dim(1)?;
+    f.reshape((b.len, b.steps, dim))
+}
+
+/// The actions of a window batch, (n, c, 2): the labels or the executed ones.
+pub fn window_actions_tensor(
+    b: &WindowBatch,
+    source: crate::ActionSource,
+) -> candle_core::Result<Tensor> {
+    let values = match source {
+        crate::ActionSource::Label => b.actions.clone(),
+        crate::ActionSource::Executed => b.executed.clone(),
+    };
+    Tensor::from_vec(
+        values,
+        (b.len, b.steps, crate::ACTION_DIM),
+        &Device::Cpu,
+    )
+}
+
+/// The high level's data: every c-step window of `base` relabelled with a latent action
+/// (see the module docs). Transition j is window j: (s₀, z_j, Σ_{t<c} γᵗ rₜ, s_c, done).
+pub struct LatentDataset<'a> {
+    base: &'a dyn BatchSource,
+    c: usize,
+    starts: Vec<usize>,
+    latents: Vec<f32>,
+    dim: usize,
+    returns: Vec<f32>,
+    episodes: Vec<Range<usize>>,
+}
+
+impl<'a> LatentDataset<'a> {
+    /// The windows of `base` (in window order) with their latents (n·dim) and discounted
+    /// returns (n).
+    pub fn new(
+        base: &'a dyn BatchSource,
+        c: usize,
+        latents: Vec<f32>,
+        dim: usize,
+        returns: Vec<f32>,
+    ) -> Result<Self> {
+        let starts = window_starts(base, c);
+        anyhow::ensure!(
+            latents.len() == starts.len() * dim && returns.len() == starts.len(),
+            "relabelled windows: {} latents of width {dim} and {} returns for {} windows",
+            latents.len() / dim.max(1),
+            returns.len(),
+            starts.len()
+        );
+        let mut episodes = Vec::new();
+        let mut at = 0;
+        for ep in base.episodes() {
+            let n = (ep.len() + 1).saturating_sub(c);
+            if n > 0 {
+                episodes.push(at..at + n);
+            }
+            at += n;
+        }
+        Ok(Self {
+            base,
+            c,
+            starts,
+            latents,
+            dim,
+            returns,
+            episodes,
+        })
+    }
+
+    /// The latent of every window, n·d_z.
+    pub fn latents(&self) -> &[f32] {
+        &self.latents
+    }
+
+    /// The discounted return of every window.
+    pub fn returns(&self) -> &[f32] {
+        &self.returns
+    }
+
+    /// Per latent dimension, the smallest and largest relabelled value (bounds for
+    /// proposals over the latent space).
+    pub fn latent_bounds(&self) -> Vec<(f32, f32)> {
+        let mut b = vec![(f32::INFINITY, f32::NEG_INFINITY); self.dim];
+        for row in self.latents.chunks(self.dim.max(1)) {
+            for (d, &v) in row.iter().enumerate() {
+                b[d].0 = b[d].0.min(v);
+                b[d].1 = b[d].1.max(v);
+            }
+        }
+        b
+    }
+}
+
+impl BatchSource for LatentDataset<'_> {
+    fn spec(&self) -> DataSpec {
+        self.base.spec()
+    }
+    fn len(&self) -> usize {
+        self.starts.len()
+    }
+    fn episodes(&self) -> Vec<Range<usize>> {
+        self.episodes.clone()
+    }
+    fn transitions(&self, indices: &[usize]) -> TransitionBatch {
+        let starts: Vec<usize> = indices.iter().map(|&j| self.starts[j]).collect();
+        let ends: Vec<usize> = starts.iter().map(|&s| s + self.c - 1).collect();
+        let first = self.base.transitions_without_next(&starts);
+        let last = self.base.transitions(&ends);
+        let mut latents = Vec::with_capacity(indices.len() * self.dim);
+        for &j in indices {
+            latents.extend_from_slice(&self.latents[j * self.dim..(j + 1) * self.dim]);
+        }
+        TransitionBatch {
+            len: indices.len(),
+            obs: first.obs,
+            executed: latents.clone(),
+            actions: latents,
+            rewards: indices.iter().map(|&j| self.returns[j]).collect(),
+            next_obs: last.next_obs,
+            terminals: last.terminals,
+            timeouts: last.timeouts,
+        }
+    }
+    /// A latent source has no windows of its own.
+    fn num_windows(&self, _c: usize) -> usize {
+        0
+    }
+    fn windows(&self, indices: &[usize], c: usize) -> WindowBatch {
+        assert!(
+            indices.is_empty(),
+            "a relabelled source serves transitions, not windows"
+        );
+        WindowBatch {
+            steps: c,
+            ..Default::default()
+        }
+    }
+    fn all_measurements(&self) -> Vec<f32> {
+        let m = self.base.spec().measurement_dim;
+        let all = self.base.all_measurements();
+        self.starts
+            .iter()
+            .flat_map(|&s| all[s * m..(s + 1) * m].iter().copied())
+            .collect()
+    }
+    fn action_dim(&self) -> usize {
+        self.dim
+    }
+    fn frozen_encoder(&self) -> Option<&Featuriser> {
+        self.base.frozen_encoder()
+    }
+}
+
+/// Relabels every c-step window of `base`: `encode` maps a batch of windows to their latents
+/// (n, d_z) (a skill encoder's posterior mean), `chunk` windows at a time; returns are
+/// Σ_{t<c} γᵗ rₜ with `gamma`.
+pub fn relabel<'a>(
+    base: &'a dyn BatchSource,
+    c: usize,
+    gamma: f32,
+    chunk: usize,
+    encode: &mut dyn FnMut(&WindowBatch) -> Result<Tensor>,
+) -> Result<LatentDataset<'a>> {
+    let n = base.num_windows(c);
+    anyhow::ensure!(n > 0, "relabelling: no window of {c} steps in the data");
+    let mut latents = Vec::new();
+    let mut returns = Vec::with_capacity(n);
+    let mut dim = 0;
+    let all: Vec<usize> = (0..n).collect();
+    for part in all.chunks(chunk.max(1)) {
+        let b = base.windows(part, c);
+        let z = encode(&b).context("relabelling windows with the skill encoder")?;
+        let (rows, d) = z.dims2()?;
+        anyhow::ensure!(rows == part.len(), "the skill encoder returned {rows} latents for {} windows", part.len());
+        dim = d;
+        latents.extend(z.flatten_all()?.to_vec1::<f32>()?);
+        returns.extend(b.discounted_returns(gamma));
+    }
+    LatentDataset::new(base, c, latents, dim, returns)
+}
+
+/// A high level at evaluation: features (n, F) → latent skills (n, d_z).
+pub type HighLevelFn = Box<dyn Fn(&Tensor) -> candle_core::Result<Tensor> + Send>;
+
+/// A low level at evaluation: (features (n, F), skills (n, d_z), hidden (n, H)) → (actions
+/// (n, 2) before the clip, next hidden (n, H)).
+pub type LowLevelFn =
+    Box<dyn Fn(&Tensor, &Tensor, &Tensor) -> candle_core::Result<(Tensor, Tensor)> + Send>;
+
+/// One episode's state in a [`SkillPolicy`].
+#[derive(Clone, Debug)]
+struct Slot {
+    step: usize,
+    skill: Vec<f32>,
+    hidden: Vec<f32>,
+}
+
+/// The shapes of a [`SkillPolicy`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SkillShape {
+    /// Steps per skill c: the high level acts at steps 0, c, 2c, … of an episode.
+    pub skill_len: usize,
+    /// Width of a skill d_z.
+    pub latent_dim: usize,
+    /// Width of the low level's hidden state H (it restarts from zeros with every skill).
+    pub hidden_dim: usize,
+}
+
+/// A hierarchical planner at evaluation (see the module docs).
+pub struct SkillPolicy {
+    name: &'static str,
+    featuriser: Featuriser,
+    shape: SkillShape,
+    high: HighLevelFn,
+    low: LowLevelFn,
+    parts: Vec<(String, VarMap)>,
+    config: serde_json::Value,
+    slots: Vec<Slot>,
+}
+
+impl SkillPolicy {
+    /// The policy of algorithm `name`: encoder `featuriser`, `high` and `low` reading the
+    /// weights in `parts` (saved as `<part>.safetensors`), `config` written with every
+    /// checkpoint.
+    pub fn new(
+        name: &'static str,
+        featuriser: Featuriser,
+        shape: SkillShape,
+        high: HighLevelFn,
+        low: LowLevelFn,
+        parts: Vec<(String, VarMap)>,
+        config: serde_json::Value,
+    ) -> Self {
+        Self {
+            name,
+            featuriser,
+            shape,
+            high,
+            low,
+            parts,
+            config,
+            slots: Vec::new(),
+        }
+    }
+
+    /// The shapes.
+    pub fn shape(&self) -> SkillShape {
+        self.shape
+    }
+
+    fn fresh_slot(&self) -> Slot {
+        Slot {
+            step: 0,
+            skill: vec![0.0; self.shape.latent_dim],
+            hidden: vec![0.0; self.shape.hidden_dim],
+        }
+    }
+
+    /// Actions for the slots `slots` from their features (n, F).
+    fn act_features(&mut self, f: &Tensor, slots: &[usize]) -> Result<Vec<Action>> {
+        let n = slots.len();
+        let (c, d, h) = (
+            self.shape.skill_len.max(1),
+            self.shape.latent_dim,
+            self.shape.hidden_dim,
+        );
+        // The high level, on the episodes whose skill ends (all of them at step 0).
+        let due: Vec<usize> = (0..n)
+            .filter(|&i| self.slots[slots[i]].step % c == 0)
+            .collect();
+        if !due.is_empty() {
+            let rows = Tensor::from_vec(
+                due.iter().map(|&i| i as u32).collect::<Vec<_>>(),
+                due.len(),
+                f.device(),
+            )?;
+            let z = (self.high)(&f.index_select(&rows, 0)?)?.to_vec2::<f32>()?;
+            anyhow::ensure!(
+                z.first().is_none_or(|r| r.len() == d),
+                "the high level returned skills of width {}, expected {d}",
+                z[0].len()
+            );
+            for (&i, zi) in due.iter().zip(z) {
+                let s = &mut self.slots[slots[i]];
+                s.skill = zi;
+                s.hidden.iter_mut().for_each(|v| *v = 0.0);
+            }
+        }
+        let skills: Vec<f32> = slots
+            .iter()
+            .flat_map(|&s| self.slots[s].skill.iter().copied())
+            .collect();
+        let hidden: Vec<f32> = slots
+            .iter()
+            .flat_map(|&s| self.slots[s].hidden.iter().copied())
+            .collect();
+        let z = Tensor::from_vec(skills, (n, d), f.device())?;
+        let hid = Tensor::from_vec(hidden, (n, h), f.device())?;
+        let (a, next) = (self.low)(f, &z, &hid)?;
+        let a = a.clamp(-1.0f32, 1.0f32)?.to_vec2::<f32>()?;
+        let next = next.to_vec2::<f32>()?;
+        for (i, &s) in slots.iter().enumerate() {
+            let slot = &mut self.slots[s];
+            slot.hidden.copy_from_slice(&next[i]);
+            slot.step += 1;
+        }
+        Ok(a.into_iter().map(|r| Action::new(r[0], r[1])).collect())
+    }
+}
+
+impl LearnedPolicy for SkillPolicy {
+    fn name(&self) -> &str {
+        self.name
+    }
+
+    /// One episode, in slot 0.
+    fn reset(&mut self, _seed: u64) {
+        self.slots = vec![self.fresh_slot()];
+    }
+
+    fn act(&mut self, obs: &Observation) -> Result<Action> {
+        if self.slots.is_empty() {
+            self.reset(0);
+        }
+        Ok(self.act_episodes(std::slice::from_ref(obs), &[0])?[0])
+    }
+
+    /// Without slots, each observation is taken as the next step of its own episode in
+    /// slots `0..n` (begun if missing).
+    fn act_batch(&mut self, obs: &[Observation]) -> Result<Vec<Action>> {
+        while self.slots.len() < obs.len() {
+            self.slots.push(self.fresh_slot());
+        }
+        let slots: Vec<usize> = (0..obs.len()).collect();
+        self.act_episodes(obs, &slots)
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        let parts: Vec<(&str, &VarMap)> =
+            self.parts.iter().map(|(n, v)| (n.as_str(), v)).collect();
+        save_checkpoint(dir, &self.config, &parts)?;
+        self.featuriser.save(&dir.join("encoder"))
+    }
+
+    fn lockstep(&self) -> bool {
+        true
+    }
+
+    fn begin_episodes(&mut self, seeds: &[u64]) {
+        self.slots = seeds.iter().map(|_| self.fresh_slot()).collect();
+    }
+
+    fn act_episodes(&mut self, obs: &[Observation], slots: &[usize]) -> Result<Vec<Action>> {
+        anyhow::ensure!(
+            obs.len() == slots.len(),
+            "{} observations for {} episode slots",
+            obs.len(),
+            slots.len()
+        );
+        if obs.is_empty() {
+            return Ok(Vec::new());
+        }
+        if let Some(&bad) = slots.iter().find(|&&s| s >= self.slots.len()) {
+            anyhow::bail!(
+                "episode slot {bad} was not begun ({} slots)",
+                self.slots.len()
+            );
+        }
+        let f = self.featuriser.encode_observations(obs)?;
+        self.act_features(&f, slots)
+    }
+}
+
+/// The mean silhouette score of `points` (rows of equal width) under `labels`: per point,
+/// (b − a) / max(a, b) with a its mean Euclidean distance to its own cluster and b the
+/// smallest mean distance to another cluster (0 for a point alone in its cluster); 1 means
+/// tight, well separated clusters, 0 overlapping ones. O(n²): for samples of a few thousand.
+pub fn silhouette(points: &[Vec<f32>], labels: &[usize]) -> f64 {
+    assert_eq!(points.len(), labels.len(), "one label per point");
+    let k = labels.iter().max().map_or(0, |m| m + 1);
+    if k < 2 {
+        return 0.0;
+    }
+    let dist = |a: &[f32], b: &[f32]| -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| ((x - y) as f64).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let mut total = 0.0;
+    for (i, p) in points.iter().enumerate() {
+        let mut sum = vec![0.0; k];
+        let mut count = vec![0usize; k];
+        for (j, q) in points.iter().enumerate() {
+            if i != j {
+                sum[labels[j]] += dist(p, q);
+                count[labels[j]] += 1;
+            }
+        }
+        let own = labels[i];
+        if count[own] == 0 {
+            continue;
+        }
+        let a = sum[own] / count[own] as f64;
+        let b = (0..k)
+            .filter(|&l| l != own && count[l] > 0)
+            .map(|l| sum[l] / count[l] as f64)
+            .fold(f64::INFINITY, f64::min);
+        if b.is_finite() {
+            total += (b - a) / a.max(b).max(1e-12);
+        }
+    }
+    total / points.len() as f64
+}

@@ -1,0 +1,609 @@
+//! # OPAL: offline primitive discovery, with IQL over the latent skills
+//!
+//! Ajay, Kumar, Agrawal, Levine, Nachum, "OPAL: Offline Primitive Discovery for Accelerating
+//! Offline Reinforcement Learning", ICLR 2021 (arXiv 2010.13611); the sizes of the
+//! third-party `hij0527/OPAL-PyTorch` (`models/network.py`, `params.py`); algorithms.md §8;
+//! HsO-VP §V-A/§V-C (OPAL is its method with a vanilla VAE in place of the two-branch one).
+//!
+//! **Stage 1, the skill model** (a β-VAE over c-step windows τ of the traffic-free data,
+//! HsO-VP §V-A), trained once per training seed and shared by OPAL and OPAL Tran. through the
+//! runner's stage cache ([`agent_core::StageStore`]):
+//!
+//! - encoder q(z|τ): a per-step state MLP (ReLU), concatenated with aₜ, a bidirectional GRU
+//!   (`encoder_layers` layers), its summary concat(h_fwd at t = c−1, h_bwd at t = 0) (both
+//!   halves have read the whole window; algorithms.md §8.3's pitfall), a linear head → (μ_z,
+//!   log σ_z), log σ clamped to [−10, 2];
+//! - prior ρ(z|s₀): an MLP → (μ, log σ), trained through the KL, as OPAL's;
+//! - decoder π(a|s, z): a GRU over concat(f(sₜ), z) from a zero state, a linear head →
+//!   (μ_a, log σ_a), Gaussian;
+//! - loss: −mean_τ Σₜ log π(aₜ|sₜ, z) + β·KL(q(z|τ) ‖ ρ(z|s₀)), z = μ_z + σ_z·ε (ε from the
+//!   agent's seeded generator).
+//!
+//! **Stage 2, the high level.** Every window of the row's training data (with traffic,
+//! unfiltered; the test town's transfer data for OPAL Tran.) is relabelled with the
+//! posterior mean z = μ_z(τ), giving (s₀, z, Σ_{t<c} γᵗ rₜ, s_c, done)
+//! ([`agent_core::relabel`]); IQL ([`agent_iql`], the same learner as the flat row) learns a
+//! latent policy π(z|s) on them with an unbounded Gaussian actor and γ^c for bootstrapping.
+//!
+//! **Acting** ([`agent_core::SkillPolicy`]): every c steps z = mean π(z|s); in between the
+//! decoder acts with a = clip(μ_a(sₜ, z, hₜ), −1, 1), its hidden state restarting from zeros
+//! with each skill as it does in training.
+//!
+//! Choices and their sources (the HsO-VP paper gives OPAL no settings):
+//!
+//! 1. **High-level algorithm: IQL, not OPAL's CQL.** HsO-VP says its method with a vanilla VAE
+//!    "degenerates into OPAL" (§V-C), which reads as the same downstream (IQL); the comparison
+//!    with HsO-VP then isolates the skill model. OPAL's own paper runs CQL; that variant is not
+//!    built (CQL is a flat 2-d learner here, and at ~9 updates/s it would not fit the hour).
+//! 2. **Decoder: a GRU** (the issue's and HsO-VP's decoder, which OPAL then shares by §V-C);
+//!    OPAL's third-party code uses an MLP π(a|s, z).
+//! 3. d_z = 8, c = 10, β = 0.1, lr 1e-3 for the skill model (OPAL's reference); batch 64 (the
+//!    paper's, OPAL's 50); hidden 200 for the MLPs and GRUs (OPAL's). One bidirectional layer
+//!    instead of OPAL's 4 and `skill_steps` updates instead of 100 epochs: the CPU budget
+//!    (presets say how many; `paper` raises both).
+//! 4. Relabel with the posterior mean (the third-party `encode`); no decoder fine-tune
+//!    (OPAL's optional step, HsO-VP's eq. 4 is the HsO-VP row's own).
+//! 5. γ_high = γ^c = 0.99¹⁰ (the semi-MDP-consistent discount, algorithms.md §8.2).
+//! 6. In the `paper` preset (BEV rasters) the skill model trains its own encoder end to end,
+//!    which is then frozen: the high level trains on its cached features and the policy runs
+//!    it, so both levels read the same feature, as in the `default` preset.
+//!
+//! Logged metrics: the high level's IQL metrics, and at the end `skill_nll`, `skill_kl`,
+//! `skill_action_mse` of the skill model's last log interval.
+
+use std::path::Path;
+
+use agent_core::candle_core::{Device, Module, Tensor, D};
+use agent_core::candle_nn::VarMap;
+use agent_core::checkpoint::{load_config, load_parts, weight_budget};
+use agent_core::nn::{clamp_log_std, Linear, StackedGru};
+use agent_core::rng::{derive_seed, normal_tensor};
+use agent_core::skills::{window_actions_tensor, window_features, HighLevelFn, LowLevelFn};
+use agent_core::train::scalar;
+use agent_core::{
+    agent_rng, config_from_toml, fit, fit_windows, relabel, ActionSource, Activation, Adam,
+    Algorithm, BatchSource, CachedFeatures, DataNeeds, EncoderConfig, Featuriser, Gru,
+    LearnedPolicy, Metrics, Mlp, ParamBuilder, ProgressFn, SkillPolicy, SkillShape, StateInput,
+    Trained, TrainingData, WindowBatch, WindowLearner,
+};
+use agent_iql::{Actor, ActorMean, IqlConfig, IqlLearner};
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+
+/// The algorithm's id.
+pub const NAME: &str = "opal";
+/// The transfer row's id (Table II only).
+pub const TRANSFER_NAME: &str = "opal_tran";
+
+/// The range of the posterior's and prior's log σ (OPAL's third-party clamp).
+pub const LATENT_LOG_STD_RANGE: (f32, f32) = (-10.0, 2.0);
+/// The range of the decoder's log σ (the official IQL actor's, agent-iql).
+pub const ACTION_LOG_STD_RANGE: (f32, f32) = (-5.0, 2.0);
+/// Windows per forward pass when relabelling.
+const RELABEL_CHUNK: usize = 512;
+
+/// OPAL's hyperparameters (see the module docs for the sources).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OpalConfig {
+    /// Skill length c in steps (default: 10, the paper's).
+    pub skill_len: usize,
+    /// Latent width d_z (default: 8, OPAL's).
+    pub latent_dim: usize,
+    /// Hidden units of every GRU (default: 200, OPAL's).
+    pub gru_hidden: usize,
+    /// Bidirectional GRU layers of the skill encoder (default: 1; OPAL's reference 4).
+    pub encoder_layers: usize,
+    /// Hidden widths of the encoder's per-step state MLP and of the prior (default:
+    /// [200, 200], OPAL's).
+    pub hidden: Vec<usize>,
+    /// KL weight β (default: 0.1, OPAL's reference).
+    pub beta: f64,
+    /// Adam learning rate of the skill model (default: 1e-3, OPAL's reference).
+    pub skill_lr: f64,
+    /// Gradient updates of the skill model (default: 5000).
+    pub skill_steps: usize,
+    /// Which action the decoder reconstructs (default: label; see agent-core's `ActionSource`).
+    pub imitate: ActionSource,
+    /// Windows per skill update and transitions per high-level update (default: 64).
+    pub batch: usize,
+    /// High-level IQL updates (default: 20000); also its actor's cosine decay length.
+    pub steps: usize,
+    /// Metrics are averaged and reported every this many updates (default: 500).
+    pub log_every: usize,
+    /// The high level's IQL keys (agent-iql's `IqlConfig`) over OPAL's defaults for it:
+    /// `gamma` = 0.99^c, `actor_mean` = "linear"; its `steps` and `batch` are the ones above.
+    pub high: toml::Table,
+    /// The encoder trained end to end on BEV data (`paper` preset).
+    pub encoder: EncoderConfig,
+}
+
+impl Default for OpalConfig {
+    fn default() -> Self {
+        Self {
+            skill_len: agent_core::skills::SKILL_LEN,
+            latent_dim: 8,
+            gru_hidden: 200,
+            encoder_layers: 1,
+            hidden: vec![200, 200],
+            beta: 0.1,
+            skill_lr: 1e-3,
+            skill_steps: 5000,
+            imitate: ActionSource::Label,
+            batch: 64,
+            steps: 20_000,
+            log_every: 500,
+            high: toml::Table::new(),
+            encoder: EncoderConfig::default(),
+        }
+    }
+}
+
+impl OpalConfig {
+    /// The high level's resolved IQL config: OPAL's defaults for it, the `high` keys over
+    /// them, and this config's `steps` and `batch`.
+    pub fn high_config(&self) -> Result<IqlConfig> {
+        let base = IqlConfig {
+            gamma: 0.99f64.powi(self.skill_len as i32),
+            actor_mean: ActorMean::Linear,
+            ..IqlConfig::default()
+        };
+        let mut table: toml::Table = toml::Table::try_from(&base)?;
+        for (k, v) in &self.high {
+            table.insert(k.clone(), v.clone());
+        }
+        let mut cfg: IqlConfig = config_from_toml(&table).context("[agents.opal.high]")?;
+        cfg.steps = self.steps;
+        cfg.batch = self.batch;
+        cfg.log_every = self.log_every;
+        Ok(cfg)
+    }
+
+    /// What identifies the skill model (the stage key): every key the skill stage reads.
+    fn skill_key(&self, seed: u64) -> serde_json::Value {
+        serde_json::json!({
+            "skill_len": self.skill_len, "latent_dim": self.latent_dim,
+            "gru_hidden": self.gru_hidden, "encoder_layers": self.encoder_layers,
+            "hidden": self.hidden, "beta": self.beta, "skill_lr": self.skill_lr,
+            "skill_steps": self.skill_steps, "imitate": self.imitate, "batch": self.batch,
+            "log_every": self.log_every, "encoder": self.encoder, "seed": seed,
+        })
+    }
+
+    fn check(&self) -> Result<()> {
+        anyhow::ensure!(self.skill_len >= 1, "skill_len must be at least 1");
+        anyhow::ensure!(
+            self.latent_dim >= 1 && self.gru_hidden >= 1,
+            "latent_dim and gru_hidden must be at least 1"
+        );
+        anyhow::ensure!(
+            self.encoder_layers >= 1,
+            "encoder_layers must be at least 1"
+        );
+        anyhow::ensure!(self.batch >= 1, "batch must be at least 1");
+        anyhow::ensure!(
+            self.beta.is_finite() && self.beta >= 0.0,
+            "beta must be finite and non-negative"
+        );
+        self.high_config().map(|_| ())
+    }
+}
+
+// ALGO LOGIC: networks.
+
+/// The skill model's networks (variables in one map, `skills.safetensors`).
+#[derive(Clone, Debug)]
+pub struct SkillNets {
+    state_mlp: Mlp,
+    encoder: StackedGru,
+    posterior: Linear,
+    prior: Mlp,
+    decoder: Gru,
+    action_head: Linear,
+    latent_dim: usize,
+    gru_hidden: usize,
+}
+
+/// A diagonal Gaussian's (μ, log σ) from a head's output (n, 2d).
+fn gaussian_split(out: &Tensor, d: usize, range: (f32, f32)) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
+    let mean = out.narrow(D::Minus1, 0, d)?;
+    let log_std = clamp_log_std(&out.narrow(D::Minus1, d, d)?, range)?;
+    Ok((mean, log_std))
+}
+
+impl SkillNets {
+    /// The networks of `cfg` for features of width `fdim`.
+    pub fn new(pb: &ParamBuilder, fdim: usize, cfg: &OpalConfig) -> Result<Self> {
+        let (d, h) = (cfg.latent_dim, cfg.gru_hidden);
+        let emb = *cfg.hidden.last().unwrap_or(&fdim);
+        let (inner, last) = cfg.hidden.split_at(cfg.hidden.len().saturating_sub(1));
+        let state_mlp = if last.is_empty() {
+            Mlp::new(&pb.pp("state_mlp"), fdim, &[], fdim, Activation::Relu)?
+        } else {
+            Mlp::new(&pb.pp("state_mlp"), fdim, inner, last[0], Activation::Relu)?
+        };
+        Ok(Self {
+            state_mlp,
+            encoder: StackedGru::new(&pb.pp("encoder"), emb + 2, h, cfg.encoder_layers, true)?,
+            posterior: Linear::new(&pb.pp("posterior"), 2 * h, 2 * d)?,
+            prior: Mlp::new(&pb.pp("prior"), fdim, &cfg.hidden, 2 * d, Activation::Relu)?,
+            decoder: Gru::new(&pb.pp("decoder"), fdim + d, h)?,
+            action_head: Linear::new(&pb.pp("action_head"), h, 4)?,
+            latent_dim: d,
+            gru_hidden: h,
+        })
+    }
+
+    /// q(z|τ) of windows with features (n, c, F) and actions (n, c, 2): (μ_z, log σ_z).
+    pub fn posterior(&self, f: &Tensor, a: &Tensor) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
+        let (_, c, _) = f.dims3()?;
+        let emb = self.state_mlp.forward(f)?.relu()?;
+        let seq = self.encoder.seq(&Tensor::cat(&[&emb, a], 2)?)?;
+        let h = self.gru_hidden;
+        let fwd = seq.narrow(1, c - 1, 1)?.squeeze(1)?.narrow(1, 0, h)?;
+        let bwd = seq.narrow(1, 0, 1)?.squeeze(1)?.narrow(1, h, h)?;
+        let out = self.posterior.forward(&Tensor::cat(&[fwd, bwd], 1)?)?;
+        gaussian_split(&out, self.latent_dim, LATENT_LOG_STD_RANGE)
+    }
+
+    /// ρ(z|s₀) of features (n, F): (μ, log σ).
+    pub fn prior(&self, f0: &Tensor) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
+        gaussian_split(&self.prior.forward(f0)?, self.latent_dim, LATENT_LOG_STD_RANGE)
+    }
+
+    /// π(a|s, z) over whole windows: features (n, c, F), skills (n, d) → (μ_a, log σ_a), each
+    /// (n, c, 2), the GRU from a zero state.
+    pub fn decode(&self, f: &Tensor, z: &Tensor) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
+        let (n, c, _) = f.dims3()?;
+        let zs = z.unsqueeze(1)?.broadcast_as((n, c, self.latent_dim))?.contiguous()?;
+        let hs = self.decoder.seq(&Tensor::cat(&[f, &zs], 2)?, None)?;
+        gaussian_split(&self.action_head.forward(&hs)?, 2, ACTION_LOG_STD_RANGE)
+    }
+
+    /// One decoder step for acting: features (n, F), skills (n, d), hidden (n, H) → (μ_a
+    /// (n, 2), next hidden (n, H)).
+    pub fn decode_step(&self, f: &Tensor, z: &Tensor, h: &Tensor) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
+        let x = Tensor::cat(&[f, z], 1)?.unsqueeze(1)?;
+        let next = self.decoder.seq(&x, Some(h))?.squeeze(1)?;
+        let mean = self.action_head.forward(&next)?.narrow(1, 0, 2)?;
+        Ok((mean, next))
+    }
+}
+
+/// The skill model's learner: its networks, state input and optimiser.
+pub struct SkillLearner {
+    config: OpalConfig,
+    input: StateInput,
+    vm: VarMap,
+    nets: SkillNets,
+    adam: Adam,
+    rng: agent_core::AgentRng,
+}
+
+impl SkillLearner {
+    /// A fresh skill model for `data` (its windows), weights and noise from `seed`.
+    pub fn new(config: &OpalConfig, data: &dyn BatchSource, seed: u64) -> Result<Self> {
+        let input = StateInput::for_source(data, &config.encoder, derive_seed(seed, 10))?;
+        let vm = VarMap::new();
+        let pb = ParamBuilder::new(&vm, agent_rng(derive_seed(seed, 11)), &Device::Cpu);
+        let nets = SkillNets::new(&pb, input.dim(), config)?;
+        Ok(Self {
+            adam: input.adam_with_encoder(&[&vm], config.skill_lr)?,
+            config: config.clone(),
+            input,
+            vm,
+            nets,
+            rng: agent_rng(derive_seed(seed, 12)),
+        })
+    }
+
+    /// The networks.
+    pub fn nets(&self) -> &SkillNets {
+        &self.nets
+    }
+
+    /// The posterior mean of windows (n, d): the relabelling latent.
+    pub fn encode_mean(&self, b: &WindowBatch) -> Result<Tensor> {
+        let f = window_features(&self.input, b)?.detach();
+        let a = window_actions_tensor(b, self.config.imitate)?;
+        Ok(self.nets.posterior(&f, &a)?.0.detach())
+    }
+}
+
+impl WindowLearner for SkillLearner {
+    // ALGO LOGIC: the β-VAE step.
+    fn update(&mut self, b: &WindowBatch) -> Result<Metrics> {
+        let f = window_features(&self.input, b)?;
+        let a = window_actions_tensor(b, self.config.imitate)?;
+        let (mu_q, log_std_q) = self.nets.posterior(&f, &a)?;
+        let eps = normal_tensor(&mut self.rng, mu_q.shape().clone(), &Device::Cpu)?;
+        let z = (&mu_q + log_std_q.exp()?.mul(&eps)?)?;
+        let f0 = f.narrow(1, 0, 1)?.squeeze(1)?;
+        let (mu_p, log_std_p) = self.nets.prior(&f0)?;
+        let (mu_a, log_std_a) = self.nets.decode(&f, &z)?;
+        // −Σₜ log π(aₜ|sₜ, z), averaged over windows.
+        let nll = agent_core::dist::gaussian_log_prob(&a, &mu_a, &log_std_a)?
+            .sum(1)?
+            .mean_all()?
+            .neg()?;
+        let kl = agent_core::dist::gaussian_kl(&mu_q, &log_std_q, &mu_p, &log_std_p)?.mean_all()?;
+        let loss = (&nll + (&kl * self.config.beta)?)?;
+        let grads = loss.backward()?;
+        self.adam.step(&grads)?;
+        Ok(Metrics::from([
+            ("skill_nll".to_string(), scalar(&nll)?),
+            ("skill_kl".to_string(), scalar(&kl)?),
+            (
+                "skill_action_mse".to_string(),
+                scalar(&(&mu_a - &a)?.sqr()?.mean_all()?)?,
+            ),
+        ]))
+    }
+
+    fn varmaps(&self) -> Vec<(&str, &VarMap)> {
+        self.input.with_encoder(vec![("skills", &self.vm)])
+    }
+}
+
+/// What a checkpoint's `config.json` holds: the config and the high level's resolved IQL.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Saved {
+    opal: OpalConfig,
+    high: IqlConfig,
+}
+
+/// OPAL (or OPAL Tran.) as an [`Algorithm`].
+#[derive(Clone, Debug)]
+pub struct Opal {
+    /// The config.
+    pub config: OpalConfig,
+    /// Whether the high level trains on the test town's transfer data (OPAL Tran.).
+    pub transfer: bool,
+}
+
+fn policy_from(
+    name: &'static str,
+    featuriser: Featuriser,
+    saved: &Saved,
+    nets: SkillNets,
+    skills_vm: VarMap,
+    actor: Actor,
+    actor_vm: VarMap,
+) -> Result<SkillPolicy> {
+    let shape = SkillShape {
+        skill_len: saved.opal.skill_len,
+        latent_dim: saved.opal.latent_dim,
+        hidden_dim: saved.opal.gru_hidden,
+    };
+    let high: HighLevelFn = Box::new(move |f| actor.mean(f));
+    let low: LowLevelFn = Box::new(move |f, z, h| nets.decode_step(f, z, h));
+    Ok(SkillPolicy::new(
+        name,
+        featuriser,
+        shape,
+        high,
+        low,
+        vec![("skills".into(), skills_vm), ("high".into(), actor_vm)],
+        serde_json::to_value(saved)?,
+    ))
+}
+
+impl Opal {
+    fn id(&self) -> &'static str {
+        if self.transfer {
+            TRANSFER_NAME
+        } else {
+            NAME
+        }
+    }
+
+    /// Trains the skill model on `skills` (stage 1) into `dir`; returns its last metrics.
+    fn train_skills(
+        &self,
+        skills: &dyn BatchSource,
+        seed: u64,
+        dir: &Path,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<()> {
+        let c = &self.config;
+        let mut learner = SkillLearner::new(c, skills, seed)?;
+        let mut rng = agent_rng(derive_seed(seed, 13));
+        let (metrics, history) = fit_windows(
+            &mut learner,
+            skills,
+            &mut rng,
+            c.skill_steps,
+            c.batch,
+            c.skill_len,
+            c.log_every,
+            "skills",
+            progress,
+        )?;
+        agent_core::checkpoint::save_checkpoint(dir, c, &[("skills", &learner.vm)])?;
+        if let StateInput::EndToEnd(f) = &learner.input {
+            f.save(&dir.join("encoder"))?;
+        }
+        std::fs::write(dir.join("metrics.json"), serde_json::to_string_pretty(&metrics)?)?;
+        let lines: Vec<String> = history
+            .iter()
+            .map(|(step, m)| serde_json::json!({ "step": step, "metrics": m }).to_string())
+            .collect();
+        std::fs::write(dir.join("history.jsonl"), lines.join("\n") + "\n")?;
+        Ok(())
+    }
+
+    /// The skill model saved in `dir`, for data of feature width `fdim` (or its own encoder).
+    fn load_skills(&self, dir: &Path, data: &dyn BatchSource) -> Result<(SkillLearner, Metrics)> {
+        let mut learner = SkillLearner::new(&self.config, data, 0)?;
+        let mut vm = learner.vm.clone();
+        load_parts(dir, &mut [("skills", &mut vm)])?;
+        if let StateInput::EndToEnd(_) = learner.input {
+            learner.input = StateInput::EndToEnd(Featuriser::load(&dir.join("encoder"))?);
+        }
+        let metrics: Metrics = agent_core::checkpoint::read_json(&dir.join("metrics.json"))?;
+        Ok((learner, metrics))
+    }
+}
+
+impl Algorithm for Opal {
+    fn name(&self) -> &'static str {
+        self.id()
+    }
+
+    fn config_json(&self) -> serde_json::Value {
+        serde_json::to_value(&self.config).expect("config serialises")
+    }
+
+    /// Trains on `data` alone: its windows serve as the skill data and as the high level's.
+    fn train(
+        &self,
+        data: &dyn BatchSource,
+        seed: u64,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<Trained> {
+        let tmp = std::env::temp_dir().join(format!(
+            "opal-stages-{}-{seed}",
+            std::process::id()
+        ));
+        let stages = agent_core::FolderStages::new(&tmp);
+        let out = self.train_on(
+            &TrainingData {
+                main: data,
+                train: data,
+                skills: Some(data),
+                stages: &stages,
+            },
+            seed,
+            progress,
+        );
+        let _ = std::fs::remove_dir_all(&tmp);
+        out
+    }
+
+    fn needs(&self) -> DataNeeds {
+        DataNeeds {
+            skills: true,
+            transfer: self.transfer,
+        }
+    }
+
+    fn train_on(
+        &self,
+        data: &TrainingData<'_>,
+        seed: u64,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<Trained> {
+        let c = &self.config;
+        let skills = data.skills.context(
+            "OPAL extracts its skills from the traffic-free data: add towns with role = \"skills\" to the preset's [[data.towns]]",
+        )?;
+        // Stage 1, shared with every row of the same skill config and seed.
+        let dir = data
+            .stages
+            .get_or_make("opal-skills", &c.skill_key(seed), &mut |dir| {
+                self.train_skills(skills, seed, dir, progress)
+            })?;
+        let (skill, skill_metrics) = self
+            .load_skills(&dir, skills)
+            .with_context(|| format!("loading the skill model in {}", dir.display()))?;
+        // Stage 2: relabel the row's data, IQL on the latents.
+        let encoded;
+        let main: &dyn BatchSource = match &skill.input {
+            StateInput::EndToEnd(f) => {
+                // BEV data: the skill model's encoder, frozen, makes the high level's features.
+                encoded = CachedFeatures::build(data.main, f.clone(), 256)?;
+                &encoded
+            }
+            StateInput::Cached { .. } => data.main,
+        };
+        let high_cfg = c.high_config()?;
+        let latent = relabel(main, c.skill_len, high_cfg.gamma as f32, RELABEL_CHUNK, &mut |b| {
+            skill.encode_mean(b)
+        })?;
+        let mut learner = IqlLearner::new(&high_cfg, &latent, derive_seed(seed, 20))?;
+        let mut rng = agent_rng(derive_seed(seed, 21));
+        let (mut metrics, history) = fit(
+            &mut learner,
+            &latent,
+            &mut rng,
+            high_cfg.steps,
+            high_cfg.batch,
+            high_cfg.log_every,
+            "high",
+            progress,
+        )?;
+        for (k, v) in &skill_metrics {
+            if k.starts_with("skill_") {
+                metrics.insert(k.clone(), *v);
+            }
+        }
+        metrics.insert("windows".into(), latent.len() as f64);
+        let featuriser = main
+            .frozen_encoder()
+            .cloned()
+            .context("the high level's data have no frozen encoder for the policy to run")?;
+        let saved = Saved {
+            opal: c.clone(),
+            high: high_cfg,
+        };
+        let policy = policy_from(
+            self.id(),
+            featuriser,
+            &saved,
+            skill.nets.clone(),
+            skill.vm.clone(),
+            learner.actor().clone(),
+            learner.actor_weights().clone(),
+        )?;
+        Ok(Trained {
+            policy: Box::new(policy),
+            metrics,
+            history,
+        })
+    }
+
+    fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>> {
+        let saved: Saved = load_config(dir)?;
+        let featuriser = Featuriser::load(&dir.join("encoder"))?;
+        let fdim = featuriser.feature_dim();
+        let dev = Device::Cpu;
+        let mut skills_vm = VarMap::new();
+        let pb = ParamBuilder::new(&skills_vm, agent_rng(0), &dev)
+            .with_budget(weight_budget(&dir.join("skills.safetensors"))?);
+        let nets = SkillNets::new(&pb, fdim, &saved.opal)
+            .with_context(|| format!("building the skill model of {}", dir.display()))?;
+        let mut actor_vm = VarMap::new();
+        let apb = ParamBuilder::new(&actor_vm, agent_rng(0), &dev)
+            .with_budget(weight_budget(&dir.join("high.safetensors"))?);
+        let actor = Actor::new(&apb, fdim, saved.opal.latent_dim, &saved.high)
+            .with_context(|| format!("building the high level of {}", dir.display()))?;
+        load_parts(dir, &mut [("skills", &mut skills_vm), ("high", &mut actor_vm)])?;
+        Ok(Box::new(policy_from(
+            self.id(),
+            featuriser,
+            &saved,
+            nets,
+            skills_vm,
+            actor,
+            actor_vm,
+        )?))
+    }
+}
+
+fn configured(cfg: &toml::Table, transfer: bool) -> Result<Box<dyn Algorithm>> {
+    let config: OpalConfig = config_from_toml(cfg)?;
+    config.check()?;
+    Ok(Box::new(Opal { config, transfer }))
+}
+
+/// The registry entry of OPAL: `cfg` is a partial TOML table (unknown keys are an error).
+pub fn algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
+    configured(cfg, false)
+}
+
+/// The registry entry of OPAL Tran.: the skill model of the training towns relabels the test
+/// town's transfer data, and the high level trains on those (Table II only, paper §V-D).
+pub fn transfer_algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
+    configured(cfg, true)
+}

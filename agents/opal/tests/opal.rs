@@ -1,0 +1,157 @@
+//! OPAL: on the synthetic skill task the skill model reconstructs held-out windows and its
+//! latents separate the primitives (a random encoder's do not); the whole algorithm trains on
+//! cached frozen features, a saved and reloaded policy acts the same, lockstep acting over
+//! episode slots equals one policy per episode, and unknown config keys are refused.
+//! Run: `cargo test --release -p agent-opal`.
+
+use agent_core::skills::{silhouette, window_actions_tensor, window_features};
+use agent_core::testing::{bev_task, cached_bev_features, skill_task};
+use agent_core::{agent_rng, fit_windows, Algorithm, BatchSource, LearnedPolicy, StateInput};
+use agent_opal::{Opal, OpalConfig, SkillLearner};
+
+fn small() -> OpalConfig {
+    OpalConfig {
+        gru_hidden: 32,
+        hidden: vec![32, 32],
+        latent_dim: 4,
+        skill_steps: 400,
+        steps: 40,
+        log_every: 50,
+        encoder: agent_core::testing::tiny_encoder(),
+        ..Default::default()
+    }
+}
+
+/// (silhouette of the posterior means under the primitives, action MSE of the decoder with
+/// them) on held-out aligned windows.
+fn skill_quality(learner: &SkillLearner) -> (f64, f64) {
+    let task = skill_task(16, 10);
+    let (test, labels) = task.dataset(2, 12, 8);
+    let (idx, lab) = task.aligned_windows(&labels);
+    let b = test.windows(&idx, 10);
+    let z = learner.encode_mean(&b).unwrap();
+    let points = z.to_vec2::<f32>().unwrap();
+    let input = StateInput::for_source(&test, &Default::default(), 0).unwrap();
+    let f = window_features(&input, &b).unwrap();
+    let a = window_actions_tensor(&b, agent_core::ActionSource::Label).unwrap();
+    let (mu, _) = learner.nets().decode(&f, &z).unwrap();
+    let mse = (mu - a)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .mean_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap() as f64;
+    (silhouette(&points, &lab), mse)
+}
+
+/// Trained on the task's windows, the model reconstructs held-out windows to within twice the
+/// action noise variance plus a margin (MSE < 0.01; the primitives are ~0.5 apart, a decoder
+/// that ignores z lands near 0.2) and its latents separate the four primitives (silhouette >
+/// 0.5); an untrained model's latents do not (< 0.5) and its reconstruction is far off.
+#[test]
+fn skills_reconstruct_held_out_windows_and_separate_the_primitives() {
+    let task = skill_task(16, 10);
+    let (train, _) = task.dataset(1, 40, 8);
+    let cfg = small();
+    let untrained = SkillLearner::new(&cfg, &train, 3).unwrap();
+    let (sil0, mse0) = skill_quality(&untrained);
+    let mut learner = SkillLearner::new(&cfg, &train, 3).unwrap();
+    let mut rng = agent_rng(4);
+    let (m, _) = fit_windows(&mut learner, &train, &mut rng, 400, 64, 10, 100, "skills", &mut |_| {})
+        .unwrap();
+    let (sil, mse) = skill_quality(&learner);
+    eprintln!("untrained: silhouette {sil0:.3}, mse {mse0:.4}; trained: silhouette {sil:.3}, mse {mse:.4}; {m:?}");
+    assert!(mse < 0.01, "held-out reconstruction MSE {mse}");
+    assert!(sil > 0.5, "trained silhouette {sil}");
+    assert!(sil0 < 0.5, "an untrained encoder separates too well: {sil0}");
+    assert!(mse0 > 0.05, "an untrained decoder reconstructs too well: {mse0}");
+}
+
+/// The whole algorithm on cached frozen features: it trains, its checkpoint reloads to the
+/// same actions, and acting for several episode slots at once equals one policy per episode,
+/// step after step, across skill boundaries (c = 3) and with episodes ending at other times.
+#[test]
+fn trains_reloads_and_acts_in_lockstep_as_one_policy_per_episode() {
+    let data = cached_bev_features(1, 4, 30, 20).unwrap();
+    let cfg = OpalConfig {
+        skill_len: 3,
+        skill_steps: 30,
+        ..small()
+    };
+    let alg = Opal {
+        config: cfg,
+        transfer: false,
+    };
+    let task = bev_task();
+    let (probe, _) = task.probe(5, 8);
+    let obs = task.observations(&probe, 8);
+    let (a, b, _) = agent_core::testing::save_load_actions(&alg, &data, &obs, 4).unwrap();
+    assert_eq!(a, b, "reloaded policy acts differently");
+
+    let mut trained = alg.train(&data, 4, &mut |_| {}).unwrap();
+    let policy = trained.policy.as_mut();
+    assert!(policy.lockstep() && !policy.stateless());
+    // Three episodes of 8, 5 and 7 steps, observations from the probe set.
+    let lengths = [8usize, 5, 7];
+    let ep_obs = |e: usize, t: usize| obs[(3 * e + t) % obs.len()].clone();
+    let dir = trained_dir(&alg, policy);
+    let mut alone = Vec::new();
+    for (e, &len) in lengths.iter().enumerate() {
+        let mut p = alg.load_from(&dir).unwrap();
+        p.reset(e as u64);
+        alone.push((0..len).map(|t| p.act(&ep_obs(e, t)).unwrap()).collect::<Vec<_>>());
+    }
+    policy.begin_episodes(&[0, 1, 2]);
+    let mut together = vec![Vec::new(); 3];
+    for t in 0..8 {
+        let slots: Vec<usize> = (0..3).filter(|&e| t < lengths[e]).collect();
+        let o: Vec<_> = slots.iter().map(|&e| ep_obs(e, t)).collect();
+        let acts = policy.act_episodes(&o, &slots).unwrap();
+        for (&e, a) in slots.iter().zip(acts) {
+            together[e].push(a);
+        }
+    }
+    for e in 0..3 {
+        for (x, y) in alone[e].iter().zip(&together[e]) {
+            assert!(
+                (x.steer - y.steer).abs() < 1e-5 && (x.accel - y.accel).abs() < 1e-5,
+                "episode {e}: alone {x:?}, in lockstep {y:?}"
+            );
+        }
+    }
+}
+
+/// A policy's checkpoint in a fresh folder (for loading extra copies).
+fn trained_dir(alg: &Opal, policy: &dyn LearnedPolicy) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("opal-test-{}-{}", alg.name(), std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    policy.save(&dir).unwrap();
+    dir
+}
+
+trait LoadFrom {
+    fn load_from(&self, dir: &std::path::Path) -> anyhow::Result<Box<dyn LearnedPolicy>>;
+}
+
+impl LoadFrom for Opal {
+    fn load_from(&self, dir: &std::path::Path) -> anyhow::Result<Box<dyn LearnedPolicy>> {
+        self.load(dir)
+    }
+}
+
+/// Unknown keys are refused, at the top level and in the high level's table.
+#[test]
+fn unknown_config_keys_are_refused() {
+    let bad: toml::Table = toml::from_str("nope = 1").unwrap();
+    let err = agent_opal::algorithm(&bad).err().expect("refused");
+    assert!(format!("{err:#}").contains("nope"), "{err:#}");
+    let bad: toml::Table = toml::from_str("[high]\nexpectile_typo = 0.7").unwrap();
+    let err = agent_opal::algorithm(&bad).err().expect("refused");
+    assert!(format!("{err:#}").contains("expectile_typo"), "{err:#}");
+    let good: toml::Table = toml::from_str("steps = 5\nbatch = 8\n[high]\nexpectile = 0.9").unwrap();
+    let alg = agent_opal::transfer_algorithm(&good).unwrap();
+    assert_eq!(alg.name(), "opal_tran");
+    assert!(alg.needs().transfer && alg.needs().skills);
+}
