@@ -27,6 +27,8 @@ pub const AGENTS: &[(&str, AgentFactory)] = &[
     ("marwil", agent_marwil::algorithm),
     ("cql", agent_cql::algorithm),
     ("iql", agent_iql::algorithm),
+    ("opal", agent_opal::algorithm),
+    ("opal_tran", agent_opal::transfer_algorithm),
 ];
 
 /// The registered agent names.

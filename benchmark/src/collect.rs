@@ -4,7 +4,8 @@
 //! **Determinism.** Episode `i` of town `t` has the data seed
 //! `seed_base + 100 000 · index_of(t) + i` (`index_of` = the town's position in
 //! [`EMBEDDED_TOWNS`], so adding a town to a preset shifts nothing) and everything about it —
-//! the route (drawn from the seed's [`Purpose::External`] stream), the weather (`i mod n`), the
+//! (+ 50 000 for a `skills` town, so its traffic-free episodes drive other routes than the
+//! `train` role's) the route (drawn from the seed's [`Purpose::External`] stream), the weather (`i mod n`), the
 //! traffic, the noise — follows from that seed alone. Episodes run one per rayon task and are
 //! put back in index order, so a chunk's bytes do not depend on the thread count.
 //!
@@ -101,9 +102,15 @@ impl ChunkConfig {
             .with_context(|| format!("unknown town '{}'", town.name))? as u64;
         // Checked: a preset's amounts are outside input, and a wrapped product would pass.
         let per = data.episodes_per_chunk as u64;
+        // The skills role draws from the upper half of the town's seeds.
+        let (offset, room) = if town.role == crate::preset::Role::Skills {
+            (SEEDS_PER_TOWN / 2, SEEDS_PER_TOWN / 2)
+        } else {
+            (0, SEEDS_PER_TOWN / 2)
+        };
         let first_seed = (chunk as u64)
             .checked_mul(per)
-            .and_then(|x| x.checked_add(idx * SEEDS_PER_TOWN))
+            .and_then(|x| x.checked_add(idx * SEEDS_PER_TOWN + offset))
             .and_then(|x| x.checked_add(data.seed_base));
         let in_range = first_seed
             .and_then(|f| f.checked_add(per))
@@ -111,10 +118,10 @@ impl ChunkConfig {
             .is_some_and(|last| last <= DATA_SEED_MAX)
             && (chunk as u64 + 1)
                 .checked_mul(per)
-                .is_some_and(|n| n <= SEEDS_PER_TOWN);
+                .is_some_and(|n| n <= room);
         let first_seed = first_seed.filter(|_| in_range).with_context(|| {
             format!(
-                "data seeds of {} chunk {chunk} leave the data seed range (at most {SEEDS_PER_TOWN} episodes per town, seeds ≤ {DATA_SEED_MAX})",
+                "data seeds of {} chunk {chunk} leave the data seed range (at most {room} episodes per town and role, seeds ≤ {DATA_SEED_MAX})",
                 town.name
             )
         })?;

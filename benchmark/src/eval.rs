@@ -399,8 +399,9 @@ pub type ObserveFn<'a> = dyn Fn(&Env) -> agent_core::Observation + Sync + 'a;
 /// step instead of one pass per episode. Ticks `progress` once per finished episode; rows
 /// come back in grid order.
 ///
-/// The policy must be stateless between calls ([`agent_core::LearnedPolicy::stateless`]):
-/// one instance serves every episode. The batch at a step holds the running episodes in grid
+/// The policy must act for many episodes at once ([`agent_core::LearnedPolicy::lockstep`]):
+/// stateless, or keeping each episode's state in its slot (episode i of the grid is slot i,
+/// begun with its seed). The batch at a step holds the running episodes in grid
 /// order, a function of the grid alone, so results do not depend on the thread count (a
 /// batched matmul may round differently from one-row passes, so rows can differ in the last
 /// bits from per-episode evaluation of the same policy).
@@ -415,8 +416,8 @@ pub fn run_grid_lockstep(
 ) -> Result<Vec<EpisodeRow>> {
     check_grid(routes, cfg)?;
     anyhow::ensure!(
-        policy.stateless(),
-        "policy '{}' keeps per-episode state and cannot be evaluated in lockstep",
+        policy.lockstep(),
+        "policy '{}' keeps per-episode state and cannot act for several episodes at once",
         policy.name()
     );
     let tasks = grid(cfg, routes.len());
@@ -426,16 +427,22 @@ pub fn run_grid_lockstep(
             .par_iter()
             .map(|&t| Running::start(&graph, routes, cfg, t))
             .collect();
-        policy.reset(0);
+        // One slot per episode of the grid, in grid order; a slot keeps its episode's state.
+        let seeds: Vec<u64> = eps.iter().map(|e| e.seed).collect();
+        policy.begin_episodes(&seeds);
         loop {
-            let mut live: Vec<&mut Running> = eps.iter_mut().filter(|e| e.end.is_none()).collect();
+            let (slots, mut live): (Vec<usize>, Vec<&mut Running>) = eps
+                .iter_mut()
+                .enumerate()
+                .filter(|(_, e)| e.end.is_none())
+                .unzip();
             if live.is_empty() {
                 break;
             }
             let obs: Vec<agent_core::Observation> =
                 live.par_iter().map(|e| observe(&e.env)).collect();
             let actions = policy
-                .act_batch(&obs)
+                .act_episodes(&obs, &slots)
                 .with_context(|| format!("policy '{}' failed to act", policy.name()))?;
             anyhow::ensure!(
                 actions.len() == live.len(),

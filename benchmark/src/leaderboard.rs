@@ -146,12 +146,20 @@ pub struct Job {
     pub table: Table,
 }
 
-/// The full job list of a preset with `agents` registered, in its fixed order.
+/// The full job list of a preset with `agents` registered, in its fixed order. A transfer
+/// row (trained on the test town's data) is evaluated in Table II only.
 pub fn job_list(preset: &Preset, agents: &[&str]) -> Vec<Job> {
     let mut jobs = Vec::new();
     for agent in agents.iter().copied().chain([EXPERT]) {
+        let transfer =
+            agent != EXPERT && crate::roles::agent_needs(preset, agent).is_ok_and(|n| n.transfer);
+        let tables: &[Table] = if transfer {
+            &[Table::II]
+        } else {
+            &[Table::I, Table::II]
+        };
         for seed in 0..preset.eval.seeds {
-            for table in [Table::I, Table::II] {
+            for &table in tables {
                 jobs.push(Job {
                     agent: agent.to_string(),
                     seed,
@@ -265,6 +273,17 @@ pub struct TownData {
     pub chunk_keys: Vec<String>,
 }
 
+impl TownData {
+    /// The town's name, with its role when that is not `train` (e.g. `hamlet (skills)`).
+    pub fn label(&self) -> String {
+        match self.role {
+            Role::Train => self.town.clone(),
+            Role::Transfer => format!("{} (transfer)", self.town),
+            Role::Skills => format!("{} (skills)", self.town),
+        }
+    }
+}
+
 /// Collects (or loads) every data town of the preset.
 fn collect_all(
     preset: &Preset,
@@ -280,10 +299,15 @@ fn collect_all(
         let t0 = Instant::now();
         let graph = Arc::new(sim::map::town::load_embedded(&town.name)?.graph);
         let target = collect::step_target(town);
+        let label = match town.role {
+            Role::Train => town.name.clone(),
+            Role::Transfer => format!("{} (transfer)", town.name),
+            Role::Skills => format!("{} (skills)", town.name),
+        };
         let bar = match target {
-            Some(t) => bars.stage(format!("collect {}", town.name), t, "steps"),
+            Some(t) => bars.stage(format!("collect {label}"), t, "steps"),
             None => bars.stage(
-                format!("collect {}", town.name),
+                format!("collect {label}"),
                 town.episodes.unwrap_or(0) as u64,
                 "episodes",
             ),
@@ -348,7 +372,7 @@ fn collect_all(
         let secs = t0.elapsed().as_secs_f64();
         bars.log(format!(
             "data {}: {} episodes, {} steps ({:.2} h); {} chunk(s) reused, {} collected{}",
-            town.name,
+            label,
             dataset.episodes.len(),
             dataset.transitions(),
             dataset.transitions() as f64 / collect::STEPS_PER_HOUR,
@@ -435,6 +459,19 @@ impl agent_core::LearnedPolicy for Boxed {
     fn stateless(&self) -> bool {
         self.0.stateless()
     }
+    fn lockstep(&self) -> bool {
+        self.0.lockstep()
+    }
+    fn begin_episodes(&mut self, seeds: &[u64]) {
+        self.0.begin_episodes(seeds)
+    }
+    fn act_episodes(
+        &mut self,
+        obs: &[agent_core::Observation],
+        slots: &[usize],
+    ) -> Result<Vec<sim::Action>> {
+        self.0.act_episodes(obs, slots)
+    }
 }
 
 /// The observation a learned agent gets: the env's rendered BEV and measurements.
@@ -494,20 +531,21 @@ fn state_input_json(preset: &Preset) -> Result<serde_json::Value> {
 
 /// The chunk keys of the training towns' data (part of every training key).
 fn training_keys(data: &[TownData]) -> Vec<(&str, &Vec<String>)> {
-    data.iter()
-        .filter(|d| d.role == Role::Train)
-        .map(|d| (d.town.as_str(), &d.chunk_keys))
-        .collect()
+    crate::roles::role_keys(data, Role::Train)
 }
 
 /// The BEV source over the training towns' episodes, at the preset's size.
 fn training_bev(preset: &Preset, data: &[TownData]) -> DatasetSource {
-    let parts = data
-        .iter()
-        .filter(|d| d.role == Role::Train)
-        .map(|d| (d.graph.clone(), d.dataset.clone()))
-        .collect();
-    DatasetSource::new(parts, BevConfig::new(preset.bev_size))
+    crate::roles::role_bev(preset, data, Role::Train).expect("presets have a train town")
+}
+
+/// The data identity of every training run and shared stage: the chunk keys of each role.
+fn data_keys(data: &[TownData]) -> serde_json::Value {
+    serde_json::json!({
+        "train": crate::roles::role_keys(data, Role::Train),
+        "skills": crate::roles::role_keys(data, Role::Skills),
+        "transfer": crate::roles::role_keys(data, Role::Transfer),
+    })
 }
 
 /// The cache key and folder of training run `s` of `agent`: its config, seed, BEV size, state
@@ -518,6 +556,7 @@ fn train_run_key(
     agent: &str,
     s: usize,
     train_keys: &[(&str, &Vec<String>)],
+    roles: &serde_json::Value,
     state_input: &serde_json::Value,
 ) -> Result<(String, PathBuf)> {
     let (_, factory) = AGENTS
@@ -526,11 +565,18 @@ fn train_run_key(
         .with_context(|| format!("agent '{agent}' is not registered"))?;
     let algo = factory(&preset.agent_table(agent))
         .with_context(|| format!("configuring agent '{agent}'"))?;
+    // The roles a row reads beyond the training towns are part of its key.
+    let needs = algo.needs();
+    let roles = serde_json::json!({
+        "skills": needs.skills.then(|| &roles["skills"]),
+        "transfer": needs.transfer.then(|| &roles["transfer"]),
+    });
     let key = cache::key(
         "train",
         &serde_json::json!({
             "agent": agent, "config": algo.config_json(), "seed": s,
             "bev_size": preset.bev_size, "data": train_keys, "state": state_input,
+            "roles": roles,
         }),
     );
     let dir = cache.path("train", &format!("{agent}-s{s}-{key}"));
@@ -562,13 +608,16 @@ pub fn trained_planner(
     );
     let data = collect_data(preset, cache, None, progress)?;
     let train_keys = training_keys(&data);
+    let roles = data_keys(&data);
+    let state_input = state_input_json(preset)?;
     let (_, dir) = train_run_key(
         preset,
         cache,
         agent,
         seed,
         &train_keys,
-        &state_input_json(preset)?,
+        &roles,
+        &state_input,
     )?;
     let bars = Bars::new(progress, 1);
     if cache.hit(&dir) {
@@ -578,9 +627,16 @@ pub fn trained_planner(
             "{agent} seed {seed} is not in the cache ({}): training it first",
             dir.display()
         ));
-        let bev = training_bev(preset, &data);
-        let src = training_source(preset, bev, &train_keys, cache, &bars)?;
-        train_together(preset, src.as_ref(), &[(agent, seed, dir.as_path())], &bars)?;
+        let needs = crate::roles::agent_needs(preset, agent)?;
+        let sources = build_sources(preset, &data, &train_keys, cache, &bars, needs)?;
+        let stages = stages_for(preset, &data, cache, &state_input);
+        train_together_with(
+            preset,
+            &sources,
+            &stages,
+            &[(agent, seed, dir.as_path())],
+            &bars,
+        )?;
     }
     let (_, factory) = AGENTS
         .iter()
@@ -593,8 +649,9 @@ pub fn trained_planner(
 }
 
 /// Evaluates the checkpoint in `dir` of `agent` on `routes` with `cfg` (the scenario's `bev`
-/// set): a stateless policy acts for every episode in lockstep (one batched pass per step),
-/// a stateful one gets a fresh copy per episode. The rows do not depend on `threads`.
+/// set): a policy that can act for many episodes at once (stateless, or keeping each one's
+/// state in its slot) acts for all of them in lockstep (one batched pass per step), any
+/// other gets a fresh copy per episode. The rows do not depend on `threads`.
 #[allow(clippy::too_many_arguments)]
 pub fn run_planner_grid(
     preset: &Preset,
@@ -616,7 +673,7 @@ pub fn run_planner_grid(
             .with_context(|| format!("loading {}", dir.display()))
     };
     let mut first = load()?;
-    if first.stateless() {
+    if first.lockstep() {
         // One instance acts for every episode, one batched pass per step.
         return eval::run_grid_lockstep(graph, routes, cfg, threads, bar, first.as_mut(), &observe);
     }
@@ -778,12 +835,55 @@ pub fn preset_training_source(
     training_source(preset, bev, &train_keys, cache, &bars)
 }
 
+/// The sources of a run whose rows need `needs` (their union): the training source and,
+/// where needed, the skills and transfer roles', encoded by the training source's frozen
+/// encoder in the feature mode.
+fn build_sources(
+    preset: &Preset,
+    data: &[TownData],
+    train_keys: &[(&str, &Vec<String>)],
+    cache: &Cache,
+    bars: &Bars,
+    needs: agent_core::DataNeeds,
+) -> Result<crate::roles::Sources> {
+    let train = training_source(preset, training_bev(preset, data), train_keys, cache, bars)?;
+    let featuriser = train.frozen_encoder().cloned();
+    let role = |wanted: bool, role: Role| -> Result<Option<Box<dyn BatchSource>>> {
+        if !wanted {
+            return Ok(None);
+        }
+        crate::roles::Sources::role_source(preset, data, role, featuriser.as_ref(), bars)
+    };
+    Ok(crate::roles::Sources {
+        skills: role(needs.skills, Role::Skills)?,
+        transfer: role(needs.transfer, Role::Transfer)?,
+        train,
+    })
+}
+
+/// The shared-stage store of a run: stages keyed by the data of every role, the state input
+/// and the BEV size.
+fn stages_for(
+    preset: &Preset,
+    data: &[TownData],
+    cache: &Cache,
+    state_input: &serde_json::Value,
+) -> crate::roles::CacheStages {
+    crate::roles::CacheStages::new(
+        cache,
+        serde_json::json!({
+            "data": data_keys(data), "state": state_input, "bev_size": preset.bev_size,
+        }),
+    )
+}
+
 /// Seed of the shared encoder's pre-training (one encoder per dataset, whatever the agent).
 const ENCODER_SEED: u64 = 7;
 
 /// Runs the pipeline; returns the rows written.
 pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
     let t_start = Instant::now();
+    let mut timings = crate::timings::Timings::start();
     // Taken before anything is written: the results folder may be tracked, and the rows
     // written into it would otherwise mark the revision they came from as dirty.
     let revision = git_revision();
@@ -833,10 +933,18 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
     ));
 
     // 1. Data.
+    let t_data = Instant::now();
     let data = collect_all(preset, &opts.cache, &mut killer, &bars)?;
+    timings.stage("data", t_data);
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("cannot create {}", opts.out.display()))?;
-    let summary = collect::data_summary(data.iter().map(|d| (d.town.as_str(), &d.dataset)));
+    let labels: Vec<String> = data.iter().map(TownData::label).collect();
+    let summary = collect::data_summary(
+        labels
+            .iter()
+            .zip(&data)
+            .map(|(l, d)| (l.as_str(), &d.dataset)),
+    );
     cache::write_atomic(
         &opts.out.join("data.json"),
         serde_json::to_string_pretty(&summary)?.as_bytes(),
@@ -846,13 +954,21 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
     // 2. Training.
     let train_dir = opts.cache.root().join("train");
     cache::clean_partials(&train_dir);
-    let mut source: Option<Box<dyn agent_core::BatchSource>> = None;
+    let roles = data_keys(&data);
     let state_input = state_input_json(preset)?;
     // Every run's key and folder first; the ones not cached are trained together below.
     let mut trained: Vec<((String, usize), PathBuf, String)> = Vec::new();
     let mut todo: Vec<usize> = Vec::new();
     for (agent, s) in &trainings {
-        let (key, dir) = train_run_key(preset, &opts.cache, agent, *s, &train_keys, &state_input)?;
+        let (key, dir) = train_run_key(
+            preset,
+            &opts.cache,
+            agent,
+            *s,
+            &train_keys,
+            &roles,
+            &state_input,
+        )?;
         if opts.cache.hit(&dir) {
             bars.log(format!("train {agent} seed {s}: reused {}", dir.display()));
             bars.overall().inc(1);
@@ -862,17 +978,16 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         trained.push(((agent.clone(), *s), dir, key));
     }
     if !todo.is_empty() {
-        if source.is_none() {
-            let bev = training_bev(preset, &data);
-            source = Some(training_source(
-                preset,
-                bev,
-                &train_keys,
-                &opts.cache,
-                &bars,
-            )?);
+        let mut needs = agent_core::DataNeeds::default();
+        for &i in &todo {
+            let n = crate::roles::agent_needs(preset, &trained[i].0 .0)?;
+            needs.skills |= n.skills;
+            needs.transfer |= n.transfer;
         }
-        let src = source.as_deref().expect("made above");
+        let t_sources = Instant::now();
+        let sources = build_sources(preset, &data, &train_keys, &opts.cache, &bars, needs)?;
+        timings.stage("encoder and features", t_sources);
+        let stages = stages_for(preset, &data, &opts.cache, &state_input);
         let runs: Vec<(&str, usize, &Path)> = todo
             .iter()
             .map(|&i| {
@@ -881,18 +996,24 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
             })
             .collect();
         let t0 = Instant::now();
-        let times = train_together(preset, src, &runs, &bars)?;
+        let times = train_together_with(preset, &sources, &stages, &runs, &bars)?;
         let sum: f64 = times.iter().sum();
         bars.log(format!(
             "trained {} run(s) together in {:.1} s (the runs' own times add up to {sum:.1} s)",
             runs.len(),
             t0.elapsed().as_secs_f64()
         ));
+        timings.stage("training (together)", t0);
+        for (&(agent, s, _), t) in runs.iter().zip(&times) {
+            timings.run(&format!("train {agent} seed {s}"), *t);
+        }
+        for (stage, t) in stages.made() {
+            timings.run(&format!("stage {stage} (inside its first run)"), t);
+        }
         for _ in &runs {
             killer.finished(Stage::Train);
         }
     }
-    drop(source);
     let histories = training_histories(
         &trained,
         encoder_dir(preset, &train_keys, &opts.cache)?,
@@ -946,6 +1067,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
             "eval",
             &format!("{}-{:?}-s{}-{key}.jsonl", job.agent, job.table, job.seed),
         );
+        let t_job = Instant::now();
         let job_rows = if opts.cache.hit(&path) {
             eval::read_jsonl_file(&path).context("a cached evaluation")?
         } else {
@@ -985,6 +1107,10 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
             rows
         };
         bars.overall().inc(1);
+        timings.add(
+            &format!("eval {} table {:?}", job.agent, job.table),
+            t_job.elapsed().as_secs_f64(),
+        );
         rows.extend(job_rows);
     }
     bars.overall().finish_and_clear();
@@ -1004,6 +1130,10 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         opts.shard.is_none(),
     )?;
     curves::write(&opts.out, &histories)?;
+    cache::write_atomic(
+        &opts.out.join("timings.json"),
+        timings.finish_json()?.as_bytes(),
+    )?;
     if let Some(t) = stats_s {
         bars.log(format!(
             "statistics: {} bootstrap resamples per interval in {t:.2} s",
@@ -1220,6 +1350,46 @@ pub fn train_together(
     runs: &[(&str, usize, &Path)],
     bars: &Bars,
 ) -> Result<Vec<f64>> {
+    let stages = crate::roles::NoStages;
+    let data = |agent: &str, needs: agent_core::DataNeeds| {
+        anyhow::ensure!(
+            needs == agent_core::DataNeeds::default(),
+            "agent '{agent}' reads more than the training towns' data: train it with the leaderboard run"
+        );
+        Ok(agent_core::TrainingData {
+            main: src,
+            train: src,
+            skills: None,
+            stages: &stages,
+        })
+    };
+    train_runs(preset, runs, bars, &data)
+}
+
+/// What a training worker asks for: the data of `agent`, which needs `needs`.
+pub type DataFor<'a> =
+    dyn Fn(&str, agent_core::DataNeeds) -> Result<agent_core::TrainingData<'a>> + Sync + 'a;
+
+/// [`train_together`] with every data role and the shared stages of `sources` and `stages`.
+pub fn train_together_with(
+    preset: &Preset,
+    sources: &crate::roles::Sources,
+    stages: &dyn agent_core::StageStore,
+    runs: &[(&str, usize, &Path)],
+    bars: &Bars,
+) -> Result<Vec<f64>> {
+    train_runs(preset, runs, bars, &|agent, needs| {
+        sources.training_data(agent, needs, stages)
+    })
+}
+
+/// The workers of [`train_together`] (see there), each run's data from `data`.
+fn train_runs(
+    preset: &Preset,
+    runs: &[(&str, usize, &Path)],
+    bars: &Bars,
+    data: &DataFor<'_>,
+) -> Result<Vec<f64>> {
     let workers = rayon::current_num_threads().clamp(1, runs.len().max(1));
     let next = std::sync::atomic::AtomicUsize::new(0);
     let results: Vec<std::sync::Mutex<Option<Result<f64>>>> =
@@ -1234,7 +1404,7 @@ pub fn train_together(
                 let Some(&(agent, s, dir)) = runs.get(i) else {
                     break;
                 };
-                let r = pool.install(|| train_one(preset, src, agent, s, dir, bars));
+                let r = pool.install(|| train_one(preset, data, agent, s, dir, bars));
                 let failed = r.is_err();
                 *results[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
                 if failed {
@@ -1266,7 +1436,7 @@ pub fn train_together(
 /// One training run of [`train_together`]: trains, saves into `dir`, returns its wall time.
 fn train_one(
     preset: &Preset,
-    src: &dyn agent_core::BatchSource,
+    data: &DataFor<'_>,
     agent: &str,
     s: usize,
     dir: &Path,
@@ -1285,8 +1455,9 @@ fn train_one(
         bar.set_position(p.step as u64);
         bar.set_message(format!("train {agent} seed {s} ({})", p.phase));
     };
+    let td = data(agent, algo.needs())?;
     let out = algo
-        .train(src, s as u64, &mut progress)
+        .train_on(&td, s as u64, &mut progress)
         .with_context(|| format!("training agent '{agent}' (seed {s})"))?;
     save_trained(dir, &out)?;
     bar.finish_and_clear();

@@ -26,6 +26,8 @@ pub mod policies;
 pub mod preset;
 pub mod progress;
 pub mod render;
+pub mod roles;
 pub mod source;
 pub mod stats;
 pub mod tables;
+pub mod timings;

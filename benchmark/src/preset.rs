@@ -138,6 +138,9 @@ impl NoisePreset {
     }
 }
 
+/// The name suffix of a transfer row (its base agent's name + this).
+pub const TRANSFER_SUFFIX: &str = "_tran";
+
 /// What a town's data is for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -146,6 +149,11 @@ pub enum Role {
     Train,
     /// The test town's data for the transfer rows (OPAL Tran., HsO-VP Tran.).
     Transfer,
+    /// The training towns driven with no background vehicles (walkers and lights as usual),
+    /// for skill extraction (HsO-VP §V-A: the other vehicles' stochastic motion would blur the
+    /// ego's skills). Its episodes draw their own seeds (see `collect`), not the `train`
+    /// role's routes again.
+    Skills,
 }
 
 /// One town of the data.
@@ -180,6 +188,7 @@ impl DataTown {
     /// (vehicles, walkers) with the town's defaults filled in.
     pub fn traffic(&self) -> (usize, usize) {
         let (v, w) = sim::map::town::default_traffic(&self.name);
+        let v = if self.role == Role::Skills { 0 } else { v };
         (self.vehicles.unwrap_or(v), self.walkers.unwrap_or(w))
     }
 }
@@ -293,11 +302,17 @@ impl Preset {
     }
 
     /// The table given to agent `name`: `[training.common]` overlaid with `[agents.<name>]`.
+    ///
+    /// A transfer row `<base>_tran` (e.g. `opal_tran`) reads its base agent's table first, so
+    /// both rows share one skill model unless the transfer row's own table says otherwise.
     pub fn agent_table(&self, name: &str) -> toml::Table {
         let mut t = self.training.common.clone();
-        if let Some(own) = self.agents.get(name) {
-            for (k, v) in own {
-                t.insert(k.clone(), v.clone());
+        let base = name.strip_suffix(TRANSFER_SUFFIX);
+        for table in base.into_iter().chain([name]) {
+            if let Some(own) = self.agents.get(table) {
+                for (k, v) in own {
+                    t.insert(k.clone(), v.clone());
+                }
             }
         }
         t
@@ -357,11 +372,12 @@ impl Preset {
                 sim::map::town::EMBEDDED_TOWNS.join(", ")
             );
             anyhow::ensure!(
-                !seen.contains(&&t.name),
-                "data.towns: town '{}' twice",
-                t.name
+                !seen.contains(&(&t.name, t.role)),
+                "data.towns: town '{}' twice with role {:?}",
+                t.name,
+                t.role
             );
-            seen.push(&t.name);
+            seen.push((&t.name, t.role));
             t.weather_set()
                 .with_context(|| format!("data.towns '{}': weathers", t.name))?;
             match (t.hours, t.episodes) {
@@ -394,6 +410,12 @@ impl Preset {
         anyhow::ensure!(
             d.towns.iter().any(|t| t.role == Role::Train),
             "data.towns: no town has role = \"train\""
+        );
+        anyhow::ensure!(
+            d.towns
+                .iter()
+                .all(|t| t.role != Role::Skills || t.vehicles.unwrap_or(0) == 0),
+            "data.towns: a town with role = \"skills\" is traffic-free (leave `vehicles` out or set it to 0)"
         );
         anyhow::ensure!(
             (1..=MAX_EVAL_SEEDS).contains(&self.eval.seeds),

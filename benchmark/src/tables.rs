@@ -275,8 +275,10 @@ pub fn markdown_table(spec: &TableSpec, rows: &[EpisodeRow], policies: &[String]
         .filter_map(|r| {
             let paper = if spec.paper_table == 0 { r.2 } else { r.3 };
             // Rows the paper has for this table, or that we ran.
-            (paper.is_some() || policies.iter().any(|p| p == r.0))
-                .then(|| (r.0.to_string(), r.1.to_string(), paper))
+            // (a transfer row exists in Table II only).
+            let ran = policies.iter().any(|p| p == r.0)
+                && rows.iter().any(|x| x.policy == r.0 && x.town == spec.town);
+            (paper.is_some() || ran).then(|| (r.0.to_string(), r.1.to_string(), paper))
         })
         .collect();
     for p in policies {

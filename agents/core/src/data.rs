@@ -135,7 +135,10 @@ impl TransitionBatch {
     /// The width of an action: 2 for `[steer, accel]`, d_z for a source of latent skills
     /// ([`BatchSource::action_dim`]).
     pub fn action_dim(&self) -> usize {
-        self.actions.len().checked_div(self.len).unwrap_or(ACTION_DIM)
+        self.actions
+            .len()
+            .checked_div(self.len)
+            .unwrap_or(ACTION_DIM)
     }
     /// Label actions as (n, |A|).
     pub fn actions_tensor(&self, device: &Device) -> Result<Tensor> {

@@ -57,7 +57,6 @@ pub use data::{
     ActionSource, BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind,
     TransitionBatch, WindowBatch, ACTION_DIM,
 };
-pub use skills::{fit_windows, relabel, LatentDataset, SkillPolicy, SkillShape, WindowLearner};
 pub use encoder::{encoder_train_throughput, EncoderConfig, PatchLayout, StateEncoder, Throughput};
 pub use features::{pretrain_featuriser, CachedFeatures, Featuriser, PretrainConfig, StateInput};
 pub use flat::{flat_algorithm, FlatAgent, FlatAlgorithm, PolicyParts, Schedule};
@@ -72,6 +71,7 @@ pub use optim::{
 };
 pub use policy::{load_flat_policy, FlatPolicy, HeadFn};
 pub use rng::{agent_rng, AgentRng};
+pub use skills::{fit_windows, relabel, LatentDataset, SkillPolicy, SkillShape, WindowLearner};
 pub use train::{fit, learner_digest, updates_per_sec, Learner};
 
 /// Re-exports of candle so agent crates use the same versions.

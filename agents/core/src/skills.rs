@@ -30,9 +30,7 @@ use sim::env::Action;
 
 use crate::algorithm::{LearnedPolicy, Metrics, ProgressFn};
 use crate::checkpoint::save_checkpoint;
-use crate::data::{
-    window_starts, BatchSource, DataSpec, TransitionBatch, WindowBatch,
-};
+use crate::data::{window_starts, BatchSource, DataSpec, TransitionBatch, WindowBatch};
 use crate::features::{Featuriser, StateInput};
 use crate::obs::Observation;
 use crate::rng::{sample_indices, AgentRng};
@@ -91,11 +89,7 @@ pub fn window_actions_tensor(
         crate::ActionSource::Label => b.actions.clone(),
         crate::ActionSource::Executed => b.executed.clone(),
     };
-    Tensor::from_vec(
-        values,
-        (b.len, b.steps, crate::ACTION_DIM),
-        &Device::Cpu,
-    )
+    Tensor::from_vec(values, (b.len, b.steps, crate::ACTION_DIM), &Device::Cpu)
 }
 
 /// The high level's data: every c-step window of `base` relabelled with a latent action
@@ -252,7 +246,11 @@ pub fn relabel<'a>(
         let b = base.windows(part, c);
         let z = encode(&b).context("relabelling windows with the skill encoder")?;
         let (rows, d) = z.dims2()?;
-        anyhow::ensure!(rows == part.len(), "the skill encoder returned {rows} latents for {} windows", part.len());
+        anyhow::ensure!(
+            rows == part.len(),
+            "the skill encoder returned {rows} latents for {} windows",
+            part.len()
+        );
         dim = d;
         latents.extend(z.flatten_all()?.to_vec1::<f32>()?);
         returns.extend(b.discounted_returns(gamma));
@@ -417,8 +415,7 @@ impl LearnedPolicy for SkillPolicy {
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
-        let parts: Vec<(&str, &VarMap)> =
-            self.parts.iter().map(|(n, v)| (n.as_str(), v)).collect();
+        let parts: Vec<(&str, &VarMap)> = self.parts.iter().map(|(n, v)| (n.as_str(), v)).collect();
         save_checkpoint(dir, &self.config, &parts)?;
         self.featuriser.save(&dir.join("encoder"))
     }

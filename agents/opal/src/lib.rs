@@ -205,7 +205,11 @@ pub struct SkillNets {
 }
 
 /// A diagonal Gaussian's (μ, log σ) from a head's output (n, 2d).
-fn gaussian_split(out: &Tensor, d: usize, range: (f32, f32)) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
+fn gaussian_split(
+    out: &Tensor,
+    d: usize,
+    range: (f32, f32),
+) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
     let mean = out.narrow(D::Minus1, 0, d)?;
     let log_std = clamp_log_std(&out.narrow(D::Minus1, d, d)?, range)?;
     Ok((mean, log_std))
@@ -235,7 +239,11 @@ impl SkillNets {
     }
 
     /// q(z|τ) of windows with features (n, c, F) and actions (n, c, 2): (μ_z, log σ_z).
-    pub fn posterior(&self, f: &Tensor, a: &Tensor) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
+    pub fn posterior(
+        &self,
+        f: &Tensor,
+        a: &Tensor,
+    ) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
         let (_, c, _) = f.dims3()?;
         let emb = self.state_mlp.forward(f)?.relu()?;
         let seq = self.encoder.seq(&Tensor::cat(&[&emb, a], 2)?)?;
@@ -248,21 +256,37 @@ impl SkillNets {
 
     /// ρ(z|s₀) of features (n, F): (μ, log σ).
     pub fn prior(&self, f0: &Tensor) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
-        gaussian_split(&self.prior.forward(f0)?, self.latent_dim, LATENT_LOG_STD_RANGE)
+        gaussian_split(
+            &self.prior.forward(f0)?,
+            self.latent_dim,
+            LATENT_LOG_STD_RANGE,
+        )
     }
 
     /// π(a|s, z) over whole windows: features (n, c, F), skills (n, d) → (μ_a, log σ_a), each
     /// (n, c, 2), the GRU from a zero state.
-    pub fn decode(&self, f: &Tensor, z: &Tensor) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
+    pub fn decode(
+        &self,
+        f: &Tensor,
+        z: &Tensor,
+    ) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
         let (n, c, _) = f.dims3()?;
-        let zs = z.unsqueeze(1)?.broadcast_as((n, c, self.latent_dim))?.contiguous()?;
+        let zs = z
+            .unsqueeze(1)?
+            .broadcast_as((n, c, self.latent_dim))?
+            .contiguous()?;
         let hs = self.decoder.seq(&Tensor::cat(&[f, &zs], 2)?, None)?;
         gaussian_split(&self.action_head.forward(&hs)?, 2, ACTION_LOG_STD_RANGE)
     }
 
     /// One decoder step for acting: features (n, F), skills (n, d), hidden (n, H) → (μ_a
     /// (n, 2), next hidden (n, H)).
-    pub fn decode_step(&self, f: &Tensor, z: &Tensor, h: &Tensor) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
+    pub fn decode_step(
+        &self,
+        f: &Tensor,
+        z: &Tensor,
+        h: &Tensor,
+    ) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
         let x = Tensor::cat(&[f, z], 1)?.unsqueeze(1)?;
         let next = self.decoder.seq(&x, Some(h))?.squeeze(1)?;
         let mean = self.action_head.forward(&next)?.narrow(1, 0, 2)?;
@@ -424,7 +448,10 @@ impl Opal {
         if let StateInput::EndToEnd(f) = &learner.input {
             f.save(&dir.join("encoder"))?;
         }
-        std::fs::write(dir.join("metrics.json"), serde_json::to_string_pretty(&metrics)?)?;
+        std::fs::write(
+            dir.join("metrics.json"),
+            serde_json::to_string_pretty(&metrics)?,
+        )?;
         let lines: Vec<String> = history
             .iter()
             .map(|(step, m)| serde_json::json!({ "step": step, "metrics": m }).to_string())
@@ -462,10 +489,7 @@ impl Algorithm for Opal {
         seed: u64,
         progress: &mut ProgressFn<'_>,
     ) -> Result<Trained> {
-        let tmp = std::env::temp_dir().join(format!(
-            "opal-stages-{}-{seed}",
-            std::process::id()
-        ));
+        let tmp = std::env::temp_dir().join(format!("opal-stages-{}-{seed}", std::process::id()));
         let stages = agent_core::FolderStages::new(&tmp);
         let out = self.train_on(
             &TrainingData {
@@ -518,9 +542,13 @@ impl Algorithm for Opal {
             StateInput::Cached { .. } => data.main,
         };
         let high_cfg = c.high_config()?;
-        let latent = relabel(main, c.skill_len, high_cfg.gamma as f32, RELABEL_CHUNK, &mut |b| {
-            skill.encode_mean(b)
-        })?;
+        let latent = relabel(
+            main,
+            c.skill_len,
+            high_cfg.gamma as f32,
+            RELABEL_CHUNK,
+            &mut |b| skill.encode_mean(b),
+        )?;
         let mut learner = IqlLearner::new(&high_cfg, &latent, derive_seed(seed, 20))?;
         let mut rng = agent_rng(derive_seed(seed, 21));
         let (mut metrics, history) = fit(
@@ -578,7 +606,10 @@ impl Algorithm for Opal {
             .with_budget(weight_budget(&dir.join("high.safetensors"))?);
         let actor = Actor::new(&apb, fdim, saved.opal.latent_dim, &saved.high)
             .with_context(|| format!("building the high level of {}", dir.display()))?;
-        load_parts(dir, &mut [("skills", &mut skills_vm), ("high", &mut actor_vm)])?;
+        load_parts(
+            dir,
+            &mut [("skills", &mut skills_vm), ("high", &mut actor_vm)],
+        )?;
         Ok(Box::new(policy_from(
             self.id(),
             featuriser,
