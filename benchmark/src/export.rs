@@ -1,7 +1,8 @@
 //! `export`: a preset's data as rendered arrays in safetensors files, for Python (numpy,
 //! PyTorch, JAX) users.
 //!
-//! One file per data town, `<town>.safetensors`, holding every episode of the town:
+//! One file per data town, `<town>.safetensors` (`<town>-skills.safetensors` and
+//! `<town>-transfer.safetensors` for the other roles' data), holding every episode of the town:
 //!
 //! | tensor | dtype | shape | what |
 //! |---|---|---|---|
@@ -122,7 +123,13 @@ pub fn export_town(td: &TownData, size: usize, out: &Path) -> Result<Exported> {
     meta.insert("town".to_string(), td.town.clone());
     meta.insert("bev_size".to_string(), size.to_string());
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let path = out.join(format!("{}.safetensors", td.town));
+    // A town's skills or transfer data beside its training data: `<town>-<role>`.
+    let stem = match td.role {
+        crate::preset::Role::Train => td.town.clone(),
+        role => format!("{}-{}", td.town, format!("{role:?}").to_lowercase()),
+    };
+    meta.insert("role".to_string(), format!("{:?}", td.role).to_lowercase());
+    let path = out.join(format!("{stem}.safetensors"));
     safetensors::serialize_to_file(views, Some(meta), &path)
         .with_context(|| format!("writing {}", path.display()))?;
     let bytes = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);

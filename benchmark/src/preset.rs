@@ -601,6 +601,40 @@ mod tests {
     }
 
     #[test]
+    fn transfer_rows_read_their_base_table_and_skills_towns_are_traffic_free() {
+        let mut p = Preset::named("smoke").unwrap();
+        let mut base = toml::Table::new();
+        base.insert("skill_steps".into(), toml::Value::Integer(7));
+        base.insert("beta".into(), toml::Value::Float(0.5));
+        p.agents.insert("opal".into(), base);
+        let mut own = toml::Table::new();
+        own.insert("beta".into(), toml::Value::Float(0.2));
+        p.agents.insert("opal_tran".into(), own);
+        let t = p.agent_table("opal_tran");
+        assert_eq!(t["skill_steps"].as_integer(), Some(7));
+        assert_eq!(t["beta"].as_float(), Some(0.2));
+        assert_eq!(t["batch"].as_integer(), Some(64));
+        assert!(!p.agent_table("opal").contains_key("lr"));
+        let skills = p
+            .data
+            .towns
+            .iter()
+            .find(|t| t.role == Role::Skills)
+            .unwrap();
+        assert_eq!(skills.traffic().0, 0, "a skills town has no vehicles");
+        let mut bad = p.clone();
+        let i = bad
+            .data
+            .towns
+            .iter()
+            .position(|t| t.role == Role::Skills)
+            .unwrap();
+        bad.data.towns[i].vehicles = Some(3);
+        let err = bad.validate().unwrap_err().to_string();
+        assert!(err.contains("skills"), "{err}");
+    }
+
+    #[test]
     fn agent_tables_overlay_the_common_keys() {
         let mut p = Preset::named("smoke").unwrap();
         let mut own = toml::Table::new();

@@ -53,6 +53,7 @@ pub use algorithm::{
     config_from_toml, config_from_toml_str, Algorithm, DataNeeds, FolderStages, LearnedPolicy,
     Metrics, Progress, ProgressFn, SimPolicy, StageStore, Trained, TrainingData,
 };
+pub use data::window_starts;
 pub use data::{
     ActionSource, BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind,
     TransitionBatch, WindowBatch, ACTION_DIM,

@@ -599,13 +599,24 @@ impl Algorithm for Opal {
         let mut skills_vm = VarMap::new();
         let pb = ParamBuilder::new(&skills_vm, agent_rng(0), &dev)
             .with_budget(weight_budget(&dir.join("skills.safetensors"))?);
-        let nets = SkillNets::new(&pb, fdim, &saved.opal)
-            .with_context(|| format!("building the skill model of {}", dir.display()))?;
+        let nets = SkillNets::new(&pb, fdim, &saved.opal).with_context(|| {
+            format!(
+                "building the skill model of {} for {}",
+                dir.join(agent_core::checkpoint::CONFIG_FILE).display(),
+                dir.join("skills.safetensors").display()
+            )
+        })?;
         let mut actor_vm = VarMap::new();
         let apb = ParamBuilder::new(&actor_vm, agent_rng(0), &dev)
             .with_budget(weight_budget(&dir.join("high.safetensors"))?);
-        let actor = Actor::new(&apb, fdim, saved.opal.latent_dim, &saved.high)
-            .with_context(|| format!("building the high level of {}", dir.display()))?;
+        let actor =
+            Actor::new(&apb, fdim, saved.opal.latent_dim, &saved.high).with_context(|| {
+                format!(
+                    "building the high level of {} for {}",
+                    dir.join(agent_core::checkpoint::CONFIG_FILE).display(),
+                    dir.join("high.safetensors").display()
+                )
+            })?;
         load_parts(
             dir,
             &mut [("skills", &mut skills_vm), ("high", &mut actor_vm)],

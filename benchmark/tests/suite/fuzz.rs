@@ -78,7 +78,16 @@ fn check_preset(p: &Preset) -> Result<(), String> {
     }
     let agents: Vec<&str> = AGENTS.iter().map(|(n, _)| *n).collect();
     let jobs = job_list(p, &agents);
-    if jobs.len() != (agents.len() + 1) * p.eval.seeds * 2 {
+    // Two tables per agent and the Expert, one for a transfer row.
+    let tables: usize = agents
+        .iter()
+        .map(|a| match benchmark::roles::agent_needs(p, a) {
+            Ok(n) if n.transfer => 1,
+            _ => 2,
+        })
+        .sum::<usize>()
+        + 2;
+    if jobs.len() != tables * p.eval.seeds {
         return Err(format!("{} jobs", jobs.len()));
     }
     for t in &p.data.towns {
@@ -311,11 +320,30 @@ fn fuzz_agent_checkpoints() {
     let obs = Arc::new(task.observations(&probe, 3));
     let table: toml::Table = toml::from_str("steps = 2\nbatch = 16\nhidden = [16, 16]\n").unwrap();
     for (name, make) in AGENTS {
+        // A skill planner's own small sizes beside the shared ones.
+        let mut table = table.clone();
+        if name.starts_with("opal") {
+            table.insert("skill_steps".into(), toml::Value::Integer(2));
+            table.insert("gru_hidden".into(), toml::Value::Integer(8));
+        }
         let algo = make(&table).expect("the agent takes the small table");
         let trained = algo.train(&data, 1, &mut |_| {}).expect("two updates");
         let seed_dir = scratch_dir(&format!("bench-ckpt-seed-{name}"));
         trained.policy.save(&seed_dir).unwrap();
-        let seed = Files::read(&seed_dir, CHECKPOINT_FILES);
+        // Every file the agent wrote (a hierarchical planner has other weight files).
+        let mut files: Vec<String> = CHECKPOINT_FILES.iter().map(|f| f.to_string()).collect();
+        if !seed_dir.join("policy.safetensors").exists() {
+            files.retain(|f| f != "policy.safetensors");
+            for e in std::fs::read_dir(&seed_dir).unwrap() {
+                let n = e.unwrap().file_name().to_string_lossy().into_owned();
+                if n.ends_with(".safetensors") {
+                    files.push(n);
+                }
+            }
+            files.sort();
+        }
+        let files: Vec<&str> = files.iter().map(String::as_str).collect();
+        let seed = Files::read(&seed_dir, &files);
         assert!(
             seed.0.iter().all(|(_, c)| c.is_some()),
             "{name}: a whole checkpoint"

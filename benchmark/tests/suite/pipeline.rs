@@ -197,7 +197,11 @@ fn killed_runs_resume_to_the_same_rows() {
         read(&reference_out.join("runs.jsonl"))
     );
     // The last run only evaluated what the killed ones had not finished (1, then 2 more).
-    let jobs = 2 * 3 * (1 + benchmark::agents::AGENTS.len());
+    let jobs = benchmark::leaderboard::job_list(
+        &benchmark::preset::Preset::named("smoke").unwrap(),
+        &benchmark::agents::agent_names(),
+    )
+    .len();
     assert!(
         err.contains(&format!("{} evaluation job(s)", jobs - 3)),
         "{err}"

@@ -39,7 +39,13 @@ fn a_seed_trained_with_others_equals_the_seed_trained_alone() {
     let bars = Bars::new(ProgressMode::Off, 1);
     let dir =
         |tag: &str, agent: &str, s: usize| -> PathBuf { root.join(format!("{tag}-{agent}-{s}")) };
-    let agents = agent_names();
+    // The flat planners (the hierarchical ones read more roles than one source).
+    let agents: Vec<&str> = agent_names()
+        .into_iter()
+        .filter(|a| {
+            benchmark::roles::agent_needs(&preset, a).unwrap() == agent_core::DataNeeds::default()
+        })
+        .collect();
     let mut together = Vec::new();
     for agent in &agents {
         for s in 0..3 {

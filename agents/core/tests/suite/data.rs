@@ -144,3 +144,72 @@ fn configs_take_defaults_and_reject_unknown_keys() {
         EncoderConfig::default()
     );
 }
+
+/// Windows of c = 3: episode 0 (5 steps) gives 3, episode 1 (3 steps, terminal) gives 1,
+/// which ends at the terminal and carries done = 1; none crosses the boundary; the
+/// actions-only view equals the windows' actions; relabelled, window j is one transition from
+/// its first state to the state c steps later, with the discounted return of its c rewards and
+/// its latent as the action.
+#[test]
+fn windows_relabel_into_latent_transitions() {
+    let d = dataset();
+    let c = 3;
+    assert_eq!(d.num_windows(c), 4);
+    assert_eq!(window_starts(&d, c), vec![0, 1, 2, 5]);
+    let all: Vec<usize> = (0..4).collect();
+    let w = d.windows(&all, c);
+    assert_eq!(w.terminals, vec![0.0, 0.0, 0.0, 1.0]);
+    assert_eq!(w.timeouts, vec![0.0, 0.0, 1.0, 0.0]);
+    assert_eq!(d.window_actions(&all, c), w.actions);
+    // Every window's states are of one episode, in step order.
+    for j in 0..4 {
+        let f = &w.obs.features[j * c * 2..(j + 1) * c * 2];
+        assert!(
+            f.chunks(2).all(|s| s[0] == f[0]),
+            "window {j} crosses episodes"
+        );
+    }
+    let gamma = 0.5f32;
+    let mut calls = 0;
+    let latent = relabel(&d, c, gamma, 3, &mut |b| {
+        calls += 1;
+        // A latent that names the window: its first state's (episode, step) and a 1.
+        let rows: Vec<f32> = (0..b.len)
+            .flat_map(|i| {
+                [
+                    b.obs.features[i * c * 2],
+                    b.obs.features[i * c * 2 + 1],
+                    1.0,
+                ]
+            })
+            .collect();
+        Ok(candle_core::Tensor::from_vec(
+            rows,
+            (b.len, 3),
+            &candle_core::Device::Cpu,
+        )?)
+    })
+    .unwrap();
+    assert_eq!(calls, 2, "4 windows in chunks of 3");
+    assert_eq!(latent.len(), 4);
+    assert_eq!(latent.action_dim(), 3);
+    assert_eq!(latent.episodes(), vec![0..3, 3..4]);
+    let t = latent.transitions(&[1, 3]);
+    assert_eq!(t.obs.features, vec![0.0, 1.0, 1.0, 0.0]);
+    assert_eq!(t.next_obs.features, vec![0.0, 4.0, 1.0, 3.0]);
+    assert_eq!(t.actions, vec![0.0, 1.0, 1.0, 1.0, 0.0, 1.0]);
+    assert_eq!(
+        t.actions_tensor(&candle_core::Device::Cpu).unwrap().dims(),
+        &[2, 3]
+    );
+    // Rewards of episode 0 are 0, 1, 2, ...; of episode 1, 10, 11, 12.
+    assert_eq!(
+        t.rewards,
+        vec![
+            1.0 + 0.5 * 2.0 + 0.25 * 3.0,
+            10.0 + 0.5 * 11.0 + 0.25 * 12.0
+        ]
+    );
+    assert_eq!(t.terminals, vec![0.0, 1.0]);
+    assert_eq!(latent.latent_bounds()[1], (0.0, 2.0));
+}
