@@ -95,8 +95,19 @@ fn smoke_equals_the_committed_rows_and_writes_every_output() {
         serde_json::from_str(&read(&out.join("stats.json"))).expect("stats.json parses");
     assert_eq!(stats.method.resamples, benchmark::stats::RESAMPLES);
     assert_eq!(stats.tables.len(), 2);
-    for t in &stats.tables {
-        assert_eq!(t.planners.len(), 1 + benchmark::agents::AGENTS.len());
+    // (A transfer row is in Table II only.)
+    let smoke_preset = benchmark::preset::Preset::named("smoke").unwrap();
+    let transfer_rows = benchmark::agents::AGENTS
+        .iter()
+        .filter(|(a, _)| {
+            benchmark::roles::agent_needs(&smoke_preset, a)
+                .unwrap()
+                .transfer
+        })
+        .count();
+    for (i, t) in stats.tables.iter().enumerate() {
+        let in_table = 1 + benchmark::agents::AGENTS.len() - if i == 0 { transfer_rows } else { 0 };
+        assert_eq!(t.planners.len(), in_table, "{}", t.table);
         for p in &t.planners {
             assert!(p.iqm.lo <= p.iqm.point && p.iqm.point <= p.iqm.hi, "{p:?}");
             assert_eq!(p.episodes, 6, "2 routes × 3 seeds");
