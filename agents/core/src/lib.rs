@@ -9,7 +9,9 @@
 //! - [`encoder`]: the fast BEV encoder + measurement MLP → 256-d feature, and its throughput
 //!   benchmark;
 //! - [`nn`]: seeded parameter builder, linear / MLP / Gaussian / tanh-Gaussian heads, twin
-//!   critics, GRU, bidirectional and stacked GRU;
+//!   critics (and the GRUs, re-exported);
+//! - [`gru`]: GRU, bidirectional and stacked GRU, the recurrence as one fused op with its own
+//!   backward through time;
 //! - [`dist`]: log-probs, KLs, expectile loss, capped exponential advantage weights, TD
 //!   targets, Gumbel-softmax;
 //! - [`optim`]: Adam (weight decay 0 unless asked), gradient clipping, Polyak targets,
@@ -37,6 +39,7 @@ pub mod encoder;
 pub mod features;
 pub mod flat;
 pub mod fused;
+pub mod gru;
 pub mod nn;
 pub mod numerics;
 pub mod obs;

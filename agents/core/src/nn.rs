@@ -12,12 +12,8 @@
 //! rows (a free reshape) first. Initialisation follows PyTorch's `nn.Linear` defaults
 //! (weight and bias ~ U(±1/√in)), which is what CORL's networks start from.
 //!
-//! **GRUs.** candle's GRU is single-layer and forward-only, and its `states_to_tensor` returns
-//! (B, T·H), not (B, T, H). [`Gru`] is our own cell with PyTorch's gate layout and variable
-//! names (`weight_ih_l0`, …; r, z, n gates): it projects the whole input sequence with one
-//! matmul and runs only the recurrent matmul per step, which candle's per-step `GRU::step`
-//! does not. [`BiGru`] runs one forward and one time-reversed GRU and concatenates their
-//! per-step outputs (B, T, 2H); [`StackedGru`] feeds each layer's sequence to the next.
+//! **GRUs** live in [`crate::gru`] (the recurrence is a fused op there); they are re-exported
+//! here so `nn::Gru` and the other GRU paths stay.
 
 use std::cell::RefCell;
 use std::rc::Rc;
@@ -27,6 +23,8 @@ use candle_nn::VarMap;
 use rand::Rng;
 
 use crate::rng::{standard_normal, AgentRng};
+
+pub use crate::gru::{reverse_time, BiGru, Gru, StackedGru};
 
 /// How a variable is initialised.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -537,179 +535,5 @@ impl TanhGaussianHead {
     pub fn log_prob(&self, x: &Tensor, a: &Tensor) -> Result<Tensor> {
         let (mean, log_std) = self.forward(x)?;
         crate::dist::tanh_gaussian_log_prob(a, &mean, &log_std)
-    }
-}
-
-/// A single-layer, forward-in-time GRU with PyTorch's gates and variable names.
-///
-/// r = σ(W_ir x + b_ir + W_hr h + b_hr), z = σ(W_iz x + b_iz + W_hz h + b_hz),
-/// n = tanh(W_in x + b_in + r ⊙ (W_hn h + b_hn)), h′ = (1 − z) ⊙ n + z ⊙ h.
-#[derive(Clone, Debug)]
-pub struct Gru {
-    w_ih: Tensor,
-    w_hh: Tensor,
-    b_ih: Tensor,
-    b_hh: Tensor,
-    hidden: usize,
-}
-
-impl Gru {
-    /// A GRU `in_dim → hidden`, initialised as PyTorch does (U(±1/√hidden)). Variables are
-    /// `weight_ih_l0` (3H, in), `weight_hh_l0` (3H, H), `bias_ih_l0`, `bias_hh_l0` (3H), the
-    /// layout candle's `rnn::gru` reads, so candle's GRU can be built on the same map.
-    pub fn new(pb: &ParamBuilder, in_dim: usize, hidden: usize) -> Result<Self> {
-        let k = Init::Uniform(1.0 / (hidden as f32).sqrt());
-        let w_ih = pb.get(&[3 * hidden, in_dim], "weight_ih_l0", k)?;
-        let w_hh = pb.get(&[3 * hidden, hidden], "weight_hh_l0", k)?;
-        let b_ih = pb.get(&[3 * hidden], "bias_ih_l0", k)?;
-        let b_hh = pb.get(&[3 * hidden], "bias_hh_l0", k)?;
-        Ok(Self {
-            w_ih,
-            w_hh,
-            b_ih,
-            b_hh,
-            hidden,
-        })
-    }
-
-    /// The hidden size H.
-    pub fn hidden(&self) -> usize {
-        self.hidden
-    }
-
-    /// Runs over `x: (B, T, in)` from `h0: (B, H)` (zeros if `None`); returns all hidden
-    /// states (B, T, H).
-    pub fn seq(&self, x: &Tensor, h0: Option<&Tensor>) -> Result<Tensor> {
-        let (b, t, f) = x.dims3()?;
-        let h = self.hidden;
-        // Input projections of every step in one matmul: (B·T, in) × (in, 3H).
-        let gi = x
-            .reshape((b * t, f))?
-            .matmul(&self.w_ih.t()?)?
-            .broadcast_add(&self.b_ih)?
-            .reshape((b, t, 3 * h))?;
-        let w_hh_t = self.w_hh.t()?;
-        let mut state = match h0 {
-            Some(h0) => h0.clone(),
-            None => Tensor::zeros((b, h), x.dtype(), x.device())?,
-        };
-        let mut outs = Vec::with_capacity(t);
-        for step in 0..t {
-            let gi_t = gi.narrow(1, step, 1)?.squeeze(1)?;
-            let gh = state.matmul(&w_hh_t)?.broadcast_add(&self.b_hh)?;
-            let r = candle_nn::ops::sigmoid(&(gi_t.narrow(1, 0, h)? + gh.narrow(1, 0, h)?)?)?;
-            let z = candle_nn::ops::sigmoid(&(gi_t.narrow(1, h, h)? + gh.narrow(1, h, h)?)?)?;
-            let n = (gi_t.narrow(1, 2 * h, h)? + r.mul(&gh.narrow(1, 2 * h, h)?)?)?.tanh()?;
-            // h' = n + z ⊙ (h − n)
-            state = (&n + z.mul(&(&state - &n)?)?)?;
-            outs.push(state.clone());
-        }
-        Tensor::stack(&outs, 1)
-    }
-}
-
-/// Reverses a (B, T, …) tensor along time.
-pub fn reverse_time(x: &Tensor) -> Result<Tensor> {
-    x.flip(&[1])
-}
-
-/// A bidirectional GRU: per-step outputs `[forward_t, backward_t]`, (B, T, 2H).
-#[derive(Clone, Debug)]
-pub struct BiGru {
-    fwd: Gru,
-    bwd: Gru,
-}
-
-impl BiGru {
-    /// Two GRUs `in_dim → hidden`, named `fwd` and `bwd`.
-    pub fn new(pb: &ParamBuilder, in_dim: usize, hidden: usize) -> Result<Self> {
-        Ok(Self {
-            fwd: Gru::new(&pb.pp("fwd"), in_dim, hidden)?,
-            bwd: Gru::new(&pb.pp("bwd"), in_dim, hidden)?,
-        })
-    }
-
-    /// All steps, (B, T, 2H): at step t the forward half has read x_0..x_t, the backward half
-    /// x_t..x_{T−1}.
-    pub fn seq(&self, x: &Tensor) -> Result<Tensor> {
-        let f = self.fwd.seq(x, None)?;
-        let b = reverse_time(&self.bwd.seq(&reverse_time(x)?, None)?)?;
-        Tensor::cat(&[f, b], 2)
-    }
-
-    /// The summary of a whole sequence, (B, 2H): the forward GRU's last state and the backward
-    /// GRU's last state (the one that has read x_0), as PyTorch's `h_n` gives.
-    pub fn summary(&self, x: &Tensor) -> Result<Tensor> {
-        let t = x.dim(1)?;
-        let f = self.fwd.seq(x, None)?.narrow(1, t - 1, 1)?.squeeze(1)?;
-        let b = self
-            .bwd
-            .seq(&reverse_time(x)?, None)?
-            .narrow(1, t - 1, 1)?
-            .squeeze(1)?;
-        Tensor::cat(&[f, b], 1)
-    }
-}
-
-/// Stacked GRU layers (optionally bidirectional): layer `i + 1` reads layer `i`'s sequence.
-#[derive(Clone, Debug)]
-pub enum StackedGru {
-    /// Forward-only layers.
-    Uni(Vec<Gru>),
-    /// Bidirectional layers.
-    Bi(Vec<BiGru>),
-}
-
-impl StackedGru {
-    /// `layers` layers of `hidden` units, named `layer0`, `layer1`, ….
-    pub fn new(
-        pb: &ParamBuilder,
-        in_dim: usize,
-        hidden: usize,
-        layers: usize,
-        bidirectional: bool,
-    ) -> Result<Self> {
-        let width = if bidirectional { 2 * hidden } else { hidden };
-        if bidirectional {
-            (0..layers)
-                .map(|i| {
-                    BiGru::new(
-                        &pb.pp(&format!("layer{i}")),
-                        if i == 0 { in_dim } else { width },
-                        hidden,
-                    )
-                })
-                .collect::<Result<Vec<_>>>()
-                .map(StackedGru::Bi)
-        } else {
-            (0..layers)
-                .map(|i| {
-                    Gru::new(
-                        &pb.pp(&format!("layer{i}")),
-                        if i == 0 { in_dim } else { width },
-                        hidden,
-                    )
-                })
-                .collect::<Result<Vec<_>>>()
-                .map(StackedGru::Uni)
-        }
-    }
-
-    /// The last layer's per-step outputs, (B, T, H) or (B, T, 2H).
-    pub fn seq(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = x.clone();
-        match self {
-            StackedGru::Uni(layers) => {
-                for l in layers {
-                    h = l.seq(&h, None)?;
-                }
-            }
-            StackedGru::Bi(layers) => {
-                for l in layers {
-                    h = l.seq(&h)?;
-                }
-            }
-        }
-        Ok(h)
     }
 }

@@ -8,6 +8,7 @@ mod data;
 mod determinism;
 mod features;
 mod fuzz;
+mod gru;
 mod losses;
 mod nn;
 mod optim;
