@@ -6,6 +6,11 @@
 //! optimiser and target update) on batches of `--batch` cached 256-d features, batch sampling
 //! included, the `default` preset's setting. `mlp_head_on_features` (a 256 → 256 → 256 → 2
 //! tanh MLP with MSE + Adam) stays as the cost floor of one actor update.
+//!
+//! `gru_step_ms` times one training step of a GRU layer (sequence 10, batch `--batch`,
+//! 256 → 256; forward, MSE backward, Adam) with the fused recurrence (`agent_core::gru`), and
+//! `gru_step_ms_composed` the same step with the recurrence written in candle's ops, so the
+//! gain of the fused op stays visible.
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -13,8 +18,8 @@ use std::time::Instant;
 use agent_core::candle_core::{Device, Module};
 use agent_core::candle_nn::VarMap;
 use agent_core::{
-    agent_rng, encoder_train_throughput, rng, Activation, Adam, AdamConfig, EncoderConfig, Mlp,
-    ParamBuilder, Throughput,
+    agent_rng, encoder_train_throughput, rng, Activation, Adam, AdamConfig, EncoderConfig, Gru,
+    Mlp, ParamBuilder, Throughput,
 };
 use anyhow::Result;
 use serde::Serialize;
@@ -56,6 +61,45 @@ pub struct PerfTrainReport {
     pub candle_num_threads: String,
     /// Updates per second, per agent, on cached features (plus the MLP floor).
     pub updates_per_sec: BTreeMap<String, f64>,
+    /// One GRU training step (sequence [`GRU_SEQ`], batch `batch`, [`GRU_WIDTH`] →
+    /// [`GRU_WIDTH`]; forward, MSE backward, Adam) with the fused recurrence [ms], on
+    /// `threads` threads.
+    pub gru_step_ms: f64,
+    /// The same step with the recurrence in candle's composed ops [ms].
+    pub gru_step_ms_composed: f64,
+}
+
+/// Sequence length of the GRU measurement.
+pub const GRU_SEQ: usize = 10;
+/// Input and hidden width of the GRU measurement.
+pub const GRU_WIDTH: usize = 256;
+
+/// Milliseconds per training step of one GRU layer on (batch, [`GRU_SEQ`], [`GRU_WIDTH`])
+/// inputs against uniform targets (MSE of every hidden state, Adam), averaged over `steps`
+/// timed steps after 5 warm-up steps; `fused = false` runs the composed candle ops.
+pub fn gru_train_step_ms(batch: usize, steps: usize, seed: u64, fused: bool) -> Result<f64> {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let pb = ParamBuilder::new(&vm, agent_rng(seed), &dev);
+    let gru = Gru::new(&pb, GRU_WIDTH, GRU_WIDTH)?;
+    let mut adam = Adam::new(&vm, AdamConfig::default())?;
+    let mut r = agent_rng(seed ^ 5);
+    let x = rng::normal_tensor(&mut r, (batch, GRU_SEQ, GRU_WIDTH), &dev)?;
+    let y = rng::uniform_tensor(&mut r, (batch, GRU_SEQ, GRU_WIDTH), -1.0, 1.0, &dev)?;
+    let mut t0 = Instant::now();
+    for i in 0..steps + 5 {
+        if i == 5 {
+            t0 = Instant::now();
+        }
+        let h = if fused {
+            gru.seq(&x, None)?
+        } else {
+            gru.seq_composed(&x, None)?
+        };
+        let loss = agent_core::dist::mse(&h, &y)?;
+        adam.backward_step(&loss, None)?;
+    }
+    Ok(t0.elapsed().as_secs_f64() * 1e3 / steps.max(1) as f64)
 }
 
 /// Updates per second of a 256 → 256 → 256 → 2 MLP on cached features (MSE, Adam).
@@ -131,6 +175,8 @@ pub fn perf_train(args: &PerfTrainArgs) -> Result<PerfTrainReport> {
         "mlp_head_on_features".to_string(),
         mlp_head_updates_per_sec(args.batch, 300, args.seed)?,
     );
+    let gru_step_ms = gru_train_step_ms(args.batch, 40, args.seed, true)?;
+    let gru_step_ms_composed = gru_train_step_ms(args.batch, 20, args.seed, false)?;
     Ok(PerfTrainReport {
         encoder_images_per_sec: encoder.images_per_sec,
         encoder,
@@ -139,6 +185,8 @@ pub fn perf_train(args: &PerfTrainArgs) -> Result<PerfTrainReport> {
         threads: agent_core::candle_core::utils::get_num_threads(),
         candle_num_threads: std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(),
         updates_per_sec,
+        gru_step_ms,
+        gru_step_ms_composed,
     })
 }
 
@@ -158,6 +206,10 @@ pub fn run(args: &PerfTrainArgs) -> Result<()> {
         for (k, v) in &r.updates_per_sec {
             println!("{k}: {v:.0} updates/s");
         }
+        println!(
+            "gru step (seq {GRU_SEQ}, batch {}, {GRU_WIDTH} → {GRU_WIDTH}, forward + backward + Adam, {} threads): fused {:.1} ms, composed {:.1} ms",
+            r.batch, r.threads, r.gru_step_ms, r.gru_step_ms_composed
+        );
     }
     Ok(())
 }

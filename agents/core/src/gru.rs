@@ -621,10 +621,10 @@ fn tanh(x: f32) -> f32 {
     let big = (1.0 - 2.0 / (exp(2.0 * a) + 1.0)).copysign(x);
     let z = x * x;
     let mut p = -5.704_988_7e-3f32;
-    p = p * z + 2.063_908_9e-2;
+    p = p * z + 2.063_909e-2;
     p = p * z - 5.373_971_6e-2;
     p = p * z + 0.133_314_42;
-    p = p * z - 0.333_332_82;
+    p = p * z - 0.333_332_8;
     let small = x + x * z * p;
     if a < 0.625 {
         small
@@ -633,10 +633,29 @@ fn tanh(x: f32) -> f32 {
     }
 }
 
-/// One batch row of one step: h′ (H values, into `out`) from the row's gi and gh (3H) and
-/// its previous state.
+/// [`forward_row_plain`] compiled for AVX2 where the CPU has it (8 lanes instead of SSE2's
+/// 4; the same IEEE operations lane by lane, so the same bits).
 #[inline]
 fn forward_row(gi: &[f32], gh: &[f32], h_prev: &[f32], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked above).
+        unsafe { forward_row_avx2(gi, gh, h_prev, out) };
+        return;
+    }
+    forward_row_plain(gi, gh, h_prev, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn forward_row_avx2(gi: &[f32], gh: &[f32], h_prev: &[f32], out: &mut [f32]) {
+    forward_row_plain(gi, gh, h_prev, out)
+}
+
+/// One batch row of one step: h′ (H values, into `out`) from the row's gi and gh (3H) and
+/// its previous state.
+#[inline(always)]
+fn forward_row_plain(gi: &[f32], gh: &[f32], h_prev: &[f32], out: &mut [f32]) {
     let hidden = out.len();
     let (gi_r, gi_z, gi_n) = (
         &gi[..hidden],
@@ -658,11 +677,45 @@ fn forward_row(gi: &[f32], gh: &[f32], h_prev: &[f32], out: &mut [f32]) {
     }
 }
 
+/// [`backward_row_plain`] compiled for AVX2 where the CPU has it (as [`forward_row`]).
+#[inline]
+fn backward_row(
+    gi: &[f32],
+    gh: &[f32],
+    h_prev: &[f32],
+    dout: &[f32],
+    carry: &mut [f32],
+    dgi: &mut [f32],
+    dgh: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked above).
+        unsafe { backward_row_avx2(gi, gh, h_prev, dout, carry, dgi, dgh) };
+        return;
+    }
+    backward_row_plain(gi, gh, h_prev, dout, carry, dgi, dgh)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn backward_row_avx2(
+    gi: &[f32],
+    gh: &[f32],
+    h_prev: &[f32],
+    dout: &[f32],
+    carry: &mut [f32],
+    dgi: &mut [f32],
+    dgh: &mut [f32],
+) {
+    backward_row_plain(gi, gh, h_prev, dout, carry, dgi, dgh)
+}
+
 /// One batch row of one step backwards: from ∂L/∂h′ = `dout` + `carry`, the gradients of the
 /// row's gi and gh (3H each) and, into `carry`, the part z ⊙ ∂h′ of ∂L/∂h (the part through
 /// gh is the caller's product).
-#[inline]
-fn backward_row(
+#[inline(always)]
+fn backward_row_plain(
     gi: &[f32],
     gh: &[f32],
     h_prev: &[f32],
@@ -776,6 +829,9 @@ impl Recurrence {
     }
 }
 
+/// One batch row's share of a backward step: (row, ((its ∂gi, its ∂gh), its carry)).
+type BackwardRow<'a> = (usize, ((&'a mut [f32], &'a mut [f32]), &'a mut [f32]));
+
 /// The gradients of one recurrence call.
 struct Grads {
     gi: Vec<f32>,
@@ -834,10 +890,7 @@ impl Recurrence {
         // ∂L/∂h_{t} carried from step t + 1 (through z ⊙ h and through gh).
         let mut carry = vec![0f32; batch * hidden];
         for s in (0..steps).rev() {
-            let step_row = |(bi, ((dgi_seq, dgh_seq), carry_row)): (
-                usize,
-                ((&mut [f32], &mut [f32]), &mut [f32]),
-            )| {
+            let step_row = |(bi, ((dgi_seq, dgh_seq), carry_row)): BackwardRow| {
                 let at = (bi * steps + s) * three_h;
                 let gi_row = &gi[at..][..three_h];
                 let gh_row = &gh[at..][..three_h];
