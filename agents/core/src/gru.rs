@@ -11,14 +11,19 @@
 //! **Why the recurrence is one op.** Written with candle's ops, every step of the recurrence is
 //! a matmul, a bias add, six narrows, two sigmoids, a tanh and five elementwise ops, each a
 //! graph node with its own allocation, and the backward pass walks all of them (about 25 nodes
-//! a step, each gradient accumulated through `zeros_like` + `add`): at sequence 10, batch 64,
-//! 256 → 256 a training step took several times what its arithmetic needs. On the CPU in f32,
-//! [`Gru::seq`] keeps the input projection x·W_ihᵀ + b_ih as one candle matmul over all steps
-//! (candle's autograd gives ∂x, ∂W_ih and ∂b_ih from it) and runs the recurrence over the T
-//! steps as one custom op on (gi, W_hh, b_hh):
+//! a step, each gradient accumulated through `zeros_like` + `add`). At sequence 10, batch 64,
+//! 256 → 256 (`perf train`'s `gru_step_ms`, 2 threads, AMD EPYC) a training step (forward, MSE
+//! backward, Adam) took 40–48 ms composed and 14–16 ms fused, about what PyTorch's `nn.GRU`
+//! took on the same machine (15–17 ms). On the CPU in f32, [`Gru::seq`] computes the input
+//! projection x·W_ihᵀ + b_ih of all steps as one product over the B·T rows (its own op, which
+//! computes ∂x only when x carries a gradient: candle's matmul backward always computes it, a
+//! product as large as all the recurrent ones, thrown away when x is data) and runs the
+//! recurrence over the T steps as one custom op on (gi, W_hh, b_hh):
 //!
 //! - forward: per step one `gemm` call gh = b_hh + h·W_hhᵀ (the bias folded in as the
-//!   accumulator), then the gates in one plain loop;
+//!   accumulator), then the gates in one loop. σ and tanh are our own branch-free f32
+//!   polynomials (Cephes' `expf` and `tanhf`, within a few ulp), which vectorise: glibc's
+//!   `tanhf` alone took 20 ns a value, 3 ms of a step;
 //! - backward through time: the op keeps nothing but its output, the hidden states. It
 //!   rebuilds the previous states from them, recomputes every step's gh with one `gemm` over
 //!   all B·T rows, walks the steps backwards (the gates again, in one loop, and one `gemm` per
