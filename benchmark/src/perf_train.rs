@@ -123,7 +123,8 @@ pub fn mlp_head_updates_per_sec(batch: usize, steps: usize, seed: u64) -> Result
     Ok(steps as f64 / t0.elapsed().as_secs_f64())
 }
 
-/// Updates per second of each flat agent (default config) on a synthetic 256-d feature set.
+/// Updates per second of each flat agent (default config) and of OPAL's skill model on a
+/// synthetic 256-d feature set.
 pub fn agent_updates_per_sec(
     batch: usize,
     steps: usize,
@@ -160,6 +161,27 @@ pub fn agent_updates_per_sec(
         ..Default::default()
     };
     time("iql", &mut agent_iql::IqlLearner::new(&iql, &data, seed)?)?;
+    // OPAL's skill model on windows of c = 10: OPAL's GRU width (200) and the default
+    // preset's (128).
+    for (name, gru_hidden) in [("opal_skills", 200), ("opal_skills_gru128", 128)] {
+        let cfg = agent_opal::OpalConfig {
+            batch,
+            gru_hidden,
+            ..Default::default()
+        };
+        let mut learner = agent_opal::SkillLearner::new(&cfg, &data, seed)?;
+        let mut r = agent_rng(seed ^ 3);
+        let ups = agent_core::skills::window_updates_per_sec(
+            &mut learner,
+            &data,
+            &mut r,
+            batch,
+            cfg.skill_len,
+            5,
+            steps / 4,
+        )?;
+        out.insert(name.to_string(), ups);
+    }
     Ok(out)
 }
 

@@ -491,3 +491,27 @@ pub fn silhouette(points: &[Vec<f32>], labels: &[usize]) -> f64 {
     }
     total / points.len() as f64
 }
+
+/// Updates per second of a skill model on batches of `batch` windows of `c` steps from
+/// `data` (sampling included), over `steps` timed updates after `warmup` untimed ones (for
+/// `perf train`).
+pub fn window_updates_per_sec(
+    learner: &mut dyn WindowLearner,
+    data: &dyn BatchSource,
+    rng: &mut AgentRng,
+    batch: usize,
+    c: usize,
+    warmup: usize,
+    steps: usize,
+) -> Result<f64> {
+    let n = data.num_windows(c);
+    anyhow::ensure!(n > 0, "no window of {c} steps in the data");
+    for _ in 0..warmup {
+        learner.update(&data.windows(&sample_indices(rng, n, batch), c))?;
+    }
+    let t0 = std::time::Instant::now();
+    for _ in 0..steps {
+        learner.update(&data.windows(&sample_indices(rng, n, batch), c))?;
+    }
+    Ok(steps as f64 / t0.elapsed().as_secs_f64().max(1e-12))
+}

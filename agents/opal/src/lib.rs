@@ -287,8 +287,7 @@ impl SkillNets {
         z: &Tensor,
         h: &Tensor,
     ) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
-        let x = Tensor::cat(&[f, z], 1)?.unsqueeze(1)?;
-        let next = self.decoder.seq(&x, Some(h))?.squeeze(1)?;
+        let next = self.decoder.step(&Tensor::cat(&[f, z], 1)?, h)?;
         let mean = self.action_head.forward(&next)?.narrow(1, 0, 2)?;
         Ok((mean, next))
     }
