@@ -527,15 +527,20 @@ impl Algorithm for Opal {
             .get_or_make("opal-skills", &c.skill_key(seed), &mut |dir| {
                 self.train_skills(skills, seed, dir, progress)
             })?;
-        let (skill, skill_metrics) = self
+        let (mut skill, skill_metrics) = self
             .load_skills(&dir, skills)
             .with_context(|| format!("loading the skill model in {}", dir.display()))?;
         // Stage 2: relabel the row's data, IQL on the latents.
         let encoded;
-        let main: &dyn BatchSource = match &skill.input {
+        let main: &dyn BatchSource = match skill.input.clone() {
             StateInput::EndToEnd(f) => {
-                // BEV data: the skill model's encoder, frozen, makes the high level's features.
+                // BEV data: the skill model's encoder, frozen, makes the high level's features,
+                // and the skill model reads them from now on.
                 encoded = CachedFeatures::build(data.main, f.clone(), 256)?;
+                skill.input = StateInput::Cached {
+                    dim: f.feature_dim(),
+                    featuriser: Some(f),
+                };
                 &encoded
             }
             StateInput::Cached { .. } => data.main,

@@ -176,3 +176,27 @@ fn unknown_config_keys_are_refused() {
     assert_eq!(alg.name(), "opal_tran");
     assert!(alg.needs().transfer && alg.needs().skills);
 }
+
+/// The `paper` mode: on BEV rasters the skill model trains its own encoder end to end, the
+/// high level trains on that encoder's frozen features, and the saved policy (which runs it)
+/// reloads to the same actions.
+#[test]
+fn trains_end_to_end_on_rasters_and_reloads() {
+    let task = bev_task();
+    let raw = task.dataset(2, 3, 30);
+    let cfg = OpalConfig {
+        skill_len: 3,
+        skill_steps: 10,
+        steps: 10,
+        ..small()
+    };
+    let alg = Opal {
+        config: cfg,
+        transfer: false,
+    };
+    let (probe, _) = task.probe(5, 4);
+    let obs = task.observations(&probe, 4);
+    let (a, b, _) = agent_core::testing::save_load_actions(&alg, &raw, &obs, 4).unwrap();
+    assert_eq!(a, b, "reloaded policy acts differently");
+    assert!(a.iter().all(|x| x.steer.is_finite() && x.accel.is_finite()));
+}
