@@ -263,6 +263,18 @@ impl BatchSource for DatasetSource {
         b
     }
 
+    /// The label actions of the windows, read from the steps: nothing is rendered.
+    fn window_actions(&self, indices: &[usize], c: usize) -> Vec<f32> {
+        let mut out = Vec::with_capacity(indices.len() * c * ACTION_DIM);
+        for &j in indices {
+            let (e, t) = self.window_at(j, c);
+            for s in &self.episodes[e].1.steps[t..t + c] {
+                out.extend_from_slice(&s.label.to_array());
+            }
+        }
+        out
+    }
+
     fn all_measurements(&self) -> Vec<f32> {
         let mut out = Vec::with_capacity(self.len() * MEASUREMENT_DIM);
         for (_, e) in &self.episodes {

@@ -111,6 +111,11 @@ fn windows_and_transitions_follow_the_contract() {
         assert_eq!(src.num_windows(c), mem.num_windows(c), "c = {c}");
         let idx: Vec<usize> = (0..src.num_windows(c)).collect();
         assert_eq!(src.windows(&idx, c), mem.windows(&idx, c), "c = {c}");
+        assert_eq!(
+            src.window_actions(&idx, c),
+            src.windows(&idx, c).actions,
+            "the actions-only view, c = {c}"
+        );
         // No window crosses an episode end.
         for &j in &idx {
             let (e, t0) = src.window_at(j, c);
