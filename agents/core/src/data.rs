@@ -232,6 +232,11 @@ pub trait BatchSource: Sync {
     fn action_dim(&self) -> usize {
         ACTION_DIM
     }
+    /// Per action dimension, the box (lo, hi) actions live in; `None`: [−1, 1] (driving
+    /// actions). A source of latent skills gives the box of its relabelled latents.
+    fn action_bounds(&self) -> Option<Vec<(f32, f32)>> {
+        None
+    }
     /// The label actions of the c-step windows at `indices`, n·c·|A| (window-major), without
     /// any state: the actions-only view for filtering and clustering. Default: the actions of
     /// [`BatchSource::windows`]; a source that renders its states overrides it.

@@ -36,6 +36,10 @@ use crate::obs::Observation;
 use crate::rng::{sample_indices, AgentRng};
 use crate::train::run_updates;
 
+/// The share of a latent dimension's range that [`LatentDataset`]'s action box adds on each
+/// side.
+pub const LATENT_BOUND_MARGIN: f32 = 0.05;
+
 /// The skill length c of the paper (10 steps = 1 s at 10 Hz).
 pub const SKILL_LEN: usize = 10;
 
@@ -220,6 +224,20 @@ impl BatchSource for LatentDataset<'_> {
     }
     fn action_dim(&self) -> usize {
         self.dim
+    }
+    /// The relabelled latents' box widened by [`LATENT_BOUND_MARGIN`] of its range on each
+    /// side, so every dataset latent lies strictly inside (a tanh-squashed actor cannot reach
+    /// the edge).
+    fn action_bounds(&self) -> Option<Vec<(f32, f32)>> {
+        Some(
+            self.latent_bounds()
+                .into_iter()
+                .map(|(lo, hi)| {
+                    let m = LATENT_BOUND_MARGIN * (hi - lo).max(1e-3);
+                    (lo - m, hi + m)
+                })
+                .collect(),
+        )
     }
     fn frozen_encoder(&self) -> Option<&Featuriser> {
         self.base.frozen_encoder()

@@ -24,6 +24,12 @@
 //!
 //! Evaluation acts with tanh(μ(s)).
 //!
+//! The same learner serves any action width ([`BatchSource::action_dim`]): 2-d driving
+//! actions in [−1, 1], and the d_z-dimensional latent skills of a relabelled source in its
+//! box ([`BatchSource::action_bounds`]): the actor's tanh is mapped onto the box (with the
+//! Jacobian in log π), the N uniform proposals are drawn in it and their log-density is
+//! −Σ_d log(hi_d − lo_d) (OPAL's CQL on latents, algorithms.md §8.2).
+//!
 //! Logged metrics: `policy_loss`, `qf_loss`, `td_loss`, `alpha_loss`, `alpha`, `log_pi`,
 //! `cql_diff` (mean of the two), `q_data`, `q_rand`, `q_target`, `alpha_prime`,
 //! `alpha_prime_loss` (Lagrange only).
@@ -175,8 +181,37 @@ pub fn cql_diff(
     temp: f64,
     clip: (Option<f64>, Option<f64>),
 ) -> candle_core::Result<Tensor> {
+    let log_uniform = ACTION_DIM as f64 * 0.5f64.ln();
+    cql_diff_with(
+        q_data,
+        q_rand,
+        q_next,
+        q_curr,
+        logp_next,
+        logp_curr,
+        importance_sample,
+        temp,
+        clip,
+        log_uniform,
+    )
+}
+
+/// [`cql_diff`] with the log-density `log_uniform` of the uniform proposal (−Σ_d log(hi_d −
+/// lo_d) over the action box; |A|·log ½ for [−1, 1]^|A|).
+#[allow(clippy::too_many_arguments)]
+pub fn cql_diff_with(
+    q_data: &Tensor,
+    q_rand: &Tensor,
+    q_next: &Tensor,
+    q_curr: &Tensor,
+    logp_next: &Tensor,
+    logp_curr: &Tensor,
+    importance_sample: bool,
+    temp: f64,
+    clip: (Option<f64>, Option<f64>),
+    log_uniform: f64,
+) -> candle_core::Result<Tensor> {
     let cat = if importance_sample {
-        let log_uniform = ACTION_DIM as f64 * 0.5f64.ln();
         Tensor::cat(
             &[
                 (q_rand - log_uniform)?,
@@ -202,25 +237,67 @@ pub fn cql_diff(
 
 // ALGO LOGIC: networks.
 
-/// The tanh-Gaussian actor with CORL's learnable log σ multiplier and offset.
+/// The affine map from tanh's (−1, 1) onto an action box [lo, hi] (latent skills):
+/// a = mid + half ⊙ tanh(u), with its log-Jacobian Σ_d log half_d.
+#[derive(Clone, Debug)]
+struct BoxMap {
+    mid: Tensor,
+    half: Tensor,
+    log_det: f64,
+}
+
+impl BoxMap {
+    fn new(bounds: &[(f32, f32)]) -> Result<Self> {
+        anyhow::ensure!(
+            bounds
+                .iter()
+                .all(|(lo, hi)| lo.is_finite() && hi.is_finite() && hi > lo),
+            "action bounds must be finite with lo < hi: {bounds:?}"
+        );
+        let mid: Vec<f32> = bounds.iter().map(|(lo, hi)| 0.5 * (lo + hi)).collect();
+        let half: Vec<f32> = bounds.iter().map(|(lo, hi)| 0.5 * (hi - lo)).collect();
+        let log_det = half.iter().map(|h| (*h as f64).ln()).sum();
+        Ok(Self {
+            mid: Tensor::from_vec(mid, bounds.len(), &Device::Cpu)?,
+            half: Tensor::from_vec(half, bounds.len(), &Device::Cpu)?,
+            log_det,
+        })
+    }
+
+    fn to_box(&self, t: &Tensor) -> candle_core::Result<Tensor> {
+        t.broadcast_mul(&self.half)?.broadcast_add(&self.mid)
+    }
+
+    fn from_box(&self, a: &Tensor) -> candle_core::Result<Tensor> {
+        a.broadcast_sub(&self.mid)?.broadcast_div(&self.half)
+    }
+}
+
+/// The tanh-Gaussian actor with CORL's learnable log σ multiplier and offset, over actions
+/// of any width; for a source with action bounds other than [−1, 1]
+/// ([`BatchSource::action_bounds`], latent skills) tanh's range is mapped onto them.
 #[derive(Clone, Debug)]
 pub struct Actor {
     mlp: Mlp,
     log_std_multiplier: Tensor,
     log_std_offset: Tensor,
+    adim: usize,
+    bounds: Option<BoxMap>,
 }
 
 impl Actor {
-    fn new(pb: &ParamBuilder, fdim: usize, cfg: &CqlConfig) -> Result<Self> {
+    /// The actor of `cfg` for features of width `fdim` and actions of width `adim`, in
+    /// `bounds` (`None`: [−1, 1]^adim), its variables under `actor.` in `pb`.
+    pub fn new(
+        pb: &ParamBuilder,
+        fdim: usize,
+        adim: usize,
+        bounds: Option<&[(f32, f32)]>,
+        cfg: &CqlConfig,
+    ) -> Result<Self> {
         let pb = pb.pp("actor");
-        let mlp = Mlp::new(
-            &pb.pp("mlp"),
-            fdim,
-            &cfg.hidden,
-            2 * ACTION_DIM,
-            Activation::Relu,
-        )?
-        .small_output(&pb.pp("mlp"), SMALL_OUTPUT)?;
+        let mlp = Mlp::new(&pb.pp("mlp"), fdim, &cfg.hidden, 2 * adim, Activation::Relu)?
+            .small_output(&pb.pp("mlp"), SMALL_OUTPUT)?;
         Ok(Self {
             mlp,
             log_std_multiplier: pb.get(
@@ -233,14 +310,53 @@ impl Actor {
                 "log_std_offset",
                 Init::Const(cfg.log_std_offset as f32),
             )?,
+            adim,
+            bounds: bounds.map(BoxMap::new).transpose()?,
         })
+    }
+
+    /// tanh(u) in the action box, and log π corrected by the box's Jacobian.
+    fn squash(&self, u: &Tensor, logp: Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        match &self.bounds {
+            None => Ok((u.tanh()?, logp)),
+            Some(b) => Ok((b.to_box(&u.tanh()?)?, (logp - b.log_det)?)),
+        }
+    }
+
+    /// log π(a) of dataset actions `a` in the action box.
+    pub fn log_prob(&self, f: &Tensor, a: &Tensor) -> candle_core::Result<Tensor> {
+        let (mean, log_std) = self.forward(f)?;
+        match &self.bounds {
+            None => agent_core::dist::tanh_gaussian_log_prob(a, &mean, &log_std),
+            Some(b) => {
+                agent_core::dist::tanh_gaussian_log_prob(&b.from_box(a)?, &mean, &log_std)?
+                    - b.log_det
+            }
+        }
+    }
+
+    /// −Σ_d log(hi_d − lo_d): the log-density of the uniform proposal over the action box.
+    pub fn log_uniform(&self) -> f64 {
+        match &self.bounds {
+            None => self.adim as f64 * 0.5f64.ln(),
+            Some(b) => -(b.log_det + self.adim as f64 * 2f64.ln()),
+        }
+    }
+
+    /// Uniform draws over the action box, (rows, |A|).
+    fn uniform(&self, rng: &mut AgentRng, rows: usize) -> candle_core::Result<Tensor> {
+        let u = uniform_tensor(rng, (rows, self.adim), -1.0, 1.0, &Device::Cpu)?;
+        match &self.bounds {
+            None => Ok(u),
+            Some(b) => b.to_box(&u),
+        }
     }
 
     /// (μ, log σ) of the pre-squash Gaussian, each (n, |A|).
     pub fn forward(&self, f: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         let out = self.mlp.forward(f)?;
-        let mean = out.narrow(1, 0, ACTION_DIM)?;
-        let raw = out.narrow(1, ACTION_DIM, ACTION_DIM)?;
+        let mean = out.narrow(1, 0, self.adim)?;
+        let raw = out.narrow(1, self.adim, self.adim)?;
         let log_std = raw
             .broadcast_mul(&self.log_std_multiplier)?
             .broadcast_add(&self.log_std_offset)?;
@@ -253,7 +369,7 @@ impl Actor {
         let (mean, log_std) = self.forward(f)?;
         let u = (&mean + log_std.exp()?.mul(eps)?)?;
         let logp = agent_core::dist::tanh_gaussian_log_prob_pre(&u, &mean, &log_std)?;
-        Ok((u.tanh()?, logp))
+        self.squash(&u, logp)
     }
 
     /// k reparameterised samples per state: the MLP runs once per state and (μ, log σ) are
@@ -268,12 +384,16 @@ impl Actor {
         let (mean, log_std) = (repeat_rows(&mean, k)?, repeat_rows(&log_std, k)?);
         let u = (&mean + log_std.exp()?.mul(eps)?)?;
         let logp = agent_core::dist::tanh_gaussian_log_prob_pre(&u, &mean, &log_std)?;
-        Ok((u.tanh()?, logp))
+        self.squash(&u, logp)
     }
 
-    /// tanh(μ).
+    /// tanh(μ), in the action box.
     pub fn mode(&self, f: &Tensor) -> candle_core::Result<Tensor> {
-        self.forward(f)?.0.tanh()
+        let a = self.forward(f)?.0.tanh()?;
+        match &self.bounds {
+            None => Ok(a),
+            Some(b) => b.to_box(&a),
+        }
     }
 }
 
@@ -318,16 +438,20 @@ impl CqlLearner {
         let dev = Device::Cpu;
         let input = StateInput::for_source(data, &config.encoder, derive_seed(seed, 0))?;
         let fdim = input.dim();
+        // 2 for driving actions in [−1, 1]; d_z in the relabelled bounds for latent skills.
+        let adim = data.action_dim();
+        let bounds = data.action_bounds();
         let [actor_vm, critic_vm, alpha_vm, alpha_prime_vm] = [(); 4].map(|_| VarMap::new());
         let actor = Actor::new(
             &ParamBuilder::new(&actor_vm, agent_rng(derive_seed(seed, 1)), &dev),
             fdim,
+            adim,
+            bounds.as_deref(),
             config,
         )?;
         let cpb = ParamBuilder::new(&critic_vm, agent_rng(derive_seed(seed, 3)), &dev);
-        let twin = |pb: &ParamBuilder| {
-            TwinQ::new(pb, fdim, ACTION_DIM, &config.hidden, Some(SMALL_OUTPUT))
-        };
+        let twin =
+            |pb: &ParamBuilder| TwinQ::new(pb, fdim, adim, &config.hidden, Some(SMALL_OUTPUT));
         let critic = twin(&cpb.pp("critic"))?;
         let target_vm = target_copy(&critic_vm)?;
         let target = twin(&ParamBuilder::new(&target_vm, agent_rng(0), &dev).pp("critic"))?;
@@ -364,7 +488,17 @@ impl CqlLearner {
     }
 
     fn eps(&mut self, rows: usize) -> candle_core::Result<Tensor> {
-        normal_tensor(&mut self.noise, (rows, ACTION_DIM), &Device::Cpu)
+        normal_tensor(&mut self.noise, (rows, self.actor.adim), &Device::Cpu)
+    }
+
+    /// The actor (for a hierarchical planner's high level).
+    pub fn actor(&self) -> &Actor {
+        &self.actor
+    }
+
+    /// The actor's weights.
+    pub fn actor_weights(&self) -> &VarMap {
+        &self.actor_vm
     }
 }
 
@@ -384,7 +518,8 @@ impl Learner for CqlLearner {
         // 1–2. Policy sample and the temperature.
         let eps = self.eps(n)?;
         let (new_a, log_pi) = self.actor.sample(&f_sg, &eps)?;
-        let target_entropy = c.target_entropy.unwrap_or(-(ACTION_DIM as f64));
+        let adim = self.actor.adim;
+        let target_entropy = c.target_entropy.unwrap_or(-(adim as f64));
         let (alpha, alpha_loss) = if c.use_automatic_entropy_tuning {
             let loss = self
                 .log_alpha
@@ -399,10 +534,7 @@ impl Learner for CqlLearner {
 
         // 3. Policy loss.
         let policy_loss = if self.step < c.bc_steps {
-            let logp_data = {
-                let (mean, log_std) = self.actor.forward(&f_sg)?;
-                agent_core::dist::tanh_gaussian_log_prob(&a_data, &mean, &log_std)?
-            };
+            let logp_data = self.actor.log_prob(&f_sg, &a_data)?;
             ((&log_pi * alpha)? - logp_data)?.mean_all()?
         } else {
             ((&log_pi * alpha)? - self.critic.min(&f_sg, &new_a)?)?.mean_all()?
@@ -422,12 +554,12 @@ impl Learner for CqlLearner {
 
         // 6. The conservative term: 3N actions per state, all evaluated at s, in one pass per
         // critic (per state: N uniform, N from π(·|s), N from π(·|s′)).
-        let rand_a = uniform_tensor(&mut self.noise, (n * k, ACTION_DIM), -1.0, 1.0, &dev)?;
+        let rand_a = self.actor.uniform(&mut self.noise, n * k)?;
         let eps = self.eps(n * k)?;
         let (curr_a, curr_logp) = self.actor.sample_repeated(&f_sg, &eps, k)?;
         let eps = self.eps(n * k)?;
         let (next_rep_a, next_rep_logp) = self.actor.sample_repeated(&f_next, &eps, k)?;
-        let per_state = |x: Tensor| x.detach().reshape((n, k, ACTION_DIM));
+        let per_state = |x: Tensor| x.detach().reshape((n, k, adim));
         let all_a = Tensor::cat(
             &[
                 per_state(rand_a)?,
@@ -436,7 +568,7 @@ impl Learner for CqlLearner {
             ],
             1,
         )?
-        .reshape((n * 3 * k, ACTION_DIM))?;
+        .reshape((n * 3 * k, adim))?;
         let curr_logp = curr_logp.detach().reshape((n, k))?;
         let next_rep_logp = next_rep_logp.detach().reshape((n, k))?;
         let (all1, all2) = self.critic.many(&f, &all_a, 3 * k)?;
@@ -449,7 +581,8 @@ impl Learner for CqlLearner {
         };
         let ((r1, c1, x1), (r2, c2, x2)) = (split(&all1)?, split(&all2)?);
         let clip = (c.cql_clip_diff_min, c.cql_clip_diff_max);
-        let diff1 = cql_diff(
+        let log_uniform = self.actor.log_uniform();
+        let diff1 = cql_diff_with(
             &q1,
             &r1,
             &x1,
@@ -459,8 +592,9 @@ impl Learner for CqlLearner {
             c.cql_importance_sample,
             c.cql_temp,
             clip,
+            log_uniform,
         )?;
-        let diff2 = cql_diff(
+        let diff2 = cql_diff_with(
             &q2,
             &r2,
             &x2,
@@ -470,6 +604,7 @@ impl Learner for CqlLearner {
             c.cql_importance_sample,
             c.cql_temp,
             clip,
+            log_uniform,
         )?;
         let (cql1, cql2, alpha_prime_loss) = if c.cql_lagrange {
             let ap = scalar(&self.log_alpha_prime.exp()?)?.clamp(0.0, 1e6);
@@ -557,7 +692,7 @@ impl FlatAgent for CqlConfig {
     }
 
     fn head(&self, pb: &ParamBuilder, feature_dim: usize) -> Result<HeadFn> {
-        Ok(head(Actor::new(pb, feature_dim, self)?))
+        Ok(head(Actor::new(pb, feature_dim, ACTION_DIM, None, self)?))
     }
 }
 

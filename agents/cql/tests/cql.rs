@@ -114,3 +114,54 @@ fn on_mostly_poor_data_the_rewards_beat_imitation() {
     });
     agent_core::testing::check_rewards_beat_imitation(&make, "CQL").unwrap();
 }
+
+/// On latent actions (a relabelled source of width 3 whose latents span [−4, 6] in dim 0):
+/// the actor's mode and samples stay in the source's box, and the uniform proposal's
+/// log-density is −Σ log(hi − lo); 2-d driving actions keep [−1, 1] (|A|·log ½).
+#[test]
+fn latent_actions_live_in_the_relabelled_box() {
+    use agent_core::candle_core::{Device, Tensor};
+    use agent_core::{relabel, BatchSource, Learner};
+    let data = agent_core::testing::features_task(8).dataset(1, 4, 20);
+    let latent = relabel(&data, 3, 0.9, 16, &mut |b| {
+        let rows: Vec<f32> = (0..b.len)
+            .flat_map(|i| {
+                let f = b.obs.features[i * 3 * 8];
+                [1.0 + 5.0 * f.tanh(), f, -f]
+            })
+            .collect();
+        Ok(Tensor::from_vec(rows, (b.len, 3), &Device::Cpu)?)
+    })
+    .unwrap();
+    let bounds = latent.action_bounds().unwrap();
+    assert_eq!(bounds.len(), 3);
+    let cfg = agent_cql::CqlConfig {
+        hidden: vec![16, 16],
+        steps: 10,
+        batch: 16,
+        ..Default::default()
+    };
+    let mut learner = agent_cql::CqlLearner::new(&cfg, &latent, 3).unwrap();
+    let mut rng = agent_core::agent_rng(1);
+    agent_core::fit(&mut learner, &latent, &mut rng, 10, 16, 5, "t", &mut |_| {}).unwrap();
+    let b = latent.transitions(&(0..latent.len()).collect::<Vec<_>>());
+    let f = b.obs.features_tensor(b.len, &Device::Cpu).unwrap();
+    let mode = learner.actor().mode(&f).unwrap().to_vec2::<f32>().unwrap();
+    for row in &mode {
+        for (d, &v) in row.iter().enumerate() {
+            assert!(
+                v > bounds[d].0 && v < bounds[d].1,
+                "dim {d}: {v} outside {:?}",
+                bounds[d]
+            );
+        }
+    }
+    let want: f64 = -bounds
+        .iter()
+        .map(|(lo, hi)| ((hi - lo) as f64).ln())
+        .sum::<f64>();
+    assert!((learner.actor().log_uniform() - want).abs() < 1e-6);
+    let flat = agent_cql::CqlLearner::new(&cfg, &data, 3).unwrap();
+    assert!((flat.actor().log_uniform() - 2.0 * 0.5f64.ln()).abs() < 1e-12);
+    let _ = learner.act(&b.obs, b.len).unwrap();
+}

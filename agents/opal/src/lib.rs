@@ -31,10 +31,12 @@
 //!
 //! Choices and their sources (the HsO-VP paper gives OPAL no settings):
 //!
-//! 1. **High-level algorithm: IQL, not OPAL's CQL.** HsO-VP says its method with a vanilla VAE
-//!    "degenerates into OPAL" (§V-C), which reads as the same downstream (IQL); the comparison
-//!    with HsO-VP then isolates the skill model. OPAL's own paper runs CQL; that variant is not
-//!    built (CQL is a flat 2-d learner here, and at ~9 updates/s it would not fit the hour).
+//! 1. **High-level algorithm: IQL by default, OPAL's CQL as `high_level = "cql"`.** HsO-VP
+//!    says its method with a vanilla VAE "degenerates into OPAL" (§V-C), which reads as the
+//!    same downstream (IQL); the comparison with HsO-VP then isolates the skill model. OPAL's
+//!    own paper runs CQL on the latents (in the relabelled latents' box, as the third-party
+//!    code); it is one key away, but at ~10 updates/s on 2 cores it does not fit the default
+//!    preset's hour.
 //! 2. **Decoder: a GRU** (the and HsO-VP's decoder, which OPAL then shares by §V-C);
 //!    OPAL's third-party code uses an MLP π(a|s, z).
 //! 3. d_z = 8, c = 10, β = 0.1, lr 1e-3 for the skill model (OPAL's reference); batch 64 (the
@@ -66,6 +68,7 @@ use agent_core::{
     LearnedPolicy, Metrics, Mlp, ParamBuilder, ProgressFn, SkillPolicy, SkillShape, StateInput,
     Trained, TrainingData, WindowBatch, WindowLearner,
 };
+use agent_cql::CqlConfig;
 use agent_iql::{Actor, ActorMean, IqlConfig, IqlLearner};
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
@@ -111,8 +114,12 @@ pub struct OpalConfig {
     pub steps: usize,
     /// Metrics are averaged and reported every this many updates (default: 500).
     pub log_every: usize,
-    /// The high level's IQL keys (agent-iql's `IqlConfig`) over OPAL's defaults for it:
-    /// `gamma` = 0.99^c, `actor_mean` = "linear"; its `steps` and `batch` are the ones above.
+    /// The high level's offline RL: `iql` (HsO-VP's downstream, the default) or `cql` (OPAL's
+    /// own, with the relabelled latents' box for its proposals; ~10× slower an update).
+    pub high_level: HighLevel,
+    /// The high level's keys (agent-iql's `IqlConfig` or agent-cql's `CqlConfig`) over OPAL's
+    /// defaults for it: `gamma` = 0.99^c and, for IQL, `actor_mean` = "linear"; its `steps`,
+    /// `batch` and `log_every` are the ones above.
     pub high: toml::Table,
     /// The encoder trained end to end on BEV data (`paper` preset).
     pub encoder: EncoderConfig,
@@ -133,30 +140,91 @@ impl Default for OpalConfig {
             batch: 64,
             steps: 20_000,
             log_every: 500,
+            high_level: HighLevel::Iql,
             high: toml::Table::new(),
             encoder: EncoderConfig::default(),
         }
     }
 }
 
-impl OpalConfig {
-    /// The high level's resolved IQL config: OPAL's defaults for it, the `high` keys over
-    /// them, and this config's `steps` and `batch`.
-    pub fn high_config(&self) -> Result<IqlConfig> {
-        let base = IqlConfig {
-            gamma: 0.99f64.powi(self.skill_len as i32),
-            actor_mean: ActorMean::Linear,
-            ..IqlConfig::default()
-        };
-        let mut table: toml::Table = toml::Table::try_from(&base)?;
-        for (k, v) in &self.high {
-            table.insert(k.clone(), v.clone());
+/// The high level's algorithm ([`OpalConfig::high_level`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HighLevel {
+    /// IQL with an unbounded Gaussian actor.
+    #[default]
+    Iql,
+    /// CQL with a tanh-Gaussian actor mapped onto the latents' box.
+    Cql,
+}
+
+/// The high level's resolved config.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum HighConfig {
+    /// IQL.
+    Iql(IqlConfig),
+    /// CQL, with the latent box its actor was trained in (filled in by training).
+    Cql {
+        /// The CQL config.
+        config: CqlConfig,
+        /// Per latent dimension (lo, hi).
+        bounds: Vec<(f32, f32)>,
+    },
+}
+
+impl HighConfig {
+    /// Its discount.
+    fn gamma(&self) -> f64 {
+        match self {
+            HighConfig::Iql(c) => c.gamma,
+            HighConfig::Cql { config, .. } => config.gamma,
         }
-        let mut cfg: IqlConfig = config_from_toml(&table).context("[agents.opal.high]")?;
-        cfg.steps = self.steps;
-        cfg.batch = self.batch;
-        cfg.log_every = self.log_every;
-        Ok(cfg)
+    }
+}
+
+/// `base` with the keys of `over` on top, parsed back (unknown keys are an error).
+fn overlay<C: Serialize + serde::de::DeserializeOwned>(base: &C, over: &toml::Table) -> Result<C> {
+    let mut table: toml::Table = toml::Table::try_from(base)?;
+    for (k, v) in over {
+        table.insert(k.clone(), v.clone());
+    }
+    config_from_toml(&table).context("[agents.opal.high]")
+}
+
+impl OpalConfig {
+    /// The high level's resolved config: OPAL's defaults for it, the `high` keys over them,
+    /// and this config's `steps`, `batch` and `log_every`.
+    pub fn high_config(&self) -> Result<HighConfig> {
+        let gamma = 0.99f64.powi(self.skill_len as i32);
+        Ok(match self.high_level {
+            HighLevel::Iql => {
+                let base = IqlConfig {
+                    gamma,
+                    actor_mean: ActorMean::Linear,
+                    ..IqlConfig::default()
+                };
+                let mut cfg = overlay(&base, &self.high)?;
+                cfg.steps = self.steps;
+                cfg.batch = self.batch;
+                cfg.log_every = self.log_every;
+                HighConfig::Iql(cfg)
+            }
+            HighLevel::Cql => {
+                let base = CqlConfig {
+                    gamma,
+                    ..CqlConfig::default()
+                };
+                let mut cfg = overlay(&base, &self.high)?;
+                cfg.steps = self.steps;
+                cfg.batch = self.batch;
+                cfg.log_every = self.log_every;
+                HighConfig::Cql {
+                    config: cfg,
+                    bounds: Vec::new(),
+                }
+            }
+        })
     }
 
     /// What identifies the skill model (the stage key): every key the skill stage reads.
@@ -373,7 +441,7 @@ impl WindowLearner for SkillLearner {
 #[serde(deny_unknown_fields)]
 struct Saved {
     opal: OpalConfig,
-    high: IqlConfig,
+    high: HighConfig,
 }
 
 /// OPAL (or OPAL Tran.) as an [`Algorithm`].
@@ -385,13 +453,27 @@ pub struct Opal {
     pub transfer: bool,
 }
 
+/// The high level at evaluation: its actor's deterministic latent.
+fn high_fn(actor: HighActor) -> HighLevelFn {
+    match actor {
+        HighActor::Iql(a) => Box::new(move |f| a.mean(f)),
+        HighActor::Cql(a) => Box::new(move |f| a.mode(f)),
+    }
+}
+
+/// A trained high level's actor.
+enum HighActor {
+    Iql(Actor),
+    Cql(agent_cql::Actor),
+}
+
 fn policy_from(
     name: &'static str,
     featuriser: Featuriser,
     saved: &Saved,
     nets: SkillNets,
     skills_vm: VarMap,
-    actor: Actor,
+    actor: HighActor,
     actor_vm: VarMap,
 ) -> Result<SkillPolicy> {
     let shape = SkillShape {
@@ -399,7 +481,7 @@ fn policy_from(
         latent_dim: saved.opal.latent_dim,
         hidden_dim: saved.opal.gru_hidden,
     };
-    let high: HighLevelFn = Box::new(move |f| actor.mean(f));
+    let high = high_fn(actor);
     let low: LowLevelFn = Box::new(move |f, z, h| nets.decode_step(f, z, h));
     Ok(SkillPolicy::new(
         name,
@@ -545,26 +627,49 @@ impl Algorithm for Opal {
             }
             StateInput::Cached { .. } => data.main,
         };
-        let high_cfg = c.high_config()?;
+        let mut high_cfg = c.high_config()?;
         let latent = relabel(
             main,
             c.skill_len,
-            high_cfg.gamma as f32,
+            high_cfg.gamma() as f32,
             RELABEL_CHUNK,
             &mut |b| skill.encode_mean(b),
         )?;
-        let mut learner = IqlLearner::new(&high_cfg, &latent, derive_seed(seed, 20))?;
         let mut rng = agent_rng(derive_seed(seed, 21));
-        let (mut metrics, history) = fit(
-            &mut learner,
-            &latent,
-            &mut rng,
-            high_cfg.steps,
-            high_cfg.batch,
-            high_cfg.log_every,
-            "high",
-            progress,
-        )?;
+        let learner_seed = derive_seed(seed, 20);
+        let (mut metrics, history, actor, actor_vm) = match &mut high_cfg {
+            HighConfig::Iql(cfg) => {
+                let mut learner = IqlLearner::new(cfg, &latent, learner_seed)?;
+                let (m, h) = fit(
+                    &mut learner,
+                    &latent,
+                    &mut rng,
+                    cfg.steps,
+                    cfg.batch,
+                    cfg.log_every,
+                    "high",
+                    progress,
+                )?;
+                let actor = HighActor::Iql(learner.actor().clone());
+                (m, h, actor, learner.actor_weights().clone())
+            }
+            HighConfig::Cql { config, bounds } => {
+                *bounds = latent.action_bounds().unwrap_or_default();
+                let mut learner = agent_cql::CqlLearner::new(config, &latent, learner_seed)?;
+                let (m, h) = fit(
+                    &mut learner,
+                    &latent,
+                    &mut rng,
+                    config.steps,
+                    config.batch,
+                    config.log_every,
+                    "high",
+                    progress,
+                )?;
+                let actor = HighActor::Cql(learner.actor().clone());
+                (m, h, actor, learner.actor_weights().clone())
+            }
+        };
         for (k, v) in &skill_metrics {
             if k.starts_with("skill_") {
                 metrics.insert(k.clone(), *v);
@@ -585,8 +690,8 @@ impl Algorithm for Opal {
             &saved,
             skill.nets.clone(),
             skill.vm.clone(),
-            learner.actor().clone(),
-            learner.actor_weights().clone(),
+            actor,
+            actor_vm,
         )?;
         Ok(Trained {
             policy: Box::new(policy),
@@ -613,14 +718,26 @@ impl Algorithm for Opal {
         let mut actor_vm = VarMap::new();
         let apb = ParamBuilder::new(&actor_vm, agent_rng(0), &dev)
             .with_budget(weight_budget(&dir.join("high.safetensors"))?);
-        let actor =
-            Actor::new(&apb, fdim, saved.opal.latent_dim, &saved.high).with_context(|| {
-                format!(
-                    "building the high level of {} for {}",
+        let d = saved.opal.latent_dim;
+        let actor = match &saved.high {
+            HighConfig::Iql(cfg) => Actor::new(&apb, fdim, d, cfg).map(HighActor::Iql),
+            HighConfig::Cql { config, bounds } => {
+                anyhow::ensure!(
+                    bounds.len() == d,
+                    "{}: high.bounds: {} latent bounds for latents of width {d}",
                     dir.join(agent_core::checkpoint::CONFIG_FILE).display(),
-                    dir.join("high.safetensors").display()
-                )
-            })?;
+                    bounds.len()
+                );
+                agent_cql::Actor::new(&apb, fdim, d, Some(bounds), config).map(HighActor::Cql)
+            }
+        }
+        .with_context(|| {
+            format!(
+                "building the high level of {} for {}",
+                dir.join(agent_core::checkpoint::CONFIG_FILE).display(),
+                dir.join("high.safetensors").display()
+            )
+        })?;
         load_parts(
             dir,
             &mut [("skills", &mut skills_vm), ("high", &mut actor_vm)],

@@ -200,3 +200,27 @@ fn trains_end_to_end_on_rasters_and_reloads() {
     assert_eq!(a, b, "reloaded policy acts differently");
     assert!(a.iter().all(|x| x.steer.is_finite() && x.accel.is_finite()));
 }
+
+/// OPAL's own high level, CQL on the latents (`high_level = "cql"`): it trains on the
+/// relabelled latents (CQL over a d_z-wide action in their box, its metrics logged) and
+/// reloads to the same actions.
+#[test]
+fn the_cql_high_level_trains_in_the_latent_box_and_reloads() {
+    let data = cached_bev_features(1, 4, 30, 20).unwrap();
+    let table: toml::Table = toml::from_str(
+        "high_level = \"cql\"\nskill_len = 3\nskill_steps = 20\nsteps = 20\ngru_hidden = 16\nlatent_dim = 3\nhidden = [16, 16]\n[high]\nhidden = [16, 16]\ncql_n_actions = 2",
+    )
+    .unwrap();
+    let alg = agent_opal::algorithm(&table).unwrap();
+    let task = bev_task();
+    let (probe, _) = task.probe(5, 6);
+    let obs = task.observations(&probe, 6);
+    let (a, b, _) = agent_core::testing::save_load_actions(alg.as_ref(), &data, &obs, 4).unwrap();
+    assert_eq!(a, b, "reloaded policy acts differently");
+    let mut trained = alg.train(&data, 4, &mut |_| {}).unwrap();
+    assert!(
+        trained.metrics.contains_key("cql_diff"),
+        "{:?}",
+        trained.metrics
+    );
+}
