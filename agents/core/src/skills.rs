@@ -533,3 +533,76 @@ pub fn window_updates_per_sec(
     }
     Ok(steps as f64 / t0.elapsed().as_secs_f64().max(1e-12))
 }
+
+/// The range of a skill decoder's action log σ (the official IQL actor's).
+pub const ACTION_LOG_STD_RANGE: (f32, f32) = (-5.0, 2.0);
+
+/// A diagonal Gaussian's (μ, log σ) from a head's output (…, 2d), log σ clamped to `range`.
+pub fn gaussian_split(
+    out: &Tensor,
+    d: usize,
+    range: (f32, f32),
+) -> candle_core::Result<(Tensor, Tensor)> {
+    let mean = out.narrow(candle_core::D::Minus1, 0, d)?;
+    let log_std = crate::nn::clamp_log_std(&out.narrow(candle_core::D::Minus1, d, d)?, range)?;
+    Ok((mean, log_std))
+}
+
+/// The skill decoder of the latent-skill planners (OPAL, HsO-VP): π(a|s, z), a GRU over
+/// concat(f(sₜ), z) from a zero state at the skill's first step and a linear head → (μ_a,
+/// log σ_a), Gaussian over `[steer, accel]`. Variables `decoder.*` (the GRU) and
+/// `action_head.*`, created in that order.
+#[derive(Clone, Debug)]
+pub struct SkillDecoder {
+    gru: crate::Gru,
+    head: crate::Linear,
+    latent_dim: usize,
+}
+
+impl SkillDecoder {
+    /// A decoder for features of width `fdim`, skills of width `latent_dim`, `hidden` GRU
+    /// units.
+    pub fn new(
+        pb: &crate::ParamBuilder,
+        fdim: usize,
+        latent_dim: usize,
+        hidden: usize,
+    ) -> candle_core::Result<Self> {
+        Ok(Self {
+            gru: crate::Gru::new(&pb.pp("decoder"), fdim + latent_dim, hidden)?,
+            head: crate::Linear::new(&pb.pp("action_head"), hidden, 2 * crate::ACTION_DIM)?,
+            latent_dim,
+        })
+    }
+
+    /// π(a|s, z) over whole windows: features (n, c, F), skills (n, d) → (μ_a, log σ_a), each
+    /// (n, c, 2).
+    pub fn decode(&self, f: &Tensor, z: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        use candle_core::Module;
+        let (n, c, _) = f.dims3()?;
+        let zs = z
+            .unsqueeze(1)?
+            .broadcast_as((n, c, self.latent_dim))?
+            .contiguous()?;
+        let hs = self.gru.seq(&Tensor::cat(&[f, &zs], 2)?, None)?;
+        gaussian_split(
+            &self.head.forward(&hs)?,
+            crate::ACTION_DIM,
+            ACTION_LOG_STD_RANGE,
+        )
+    }
+
+    /// One step for acting: features (n, F), skills (n, d), hidden (n, H) → (μ_a (n, 2),
+    /// next hidden (n, H)).
+    pub fn step(
+        &self,
+        f: &Tensor,
+        z: &Tensor,
+        h: &Tensor,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        use candle_core::Module;
+        let next = self.gru.step(&Tensor::cat(&[f, z], 1)?, h)?;
+        let mean = self.head.forward(&next)?.narrow(1, 0, crate::ACTION_DIM)?;
+        Ok((mean, next))
+    }
+}

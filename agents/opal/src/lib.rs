@@ -55,18 +55,20 @@
 
 use std::path::Path;
 
-use agent_core::candle_core::{Device, Module, Tensor, D};
+use agent_core::candle_core::{Device, Module, Tensor};
 use agent_core::candle_nn::VarMap;
 use agent_core::checkpoint::{load_config, load_parts, weight_budget};
-use agent_core::nn::{clamp_log_std, Linear, StackedGru};
+use agent_core::nn::{Linear, StackedGru};
 use agent_core::rng::{derive_seed, normal_tensor};
-use agent_core::skills::{window_actions_tensor, window_features, HighLevelFn, LowLevelFn};
+use agent_core::skills::{
+    gaussian_split, window_actions_tensor, window_features, HighLevelFn, LowLevelFn, SkillDecoder,
+};
 use agent_core::train::scalar;
 use agent_core::{
     agent_rng, config_from_toml, fit, fit_windows, relabel, ActionSource, Activation, Adam,
-    Algorithm, BatchSource, CachedFeatures, DataNeeds, EncoderConfig, Featuriser, Gru,
-    LearnedPolicy, Metrics, Mlp, ParamBuilder, ProgressFn, SkillPolicy, SkillShape, StateInput,
-    Trained, TrainingData, WindowBatch, WindowLearner,
+    Algorithm, BatchSource, CachedFeatures, DataNeeds, EncoderConfig, Featuriser, LearnedPolicy,
+    Metrics, Mlp, ParamBuilder, ProgressFn, SkillPolicy, SkillShape, StateInput, Trained,
+    TrainingData, WindowBatch, WindowLearner,
 };
 use agent_cql::CqlConfig;
 use agent_iql::{Actor, ActorMean, IqlConfig, IqlLearner};
@@ -80,8 +82,6 @@ pub const TRANSFER_NAME: &str = "opal_tran";
 
 /// The range of the posterior's and prior's log σ (OPAL's third-party clamp).
 pub const LATENT_LOG_STD_RANGE: (f32, f32) = (-10.0, 2.0);
-/// The range of the decoder's log σ (the official IQL actor's, agent-iql).
-pub const ACTION_LOG_STD_RANGE: (f32, f32) = (-5.0, 2.0);
 /// Windows per forward pass when relabelling.
 const RELABEL_CHUNK: usize = 512;
 
@@ -266,21 +266,9 @@ pub struct SkillNets {
     encoder: StackedGru,
     posterior: Linear,
     prior: Mlp,
-    decoder: Gru,
-    action_head: Linear,
+    decoder: SkillDecoder,
     latent_dim: usize,
     gru_hidden: usize,
-}
-
-/// A diagonal Gaussian's (μ, log σ) from a head's output (n, 2d).
-fn gaussian_split(
-    out: &Tensor,
-    d: usize,
-    range: (f32, f32),
-) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
-    let mean = out.narrow(D::Minus1, 0, d)?;
-    let log_std = clamp_log_std(&out.narrow(D::Minus1, d, d)?, range)?;
-    Ok((mean, log_std))
 }
 
 impl SkillNets {
@@ -299,8 +287,7 @@ impl SkillNets {
             encoder: StackedGru::new(&pb.pp("encoder"), emb + 2, h, cfg.encoder_layers, true)?,
             posterior: Linear::new(&pb.pp("posterior"), 2 * h, 2 * d)?,
             prior: Mlp::new(&pb.pp("prior"), fdim, &cfg.hidden, 2 * d, Activation::Relu)?,
-            decoder: Gru::new(&pb.pp("decoder"), fdim + d, h)?,
-            action_head: Linear::new(&pb.pp("action_head"), h, 4)?,
+            decoder: SkillDecoder::new(pb, fdim, d, h)?,
             latent_dim: d,
             gru_hidden: h,
         })
@@ -331,33 +318,23 @@ impl SkillNets {
         )
     }
 
-    /// π(a|s, z) over whole windows: features (n, c, F), skills (n, d) → (μ_a, log σ_a), each
-    /// (n, c, 2), the GRU from a zero state.
+    /// π(a|s, z) over whole windows ([`SkillDecoder::decode`]).
     pub fn decode(
         &self,
         f: &Tensor,
         z: &Tensor,
     ) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
-        let (n, c, _) = f.dims3()?;
-        let zs = z
-            .unsqueeze(1)?
-            .broadcast_as((n, c, self.latent_dim))?
-            .contiguous()?;
-        let hs = self.decoder.seq(&Tensor::cat(&[f, &zs], 2)?, None)?;
-        gaussian_split(&self.action_head.forward(&hs)?, 2, ACTION_LOG_STD_RANGE)
+        self.decoder.decode(f, z)
     }
 
-    /// One decoder step for acting: features (n, F), skills (n, d), hidden (n, H) → (μ_a
-    /// (n, 2), next hidden (n, H)).
+    /// One decoder step for acting ([`SkillDecoder::step`]).
     pub fn decode_step(
         &self,
         f: &Tensor,
         z: &Tensor,
         h: &Tensor,
     ) -> agent_core::candle_core::Result<(Tensor, Tensor)> {
-        let next = self.decoder.step(&Tensor::cat(&[f, z], 1)?, h)?;
-        let mean = self.action_head.forward(&next)?.narrow(1, 0, 2)?;
-        Ok((mean, next))
+        self.decoder.step(f, z, h)
     }
 }
 
