@@ -22,6 +22,8 @@
 //!   (the patched reduction blocking), and the check of this machine's class;
 //! - [`features`]: the planners' state input (own encoder end to end, or the `default`
 //!   preset's pre-trained frozen encoder and its cached features);
+//! - [`filter`]: skill-data filtering (k-means over c-step action vectors, balanced
+//!   farthest-point selection);
 //! - [`skills`]: the hierarchical planners' machinery: the window loop, relabelled latent
 //!   data, the stateful lockstep [`skills::SkillPolicy`];
 //! - [`train`]: the shared [`Learner`] loop; [`policy`]: [`FlatPolicy`] (encoder → head);
@@ -39,6 +41,7 @@ pub mod data;
 pub mod dist;
 pub mod encoder;
 pub mod features;
+pub mod filter;
 pub mod flat;
 pub mod fused;
 pub mod gru;

@@ -7,6 +7,7 @@
 mod data;
 mod determinism;
 mod features;
+mod filter;
 mod fuzz;
 mod gru;
 mod losses;
