@@ -264,11 +264,11 @@ impl BoxMap {
         })
     }
 
-    fn to_box(&self, t: &Tensor) -> candle_core::Result<Tensor> {
+    fn map(&self, t: &Tensor) -> candle_core::Result<Tensor> {
         t.broadcast_mul(&self.half)?.broadcast_add(&self.mid)
     }
 
-    fn from_box(&self, a: &Tensor) -> candle_core::Result<Tensor> {
+    fn unmap(&self, a: &Tensor) -> candle_core::Result<Tensor> {
         a.broadcast_sub(&self.mid)?.broadcast_div(&self.half)
     }
 }
@@ -319,7 +319,7 @@ impl Actor {
     fn squash(&self, u: &Tensor, logp: Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         match &self.bounds {
             None => Ok((u.tanh()?, logp)),
-            Some(b) => Ok((b.to_box(&u.tanh()?)?, (logp - b.log_det)?)),
+            Some(b) => Ok((b.map(&u.tanh()?)?, (logp - b.log_det)?)),
         }
     }
 
@@ -329,8 +329,7 @@ impl Actor {
         match &self.bounds {
             None => agent_core::dist::tanh_gaussian_log_prob(a, &mean, &log_std),
             Some(b) => {
-                agent_core::dist::tanh_gaussian_log_prob(&b.from_box(a)?, &mean, &log_std)?
-                    - b.log_det
+                agent_core::dist::tanh_gaussian_log_prob(&b.unmap(a)?, &mean, &log_std)? - b.log_det
             }
         }
     }
@@ -348,7 +347,7 @@ impl Actor {
         let u = uniform_tensor(rng, (rows, self.adim), -1.0, 1.0, &Device::Cpu)?;
         match &self.bounds {
             None => Ok(u),
-            Some(b) => b.to_box(&u),
+            Some(b) => b.map(&u),
         }
     }
 
@@ -392,7 +391,7 @@ impl Actor {
         let a = self.forward(f)?.0.tanh()?;
         match &self.bounds {
             None => Ok(a),
-            Some(b) => b.to_box(&a),
+            Some(b) => b.map(&a),
         }
     }
 }

@@ -217,7 +217,7 @@ fn the_cql_high_level_trains_in_the_latent_box_and_reloads() {
     let obs = task.observations(&probe, 6);
     let (a, b, _) = agent_core::testing::save_load_actions(alg.as_ref(), &data, &obs, 4).unwrap();
     assert_eq!(a, b, "reloaded policy acts differently");
-    let mut trained = alg.train(&data, 4, &mut |_| {}).unwrap();
+    let trained = alg.train(&data, 4, &mut |_| {}).unwrap();
     assert!(
         trained.metrics.contains_key("cql_diff"),
         "{:?}",
