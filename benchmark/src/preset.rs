@@ -141,6 +141,10 @@ impl NoisePreset {
 /// The name suffix of a transfer row (its base agent's name + this).
 pub const TRANSFER_SUFFIX: &str = "_tran";
 
+/// The suffixes of the rows that read their base agent's table first (the transfer rows
+/// and HsO-VP's ablations).
+pub const ROW_SUFFIXES: [&str; 3] = [TRANSFER_SUFFIX, "_raw", "_wo_bc"];
+
 /// What a town's data is for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -303,11 +307,12 @@ impl Preset {
 
     /// The table given to agent `name`: `[training.common]` overlaid with `[agents.<name>]`.
     ///
-    /// A transfer row `<base>_tran` (e.g. `opal_tran`) reads its base agent's table first, so
-    /// both rows share one skill model unless the transfer row's own table says otherwise.
+    /// A row of another agent's family, `<base>_tran`, `<base>_raw` or `<base>_wo_bc` (e.g.
+    /// `opal_tran`, `hsovp_raw`), reads its base agent's table first, so the rows share one
+    /// skill model unless the row's own table says otherwise.
     pub fn agent_table(&self, name: &str) -> toml::Table {
         let mut t = self.training.common.clone();
-        let base = name.strip_suffix(TRANSFER_SUFFIX);
+        let base = ROW_SUFFIXES.iter().find_map(|s| name.strip_suffix(s));
         for table in base.into_iter().chain([name]) {
             if let Some(own) = self.agents.get(table) {
                 for (k, v) in own {

@@ -78,7 +78,9 @@ pub use optim::{
 };
 pub use policy::{load_flat_policy, FlatPolicy, HeadFn};
 pub use rng::{agent_rng, AgentRng};
-pub use skills::{fit_windows, relabel, LatentDataset, SkillPolicy, SkillShape, WindowLearner};
+pub use skills::{
+    fit_windows, relabel, LatentDataset, SkillPolicy, SkillShape, WindowLearner, WindowSubset,
+};
 pub use train::{fit, learner_digest, updates_per_sec, Learner};
 
 /// Re-exports of candle so agent crates use the same versions.

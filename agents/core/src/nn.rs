@@ -375,6 +375,36 @@ pub fn set_var(varmap: &VarMap, name: &str, value: &Tensor) -> Result<()> {
     }
 }
 
+/// Copies every variable of `from` whose name starts with `from_prefix` into `to`, under the
+/// same name with `to_prefix` in its place (the target must exist with the same shape):
+/// initialising one network from another's trained layers (HsO-VP's policy from its priors).
+/// Returns how many were copied; an error if none were.
+pub fn copy_prefixed(
+    from: &VarMap,
+    from_prefix: &str,
+    to: &VarMap,
+    to_prefix: &str,
+) -> Result<usize> {
+    let src: Vec<(String, Tensor)> = {
+        let data = from.data().lock().unwrap();
+        let mut v: Vec<(String, Tensor)> = data
+            .iter()
+            .filter(|(k, _)| k.starts_with(from_prefix))
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    if src.is_empty() {
+        candle_core::bail!("no variable named {from_prefix}* to copy");
+    }
+    for (name, value) in &src {
+        let target = format!("{to_prefix}{}", &name[from_prefix.len()..]);
+        set_var(to, &target, value)?;
+    }
+    Ok(src.len())
+}
+
 /// The smallest and largest log σ a [`GaussianHead`] emits (CORL's SAC-style clamp,
 /// [−20, 2]); an agent with another documented range passes its own to [`clamp_log_std`].
 pub const LOG_STD_RANGE: (f32, f32) = (-20.0, 2.0);

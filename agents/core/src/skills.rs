@@ -606,3 +606,67 @@ impl SkillDecoder {
         Ok((mean, next))
     }
 }
+
+/// The c-step windows `kept` of a source, as a source of windows (a filtered skill dataset):
+/// window j is the source's window `kept[j]`; transitions and everything else are the
+/// source's.
+pub struct WindowSubset<'a> {
+    base: &'a dyn BatchSource,
+    c: usize,
+    kept: Vec<usize>,
+}
+
+impl<'a> WindowSubset<'a> {
+    /// The windows `kept` (indices of `base`'s windows of length `c`).
+    pub fn new(base: &'a dyn BatchSource, c: usize, kept: Vec<usize>) -> Result<Self> {
+        let n = base.num_windows(c);
+        if let Some(&bad) = kept.iter().find(|&&j| j >= n) {
+            anyhow::bail!("window {bad} kept, but the source has {n} windows of {c} steps");
+        }
+        Ok(Self { base, c, kept })
+    }
+}
+
+impl BatchSource for WindowSubset<'_> {
+    fn spec(&self) -> DataSpec {
+        self.base.spec()
+    }
+    fn len(&self) -> usize {
+        self.base.len()
+    }
+    fn episodes(&self) -> Vec<Range<usize>> {
+        self.base.episodes()
+    }
+    fn transitions(&self, indices: &[usize]) -> TransitionBatch {
+        self.base.transitions(indices)
+    }
+    fn transitions_without_next(&self, indices: &[usize]) -> TransitionBatch {
+        self.base.transitions_without_next(indices)
+    }
+    fn num_windows(&self, c: usize) -> usize {
+        if c == self.c {
+            self.kept.len()
+        } else {
+            0
+        }
+    }
+    fn windows(&self, indices: &[usize], c: usize) -> WindowBatch {
+        assert_eq!(
+            c, self.c,
+            "a window subset serves windows of {} steps",
+            self.c
+        );
+        let idx: Vec<usize> = indices.iter().map(|&j| self.kept[j]).collect();
+        self.base.windows(&idx, c)
+    }
+    fn window_actions(&self, indices: &[usize], c: usize) -> Vec<f32> {
+        let idx: Vec<usize> = indices.iter().map(|&j| self.kept[j]).collect();
+        self.base.window_actions(&idx, c)
+    }
+    fn all_measurements(&self) -> Vec<f32> {
+        self.base.all_measurements()
+    }
+    fn frozen_encoder(&self) -> Option<&Featuriser> {
+        self.base.frozen_encoder()
+    }
+}

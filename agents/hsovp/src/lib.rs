@@ -3,12 +3,611 @@
 //! Paper: "Boosting Offline Reinforcement Learning for Autonomous Driving with Hierarchical
 //! Latent Skills" (arXiv 2309.13614; `../shared/paper/hsovp.tex`); algorithms.md §9.
 //!
-//! Built so far: the skill model of stage 1 ([`model`]: the two-branch VAE with discrete
-//! options and continuous skills) on agent-core's skill machinery, and the skill-data filter
-//! of stage 0 in `agent_core::filter`. The downstream stages (relabelling, IQL over the
-//! skills with the priors' mixture as its initial policy, the decoder's fine-tune) and the
-//! four leaderboard rows are not built yet, so the crate is not registered.
+//! Stages (paper §IV; each choice where the paper is silent is named and sourced):
+//!
+//! 0. **Filtering** (§IV-B): on the traffic-free skill data, the c-step action vectors of
+//!    every window, k-means into 6 clusters (seeded) and a balanced farthest-point selection
+//!    keeping `keep_share` (0.5) of them (`agent_core::filter`); the sizes before and after
+//!    and each cluster's distance threshold are written beside the skill model
+//!    (`filter.json`).
+//! 1. **Skill model** ([`model`]): the two-branch VAE on the kept windows, a shared stage
+//!    (one per training seed, reused by all four rows).
+//! 2. **Relabelling** (§IV-D): every window of the row's data (with traffic, unfiltered; the
+//!    test town's for the transfer row) labelled with the deterministic (y*, z = μ_{y*}),
+//!    the same hard rule the policy acts with; returns Σ_{t<c} γᵗ rₜ, γ^c for bootstrapping
+//!    (as OPAL's, algorithms.md §8.2).
+//! 3. **High level**: agent-iql's IQL with a K-component mixture actor whose trunk and heads
+//!    are the priors' architecture and start from the priors' trained weights (the paper's
+//!    "initialised with the learned priors E_{y∼p(y|s)} p(z|s, y)"); its AWR log-likelihood is
+//!    the mixture's log-density, and it acts with the mean of its most likely component.
+//! 4. **Low-level fine-tune** (eq. 4): −Σₜ log π_l(aₜ|sₜ, z) of the decoder on every window
+//!    of the row's data with its relabelled z fixed, `bc_steps` updates at `bc_lr`.
+//!
+//! Rows: `hsovp_raw` (priors + decoder, no downstream training), `hsovp_wo_bc` (stages
+//! 0–3), `hsovp` (0–4), `hsovp_tran` (0–4 with stages 2–4 on the test town's transfer data;
+//! Table II only).
 
 pub mod model;
 
+use std::path::Path;
+
+use agent_core::candle_core::{Device, Tensor};
+use agent_core::candle_nn::VarMap;
+use agent_core::checkpoint::{load_config, load_parts, read_json, save_checkpoint, weight_budget};
+use agent_core::filter::{kmeans, select, Selection};
+use agent_core::rng::{derive_seed, sample_indices};
+use agent_core::skills::{HighLevelFn, LowLevelFn};
+use agent_core::train::{run_updates, scalar};
+use agent_core::{
+    agent_rng, config_from_toml, fit, fit_windows, relabel, Adam, Algorithm, BatchSource,
+    CachedFeatures, DataNeeds, EncoderConfig, Featuriser, LearnedPolicy, Metrics, ParamBuilder,
+    ProgressFn, SkillPolicy, SkillShape, StateInput, Trained, TrainingData, WindowSubset,
+};
+use agent_iql::{Actor, ActorMean, IqlConfig, IqlLearner};
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+
 pub use model::{Branches, SkillConfig, SkillLearner, TwoBranchNets};
+
+/// The four rows' ids.
+pub const NAMES: [&str; 4] = ["hsovp_raw", "hsovp_wo_bc", "hsovp", "hsovp_tran"];
+
+/// Windows per forward pass when relabelling.
+const RELABEL_CHUNK: usize = 512;
+
+/// Which of the four rows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// The priors and the decoder, no downstream training.
+    Raw,
+    /// Stages 0–3 (no decoder fine-tune).
+    WithoutBc,
+    /// Stages 0–4.
+    Full,
+    /// Stages 0–4, stages 2–4 on the test town's transfer data.
+    Transfer,
+}
+
+impl Variant {
+    /// The row's id.
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Raw => NAMES[0],
+            Variant::WithoutBc => NAMES[1],
+            Variant::Full => NAMES[2],
+            Variant::Transfer => NAMES[3],
+        }
+    }
+}
+
+/// HsO-VP's hyperparameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HsoVpConfig {
+    /// The skill model (`[agents.hsovp.skill]`, [`SkillConfig`]).
+    pub skill: SkillConfig,
+    /// k-means clusters of the filter (default: 6, the paper's).
+    pub filter_clusters: usize,
+    /// Share of the skill data's windows the filter keeps (default: 0.5, the paper's).
+    pub keep_share: f64,
+    /// Lloyd iterations at most (default: 100).
+    pub filter_iterations: usize,
+    /// High-level IQL updates (default: 20000).
+    pub steps: usize,
+    /// Transitions per high-level update and windows per fine-tune update (default: 64).
+    pub batch: usize,
+    /// The high level's IQL keys over HsO-VP's defaults for it (`gamma` = 0.99^c, a linear
+    /// mean, a K-component mixture on the skill model's hidden widths).
+    pub high: toml::Table,
+    /// Whether the high level starts from the priors' weights (default: true, the paper's).
+    pub init_from_priors: bool,
+    /// Decoder fine-tune updates (stage 4; default: 2000).
+    pub bc_steps: usize,
+    /// Decoder fine-tune learning rate (default: 1e-4, the paper's optimiser).
+    pub bc_lr: f64,
+    /// Metrics are averaged and reported every this many updates (default: 500).
+    pub log_every: usize,
+    /// The encoder trained end to end on BEV data (`paper` preset); the skill model's.
+    pub encoder: EncoderConfig,
+}
+
+impl Default for HsoVpConfig {
+    fn default() -> Self {
+        Self {
+            skill: SkillConfig::default(),
+            filter_clusters: 6,
+            keep_share: 0.5,
+            filter_iterations: 100,
+            steps: 20_000,
+            batch: 64,
+            high: toml::Table::new(),
+            init_from_priors: true,
+            bc_steps: 2000,
+            bc_lr: 1e-4,
+            log_every: 500,
+            encoder: EncoderConfig::default(),
+        }
+    }
+}
+
+impl HsoVpConfig {
+    /// The skill model's config with this config's encoder.
+    fn skill_config(&self) -> SkillConfig {
+        SkillConfig {
+            encoder: self.encoder.clone(),
+            ..self.skill.clone()
+        }
+    }
+
+    /// The high level's resolved IQL config.
+    pub fn high_config(&self) -> Result<IqlConfig> {
+        let base = IqlConfig {
+            gamma: 0.99f64.powi(self.skill.skill_len as i32),
+            actor_mean: ActorMean::Linear,
+            mixture_components: self.skill.options,
+            hidden: self.skill.hidden.clone(),
+            ..IqlConfig::default()
+        };
+        let mut table: toml::Table = toml::Table::try_from(&base)?;
+        for (k, v) in &self.high {
+            table.insert(k.clone(), v.clone());
+        }
+        let mut cfg: IqlConfig = config_from_toml(&table).context("[agents.hsovp.high]")?;
+        cfg.steps = self.steps;
+        cfg.batch = self.batch;
+        cfg.log_every = self.log_every;
+        Ok(cfg)
+    }
+
+    /// The shared stage's key: everything stages 0–1 read.
+    fn stage_key(&self, seed: u64) -> serde_json::Value {
+        serde_json::json!({
+            "skill": self.skill_config(), "filter_clusters": self.filter_clusters,
+            "keep_share": self.keep_share, "filter_iterations": self.filter_iterations,
+            "seed": seed,
+        })
+    }
+
+    fn check(&self) -> Result<()> {
+        anyhow::ensure!(
+            self.filter_clusters >= 1,
+            "filter_clusters must be at least 1"
+        );
+        anyhow::ensure!(
+            self.keep_share > 0.0 && self.keep_share <= 1.0,
+            "keep_share must be in (0, 1]"
+        );
+        anyhow::ensure!(self.batch >= 1, "batch must be at least 1");
+        let high = self.high_config()?;
+        anyhow::ensure!(
+            !self.init_from_priors
+                || (high.mixture_components == self.skill.options
+                    && high.hidden == self.skill.hidden),
+            "init_from_priors: the high level's mixture_components and hidden must be the skill model's options and hidden"
+        );
+        Ok(())
+    }
+}
+
+/// Stage 0: the filter's selection of the windows of `skills` (see the crate docs).
+pub fn filter_windows(skills: &dyn BatchSource, cfg: &HsoVpConfig, seed: u64) -> Result<Selection> {
+    let c = cfg.skill.skill_len;
+    let n = skills.num_windows(c);
+    anyhow::ensure!(
+        n >= cfg.filter_clusters,
+        "the skill data have {n} windows of {c} steps, fewer than {} clusters",
+        cfg.filter_clusters
+    );
+    let all: Vec<usize> = (0..n).collect();
+    let points = skills.window_actions(&all, c);
+    let clusters = kmeans(
+        &points,
+        c * agent_core::ACTION_DIM,
+        cfg.filter_clusters,
+        cfg.filter_iterations,
+        &mut agent_rng(derive_seed(seed, 30)),
+    );
+    Ok(select(&points, &clusters, cfg.keep_share))
+}
+
+/// What a checkpoint's `config.json` holds.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Saved {
+    hsovp: HsoVpConfig,
+    high: IqlConfig,
+    variant: Variant,
+}
+
+/// One HsO-VP row as an [`Algorithm`].
+#[derive(Clone, Debug)]
+pub struct HsoVp {
+    /// The config.
+    pub config: HsoVpConfig,
+    /// The row.
+    pub variant: Variant,
+}
+
+/// The high level's actor for `cfg`, its variables in `vm`; from the priors of `skills` when
+/// asked.
+fn high_actor(
+    cfg: &IqlConfig,
+    fdim: usize,
+    d: usize,
+    vm: &VarMap,
+    priors: Option<&VarMap>,
+) -> Result<Actor> {
+    let actor = Actor::new(
+        &ParamBuilder::new(vm, agent_rng(0), &Device::Cpu),
+        fdim,
+        d,
+        cfg,
+    )?;
+    if let Some(skills) = priors {
+        copy_priors(skills, vm)?;
+    }
+    Ok(actor)
+}
+
+/// Copies the priors (trunk, option logits, skill heads) into a mixture actor's variables.
+fn copy_priors(skills: &VarMap, actor: &VarMap) -> Result<()> {
+    use agent_core::nn::copy_prefixed;
+    copy_prefixed(skills, "prior_trunk.", actor, "actor.trunk.")?;
+    copy_prefixed(skills, "prior_option.", actor, "actor.option.")?;
+    copy_prefixed(skills, "prior_z.", actor, "actor.heads.")?;
+    Ok(())
+}
+
+fn policy_from(
+    variant: Variant,
+    featuriser: Featuriser,
+    saved: &Saved,
+    nets: TwoBranchNets,
+    skills_vm: VarMap,
+    actor: Actor,
+    actor_vm: VarMap,
+) -> Result<SkillPolicy> {
+    let s = &saved.hsovp.skill;
+    let shape = SkillShape {
+        skill_len: s.skill_len,
+        latent_dim: s.latent_dim,
+        hidden_dim: s.gru_hidden,
+    };
+    let high: HighLevelFn = Box::new(move |f| actor.mean(f));
+    let low: LowLevelFn = Box::new(move |f, z, h| nets.decoder().step(f, z, h));
+    Ok(SkillPolicy::new(
+        variant.name(),
+        featuriser,
+        shape,
+        high,
+        low,
+        vec![("skills".into(), skills_vm), ("high".into(), actor_vm)],
+        serde_json::to_value(saved)?,
+    ))
+}
+
+impl HsoVp {
+    /// Stages 0–1 into `dir`.
+    fn make_skills(
+        &self,
+        skills: &dyn BatchSource,
+        seed: u64,
+        dir: &Path,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<()> {
+        let cfg = self.config.skill_config();
+        let selection = filter_windows(skills, &self.config, seed)?;
+        std::fs::write(
+            dir.join("filter.json"),
+            serde_json::to_string_pretty(&serde_json::json!({
+                "windows": skills.num_windows(cfg.skill_len),
+                "kept": selection.kept.len(),
+                "sizes_before": selection.sizes_before,
+                "sizes_after": selection.sizes_after,
+                "thresholds": selection.thresholds,
+            }))?,
+        )?;
+        let kept = WindowSubset::new(skills, cfg.skill_len, selection.kept)?;
+        let mut learner = SkillLearner::new(&cfg, &kept, seed)?;
+        let (metrics, history) = fit_windows(
+            &mut learner,
+            &kept,
+            &mut agent_rng(derive_seed(seed, 13)),
+            cfg.steps,
+            cfg.batch,
+            cfg.skill_len,
+            cfg.log_every,
+            "skills",
+            progress,
+        )?;
+        save_checkpoint(dir, &cfg, &[("skills", learner.weights())])?;
+        if let StateInput::EndToEnd(f) = learner.input() {
+            f.save(&dir.join("encoder"))?;
+        }
+        std::fs::write(
+            dir.join("metrics.json"),
+            serde_json::to_string_pretty(&metrics)?,
+        )?;
+        let lines: Vec<String> = history
+            .iter()
+            .map(|(step, m)| serde_json::json!({ "step": step, "metrics": m }).to_string())
+            .collect();
+        std::fs::write(dir.join("history.jsonl"), lines.join("\n") + "\n")?;
+        Ok(())
+    }
+
+    /// The skill model saved in `dir` (a fresh copy: fine-tuning changes only this one).
+    fn load_skills(&self, dir: &Path, data: &dyn BatchSource) -> Result<(SkillLearner, Metrics)> {
+        let cfg = self.config.skill_config();
+        let mut learner = SkillLearner::new(&cfg, data, 0)?;
+        let mut vm = learner.weights().clone();
+        load_parts(dir, &mut [("skills", &mut vm)])?;
+        if let StateInput::EndToEnd(_) = learner.input() {
+            learner.set_input(StateInput::EndToEnd(Featuriser::load(
+                &dir.join("encoder"),
+            )?));
+        }
+        let metrics: Metrics = read_json(&dir.join("metrics.json"))?;
+        Ok((learner, metrics))
+    }
+}
+
+impl Algorithm for HsoVp {
+    fn name(&self) -> &'static str {
+        self.variant.name()
+    }
+
+    fn config_json(&self) -> serde_json::Value {
+        serde_json::to_value(&self.config).expect("config serialises")
+    }
+
+    /// Trains on `data` alone: its windows serve as the skill data and as the row's.
+    fn train(
+        &self,
+        data: &dyn BatchSource,
+        seed: u64,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<Trained> {
+        let tmp = std::env::temp_dir().join(format!(
+            "hsovp-stages-{}-{}-{seed}",
+            std::process::id(),
+            self.variant.name()
+        ));
+        let stages = agent_core::FolderStages::new(&tmp);
+        let out = self.train_on(
+            &TrainingData {
+                main: data,
+                train: data,
+                skills: Some(data),
+                stages: &stages,
+            },
+            seed,
+            progress,
+        );
+        let _ = std::fs::remove_dir_all(&tmp);
+        out
+    }
+
+    fn needs(&self) -> DataNeeds {
+        DataNeeds {
+            skills: true,
+            transfer: self.variant == Variant::Transfer,
+        }
+    }
+
+    fn train_on(
+        &self,
+        data: &TrainingData<'_>,
+        seed: u64,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<Trained> {
+        let cfg = &self.config;
+        let skills = data.skills.context(
+            "HsO-VP extracts its skills from the traffic-free data: add towns with role = \"skills\" to the preset's [[data.towns]]",
+        )?;
+        let dir = data
+            .stages
+            .get_or_make("hsovp-skills", &cfg.stage_key(seed), &mut |dir| {
+                self.make_skills(skills, seed, dir, progress)
+            })?;
+        let (mut skill, skill_metrics) = self
+            .load_skills(&dir, skills)
+            .with_context(|| format!("loading the skill model in {}", dir.display()))?;
+        let encoded;
+        let main: &dyn BatchSource = match skill.input().clone() {
+            StateInput::EndToEnd(f) => {
+                encoded = CachedFeatures::build(data.main, f.clone(), 256)?;
+                skill.set_input(StateInput::Cached {
+                    dim: f.feature_dim(),
+                    featuriser: Some(f),
+                });
+                &encoded
+            }
+            StateInput::Cached { .. } => data.main,
+        };
+        let featuriser = main
+            .frozen_encoder()
+            .cloned()
+            .context("the row's data have no frozen encoder for the policy to run")?;
+        let fdim = featuriser.feature_dim();
+        let high_cfg = cfg.high_config()?;
+        let d = cfg.skill.latent_dim;
+        let mut metrics: Metrics = skill_metrics
+            .iter()
+            .filter(|(k, _)| k.starts_with("skill_"))
+            .map(|(k, v)| (k.clone(), *v))
+            .collect();
+        let mut history = Vec::new();
+        let priors = cfg.init_from_priors.then(|| skill.weights().clone());
+        let (actor, actor_vm) = if self.variant == Variant::Raw {
+            let vm = VarMap::new();
+            let actor = high_actor(&high_cfg, fdim, d, &vm, Some(skill.weights()))?;
+            (actor, vm)
+        } else {
+            // Stage 2: relabel the row's data with the hard rule.
+            let latent = relabel(
+                main,
+                cfg.skill.skill_len,
+                high_cfg.gamma as f32,
+                RELABEL_CHUNK,
+                &mut |b| Ok(skill.relabel(b)?.1),
+            )?;
+            metrics.insert("windows".into(), latent.len() as f64);
+            // Stage 3: IQL over the skills, the actor from the priors.
+            let mut learner = IqlLearner::new(&high_cfg, &latent, derive_seed(seed, 20))?;
+            if let Some(p) = &priors {
+                copy_priors(p, learner.actor_weights())?;
+            }
+            let (m, h) = fit(
+                &mut learner,
+                &latent,
+                &mut agent_rng(derive_seed(seed, 21)),
+                high_cfg.steps,
+                high_cfg.batch,
+                high_cfg.log_every,
+                "high",
+                progress,
+            )?;
+            metrics.extend(m);
+            history = h;
+            // Stage 4: the decoder's skill-conditioned BC on every window with its z.
+            if matches!(self.variant, Variant::Full | Variant::Transfer) && cfg.bc_steps > 0 {
+                let m = fine_tune_decoder(&skill, main, &latent, cfg, seed, progress)?;
+                metrics.extend(m);
+            }
+            (learner.actor().clone(), learner.actor_weights().clone())
+        };
+        let saved = Saved {
+            hsovp: cfg.clone(),
+            high: high_cfg,
+            variant: self.variant,
+        };
+        let policy = policy_from(
+            self.variant,
+            featuriser,
+            &saved,
+            skill.nets().clone(),
+            skill.weights().clone(),
+            actor,
+            actor_vm,
+        )?;
+        Ok(Trained {
+            policy: Box::new(policy),
+            metrics,
+            history,
+        })
+    }
+
+    fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>> {
+        let saved: Saved = load_config(dir)?;
+        let featuriser = Featuriser::load(&dir.join("encoder"))?;
+        let fdim = featuriser.feature_dim();
+        let dev = Device::Cpu;
+        let file = |part: &str| {
+            format!(
+                "{} for {}",
+                dir.join(agent_core::checkpoint::CONFIG_FILE).display(),
+                dir.join(format!("{part}.safetensors")).display()
+            )
+        };
+        let mut skills_vm = VarMap::new();
+        let pb = ParamBuilder::new(&skills_vm, agent_rng(0), &dev)
+            .with_budget(weight_budget(&dir.join("skills.safetensors"))?);
+        let nets = TwoBranchNets::new(&pb, fdim, &saved.hsovp.skill_config())
+            .with_context(|| format!("building the skill model of {}", file("skills")))?;
+        let mut actor_vm = VarMap::new();
+        let apb = ParamBuilder::new(&actor_vm, agent_rng(0), &dev)
+            .with_budget(weight_budget(&dir.join("high.safetensors"))?);
+        let actor = Actor::new(&apb, fdim, saved.hsovp.skill.latent_dim, &saved.high)
+            .with_context(|| format!("building the high level of {}", file("high")))?;
+        load_parts(
+            dir,
+            &mut [("skills", &mut skills_vm), ("high", &mut actor_vm)],
+        )?;
+        Ok(Box::new(policy_from(
+            self.variant,
+            featuriser,
+            &saved,
+            nets,
+            skills_vm,
+            actor,
+            actor_vm,
+        )?))
+    }
+}
+
+/// Stage 4 (eq. 4): `bc_steps` updates of −Σₜ log π_l(aₜ|sₜ, z) on batches of windows of
+/// `main` with their relabelled z, Adam at `bc_lr` over the decoder (the only variables the
+/// loss reaches).
+fn fine_tune_decoder(
+    skill: &SkillLearner,
+    main: &dyn BatchSource,
+    latent: &agent_core::LatentDataset<'_>,
+    cfg: &HsoVpConfig,
+    seed: u64,
+    progress: &mut ProgressFn<'_>,
+) -> Result<Metrics> {
+    let c = cfg.skill.skill_len;
+    let d = cfg.skill.latent_dim;
+    let n = main.num_windows(c);
+    anyhow::ensure!(n == latent.len(), "{n} windows, {} latents", latent.len());
+    let mut adam = Adam::with_lr(&[skill.weights()], cfg.bc_lr)?;
+    let mut rng = agent_rng(derive_seed(seed, 40));
+    let (metrics, _) = run_updates(
+        cfg.bc_steps,
+        cfg.log_every,
+        "decoder_bc",
+        progress,
+        &mut || {
+            let idx = sample_indices(&mut rng, n, cfg.batch);
+            let b = main.windows(&idx, c);
+            let (f, a) = skill.window_inputs(&b)?;
+            let z: Vec<f32> = idx
+                .iter()
+                .flat_map(|&j| latent.latents()[j * d..(j + 1) * d].iter().copied())
+                .collect();
+            let z = Tensor::from_vec(z, (idx.len(), d), &Device::Cpu)?;
+            let (mu, log_std) = skill.nets().decoder().decode(&f.detach(), &z)?;
+            let nll = agent_core::dist::gaussian_log_prob(&a, &mu, &log_std)?
+                .sum(1)?
+                .mean_all()?
+                .neg()?;
+            adam.step(&nll.backward()?)?;
+            Ok(Metrics::from([(
+                "decoder_bc_nll".to_string(),
+                scalar(&nll)?,
+            )]))
+        },
+    )?;
+    Ok(metrics
+        .into_iter()
+        .filter(|(k, _)| k.starts_with("decoder_bc"))
+        .collect())
+}
+
+fn configured(cfg: &toml::Table, variant: Variant) -> Result<Box<dyn Algorithm>> {
+    let config: HsoVpConfig = config_from_toml(cfg)?;
+    config.check()?;
+    Ok(Box::new(HsoVp { config, variant }))
+}
+
+/// The registry entry of HsO-VP Raw.
+pub fn raw_algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
+    configured(cfg, Variant::Raw)
+}
+
+/// The registry entry of HsO-VP w/o BC.
+pub fn without_bc_algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
+    configured(cfg, Variant::WithoutBc)
+}
+
+/// The registry entry of HsO-VP.
+pub fn algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
+    configured(cfg, Variant::Full)
+}
+
+/// The registry entry of HsO-VP Tran.
+pub fn transfer_algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
+    configured(cfg, Variant::Transfer)
+}

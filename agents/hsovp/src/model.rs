@@ -277,6 +277,11 @@ impl SkillLearner {
         &self.input
     }
 
+    /// Replaces the state input (a loaded model's own encoder, or its frozen features).
+    pub fn set_input(&mut self, input: StateInput) {
+        self.input = input;
+    }
+
     /// Features (n, c, F) and actions (n, c, 2) of a window batch.
     pub fn window_inputs(&self, b: &WindowBatch) -> Result<(Tensor, Tensor)> {
         Ok((

@@ -91,6 +91,11 @@ pub struct IqlConfig {
     /// one) or `linear` (μ = MLP(s), for unbounded latent skills, where a tanh would cap the
     /// skill space at ±1) (default: tanh).
     pub actor_mean: ActorMean,
+    /// Gaussian components of the actor (default: 1, one Gaussian; K > 1: a K-component
+    /// mixture with a state-dependent σ per component, whose log-likelihood is the mixture's
+    /// and whose deterministic action is the mean of its most likely component: HsO-VP's
+    /// high level, the marginal E_{y∼p(y|s)} p(z|s, y) of its priors).
+    pub mixture_components: usize,
     /// Metrics are averaged and reported every this many updates (default: 500).
     pub log_every: usize,
     /// The encoder trained end to end on BEV data (default: `EncoderConfig::default()`).
@@ -112,6 +117,7 @@ impl Default for IqlConfig {
             hidden: vec![256, 256],
             imitate: agent_core::ActionSource::Label,
             actor_mean: ActorMean::Tanh,
+            mixture_components: 1,
             log_every: 500,
             encoder: EncoderConfig::default(),
         }
@@ -131,44 +137,133 @@ pub enum ActorMean {
     Linear,
 }
 
-/// The Gaussian actor: μ = tanh(MLP(f)) (or MLP(f), [`ActorMean::Linear`]), state-independent
-/// log σ, over actions of any width.
+/// The actor: one Gaussian, μ = tanh(MLP(f)) (or MLP(f), [`ActorMean::Linear`]) with a
+/// state-independent log σ, or a mixture of Gaussians ([`IqlConfig::mixture_components`]),
+/// over actions of any width.
 #[derive(Clone, Debug)]
 pub struct Actor {
-    mlp: Mlp,
-    log_std: Tensor,
-    mean_kind: ActorMean,
+    net: ActorNet,
+}
+
+#[derive(Clone, Debug)]
+enum ActorNet {
+    Gaussian {
+        mlp: Mlp,
+        log_std: Tensor,
+        mean_kind: ActorMean,
+    },
+    /// A trunk (ReLU after its last layer), K logits and K (μ, log σ) heads in one layer.
+    Mixture {
+        trunk: Mlp,
+        option: agent_core::Linear,
+        heads: agent_core::Linear,
+        k: usize,
+        d: usize,
+    },
 }
 
 impl Actor {
     /// The actor of `cfg` for features of width `fdim` and actions of width `adim`, its
-    /// variables under `actor.` in `pb`.
+    /// variables under `actor.` in `pb` (`actor.mlp.*`, `actor.log_std`; a mixture's
+    /// `actor.trunk.*`, `actor.option.*`, `actor.heads.*`).
     pub fn new(pb: &ParamBuilder, fdim: usize, adim: usize, cfg: &IqlConfig) -> Result<Self> {
         let pb = pb.pp("actor");
-        Ok(Self {
-            mlp: Mlp::new(&pb.pp("mlp"), fdim, &cfg.hidden, adim, Activation::Relu)?,
-            log_std: pb.get(&[adim], "log_std", Init::Const(0.0))?,
-            mean_kind: cfg.actor_mean,
-        })
+        let net = if cfg.mixture_components > 1 {
+            anyhow::ensure!(
+                !cfg.hidden.is_empty(),
+                "a mixture actor needs hidden layers"
+            );
+            let (inner, last) = cfg.hidden.split_at(cfg.hidden.len() - 1);
+            let k = cfg.mixture_components;
+            ActorNet::Mixture {
+                trunk: Mlp::new(&pb.pp("trunk"), fdim, inner, last[0], Activation::Relu)?,
+                option: agent_core::Linear::new(&pb.pp("option"), last[0], k)?,
+                heads: agent_core::Linear::new(&pb.pp("heads"), last[0], k * 2 * adim)?,
+                k,
+                d: adim,
+            }
+        } else {
+            ActorNet::Gaussian {
+                mlp: Mlp::new(&pb.pp("mlp"), fdim, &cfg.hidden, adim, Activation::Relu)?,
+                log_std: pb.get(&[adim], "log_std", Init::Const(0.0))?,
+                mean_kind: cfg.actor_mean,
+            }
+        };
+        Ok(Self { net })
     }
 
-    /// μ(f), (n, |A|).
+    /// A mixture's (logits (n, K), μ (n, K, d), log σ (n, K, d)).
+    fn components(
+        trunk: &Mlp,
+        option: &agent_core::Linear,
+        heads: &agent_core::Linear,
+        k: usize,
+        d: usize,
+        f: &Tensor,
+    ) -> agent_core::candle_core::Result<(Tensor, Tensor, Tensor)> {
+        let t = trunk.forward(f)?.relu()?;
+        let n = t.dim(0)?;
+        let h = heads.forward(&t)?.reshape((n, k, 2 * d))?;
+        let mean = h.narrow(2, 0, d)?.contiguous()?;
+        let log_std =
+            agent_core::nn::clamp_log_std(&h.narrow(2, d, d)?, LOG_STD_RANGE)?.contiguous()?;
+        Ok((option.forward(&t)?, mean, log_std))
+    }
+
+    /// The deterministic action, (n, |A|): μ(f), or the mean of the most likely component.
     pub fn mean(&self, f: &Tensor) -> agent_core::candle_core::Result<Tensor> {
-        let out = self.mlp.forward(f)?;
-        match self.mean_kind {
-            ActorMean::Tanh => out.tanh(),
-            ActorMean::Linear => Ok(out),
+        match &self.net {
+            ActorNet::Gaussian { mlp, mean_kind, .. } => {
+                let out = mlp.forward(f)?;
+                match mean_kind {
+                    ActorMean::Tanh => out.tanh(),
+                    ActorMean::Linear => Ok(out),
+                }
+            }
+            ActorNet::Mixture {
+                trunk,
+                option,
+                heads,
+                k,
+                d,
+            } => {
+                let (logits, mean, _) = Self::components(trunk, option, heads, *k, *d, f)?;
+                let y = agent_core::dist::one_hot_argmax(&logits)?;
+                mean.broadcast_mul(&y.unsqueeze(2)?)?.sum(1)
+            }
         }
     }
 
-    /// log π(a|f) summed over action dims, (n,).
+    /// log π(a|f) summed over action dims, (n,): a Gaussian's, or the mixture's
+    /// log Σ_k π_k N(a; μ_k, σ_k).
     pub fn log_prob(&self, f: &Tensor, a: &Tensor) -> agent_core::candle_core::Result<Tensor> {
-        let mean = self.mean(f)?;
-        let log_std = agent_core::nn::clamp_log_std(&self.log_std, LOG_STD_RANGE)?
-            .unsqueeze(0)?
-            .broadcast_as(mean.shape())?
-            .contiguous()?;
-        agent_core::dist::gaussian_log_prob(a, &mean, &log_std)
+        match &self.net {
+            ActorNet::Gaussian { log_std, .. } => {
+                let mean = self.mean(f)?;
+                let log_std = agent_core::nn::clamp_log_std(log_std, LOG_STD_RANGE)?
+                    .unsqueeze(0)?
+                    .broadcast_as(mean.shape())?
+                    .contiguous()?;
+                agent_core::dist::gaussian_log_prob(a, &mean, &log_std)
+            }
+            ActorNet::Mixture {
+                trunk,
+                option,
+                heads,
+                k,
+                d,
+            } => {
+                let (logits, mean, log_std) = Self::components(trunk, option, heads, *k, *d, f)?;
+                let n = a.dim(0)?;
+                let a = a.unsqueeze(1)?.broadcast_as((n, *k, *d))?.contiguous()?;
+                let per = agent_core::dist::gaussian_log_prob(&a, &mean, &log_std)?;
+                let log_w = agent_core::candle_nn::ops::log_softmax(
+                    &logits,
+                    agent_core::candle_core::D::Minus1,
+                )?;
+                (per + log_w)?.log_sum_exp(agent_core::candle_core::D::Minus1)
+            }
+        }
     }
 }
 
