@@ -1,8 +1,9 @@
 //! HsO-VP's rows end to end on cached frozen features: the filter keeps the asked share of
 //! the skill windows, balanced; the high level starts as the priors' mixture (its action
 //! equals the prior's most likely option's mean); every row trains and reloads to the same
-//! actions (acting over episode slots is agent-core's `SkillPolicy`, tested with OPAL); the ablations differ where they should (Raw is the priors,
-//! w/o BC keeps the stage's decoder, the full row fine-tunes it).
+//! actions (acting over episode slots is agent-core's `SkillPolicy`, tested with OPAL); the
+//! ablations differ where they should (Raw is the priors, w/o BC keeps the stage's decoder,
+//! the full row fine-tunes it).
 //! Run: `cargo test --release -p agent-hsovp`.
 
 use agent_core::candle_core::Device;
