@@ -29,6 +29,10 @@ pub const AGENTS: &[(&str, AgentFactory)] = &[
     ("iql", agent_iql::algorithm),
     ("opal", agent_opal::algorithm),
     ("opal_tran", agent_opal::transfer_algorithm),
+    ("hsovp_raw", agent_hsovp::raw_algorithm),
+    ("hsovp_wo_bc", agent_hsovp::without_bc_algorithm),
+    ("hsovp", agent_hsovp::algorithm),
+    ("hsovp_tran", agent_hsovp::transfer_algorithm),
 ];
 
 /// The registered agent names.
