@@ -123,3 +123,39 @@ pub fn json_digest(value: &serde_json::Value) -> u64 {
     }
     h
 }
+
+/// The history file of a stage or run: one `{"step": …, "metrics": {…}}` line per logged
+/// point (the format `benchmark`'s learning curves read).
+pub const HISTORY_FILE: &str = "history.jsonl";
+
+/// Writes `history` as [`HISTORY_FILE`] into `dir`.
+pub fn write_history(dir: &Path, history: &[(usize, crate::Metrics)]) -> Result<()> {
+    let mut text = String::new();
+    for (step, m) in history {
+        text += &serde_json::json!({ "step": step, "metrics": m }).to_string();
+        text.push('\n');
+    }
+    let path = dir.join(HISTORY_FILE);
+    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Reads the [`HISTORY_FILE`] of `dir`.
+pub fn read_history(dir: &Path) -> Result<Vec<(usize, crate::Metrics)>> {
+    #[derive(serde::Deserialize)]
+    struct Line {
+        step: usize,
+        metrics: crate::Metrics,
+    }
+    let path = dir.join(HISTORY_FILE);
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            let line: Line = serde_json::from_str(l)
+                .with_context(|| format!("{}: line {}", path.display(), i + 1))?;
+            Ok((line.step, line.metrics))
+        })
+        .collect()
+}

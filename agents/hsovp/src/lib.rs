@@ -329,11 +329,7 @@ impl HsoVp {
             dir.join("metrics.json"),
             serde_json::to_string_pretty(&metrics)?,
         )?;
-        let lines: Vec<String> = history
-            .iter()
-            .map(|(step, m)| serde_json::json!({ "step": step, "metrics": m }).to_string())
-            .collect();
-        std::fs::write(dir.join("history.jsonl"), lines.join("\n") + "\n")?;
+        agent_core::checkpoint::write_history(dir, &history)?;
         Ok(())
     }
 
@@ -438,7 +434,9 @@ impl Algorithm for HsoVp {
             .filter(|(k, _)| k.starts_with("skill_"))
             .map(|(k, v)| (k.clone(), *v))
             .collect();
-        let mut history = Vec::new();
+        // The row's learning curve: the skill model's (a Raw row's only training), then the
+        // high level's.
+        let mut history = agent_core::checkpoint::read_history(&dir)?;
         let priors = cfg.init_from_priors.then(|| skill.weights().clone());
         let (actor, actor_vm) = if self.variant == Variant::Raw {
             let vm = VarMap::new();
@@ -470,7 +468,7 @@ impl Algorithm for HsoVp {
                 progress,
             )?;
             metrics.extend(m);
-            history = h;
+            history.extend(h);
             // Stage 4: the decoder's skill-conditioned BC on every window with its z.
             if matches!(self.variant, Variant::Full | Variant::Transfer) && cfg.bc_steps > 0 {
                 let m = fine_tune_decoder(&skill, main, &latent, cfg, seed, progress)?;

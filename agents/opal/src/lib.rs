@@ -510,11 +510,7 @@ impl Opal {
             dir.join("metrics.json"),
             serde_json::to_string_pretty(&metrics)?,
         )?;
-        let lines: Vec<String> = history
-            .iter()
-            .map(|(step, m)| serde_json::json!({ "step": step, "metrics": m }).to_string())
-            .collect();
-        std::fs::write(dir.join("history.jsonl"), lines.join("\n") + "\n")?;
+        agent_core::checkpoint::write_history(dir, &history)?;
         Ok(())
     }
 

@@ -326,6 +326,12 @@ fn fuzz_agent_checkpoints() {
             table.insert("skill_steps".into(), toml::Value::Integer(2));
             table.insert("gru_hidden".into(), toml::Value::Integer(8));
         }
+        if name.starts_with("hsovp") {
+            table = toml::from_str(
+                "steps = 2\nbatch = 16\nbc_steps = 2\n[skill]\nsteps = 2\ngru_hidden = 8\nhidden = [16, 16]\n",
+            )
+            .unwrap();
+        }
         let algo = make(&table).expect("the agent takes the small table");
         let trained = algo.train(&data, 1, &mut |_| {}).expect("two updates");
         let seed_dir = scratch_dir(&format!("bench-ckpt-seed-{name}"));
