@@ -591,7 +591,7 @@ fn regression_amounts_are_bounded() {
             "episodes_per_chunk = 9223372036854775807",
             "data.episodes_per_chunk",
         ),
-        ("max_steps = 300", "max_steps = 0", "max_steps"),
+        ("max_steps = 150", "max_steps = 0", "max_steps"),
         (
             "expert_perception_m = 28.0",
             "expert_perception_m = nan",
