@@ -39,36 +39,17 @@ pub struct History {
 pub const SIZE: (u32, u32) = (800, 500);
 
 /// The file name of a training run's history in its cache folder.
-pub const HISTORY_FILE: &str = "history.jsonl";
+pub const HISTORY_FILE: &str = agent_core::checkpoint::HISTORY_FILE;
 
-/// Reads a `history.jsonl` (one `{"step": n, "metrics": {...}}` a line).
+/// Reads a `history.jsonl` (one `{"step": n, "metrics": {...}}` a line;
+/// [`agent_core::checkpoint::read_history_file`]).
 pub fn read_history(path: &Path) -> Result<Vec<(usize, Metrics)>> {
-    #[derive(serde::Deserialize)]
-    struct Line {
-        step: usize,
-        metrics: Metrics,
-    }
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| {
-            let line: Line = serde_json::from_str(l)
-                .with_context(|| format!("{}: line {}", path.display(), i + 1))?;
-            Ok((line.step, line.metrics))
-        })
-        .collect()
+    agent_core::checkpoint::read_history_file(path)
 }
 
-/// Writes `points` as a `history.jsonl`.
+/// Writes `points` as a `history.jsonl` ([`agent_core::checkpoint::history_jsonl`]).
 pub fn history_jsonl(points: &[(usize, Metrics)]) -> Result<String> {
-    let mut h = String::new();
-    for (step, m) in points {
-        h += &serde_json::to_string(&serde_json::json!({ "step": step, "metrics": m }))?;
-        h.push('\n');
-    }
-    Ok(h)
+    Ok(agent_core::checkpoint::history_jsonl(points))
 }
 
 /// The metric names of `runs`, sorted.

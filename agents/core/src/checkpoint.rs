@@ -128,27 +128,37 @@ pub fn json_digest(value: &serde_json::Value) -> u64 {
 /// point (the format `benchmark`'s learning curves read).
 pub const HISTORY_FILE: &str = "history.jsonl";
 
-/// Writes `history` as [`HISTORY_FILE`] into `dir`.
-pub fn write_history(dir: &Path, history: &[(usize, crate::Metrics)]) -> Result<()> {
+/// `history` as the text of a [`HISTORY_FILE`].
+pub fn history_jsonl(history: &[(usize, crate::Metrics)]) -> String {
     let mut text = String::new();
     for (step, m) in history {
         text += &serde_json::json!({ "step": step, "metrics": m }).to_string();
         text.push('\n');
     }
+    text
+}
+
+/// Writes `history` as [`HISTORY_FILE`] into `dir`.
+pub fn write_history(dir: &Path, history: &[(usize, crate::Metrics)]) -> Result<()> {
     let path = dir.join(HISTORY_FILE);
-    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
+    std::fs::write(&path, history_jsonl(history))
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// Reads the [`HISTORY_FILE`] of `dir`.
 pub fn read_history(dir: &Path) -> Result<Vec<(usize, crate::Metrics)>> {
+    read_history_file(&dir.join(HISTORY_FILE))
+}
+
+/// Reads a history file at `path`; an error names the file and the line.
+pub fn read_history_file(path: &Path) -> Result<Vec<(usize, crate::Metrics)>> {
     #[derive(serde::Deserialize)]
     struct Line {
         step: usize,
         metrics: crate::Metrics,
     }
-    let path = dir.join(HISTORY_FILE);
     let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())

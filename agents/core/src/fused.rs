@@ -21,18 +21,26 @@ struct DenseRelu {
     input_grad: bool,
 }
 
-fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+/// The values of operand `what` of custom op `op`: contiguous f32 CPU storage, else an error
+/// naming both (shared by the fused ops here and in [`crate::gru`]).
+pub(crate) fn op_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str, what: &str) -> Result<&'a [f32]> {
     let data = match s {
         CpuStorage::F32(v) => v.as_slice(),
-        _ => candle_core::bail!("dense_relu: {what} must be f32"),
+        _ => candle_core::bail!("{op}: {what} must be f32"),
     };
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&data[a..b]),
-        None => candle_core::bail!("dense_relu: {what} must be contiguous"),
+        None => candle_core::bail!("{op}: {what} must be contiguous"),
     }
 }
 
-fn parallelism(work: usize) -> gemm::Parallelism {
+fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    op_f32(s, l, "dense_relu", what)
+}
+
+/// Threads for a product of m·n·k multiply-adds: one below 2^20, where a rayon hand-off
+/// costs more than it saves (shared with [`crate::gru`]).
+pub(crate) fn parallelism(work: usize) -> gemm::Parallelism {
     let threads = candle_core::utils::get_num_threads();
     // Small products are faster on one thread than after a rayon hand-off.
     if threads > 1 && work >= 1 << 20 {

@@ -483,14 +483,7 @@ impl Dims {
 }
 
 fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let data = match s {
-        CpuStorage::F32(v) => v.as_slice(),
-        _ => candle_core::bail!("gru recurrence: {what} must be f32"),
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => candle_core::bail!("gru recurrence: {what} must be contiguous"),
-    }
+    crate::fused::op_f32(s, l, "gru recurrence", what)
 }
 
 /// A read guard on a contiguous f32 CPU tensor's values.
@@ -521,15 +514,7 @@ impl<'a> CpuValues<'a> {
     }
 }
 
-/// Threads for a product of m·n·k multiply-adds (see `fused::parallelism`): one below 2^20.
-fn parallelism(work: usize) -> gemm::Parallelism {
-    let threads = candle_core::utils::get_num_threads();
-    if threads > 1 && work >= 1 << 20 {
-        gemm::Parallelism::Rayon(threads)
-    } else {
-        gemm::Parallelism::None
-    }
-}
+use crate::fused::parallelism;
 
 /// Whether a gate loop over `values` elements is split across rayon's threads (by batch row).
 fn parallel_gates(values: usize) -> bool {

@@ -670,3 +670,54 @@ impl BatchSource for WindowSubset<'_> {
         self.base.frozen_encoder()
     }
 }
+
+/// Writes a trained skill model into its stage folder `dir`: `config.json` (`config`),
+/// `skills.safetensors` (`weights`), `encoder/` when `input` trains its own encoder,
+/// `metrics.json` and the history (the layout every skill planner's stage uses).
+pub fn save_skill_stage<C: serde::Serialize>(
+    dir: &Path,
+    config: &C,
+    weights: &VarMap,
+    input: &StateInput,
+    metrics: &Metrics,
+    history: &[(usize, Metrics)],
+) -> Result<()> {
+    save_checkpoint(dir, config, &[("skills", weights)])?;
+    if let StateInput::EndToEnd(f) = input {
+        f.save(&dir.join("encoder"))?;
+    }
+    std::fs::write(
+        dir.join("metrics.json"),
+        serde_json::to_string_pretty(metrics)?,
+    )?;
+    crate::checkpoint::write_history(dir, history)
+}
+
+/// [`crate::Algorithm::train`] for a skill planner given one source: its windows serve as
+/// the skill data and as the row's, and its shared stages live in a temporary folder removed
+/// afterwards.
+pub fn train_on_one_source(
+    alg: &dyn crate::Algorithm,
+    data: &dyn BatchSource,
+    seed: u64,
+    progress: &mut ProgressFn<'_>,
+) -> Result<crate::Trained> {
+    let tmp = std::env::temp_dir().join(format!(
+        "{}-stages-{}-{seed}",
+        alg.name(),
+        std::process::id()
+    ));
+    let stages = crate::FolderStages::new(&tmp);
+    let out = alg.train_on(
+        &crate::TrainingData {
+            main: data,
+            train: data,
+            skills: Some(data),
+            stages: &stages,
+        },
+        seed,
+        progress,
+    );
+    let _ = std::fs::remove_dir_all(&tmp);
+    out
+}

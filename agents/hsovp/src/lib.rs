@@ -33,7 +33,7 @@ use std::path::Path;
 
 use agent_core::candle_core::{Device, Tensor};
 use agent_core::candle_nn::VarMap;
-use agent_core::checkpoint::{load_config, load_parts, read_json, save_checkpoint, weight_budget};
+use agent_core::checkpoint::{load_config, load_parts, read_json, weight_budget};
 use agent_core::filter::{kmeans, select, Selection};
 use agent_core::rng::{derive_seed, sample_indices};
 use agent_core::skills::{HighLevelFn, LowLevelFn};
@@ -321,16 +321,14 @@ impl HsoVp {
             "skills",
             progress,
         )?;
-        save_checkpoint(dir, &cfg, &[("skills", learner.weights())])?;
-        if let StateInput::EndToEnd(f) = learner.input() {
-            f.save(&dir.join("encoder"))?;
-        }
-        std::fs::write(
-            dir.join("metrics.json"),
-            serde_json::to_string_pretty(&metrics)?,
-        )?;
-        agent_core::checkpoint::write_history(dir, &history)?;
-        Ok(())
+        agent_core::skills::save_skill_stage(
+            dir,
+            &cfg,
+            learner.weights(),
+            learner.input(),
+            &metrics,
+            &history,
+        )
     }
 
     /// The skill model saved in `dir` (a fresh copy: fine-tuning changes only this one).
@@ -365,24 +363,7 @@ impl Algorithm for HsoVp {
         seed: u64,
         progress: &mut ProgressFn<'_>,
     ) -> Result<Trained> {
-        let tmp = std::env::temp_dir().join(format!(
-            "hsovp-stages-{}-{}-{seed}",
-            std::process::id(),
-            self.variant.name()
-        ));
-        let stages = agent_core::FolderStages::new(&tmp);
-        let out = self.train_on(
-            &TrainingData {
-                main: data,
-                train: data,
-                skills: Some(data),
-                stages: &stages,
-            },
-            seed,
-            progress,
-        );
-        let _ = std::fs::remove_dir_all(&tmp);
-        out
+        agent_core::skills::train_on_one_source(self, data, seed, progress)
     }
 
     fn needs(&self) -> DataNeeds {

@@ -502,16 +502,14 @@ impl Opal {
             "skills",
             progress,
         )?;
-        agent_core::checkpoint::save_checkpoint(dir, c, &[("skills", &learner.vm)])?;
-        if let StateInput::EndToEnd(f) = &learner.input {
-            f.save(&dir.join("encoder"))?;
-        }
-        std::fs::write(
-            dir.join("metrics.json"),
-            serde_json::to_string_pretty(&metrics)?,
-        )?;
-        agent_core::checkpoint::write_history(dir, &history)?;
-        Ok(())
+        agent_core::skills::save_skill_stage(
+            dir,
+            c,
+            &learner.vm,
+            &learner.input,
+            &metrics,
+            &history,
+        )
     }
 
     /// The skill model saved in `dir`, for data of feature width `fdim` (or its own encoder).
@@ -543,20 +541,7 @@ impl Algorithm for Opal {
         seed: u64,
         progress: &mut ProgressFn<'_>,
     ) -> Result<Trained> {
-        let tmp = std::env::temp_dir().join(format!("opal-stages-{}-{seed}", std::process::id()));
-        let stages = agent_core::FolderStages::new(&tmp);
-        let out = self.train_on(
-            &TrainingData {
-                main: data,
-                train: data,
-                skills: Some(data),
-                stages: &stages,
-            },
-            seed,
-            progress,
-        );
-        let _ = std::fs::remove_dir_all(&tmp);
-        out
+        agent_core::skills::train_on_one_source(self, data, seed, progress)
     }
 
     fn needs(&self) -> DataNeeds {
