@@ -457,3 +457,129 @@ pub fn lines_png(
         Ok(labels)
     })
 }
+
+/// A scatter panel: points (x, y) coloured by their class ([`colour`]), with no axis values
+/// (a t-SNE map's coordinates mean nothing).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ScatterPanel {
+    /// Panel title.
+    pub title: String,
+    /// (x, y, class).
+    pub points: Vec<(f64, f64, usize)>,
+}
+
+/// A panel of paths in one class's colour, on the shared metric axes of
+/// [`scatter_and_paths_png`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct PathPanel {
+    /// Panel title.
+    pub title: String,
+    /// Paths of (horizontal, vertical) points [m].
+    pub paths: Vec<Vec<(f64, f64)>>,
+    /// The class whose colour the paths take.
+    pub class: usize,
+}
+
+/// Scatter panels side by side on the top row and path panels side by side on the bottom
+/// row, the paths on the ranges `x` and `y` [m] labelled `x_label` and `y_label`, under
+/// `title`; PNG bytes of `size` pixels (the skill analysis' figure).
+pub fn scatter_and_paths_png(
+    title: &str,
+    scatters: &[ScatterPanel],
+    paths: &[PathPanel],
+    (x, y): ((f64, f64), (f64, f64)),
+    (x_label, y_label): (&str, &str),
+    size: (u32, u32),
+) -> Result<Vec<u8>> {
+    png(size, |root| {
+        let mut labels = vec![Label::new(title, (10, 14), 16.0, Align::Left)];
+        let (_, body) = root.split_vertically(28);
+        let h = body.dim_in_pixel().1;
+        let (top, bottom) = body.split_vertically(h * 3 / 5);
+        for (panel, area) in scatters
+            .iter()
+            .zip(top.split_evenly((1, scatters.len().max(1))).iter())
+        {
+            let xs = range(panel.points.iter().map(|p| p.0));
+            let ys = range(panel.points.iter().map(|p| p.1));
+            let mut chart = ChartBuilder::on(area)
+                .margin(8)
+                .margin_top(24)
+                .build_cartesian_2d(xs.0..xs.1, ys.0..ys.1)
+                .map_err(|e| anyhow!("chart: {e}"))?;
+            chart
+                .configure_mesh()
+                .disable_mesh()
+                .x_labels(0)
+                .y_labels(0)
+                .draw()
+                .map_err(|e| anyhow!("chart: {e}"))?;
+            let (l, t, r, _) = rect(area);
+            labels.push(Label::new(
+                panel.title.clone(),
+                ((l + r) / 2, t + 12),
+                13.0,
+                Align::Centre,
+            ));
+            chart
+                .draw_series(
+                    panel
+                        .points
+                        .iter()
+                        .filter(|p| p.0.is_finite() && p.1.is_finite())
+                        .map(|&(px, py, class)| Circle::new((px, py), 2, colour(class).filled())),
+                )
+                .map_err(|e| anyhow!("chart: {e}"))?;
+        }
+        for (panel, area) in paths
+            .iter()
+            .zip(bottom.split_evenly((1, paths.len().max(1))).iter())
+        {
+            let mut chart = ChartBuilder::on(area)
+                .margin(6)
+                .margin_top(22)
+                .x_label_area_size(30)
+                .y_label_area_size(34)
+                .build_cartesian_2d(x.0..x.1, y.0..y.1)
+                .map_err(|e| anyhow!("chart: {e}"))?;
+            chart
+                .configure_mesh()
+                .x_labels(3)
+                .y_labels(4)
+                .x_max_light_lines(1)
+                .y_max_light_lines(1)
+                .x_label_formatter(&|_| String::new())
+                .y_label_formatter(&|_| String::new())
+                .draw()
+                .map_err(|e| anyhow!("chart: {e}"))?;
+            let (l, t, r, _) = rect(area);
+            labels.push(Label::new(
+                panel.title.clone(),
+                ((l + r) / 2, t + 10),
+                12.0,
+                Align::Centre,
+            ));
+            let xt = ticks(x, 3);
+            for (v, t) in xt.iter().zip(tick_labels(&xt)) {
+                let (px, py) = chart.backend_coord(&(*v, y.0));
+                labels.push(Label::new(t, (px, py + 10), 10.0, Align::Centre));
+            }
+            let (cx, cy) = chart.backend_coord(&((x.0 + x.1) / 2.0, y.0));
+            labels.push(Label::new(x_label, (cx, cy + 22), 10.0, Align::Centre));
+            let yt = ticks(y, 4);
+            for (v, t) in yt.iter().zip(tick_labels(&yt)) {
+                let (px, py) = chart.backend_coord(&(x.0, *v));
+                labels.push(Label::new(t, (px - 5, py), 10.0, Align::Right));
+            }
+            let (px, py) = chart.backend_coord(&(x.0, y.1));
+            labels.push(Label::new(y_label, (px + 4, py + 8), 10.0, Align::Left));
+            let c = colour(panel.class);
+            for p in &panel.paths {
+                chart
+                    .draw_series(LineSeries::new(p.iter().copied(), c.stroke_width(1)))
+                    .map_err(|e| anyhow!("chart: {e}"))?;
+            }
+        }
+        Ok(labels)
+    })
+}

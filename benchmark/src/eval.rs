@@ -470,7 +470,7 @@ fn check_grid(routes: &[EvalRoute], cfg: &EvalConfig) -> Result<()> {
 
 fn thread_pool(threads: Option<usize>) -> Result<rayon::ThreadPool> {
     rayon::ThreadPoolBuilder::new()
-        .num_threads(threads.unwrap_or(0))
+        .num_threads(threads.unwrap_or_else(rayon::current_num_threads))
         .build()
         .context("building the thread pool")
 }

@@ -46,6 +46,7 @@ use crate::datasource::DatasetSource;
 use crate::eval::{self, EpisodeRow, EvalConfig};
 use crate::preset::{EvalTown, Preset, Role, StateInputKind};
 use crate::progress::{Bars, ProgressMode};
+use crate::skill_analysis;
 use crate::stats::{self, Stats};
 use crate::tables::{self, TableSpec};
 use agent_core::{pretrain_featuriser, BatchSource, CachedFeatures, Featuriser, PretrainConfig};
@@ -877,6 +878,80 @@ fn stages_for(
     )
 }
 
+/// Writes `skills.json` and `skills.png` into `out` ([`skill_analysis`]), from the cache when
+/// the analysed runs are the cached ones; the skills role's features are built when the
+/// training above did not build them.
+#[allow(clippy::too_many_arguments)]
+fn write_skill_analysis(
+    preset: &Preset,
+    data: &[TownData],
+    train_keys: &[(&str, &Vec<String>)],
+    cache: &Cache,
+    out: &Path,
+    trained: &[((String, usize), PathBuf, String)],
+    sources: Option<&crate::roles::Sources>,
+    stages: &crate::roles::CacheStages,
+    agents: &[&str],
+    bars: &Bars,
+) -> Result<()> {
+    let hsovp = skill_analysis::hsovp_row(agents).context("no HsO-VP row registered")?;
+    let run_key = |agent: &str| -> Result<&str> {
+        trained
+            .iter()
+            .find(|t| t.0 .0 == agent && t.0 .1 as u64 == skill_analysis::SEED)
+            .map(|t| t.2.as_str())
+            .with_context(|| format!("{agent} seed {} was not trained", skill_analysis::SEED))
+    };
+    let key = cache::key(
+        "skills",
+        &serde_json::json!({
+            "opal": run_key("opal")?, "hsovp": run_key(hsovp)?,
+            "windows": skill_analysis::SAMPLE_WINDOWS,
+        }),
+    );
+    let dir = cache.path("analysis", &format!("skills-{key}"));
+    if !cache.hit(&dir) {
+        let t0 = Instant::now();
+        bars.log("skill analysis: embedding, t-SNE and figure".to_string());
+        let episodes = crate::roles::role_bev(preset, data, Role::Skills)
+            .context("the preset has no towns with role = \"skills\"")?;
+        let built;
+        let skills: &dyn BatchSource = match sources.and_then(|s| s.skills.as_deref()) {
+            Some(s) => s,
+            None => {
+                let needs = agent_core::DataNeeds {
+                    skills: true,
+                    transfer: false,
+                };
+                built = build_sources(preset, data, train_keys, cache, bars, needs)?;
+                built
+                    .skills
+                    .as_deref()
+                    .context("the skills role's source")?
+            }
+        };
+        let inputs = skill_analysis::Inputs {
+            skills,
+            episodes: &episodes,
+            stages,
+            opal: preset.agent_table("opal"),
+            hsovp: preset.agent_table(hsovp),
+        };
+        let (report, png) = skill_analysis::analyse(&inputs)?;
+        cache::write_dir_atomic(&dir, |tmp| skill_analysis::write(tmp, &report, &png))?;
+        bars.log(format!(
+            "skill analysis: {} windows in {:.1} s",
+            report.windows,
+            t0.elapsed().as_secs_f64()
+        ));
+    }
+    for file in ["skills.json", "skills.png"] {
+        std::fs::copy(dir.join(file), out.join(file))
+            .with_context(|| format!("copying {} into {}", file, out.display()))?;
+    }
+    Ok(())
+}
+
 /// Seed of the shared encoder's pre-training (one encoder per dataset, whatever the agent).
 const ENCODER_SEED: u64 = 7;
 
@@ -977,6 +1052,8 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         }
         trained.push(((agent.clone(), *s), dir, key));
     }
+    let stages = stages_for(preset, &data, &opts.cache, &state_input);
+    let mut sources: Option<crate::roles::Sources> = None;
     if !todo.is_empty() {
         let mut needs = agent_core::DataNeeds::default();
         for &i in &todo {
@@ -985,9 +1062,15 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
             needs.transfer |= n.transfer;
         }
         let t_sources = Instant::now();
-        let sources = build_sources(preset, &data, &train_keys, &opts.cache, &bars, needs)?;
+        let built = sources.insert(build_sources(
+            preset,
+            &data,
+            &train_keys,
+            &opts.cache,
+            &bars,
+            needs,
+        )?);
         timings.stage("encoder and features", t_sources);
-        let stages = stages_for(preset, &data, &opts.cache, &state_input);
         let runs: Vec<(&str, usize, &Path)> = todo
             .iter()
             .map(|&i| {
@@ -996,7 +1079,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
             })
             .collect();
         let t0 = Instant::now();
-        let times = train_together_with(preset, &sources, &stages, &runs, &bars)?;
+        let times = train_together_with(preset, built, &stages, &runs, &bars)?;
         let sum: f64 = times.iter().sum();
         bars.log(format!(
             "trained {} run(s) together in {:.1} s (the runs' own times add up to {sum:.1} s)",
@@ -1019,6 +1102,23 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         encoder_dir(preset, &train_keys, &opts.cache)?,
         &bars,
     )?;
+    if opts.shard.is_none() && skill_analysis::wanted(&agents) {
+        let t = Instant::now();
+        write_skill_analysis(
+            preset,
+            &data,
+            &train_keys,
+            &opts.cache,
+            &opts.out,
+            &trained,
+            sources.as_ref(),
+            &stages,
+            &agents,
+            &bars,
+        )
+        .context("the skill analysis")?;
+        timings.stage("skill analysis", t);
+    }
 
     // 3. Evaluation.
     let eval_dir = opts.cache.root().join("eval");

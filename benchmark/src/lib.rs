@@ -27,6 +27,7 @@ pub mod preset;
 pub mod progress;
 pub mod render;
 pub mod roles;
+pub mod skill_analysis;
 pub mod source;
 pub mod stats;
 pub mod tables;

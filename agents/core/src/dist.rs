@@ -56,11 +56,21 @@ pub fn gaussian_kl(
     mean_p: &Tensor,
     log_std_p: &Tensor,
 ) -> Result<Tensor> {
+    gaussian_kl_terms(mean_q, log_std_q, mean_p, log_std_p)?.sum(D::Minus1)
+}
+
+/// The per-dimension terms of [`gaussian_kl`] (same shape as the inputs): the KL of each
+/// coordinate's Gaussians, which sum to the whole KL.
+pub fn gaussian_kl_terms(
+    mean_q: &Tensor,
+    log_std_q: &Tensor,
+    mean_p: &Tensor,
+    log_std_p: &Tensor,
+) -> Result<Tensor> {
     let var_q = (log_std_q * 2.0)?.exp()?;
     let var_p = (log_std_p * 2.0)?.exp()?;
     let num = (var_q + (mean_q - mean_p)?.sqr()?)?;
-    let per_dim = (((log_std_p - log_std_q)? + (num / (var_p * 2.0)?)?)? - 0.5)?;
-    per_dim.sum(D::Minus1)
+    ((log_std_p - log_std_q)? + (num / (var_p * 2.0)?)?)? - 0.5
 }
 
 /// KL(N(μ, σ) ‖ N(0, I)) = Σ_d ½(σ² + μ² − 1) − log σ.

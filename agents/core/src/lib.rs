@@ -79,7 +79,8 @@ pub use optim::{
 pub use policy::{load_flat_policy, FlatPolicy, HeadFn};
 pub use rng::{agent_rng, AgentRng};
 pub use skills::{
-    fit_windows, relabel, LatentDataset, SkillPolicy, SkillShape, WindowLearner, WindowSubset,
+    embed_windows, fit_windows, relabel, LatentDataset, SkillEmbedding, SkillPolicy, SkillShape,
+    WindowLearner, WindowSubset,
 };
 pub use train::{fit, learner_digest, updates_per_sec, Learner};
 

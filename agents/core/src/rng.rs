@@ -94,14 +94,33 @@ pub fn uniform_values(rng: &mut AgentRng, n: usize, bound: f32) -> Vec<f32> {
     (0..n).map(|_| rng.random_range(-bound..=bound)).collect()
 }
 
-/// Sets `CANDLE_NUM_THREADS=1` unless the user set it: candle's elementwise ops then run on
-/// the calling thread instead of candle's spinning barrier pool, while matmuls keep rayon's
-/// threads (`RAYON_NUM_THREADS`). On 2 shared cores the barrier pool halved the encoder's
-/// training speed (see [`crate::encoder`]). Call at the start of `main`, before any candle
-/// op and before other threads exist (it writes the process environment).
+/// Settles the CPU thread counts once, at the start of `main`, before any candle op and
+/// before other threads exist (it writes the process environment):
+///
+/// - `CANDLE_NUM_THREADS=1` unless the user set it: candle's elementwise ops then run on the
+///   calling thread instead of candle's spinning barrier pool, while matmuls keep rayon's
+///   threads. On 2 shared cores the barrier pool halved the encoder's training speed (see
+///   [`crate::encoder`]).
+/// - `RAYON_NUM_THREADS` set to the count candle's matmul would use (the physical cores)
+///   unless the user set it: without it, candle asks for that count at every matrix product
+///   (`candle_core::utils::get_num_threads`), and on Linux the answer is a fresh parse of
+///   `/proc/cpuinfo` (`num_cpus::get_physical`: 61,112 reads in a 40 s `perf train`). Setting
+///   it changes no count, so no bits; the planners' update rates rose 35–40 % on a 2-core AMD
+///   EPYC (`perf train`, alternating runs with and without).
+/// - rayon's global pool built with rayon's own default size (the logical CPUs), which the
+///   variable above would otherwise change on machines with SMT.
 pub fn configure_cpu_threads() {
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
-        // SAFETY-equivalent note: `set_var` is safe in edition 2021; called before threads start.
+        // `set_var` is safe in edition 2021; this runs before other threads start.
         std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let matmul_threads = candle_core::utils::get_num_threads();
+        std::env::set_var("RAYON_NUM_THREADS", matmul_threads.to_string());
+        let logical = std::thread::available_parallelism().map_or(1, |n| n.get());
+        // An error means a global pool exists already (a caller built it first): keep it.
+        let _ = rayon::ThreadPoolBuilder::new()
+            .num_threads(logical)
+            .build_global();
     }
 }

@@ -721,3 +721,108 @@ pub fn train_on_one_source(
     let _ = std::fs::remove_dir_all(&tmp);
     out
 }
+
+/// A skill model's view of a fixed sample of windows, for the skill analysis of the
+/// leaderboard (the paper's Fig. 4): the latent each window is relabelled with, its option
+/// where the model has options, and how far each posterior dimension is from its prior
+/// (posterior collapse shows as a KL of about 0).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SkillEmbedding {
+    /// The relabelling latent of each window, row-major (n · `dim`).
+    pub z: Vec<f32>,
+    /// d_z.
+    pub dim: usize,
+    /// The option (discrete skill) of each window, for a model with options.
+    pub options: Option<Vec<u32>>,
+    /// Per latent dimension, the mean over the windows of KL(q(z_d|τ) ‖ p(z_d|s₀)) [nats]
+    /// (for a model with options, both under the window's option).
+    pub kl_per_dim: Vec<f64>,
+    /// The mean KL(q(y|τ) ‖ p(y|s₀)) [nats], for a model with options.
+    pub kl_options: Option<f64>,
+}
+
+impl SkillEmbedding {
+    /// The number of windows.
+    pub fn len(&self) -> usize {
+        self.z.len() / self.dim.max(1)
+    }
+
+    /// Whether it holds no window.
+    pub fn is_empty(&self) -> bool {
+        self.z.is_empty()
+    }
+
+    /// The latents as rows.
+    pub fn rows(&self) -> Vec<Vec<f32>> {
+        self.z
+            .chunks(self.dim.max(1))
+            .map(<[f32]>::to_vec)
+            .collect()
+    }
+}
+
+/// Per dimension, the mean over rows of KL(N(μ_q, σ_q²) ‖ N(μ_p, σ_p²)) of (n, d) tensors
+/// ([`crate::dist::gaussian_kl_terms`]).
+pub fn mean_kl_per_dim(
+    mean_q: &Tensor,
+    log_std_q: &Tensor,
+    mean_p: &Tensor,
+    log_std_p: &Tensor,
+) -> Result<Vec<f64>> {
+    Ok(
+        crate::dist::gaussian_kl_terms(mean_q, log_std_q, mean_p, log_std_p)?
+            .to_dtype(candle_core::DType::F64)?
+            .mean(0)?
+            .to_vec1::<f64>()?,
+    )
+}
+
+/// Runs `encode` over the windows at `indices` of `data` in chunks of `chunk` and joins the
+/// per-chunk embeddings (the KLs weighted by chunk size).
+pub fn embed_windows(
+    data: &dyn BatchSource,
+    indices: &[usize],
+    c: usize,
+    chunk: usize,
+    encode: &mut dyn FnMut(&WindowBatch) -> Result<SkillEmbedding>,
+) -> Result<SkillEmbedding> {
+    anyhow::ensure!(!indices.is_empty(), "no window to embed");
+    let mut all: Option<SkillEmbedding> = None;
+    for part in indices.chunks(chunk.max(1)) {
+        let e = encode(&data.windows(part, c))?;
+        anyhow::ensure!(
+            e.len() == part.len(),
+            "{} embeddings for {} windows",
+            e.len(),
+            part.len()
+        );
+        let w = part.len() as f64;
+        all = Some(match all {
+            None => SkillEmbedding {
+                kl_per_dim: e.kl_per_dim.iter().map(|k| k * w).collect(),
+                kl_options: e.kl_options.map(|k| k * w),
+                ..e
+            },
+            Some(mut a) => {
+                a.z.extend(e.z);
+                if let (Some(o), Some(n)) = (a.options.as_mut(), e.options) {
+                    o.extend(n);
+                }
+                for (s, k) in a.kl_per_dim.iter_mut().zip(&e.kl_per_dim) {
+                    *s += k * w;
+                }
+                if let (Some(s), Some(k)) = (a.kl_options.as_mut(), e.kl_options) {
+                    *s += k * w;
+                }
+                a
+            }
+        });
+    }
+    let mut e = all.expect("at least one chunk");
+    let n = indices.len() as f64;
+    e.kl_per_dim.iter_mut().for_each(|k| *k /= n);
+    if let Some(k) = e.kl_options.as_mut() {
+        *k /= n;
+    }
+    Ok(e)
+}

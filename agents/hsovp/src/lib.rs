@@ -25,15 +25,18 @@
 //!
 //! Rows: `hsovp_raw` (priors + decoder, no downstream training), `hsovp_wo_bc` (stages
 //! 0–3), `hsovp` (0–4), `hsovp_tran` (0–4 with stages 2–4 on the test town's transfer data;
-//! Table II only).
+//! Table II only). Stages 0–1 are one shared stage per training seed (`hsovp-skills`), and
+//! stages 2–3 another per training seed and data (`hsovp-high`): HsO-VP and HsO-VP w/o BC
+//! train the same high level on the same relabelled data (they differ in stage 4 only), so
+//! they share it bit for bit instead of training it twice.
 
 pub mod model;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use agent_core::candle_core::{Device, Tensor};
 use agent_core::candle_nn::VarMap;
-use agent_core::checkpoint::{load_config, load_parts, read_json, weight_budget};
+use agent_core::checkpoint::{load_config, load_parts, read_json, save_checkpoint, weight_budget};
 use agent_core::filter::{kmeans, select, Selection};
 use agent_core::rng::{derive_seed, sample_indices};
 use agent_core::skills::{HighLevelFn, LowLevelFn};
@@ -41,7 +44,8 @@ use agent_core::train::{run_updates, scalar};
 use agent_core::{
     agent_rng, config_from_toml, fit, fit_windows, relabel, Adam, Algorithm, BatchSource,
     CachedFeatures, DataNeeds, EncoderConfig, Featuriser, LearnedPolicy, Metrics, ParamBuilder,
-    ProgressFn, SkillPolicy, SkillShape, StateInput, Trained, TrainingData, WindowSubset,
+    ProgressFn, SkillEmbedding, SkillPolicy, SkillShape, StageStore, StateInput, Trained,
+    TrainingData, WindowSubset,
 };
 use agent_iql::{Actor, ActorMean, IqlConfig, IqlLearner};
 use anyhow::{Context, Result};
@@ -166,6 +170,16 @@ impl HsoVpConfig {
             "skill": self.skill_config(), "filter_clusters": self.filter_clusters,
             "keep_share": self.keep_share, "filter_iterations": self.filter_iterations,
             "seed": seed,
+        })
+    }
+
+    /// The key of the shared high-level stage (stages 2–3) of training seed `seed`: the skill
+    /// stage's, the high level's config, and which data it trains on.
+    fn high_stage_key(&self, seed: u64, high: &IqlConfig, on_transfer: bool) -> serde_json::Value {
+        serde_json::json!({
+            "skills": self.stage_key(seed), "high": high,
+            "init_from_priors": self.init_from_priors,
+            "data": if on_transfer { "transfer" } else { "train" },
         })
     }
 
@@ -331,6 +345,20 @@ impl HsoVp {
         )
     }
 
+    /// Stages 0–1, shared by the four rows of the same config and seed: the folder in
+    /// `stages`, made from `skills` first if it is not there.
+    fn skill_stage(
+        &self,
+        skills: &dyn BatchSource,
+        stages: &dyn StageStore,
+        seed: u64,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<PathBuf> {
+        stages.get_or_make("hsovp-skills", &self.config.stage_key(seed), &mut |dir| {
+            self.make_skills(skills, seed, dir, progress)
+        })
+    }
+
     /// The skill model saved in `dir` (a fresh copy: fine-tuning changes only this one).
     fn load_skills(&self, dir: &Path, data: &dyn BatchSource) -> Result<(SkillLearner, Metrics)> {
         let cfg = self.config.skill_config();
@@ -383,11 +411,7 @@ impl Algorithm for HsoVp {
         let skills = data.skills.context(
             "HsO-VP extracts its skills from the traffic-free data: add towns with role = \"skills\" to the preset's [[data.towns]]",
         )?;
-        let dir = data
-            .stages
-            .get_or_make("hsovp-skills", &cfg.stage_key(seed), &mut |dir| {
-                self.make_skills(skills, seed, dir, progress)
-            })?;
+        let dir = self.skill_stage(skills, data.stages, seed, progress)?;
         let (mut skill, skill_metrics) = self
             .load_skills(&dir, skills)
             .with_context(|| format!("loading the skill model in {}", dir.display()))?;
@@ -424,38 +448,54 @@ impl Algorithm for HsoVp {
             let actor = high_actor(&high_cfg, fdim, d, &vm, Some(skill.weights()))?;
             (actor, vm)
         } else {
-            // Stage 2: relabel the row's data with the hard rule.
-            let latent = relabel(
-                main,
-                cfg.skill.skill_len,
-                high_cfg.gamma as f32,
-                RELABEL_CHUNK,
-                &mut |b| Ok(skill.relabel(b)?.1),
+            // Stages 2–3, a shared stage: HsO-VP and HsO-VP w/o BC differ only in stage 4, so
+            // one high level per training seed and data serves both.
+            let on_transfer = self.variant == Variant::Transfer;
+            let mut made = None;
+            let high_dir = data.stages.get_or_make(
+                "hsovp-high",
+                &cfg.high_stage_key(seed, &high_cfg, on_transfer),
+                &mut |dir| {
+                    let latent = relabel_with(&skill, main, cfg, &high_cfg)?;
+                    let mut learner = IqlLearner::new(&high_cfg, &latent, derive_seed(seed, 20))?;
+                    if let Some(p) = &priors {
+                        copy_priors(p, learner.actor_weights())?;
+                    }
+                    let (mut m, h) = fit(
+                        &mut learner,
+                        &latent,
+                        &mut agent_rng(derive_seed(seed, 21)),
+                        high_cfg.steps,
+                        high_cfg.batch,
+                        high_cfg.log_every,
+                        "high",
+                        progress,
+                    )?;
+                    m.insert("windows".into(), latent.len() as f64);
+                    save_checkpoint(dir, &high_cfg, &[("high", learner.actor_weights())])?;
+                    std::fs::write(dir.join("metrics.json"), serde_json::to_string_pretty(&m)?)?;
+                    agent_core::checkpoint::write_history(dir, &h)?;
+                    made = Some(latent);
+                    Ok(())
+                },
             )?;
-            metrics.insert("windows".into(), latent.len() as f64);
-            // Stage 3: IQL over the skills, the actor from the priors.
-            let mut learner = IqlLearner::new(&high_cfg, &latent, derive_seed(seed, 20))?;
-            if let Some(p) = &priors {
-                copy_priors(p, learner.actor_weights())?;
-            }
-            let (m, h) = fit(
-                &mut learner,
-                &latent,
-                &mut agent_rng(derive_seed(seed, 21)),
-                high_cfg.steps,
-                high_cfg.batch,
-                high_cfg.log_every,
-                "high",
-                progress,
-            )?;
-            metrics.extend(m);
-            history.extend(h);
+            let mut actor_vm = VarMap::new();
+            let actor = high_actor(&high_cfg, fdim, d, &actor_vm, None)?;
+            load_parts(&high_dir, &mut [("high", &mut actor_vm)])
+                .with_context(|| format!("loading the high level in {}", high_dir.display()))?;
+            let high_metrics: Metrics = read_json(&high_dir.join("metrics.json"))?;
+            metrics.extend(high_metrics);
+            history.extend(agent_core::checkpoint::read_history(&high_dir)?);
             // Stage 4: the decoder's skill-conditioned BC on every window with its z.
             if matches!(self.variant, Variant::Full | Variant::Transfer) && cfg.bc_steps > 0 {
+                let latent = match made {
+                    Some(l) => l,
+                    None => relabel_with(&skill, main, cfg, &high_cfg)?,
+                };
                 let m = fine_tune_decoder(&skill, main, &latent, cfg, seed, progress)?;
                 metrics.extend(m);
             }
-            (learner.actor().clone(), learner.actor_weights().clone())
+            (actor, actor_vm)
         };
         let saved = Saved {
             hsovp: cfg.clone(),
@@ -514,6 +554,23 @@ impl Algorithm for HsoVp {
             actor_vm,
         )?))
     }
+}
+
+/// Stage 2: every window of `main` labelled with the skill model's hard rule, its return
+/// discounted with the high level's γ.
+fn relabel_with<'a>(
+    skill: &SkillLearner,
+    main: &'a dyn BatchSource,
+    cfg: &HsoVpConfig,
+    high: &IqlConfig,
+) -> Result<agent_core::LatentDataset<'a>> {
+    relabel(
+        main,
+        cfg.skill.skill_len,
+        high.gamma as f32,
+        RELABEL_CHUNK,
+        &mut |b| Ok(skill.relabel(b)?.1),
+    )
 }
 
 /// Stage 4 (eq. 4): `bc_steps` updates of −Σₜ log π_l(aₜ|sₜ, z) on batches of windows of
@@ -589,4 +646,53 @@ pub fn algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
 /// The registry entry of HsO-VP Tran.
 pub fn transfer_algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
     configured(cfg, Variant::Transfer)
+}
+
+/// The skill analysis' view of HsO-VP's skill model of training seed `seed` (the shared stage
+/// its rows trained on `skills`, made here if the cache lacks it): each window's option y* =
+/// argmax q(y|τ) and latent z = μ_{y*} (the relabelling rule), the KL of q(z|τ, y*) to
+/// p(z|s₀, y*) per dimension and the KL of q(y|τ) to p(y|s₀).
+pub fn skill_embedding(
+    cfg: &toml::Table,
+    skills: &dyn BatchSource,
+    stages: &dyn StageStore,
+    seed: u64,
+    windows: &[usize],
+) -> Result<SkillEmbedding> {
+    let config: HsoVpConfig = config_from_toml(cfg)?;
+    config.check()?;
+    let hsovp = HsoVp {
+        config,
+        variant: Variant::Full,
+    };
+    let dir = hsovp.skill_stage(skills, stages, seed, &mut |_| {})?;
+    let (skill, _) = hsovp
+        .load_skills(&dir, skills)
+        .with_context(|| format!("loading the skill model in {}", dir.display()))?;
+    let s = &hsovp.config.skill;
+    agent_core::embed_windows(skills, windows, s.skill_len, RELABEL_CHUNK, &mut |b| {
+        let (f, a) = skill.window_inputs(b)?;
+        let f = f.detach();
+        let nets = skill.nets();
+        let q = nets.posterior(&f, &a)?;
+        let p = nets.prior(&f.narrow(1, 0, 1)?.squeeze(1)?)?;
+        let y = agent_core::dist::one_hot_argmax(&q.logits)?;
+        let (mu_q, log_std_q) = nets.gate(&q.heads, &y)?;
+        let (mu_p, log_std_p) = nets.gate(&p.heads, &y)?;
+        let kl_y = agent_core::dist::categorical_kl(&q.logits, &p.logits)?
+            .to_dtype(agent_core::candle_core::DType::F64)?
+            .mean_all()?
+            .to_scalar::<f64>()?;
+        Ok(SkillEmbedding {
+            z: mu_q.flatten_all()?.to_vec1::<f32>()?,
+            dim: s.latent_dim,
+            options: Some(
+                q.logits
+                    .argmax(agent_core::candle_core::D::Minus1)?
+                    .to_vec1::<u32>()?,
+            ),
+            kl_per_dim: agent_core::skills::mean_kl_per_dim(&mu_q, &log_std_q, &mu_p, &log_std_p)?,
+            kl_options: Some(kl_y),
+        })
+    })
 }

@@ -53,7 +53,7 @@
 //! Logged metrics: the high level's IQL metrics, and at the end `skill_nll`, `skill_kl`,
 //! `skill_action_mse` of the skill model's last log interval.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use agent_core::candle_core::{Device, Module, Tensor};
 use agent_core::candle_nn::VarMap;
@@ -67,8 +67,8 @@ use agent_core::train::scalar;
 use agent_core::{
     agent_rng, config_from_toml, fit, fit_windows, relabel, ActionSource, Activation, Adam,
     Algorithm, BatchSource, CachedFeatures, DataNeeds, EncoderConfig, Featuriser, LearnedPolicy,
-    Metrics, Mlp, ParamBuilder, ProgressFn, SkillPolicy, SkillShape, StateInput, Trained,
-    TrainingData, WindowBatch, WindowLearner,
+    Metrics, Mlp, ParamBuilder, ProgressFn, SkillEmbedding, SkillPolicy, SkillShape, StageStore,
+    StateInput, Trained, TrainingData, WindowBatch, WindowLearner,
 };
 use agent_cql::CqlConfig;
 use agent_iql::{Actor, ActorMean, IqlConfig, IqlLearner};
@@ -512,6 +512,20 @@ impl Opal {
         )
     }
 
+    /// Stage 1, shared with every row of the same skill config and seed: its folder in
+    /// `stages`, trained on `skills` first if it is not there.
+    fn skill_stage(
+        &self,
+        skills: &dyn BatchSource,
+        stages: &dyn StageStore,
+        seed: u64,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<PathBuf> {
+        stages.get_or_make("opal-skills", &self.config.skill_key(seed), &mut |dir| {
+            self.train_skills(skills, seed, dir, progress)
+        })
+    }
+
     /// The skill model saved in `dir`, for data of feature width `fdim` (or its own encoder).
     fn load_skills(&self, dir: &Path, data: &dyn BatchSource) -> Result<(SkillLearner, Metrics)> {
         let mut learner = SkillLearner::new(&self.config, data, 0)?;
@@ -561,12 +575,7 @@ impl Algorithm for Opal {
         let skills = data.skills.context(
             "OPAL extracts its skills from the traffic-free data: add towns with role = \"skills\" to the preset's [[data.towns]]",
         )?;
-        // Stage 1, shared with every row of the same skill config and seed.
-        let dir = data
-            .stages
-            .get_or_make("opal-skills", &c.skill_key(seed), &mut |dir| {
-                self.train_skills(skills, seed, dir, progress)
-            })?;
+        let dir = self.skill_stage(skills, data.stages, seed, progress)?;
         let (mut skill, skill_metrics) = self
             .load_skills(&dir, skills)
             .with_context(|| format!("loading the skill model in {}", dir.display()))?;
@@ -727,4 +736,41 @@ pub fn algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
 /// town's transfer data, and the high level trains on those (Table II only, paper §V-D).
 pub fn transfer_algorithm(cfg: &toml::Table) -> Result<Box<dyn Algorithm>> {
     configured(cfg, true)
+}
+
+/// The skill analysis' view of OPAL's skill model of training seed `seed` (the shared stage
+/// its rows trained on `skills`, made here if the cache lacks it): the posterior mean of each
+/// window at `windows` (the relabelling latent) and, per dimension, the KL of the posterior to
+/// the prior.
+pub fn skill_embedding(
+    cfg: &toml::Table,
+    skills: &dyn BatchSource,
+    stages: &dyn StageStore,
+    seed: u64,
+    windows: &[usize],
+) -> Result<SkillEmbedding> {
+    let config: OpalConfig = config_from_toml(cfg)?;
+    config.check()?;
+    let opal = Opal {
+        config,
+        transfer: false,
+    };
+    let dir = opal.skill_stage(skills, stages, seed, &mut |_| {})?;
+    let (skill, _) = opal
+        .load_skills(&dir, skills)
+        .with_context(|| format!("loading the skill model in {}", dir.display()))?;
+    let d = opal.config.latent_dim;
+    agent_core::embed_windows(skills, windows, opal.config.skill_len, 512, &mut |b| {
+        let f = window_features(&skill.input, b)?.detach();
+        let a = window_actions_tensor(b, skill.config.imitate)?;
+        let (mu_q, log_std_q) = skill.nets.posterior(&f, &a)?;
+        let (mu_p, log_std_p) = skill.nets.prior(&f.narrow(1, 0, 1)?.squeeze(1)?)?;
+        Ok(SkillEmbedding {
+            z: mu_q.flatten_all()?.to_vec1::<f32>()?,
+            dim: d,
+            options: None,
+            kl_per_dim: agent_core::skills::mean_kl_per_dim(&mu_q, &log_std_q, &mu_p, &log_std_p)?,
+            kl_options: None,
+        })
+    })
 }

@@ -141,6 +141,20 @@ fn smoke_equals_the_committed_rows_and_writes_every_output() {
         names.len(),
         "one training seed per agent in smoke"
     );
+    // The skill analysis: the same numbers as the committed run (it is seeded and runs its
+    // t-SNE on one thread), for as many windows as the smoke skill data hold.
+    let skills = read(&out.join("skills.json"));
+    let committed_skills =
+        read(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../results/smoke/skills.json"));
+    assert_eq!(
+        skills, committed_skills,
+        "skills.json differs from results/smoke/skills.json"
+    );
+    let report: serde_json::Value = serde_json::from_str(&skills).unwrap();
+    assert!(report["windows"].as_u64().unwrap() >= 100);
+    assert_eq!(report["hsovp"]["kl_per_dim"].as_array().unwrap().len(), 8);
+    let png = std::fs::read(out.join("skills.png")).expect("skills.png");
+    assert!(png.starts_with(b"\x89PNG"));
     let csv = read(&out.join("runs.csv"));
     assert!(csv.starts_with("policy,town,route,route_name,weather,seed,episode_seed,"));
     assert_eq!(csv.lines().count(), ours.lines().count() + 1);

@@ -105,6 +105,18 @@ fn gaussian_kls_known_values() {
         scalar(&general),
         1e-6,
     );
+    // The per-dimension terms sum to the whole, and their mean over rows is what the skill
+    // analysis reports per dimension.
+    let terms = gaussian_kl_terms(&m, &s, &t2(&[0.0, 0.0], 2), &t2(&[0.0, 0.0], 2)).unwrap();
+    close(scalar(&terms.sum_all().unwrap()), scalar(&general), 1e-6);
+    let q = (t2(&[1.0, 0.0, 3.0, 0.0], 2), t2(&[0.0, 0.0, 0.0, 0.0], 2));
+    let p = (t2(&[0.0; 4], 2), t2(&[0.0; 4], 2));
+    let per_dim = agent_core::skills::mean_kl_per_dim(&q.0, &q.1, &p.0, &p.1).unwrap();
+    // Rows (1, 0) and (3, 0) against N(0, 1): dimension 0 has KLs ½ and 9/2, dimension 1 none.
+    assert!(
+        (per_dim[0] - 2.5).abs() < 1e-6 && per_dim[1].abs() < 1e-9,
+        "{per_dim:?}"
+    );
     // Never negative on random inputs.
     let mut r = agent_rng(3);
     let d = &Device::Cpu;
