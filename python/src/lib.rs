@@ -39,6 +39,8 @@
 //! this crate alone would not enable. `python/tests/features.py` compares the two resolutions
 //! and names any crate that drifts; CI runs it before the build.
 
+#![warn(missing_docs)]
+
 pub mod api;
 pub mod core;
 pub mod world;
