@@ -27,6 +27,7 @@ pub const AGENTS: &[(&str, AgentFactory)] = &[
     ("marwil", agent_marwil::algorithm),
     ("cql", agent_cql::algorithm),
     ("iql", agent_iql::algorithm),
+    ("iris", agent_iris::algorithm),
     ("opal", agent_opal::algorithm),
     ("opal_tran", agent_opal::transfer_algorithm),
     ("hsovp_raw", agent_hsovp::raw_algorithm),

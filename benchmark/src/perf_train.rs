@@ -123,8 +123,8 @@ pub fn mlp_head_updates_per_sec(batch: usize, steps: usize, seed: u64) -> Result
     Ok(steps as f64 / t0.elapsed().as_secs_f64())
 }
 
-/// Updates per second of each flat agent (default config) and of OPAL's skill model on a
-/// synthetic 256-d feature set.
+/// Updates per second of each flat agent (default config), of OPAL's skill model and of
+/// IRIS's three parts on a synthetic 256-d feature set.
 pub fn agent_updates_per_sec(
     batch: usize,
     steps: usize,
@@ -182,6 +182,42 @@ pub fn agent_updates_per_sec(
         )?;
         out.insert(name.to_string(), ups);
     }
+    // IRIS's three parts at their default sizes: the low level and the goal proposal on
+    // windows of c = 10, the value (sampler and BCQ critics) on transitions.
+    let iris = agent_iris::IrisConfig {
+        batch,
+        ..Default::default()
+    };
+    let window_ups = |learner: &mut dyn agent_core::WindowLearner| {
+        agent_core::skills::window_updates_per_sec(
+            learner,
+            &data,
+            &mut agent_rng(seed ^ 3),
+            batch,
+            iris.skill_len,
+            5,
+            steps / 4,
+        )
+    };
+    out.insert(
+        "iris_actor".into(),
+        window_ups(&mut agent_iris::ActorLearner::new(&iris, &data, seed)?)?,
+    );
+    out.insert(
+        "iris_goals".into(),
+        window_ups(&mut agent_iris::GoalLearner::new(&iris, &data, seed)?)?,
+    );
+    out.insert(
+        "iris_value".into(),
+        agent_core::updates_per_sec(
+            &mut agent_iris::ValueLearner::new(&iris, &data, seed)?,
+            &data,
+            &mut agent_rng(seed ^ 3),
+            batch,
+            10,
+            steps,
+        )?,
+    );
     Ok(out)
 }
 

@@ -461,6 +461,13 @@ impl TwinQ {
         q1.minimum(&q2)
     }
 
+    /// Q₁ alone of k actions per state, (n, k), laid out as [`TwinQ::many`] (a value read
+    /// from the first critic, as BCQ's state value at test time).
+    pub fn first_many(&self, f: &Tensor, a: &Tensor, k: usize) -> Result<Tensor> {
+        let n = f.dim(0)?;
+        self.q1.forward_repeated(f, a, k)?.reshape((n, k))
+    }
+
     /// (Q₁, Q₂) of k actions per state, each (n, k): `a` is (n·k, |A|), row i·k + j for
     /// state i; the states' share of the first layer is computed once per state
     /// ([`Mlp::forward_repeated`]).

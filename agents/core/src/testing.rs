@@ -430,6 +430,72 @@ pub fn check_save_load(alg: &dyn crate::Algorithm) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The lockstep check of a stateful (hierarchical) planner: trained on `data`, its policy
+/// acting for three episodes of 8, 5 and 7 steps at once (episode slots, observations from
+/// `obs` in turn) gives every episode the actions that one reloaded policy per episode gives
+/// it alone (up to matmul blocking, 1e-5), across skill boundaries when the skill is shorter
+/// than 8 steps and with episodes that end at other times.
+pub fn check_lockstep_matches_alone(
+    alg: &dyn crate::Algorithm,
+    data: &dyn crate::BatchSource,
+    obs: &[Observation],
+    seed: u64,
+) -> anyhow::Result<()> {
+    anyhow::ensure!(!obs.is_empty(), "no observation to act on");
+    let mut trained = alg.train(data, seed, &mut |_| {})?;
+    let policy = trained.policy.as_mut();
+    anyhow::ensure!(
+        policy.lockstep() && !policy.stateless(),
+        "{} is not a stateful lockstep policy",
+        alg.name()
+    );
+    let dir = std::env::temp_dir().join(format!(
+        "agent-lockstep-{}-{}-{seed}",
+        alg.name(),
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    policy.save(&dir)?;
+    let lengths = [8usize, 5, 7];
+    let ep_obs = |e: usize, t: usize| obs[(3 * e + t) % obs.len()].clone();
+    let mut alone = Vec::new();
+    for (e, &len) in lengths.iter().enumerate() {
+        let mut p = alg.load(&dir)?;
+        p.reset(e as u64);
+        alone.push(
+            (0..len)
+                .map(|t| p.act(&ep_obs(e, t)))
+                .collect::<anyhow::Result<Vec<_>>>()?,
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    policy.begin_episodes(&[0, 1, 2]);
+    let mut together = vec![Vec::new(); lengths.len()];
+    for t in 0..*lengths.iter().max().unwrap_or(&0) {
+        let slots: Vec<usize> = (0..lengths.len()).filter(|&e| t < lengths[e]).collect();
+        let o: Vec<_> = slots.iter().map(|&e| ep_obs(e, t)).collect();
+        let acts = policy.act_episodes(&o, &slots)?;
+        for (&e, a) in slots.iter().zip(acts) {
+            together[e].push(a);
+        }
+    }
+    for (e, (alone, together)) in alone.iter().zip(&together).enumerate() {
+        anyhow::ensure!(
+            alone.len() == together.len(),
+            "episode {e}: {} actions alone, {} in lockstep",
+            alone.len(),
+            together.len()
+        );
+        for (t, (x, y)) in alone.iter().zip(together).enumerate() {
+            anyhow::ensure!(
+                (x.steer - y.steer).abs() < 1e-5 && (x.accel - y.accel).abs() < 1e-5,
+                "episode {e}, step {t}: alone {x:?}, in lockstep {y:?}"
+            );
+        }
+    }
+    Ok(())
+}
+
 /// The config check every agent's tests run: the registry entry `factory` accepts the TOML
 /// `good` and rejects `good` plus the unknown key `learning_rate`, naming it.
 pub fn check_config_keys(

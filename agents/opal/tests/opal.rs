@@ -6,7 +6,7 @@
 
 use agent_core::skills::{silhouette, window_actions_tensor, window_features};
 use agent_core::testing::{bev_task, cached_bev_features, skill_task};
-use agent_core::{agent_rng, fit_windows, Algorithm, BatchSource, LearnedPolicy, StateInput};
+use agent_core::{agent_rng, fit_windows, BatchSource, StateInput};
 use agent_opal::{Opal, OpalConfig, SkillLearner};
 
 fn small() -> OpalConfig {
@@ -105,60 +105,7 @@ fn trains_reloads_and_acts_in_lockstep_as_one_policy_per_episode() {
     let obs = task.observations(&probe, 8);
     let (a, b, _) = agent_core::testing::save_load_actions(&alg, &data, &obs, 4).unwrap();
     assert_eq!(a, b, "reloaded policy acts differently");
-
-    let mut trained = alg.train(&data, 4, &mut |_| {}).unwrap();
-    let policy = trained.policy.as_mut();
-    assert!(policy.lockstep() && !policy.stateless());
-    // Three episodes of 8, 5 and 7 steps, observations from the probe set.
-    let lengths = [8usize, 5, 7];
-    let ep_obs = |e: usize, t: usize| obs[(3 * e + t) % obs.len()].clone();
-    let dir = trained_dir(&alg, policy);
-    let mut alone = Vec::new();
-    for (e, &len) in lengths.iter().enumerate() {
-        let mut p = alg.load_from(&dir).unwrap();
-        p.reset(e as u64);
-        alone.push(
-            (0..len)
-                .map(|t| p.act(&ep_obs(e, t)).unwrap())
-                .collect::<Vec<_>>(),
-        );
-    }
-    policy.begin_episodes(&[0, 1, 2]);
-    let mut together = vec![Vec::new(); 3];
-    for t in 0..8 {
-        let slots: Vec<usize> = (0..3).filter(|&e| t < lengths[e]).collect();
-        let o: Vec<_> = slots.iter().map(|&e| ep_obs(e, t)).collect();
-        let acts = policy.act_episodes(&o, &slots).unwrap();
-        for (&e, a) in slots.iter().zip(acts) {
-            together[e].push(a);
-        }
-    }
-    for e in 0..3 {
-        for (x, y) in alone[e].iter().zip(&together[e]) {
-            assert!(
-                (x.steer - y.steer).abs() < 1e-5 && (x.accel - y.accel).abs() < 1e-5,
-                "episode {e}: alone {x:?}, in lockstep {y:?}"
-            );
-        }
-    }
-}
-
-/// A policy's checkpoint in a fresh folder (for loading extra copies).
-fn trained_dir(alg: &Opal, policy: &dyn LearnedPolicy) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("opal-test-{}-{}", alg.name(), std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    policy.save(&dir).unwrap();
-    dir
-}
-
-trait LoadFrom {
-    fn load_from(&self, dir: &std::path::Path) -> anyhow::Result<Box<dyn LearnedPolicy>>;
-}
-
-impl LoadFrom for Opal {
-    fn load_from(&self, dir: &std::path::Path) -> anyhow::Result<Box<dyn LearnedPolicy>> {
-        self.load(dir)
-    }
+    agent_core::testing::check_lockstep_matches_alone(&alg, &data, &obs, 4).unwrap();
 }
 
 /// Unknown keys are refused, at the top level and in the high level's table.

@@ -326,6 +326,12 @@ fn fuzz_agent_checkpoints() {
             table.insert("skill_steps".into(), toml::Value::Integer(2));
             table.insert("gru_hidden".into(), toml::Value::Integer(8));
         }
+        if *name == "iris" {
+            table = toml::from_str(
+                "steps = 2\nbatch = 16\nactor_steps = 2\ngoal_steps = 2\ngru_hidden = 8\ngoals = 3\ngoal_actions = 2\ngoal_hidden = [16, 16]\ncritic_hidden = [16, 16]\nsampler_hidden = [16, 16]\n",
+            )
+            .unwrap();
+        }
         if name.starts_with("hsovp") {
             table = toml::from_str(
                 "steps = 2\nbatch = 16\nbc_steps = 2\n[skill]\nsteps = 2\ngru_hidden = 8\nhidden = [16, 16]\n",

@@ -1,0 +1,375 @@
+//! IRIS on a synthetic goal task: a point that moves by 0.25·aₜ a step, one of four straight
+//! primitives per episode, so that from a state exactly four goals are reachable in c steps
+//! (p ± D, D = 2, along either axis), and a reward that pays for being to the right (r = pₓ). The
+//! goal proposal's samples land near those four goals, the value prefers the right-hand goal,
+//! the planner picks it among its proposals, and the goal-conditioned low level drives to
+//! any of the four; the whole algorithm trains on cached frozen features and end to end on
+//! rasters, reloads to the same actions, acts in lockstep as one policy per episode, and
+//! refuses unknown config keys.
+//! Run: `cargo test --release -p agent-iris`.
+
+use agent_core::candle_core::{Device, Tensor};
+use agent_core::data::{DataSpec, Episode, InMemoryDataset, StateKind};
+use agent_core::rng::standard_normal;
+use agent_core::testing::{bev_task, cached_bev_features};
+use agent_core::{agent_rng, fit, fit_windows, Algorithm, Observation};
+use agent_iris::{ActorLearner, GoalLearner, Iris, IrisConfig, Planner, ValueLearner};
+use rand::Rng;
+
+/// Goal horizon of the task.
+const C: usize = 10;
+/// Displacement per unit action and step.
+const STEP: f32 = 0.25;
+/// The primitives' actions: right, left, up, down.
+const PRIMITIVES: [[f32; 2]; 4] = [[0.8, 0.0], [-0.8, 0.0], [0.0, 0.8], [0.0, -0.8]];
+
+/// The feature of position p: [pₓ, p_y, pₓ/2, −p_y/2] (every entry a function of p, so that
+/// a goal is predictable).
+fn feature(p: [f32; 2]) -> [f32; 4] {
+    [p[0], p[1], 0.5 * p[0], -0.5 * p[1]]
+}
+
+/// `episodes` episodes of `steps` steps from random starts, each with one primitive (plus
+/// N(0, 0.05²) action noise); r = pₓ; every episode ends in a timeout.
+fn goal_data(seed: u64, episodes: usize, steps: usize) -> InMemoryDataset {
+    let mut rng = agent_rng(seed);
+    let spec = DataSpec {
+        state: StateKind::Features { dim: 4 },
+        measurement_dim: 1,
+    };
+    let mut eps = Vec::new();
+    for _ in 0..episodes {
+        let k = rng.random_range(0..PRIMITIVES.len());
+        let mut p = [standard_normal(&mut rng), standard_normal(&mut rng)];
+        let mut e = Episode {
+            timeout: true,
+            ..Default::default()
+        };
+        for _ in 0..steps {
+            e.obs.features.extend(feature(p));
+            e.obs.measurements.push(0.0);
+            let a = PRIMITIVES[k].map(|x| (x + 0.05 * standard_normal(&mut rng)).clamp(-1.0, 1.0));
+            e.actions.extend(a);
+            e.rewards.push(p[0]);
+            p = [p[0] + STEP * a[0], p[1] + STEP * a[1]];
+        }
+        e.obs.features.extend(feature(p));
+        e.obs.measurements.push(0.0);
+        eps.push(e);
+    }
+    InMemoryDataset::new(spec, eps)
+}
+
+fn small() -> IrisConfig {
+    IrisConfig {
+        skill_len: C,
+        goal_hidden: vec![64, 64],
+        critic_hidden: vec![64, 64],
+        sampler_hidden: vec![64, 64],
+        goal_latent_dim: 2,
+        gru_hidden: 32,
+        gamma: 0.9,
+        goals: 32,
+        goal_actions: 8,
+        goal_lr: 1e-3,
+        actor_lr: 3e-3,
+        goal_steps: 4000,
+        actor_steps: 600,
+        steps: 1500,
+        log_every: 100,
+        encoder: agent_core::testing::tiny_encoder(),
+        ..Default::default()
+    }
+}
+
+/// Held-out start positions.
+fn starts(n: usize) -> Vec<[f32; 2]> {
+    let mut rng = agent_rng(99);
+    (0..n)
+        .map(|_| [standard_normal(&mut rng), standard_normal(&mut rng)])
+        .collect()
+}
+
+fn features_of(ps: &[[f32; 2]]) -> Tensor {
+    let v: Vec<f32> = ps.iter().flat_map(|&p| feature(p)).collect();
+    Tensor::from_vec(v, (ps.len(), 4), &Device::Cpu).unwrap()
+}
+
+/// The distance D from a state to each goal reachable in c steps.
+const REACH: f32 = C as f32 * STEP * 0.8;
+
+/// The four goals reachable from p in c steps.
+fn reachable(p: [f32; 2]) -> Vec<[f32; 2]> {
+    PRIMITIVES
+        .iter()
+        .map(|d| [p[0] + C as f32 * STEP * d[0], p[1] + C as f32 * STEP * d[1]])
+        .collect()
+}
+
+fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+/// The proposal and value on the task's data, trained for the config's steps (none with
+/// `train = false`).
+fn planner(cfg: &IrisConfig, train: bool) -> Planner {
+    let data = goal_data(1, 200, 30);
+    let mut goals = GoalLearner::new(cfg, &data, 3).unwrap();
+    let mut value = ValueLearner::new(cfg, &data, 3).unwrap();
+    if train {
+        let (gm, _) = fit_windows(
+            &mut goals,
+            &data,
+            &mut agent_rng(4),
+            cfg.goal_steps,
+            64,
+            C,
+            cfg.log_every,
+            "goals",
+            &mut |_| {},
+        )
+        .unwrap();
+        let (vm, _) = fit(
+            &mut value,
+            &data,
+            &mut agent_rng(5),
+            cfg.steps,
+            64,
+            cfg.log_every,
+            "value",
+            &mut |_| {},
+        )
+        .unwrap();
+        eprintln!("goals: {gm:?}\nvalue: {vm:?}");
+    }
+    Planner::new(goals.nets().clone(), value.nets().clone(), cfg).unwrap()
+}
+
+/// (mean distance of the proposals to the nearest reachable goal, share of proposals within
+/// D/4 of one) over held-out states.
+fn proposal_error(planner: &Planner, cfg: &IrisConfig, ps: &[[f32; 2]]) -> (f32, f32) {
+    let (goals, values) = planner.scored_goals(&features_of(ps)).unwrap();
+    assert_eq!(values.dims2().unwrap(), (ps.len(), cfg.goals));
+    let goals = goals.to_vec2::<f32>().unwrap();
+    let (mut err, mut near) = (0.0, 0usize);
+    for (i, &p) in ps.iter().enumerate() {
+        let targets = reachable(p);
+        for g in &goals[i * cfg.goals..(i + 1) * cfg.goals] {
+            let d = targets
+                .iter()
+                .map(|&t| dist([g[0], g[1]], t))
+                .fold(f32::INFINITY, f32::min);
+            err += d;
+            near += usize::from(d < 0.25 * REACH);
+        }
+    }
+    let n = (ps.len() * cfg.goals) as f32;
+    (err / n, near as f32 / n)
+}
+
+/// The proposal's goals land near reachable ones: over 20 held-out states, the mean distance
+/// of the 32 proposals per state to the nearest of its four reachable goals is below D/4
+/// (D = 2 is the distance from the state to each of them; measured 0.34) and over 60 % of the
+/// proposals lie within D/4 of one (a cVAE with a 2-d latent also proposes some points
+/// between neighbouring goals), where an untrained proposal is over 0.4·D away (measured
+/// 0.54·D). The value then ranks the right-hand goal (pₓ + D) above the left-hand one (pₓ − D)
+/// for every held-out state, and the planner picks the rightmost of its proposals.
+#[test]
+fn proposals_are_reachable_and_the_value_picks_the_rewarding_goal() {
+    let cfg = small();
+    let ps = starts(20);
+    let (err0, _) = proposal_error(&planner(&cfg, false), &cfg, &ps);
+    let planner = planner(&cfg, true);
+    let (err, near) = proposal_error(&planner, &cfg, &ps);
+    eprintln!("distance to the nearest reachable goal: untrained {err0:.3}, trained {err:.3} ({near:.2} within D/4)");
+    assert!(
+        err < 0.25 * REACH,
+        "proposals {err} from the nearest reachable goal"
+    );
+    assert!(
+        near > 0.6,
+        "only {near} of the proposals near a reachable goal"
+    );
+    assert!(
+        err0 > 0.4 * REACH,
+        "an untrained proposal is {err0} from a reachable goal"
+    );
+
+    // Two constructed goals per state: right and left.
+    let right: Vec<[f32; 2]> = ps.iter().map(|p| reachable(*p)[0]).collect();
+    let left: Vec<[f32; 2]> = ps.iter().map(|p| reachable(*p)[1]).collect();
+    let v = |gs: &[[f32; 2]]| planner.goal_values(&features_of(gs)).unwrap();
+    let (vr, vl) = (v(&right), v(&left));
+    for i in 0..ps.len() {
+        assert!(
+            vr[i] > vl[i],
+            "state {:?}: V(right) {} ≤ V(left) {}",
+            ps[i],
+            vr[i],
+            vl[i]
+        );
+    }
+    // Among its own proposals the planner picks the one furthest to the right (V grows with
+    // pₓ), to within D/10.
+    let f = features_of(&ps);
+    let chosen = planner.plan(&f).unwrap().to_vec2::<f32>().unwrap();
+    let (goals, _) = planner.scored_goals(&f).unwrap();
+    let goals = goals.to_vec2::<f32>().unwrap();
+    for (i, (p, g)) in ps.iter().zip(&chosen).enumerate() {
+        let rightmost = goals[i * cfg.goals..(i + 1) * cfg.goals]
+            .iter()
+            .map(|g| g[0])
+            .fold(f32::NEG_INFINITY, f32::max);
+        assert!(
+            g[0] >= rightmost - 0.1 * REACH,
+            "state {p:?}: the chosen goal {:?}, the rightmost proposal at x = {rightmost}",
+            &g[..2]
+        );
+    }
+}
+
+/// The goal-conditioned low level, driven in the task's dynamics from held-out states for c
+/// steps towards each of the four reachable goals, ends within 0.15 of the goal on average
+/// (D = 2 if it stood still; measured 0.02); untrained, it does not.
+#[test]
+fn the_low_level_reaches_a_given_goal() {
+    let cfg = small();
+    let data = goal_data(2, 200, 30);
+    let untrained = ActorLearner::new(&cfg, &data, 3).unwrap();
+    let mut actor = ActorLearner::new(&cfg, &data, 3).unwrap();
+    let (m, _) = fit_windows(
+        &mut actor,
+        &data,
+        &mut agent_rng(6),
+        cfg.actor_steps,
+        64,
+        C,
+        cfg.log_every,
+        "actor",
+        &mut |_| {},
+    )
+    .unwrap();
+    let miss = |learner: &ActorLearner| {
+        let ps = starts(10);
+        let mut total = 0.0;
+        for k in 0..PRIMITIVES.len() {
+            let goals: Vec<[f32; 2]> = ps.iter().map(|p| reachable(*p)[k]).collect();
+            let g = features_of(&goals);
+            let mut pos = ps.clone();
+            let mut h = Tensor::zeros(
+                (ps.len(), cfg.gru_hidden),
+                agent_core::candle_core::DType::F32,
+                &Device::Cpu,
+            )
+            .unwrap();
+            for _ in 0..C {
+                let (a, next) = learner.decoder().step(&features_of(&pos), &g, &h).unwrap();
+                let a = a.clamp(-1.0f32, 1.0f32).unwrap().to_vec2::<f32>().unwrap();
+                for (p, a) in pos.iter_mut().zip(&a) {
+                    *p = [p[0] + STEP * a[0], p[1] + STEP * a[1]];
+                }
+                h = next;
+            }
+            total += pos
+                .iter()
+                .zip(&goals)
+                .map(|(p, g)| dist(*p, *g))
+                .sum::<f32>();
+        }
+        total / (ps.len() * PRIMITIVES.len()) as f32
+    };
+    let (before, after) = (miss(&untrained), miss(&actor));
+    eprintln!(
+        "distance to the goal after c steps: untrained {before:.3}, trained {after:.3}; {m:?}"
+    );
+    assert!(after < 0.15, "the low level ends {after} from its goal");
+    assert!(
+        before > 0.5,
+        "an untrained low level reaches its goal: {before}"
+    );
+}
+
+/// The tiny whole-algorithm config for raster and cached-feature data.
+fn tiny() -> IrisConfig {
+    IrisConfig {
+        skill_len: 3,
+        goal_hidden: vec![16, 16],
+        critic_hidden: vec![16, 16],
+        sampler_hidden: vec![16, 16],
+        gru_hidden: 16,
+        goals: 4,
+        goal_actions: 3,
+        goal_steps: 20,
+        actor_steps: 20,
+        steps: 20,
+        log_every: 10,
+        encoder: agent_core::testing::tiny_encoder(),
+        ..Default::default()
+    }
+}
+
+fn probe_observations(n: usize) -> Vec<Observation> {
+    let task = bev_task();
+    let (probe, _) = task.probe(5, n);
+    task.observations(&probe, n)
+}
+
+/// On cached frozen features (the `default` preset) it trains (every phase's metrics logged,
+/// the histories one after another), reloads to the same actions, and acting for several
+/// episode slots at once equals one policy per episode across re-plans (c = 3).
+#[test]
+fn trains_on_features_reloads_and_acts_in_lockstep() {
+    let data = cached_bev_features(1, 4, 30, 20).unwrap();
+    let alg = Iris { config: tiny() };
+    let obs = probe_observations(8);
+    let (a, b, _) = agent_core::testing::save_load_actions(&alg, &data, &obs, 4).unwrap();
+    assert_eq!(a, b, "reloaded policy acts differently");
+    assert!(a.iter().all(|x| x.steer.is_finite() && x.accel.is_finite()));
+    let trained = alg.train(&data, 4, &mut |_| {}).unwrap();
+    for key in [
+        "actor_mse",
+        "goal_recon",
+        "goal_kl",
+        "q_loss",
+        "sampler_recon",
+    ] {
+        assert!(
+            trained.metrics.contains_key(key),
+            "{key}: {:?}",
+            trained.metrics
+        );
+    }
+    assert_eq!(trained.metrics["updates"], 60.0, "{:?}", trained.metrics);
+    let steps: Vec<usize> = trained.history.iter().map(|(s, _)| *s).collect();
+    assert_eq!(steps, [10, 20, 30, 40, 50, 60], "history steps");
+    agent_core::testing::check_lockstep_matches_alone(&alg, &data, &obs, 4).unwrap();
+}
+
+/// The `paper` mode: on BEV rasters the low level trains its own encoder end to end, the
+/// proposal and value train on its frozen features, and the saved policy reloads to the same
+/// actions.
+#[test]
+fn trains_end_to_end_on_rasters_and_reloads() {
+    let raw = bev_task().dataset(2, 3, 30);
+    let alg = Iris { config: tiny() };
+    let obs = probe_observations(4);
+    let (a, b, _) = agent_core::testing::save_load_actions(&alg, &raw, &obs, 4).unwrap();
+    assert_eq!(a, b, "reloaded policy acts differently");
+}
+
+/// Unknown keys are refused and bad values named; the registry entry accepts the schedule
+/// keys of [training.common].
+#[test]
+fn unknown_config_keys_and_bad_values_are_refused() {
+    agent_core::testing::check_config_keys(agent_iris::algorithm, "steps = 5\nbatch = 8").unwrap();
+    let bad: toml::Table = toml::from_str("ensemble_lambda = 1.5").unwrap();
+    let err = agent_iris::algorithm(&bad).err().expect("refused");
+    assert!(format!("{err:#}").contains("ensemble_lambda"), "{err:#}");
+    let data = goal_data(3, 2, 5);
+    let alg = Iris { config: small() };
+    let err = alg.train(&data, 0, &mut |_| {}).err().expect("too short");
+    assert!(
+        format!("{err:#}").contains("windows of 10 steps"),
+        "{err:#}"
+    );
+}
