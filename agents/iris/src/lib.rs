@@ -45,15 +45,26 @@
 //!   once from a fixed seed ([`EVAL_NOISE_SEED`]) and reused at every re-plan: the high level
 //!   is then a function of the state, so rows are the same bits at any thread count and a
 //!   reloaded policy acts as the trained one (robomimic draws fresh ones each time).
-//! - **M = 32 goals, K = 10 actions** per goal (robomimic 100 and 100, 10⁴ critic
-//!   evaluations per re-plan): the budget, so that re-planning does not dominate
-//!   evaluation.
+//! - **M = 16 goals, K = 5 actions** per goal (robomimic 100 and 100, 10⁴ critic
+//!   evaluations per re-plan), so that re-planning does not dominate evaluation. Measured
+//!   with `benchmark eval --agent … --preset smoke --routes 4 --seeds 1 --max-steps 600
+//!   --threads 1` (2-core Intel Xeon, another run on the machine; start-up subtracted): IRIS
+//!   1.29 ms a simulated step at M = 16, K = 5, 1.08 at M = 8, K = 4 and 2.05–2.13 at M = 32,
+//!   K = 10, against IQL's 0.82–1.10 and OPAL's 1.01 (the target is ≤ 1.5× a flat planner's).
 //! - **Losses**: both cVAEs' squared errors are summed over the reconstructed dimensions (a
 //!   Gaussian likelihood) and the KL over the latent, both averaged over the batch, so that
 //!   the KL weight 1 is the ELBO's; with a per-element mean, as a plain MSE would give, the
 //!   KL outweighs the reconstruction and the proposal collapses to its mean.
 //! - **Low level**: a GRU of 128 units (robomimic: a 2-layer LSTM of 400 with a (1024, 1024)
 //!   head) and `actor_steps` updates: the CPU budget (the presets say how many).
+//!
+//! Seen on the synthetic goal task of the tests (four straight primitives, one per episode,
+//! so the action is not a function of the state): the action sampler's KL fell to ~0, i.e.
+//! its proposals collapsed to the conditional mean action, where the goal proposal kept its
+//! modes (KL ≈ 0.7 nats; 75 % of its proposals within a quarter of the goal distance of a
+//! reachable goal). With a collapsed sampler V(g) is Q₁ of the behaviour's mean action, so
+//! the planner still ranks goals, but without the max over a spread of actions. The driving
+//! data's actions vary far less given the state; `sampler_kl` is logged to see it.
 //!
 //! Logged metrics: `actor_mse` (low level), `goal_recon`, `goal_kl` (proposal), `q_loss`,
 //! `q_mean`, `sampler_recon`, `sampler_kl` (value), each phase's history one after another.
@@ -132,9 +143,9 @@ pub struct IrisConfig {
     pub sampler_kl_weight: f64,
     /// Adam learning rate of the sampler (default: 1e-3).
     pub sampler_lr: f64,
-    /// Goals proposed per re-plan M (default: 32; robomimic 100, see the module docs).
+    /// Goals proposed per re-plan M (default: 16; robomimic 100, see the module docs).
     pub goals: usize,
-    /// Sampled actions per goal in its value K (default: 10; robomimic 100).
+    /// Sampled actions per goal in its value K (default: 5; robomimic 100).
     pub goal_actions: usize,
     /// Hidden units of the low level's GRU (default: 128; robomimic a 2-layer LSTM of 400).
     pub gru_hidden: usize,
@@ -175,8 +186,8 @@ impl Default for IrisConfig {
             sampler_hidden: vec![300, 400],
             sampler_kl_weight: 1.0,
             sampler_lr: 1e-3,
-            goals: 32,
-            goal_actions: 10,
+            goals: 16,
+            goal_actions: 5,
             gru_hidden: 128,
             actor_lr: 1e-4,
             actor_steps: 3000,
