@@ -460,6 +460,9 @@ impl agent_core::LearnedPolicy for Boxed {
     fn stateless(&self) -> bool {
         self.0.stateless()
     }
+    fn status(&self) -> Option<String> {
+        self.0.status()
+    }
     fn lockstep(&self) -> bool {
         self.0.lockstep()
     }

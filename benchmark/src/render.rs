@@ -63,6 +63,9 @@ pub struct Episode {
     pub poses: Vec<Pose>,
     /// The infractions, in order.
     pub moments: Vec<Moment>,
+    /// What the policy said it was doing at each frame ([`Policy::status`]: a hierarchical
+    /// planner's skill), shown at the bottom of the frame.
+    pub status: Vec<Option<String>>,
 }
 
 /// Drives the episode with `policy` and returns its frames and infractions.
@@ -95,6 +98,7 @@ pub fn drive(town: &Town, opt: &RenderOptions, policy: &mut dyn Policy) -> Resul
         frames: vec![to_rgb(&first.bev, Some(half))],
         poses: vec![env.ego_state().pose],
         moments: Vec::new(),
+        status: vec![None],
     };
     for _ in 0..opt.steps {
         let a = policy.act(&PolicyInput::new(&env));
@@ -102,6 +106,7 @@ pub fn drive(town: &Town, opt: &RenderOptions, policy: &mut dyn Policy) -> Resul
         let obs = env.observation().expect("observations are on");
         ep.frames.push(to_rgb(&obs.bev, Some(half)));
         ep.poses.push(r.ego.pose);
+        ep.status.push(policy.status());
         let frame = ep.frames.len() - 1;
         ep.moments
             .extend(r.events.iter().map(|&event| Moment { event, frame }));
@@ -138,7 +143,8 @@ pub fn kind_name(kind: sim::infractions::InfractionKind) -> &'static str {
 
 /// The upscaled frame `k` of `ep` with the markers and captions of the infractions of the
 /// last [`MARK_FRAMES`] frames: a red ring where each happened (in the frame's ego-centred
-/// view) and a line "t s: kind" per infraction at the top.
+/// view) and a line "t s: kind" per infraction at the top; the policy's status of the frame
+/// (a hierarchical planner's skill; one line per line of it), if any, at the bottom.
 pub fn annotated(ep: &Episode, k: usize, bev: BevConfig, scale: usize) -> Result<RgbImage> {
     let mut img = upscale(&ep.frames[k], bev.size, scale);
     let recent: Vec<&Moment> = ep
@@ -167,9 +173,18 @@ pub fn annotated(ep: &Episode, k: usize, bev: BevConfig, scale: usize) -> Result
             }
         }
     }
+    let size = (img.width(), img.height());
+    let px = (n as f32 / 16.0).clamp(10.0, 18.0);
+    if let Some(Some(text)) = ep.status.get(k) {
+        let buf: &mut [u8] = &mut img;
+        let lines: Vec<&str> = text.lines().collect();
+        for (i, line) in lines.iter().enumerate() {
+            let from_bottom = (lines.len() - 1 - i) as f32 * px * 1.2 + px * 0.4;
+            let y = n - from_bottom as i32;
+            crate::charts::draw_text(buf, size, line, (4, y), px, (255, 255, 160))?;
+        }
+    }
     if !recent.is_empty() {
-        let size = (img.width(), img.height());
-        let px = (n as f32 / 16.0).clamp(10.0, 18.0);
         let buf: &mut [u8] = &mut img;
         for (i, m) in recent.iter().enumerate() {
             let text = format!("{:.1} s: {}", m.event.time, kind_name(m.event.kind));
@@ -262,6 +277,7 @@ mod tests {
         Episode {
             frames: vec![vec![0; 32 * 32 * 3]; frames],
             poses: vec![Pose::new(glam::Vec2::ZERO, 0.0); frames],
+            status: vec![None; frames],
             moments: vec![Moment {
                 event: Infraction {
                     kind: InfractionKind::RedLight,
@@ -314,6 +330,27 @@ mod tests {
         assert_eq!(lit(&before), 0);
         assert!(!red(&annotated(&ep, 3 + MARK_FRAMES - 1, bev, 4).unwrap()).is_empty());
         assert!(red(&annotated(&ep, 3 + MARK_FRAMES, bev, 4).unwrap()).is_empty());
+    }
+
+    /// A frame with a status (a hierarchical planner's skill) has it written in its bottom
+    /// rows; a frame without one has nothing there.
+    #[test]
+    fn the_policy_status_is_captioned_at_the_bottom() {
+        let bev = BevConfig::new(32);
+        let mut ep = episode(4, [5.0, 2.0], 3);
+        ep.status[1] = Some("skill 1, step 2/10".into());
+        let lit = |img: &RgbImage| {
+            let h = img.height();
+            (0..img.width())
+                .flat_map(|x| (h - 20..h).map(move |y| (x, y)))
+                .filter(|&(x, y)| img.get_pixel(x, y).0[0] > 128)
+                .count()
+        };
+        assert!(
+            lit(&annotated(&ep, 1, bev, 4).unwrap()) > 20,
+            "no status caption"
+        );
+        assert_eq!(lit(&annotated(&ep, 0, bev, 4).unwrap()), 0);
     }
 
     #[test]

@@ -35,4 +35,9 @@ pub trait Policy: Send {
     fn reset(&mut self, seed: u64);
     /// The action for this step.
     fn act(&mut self, input: &PolicyInput<'_>) -> Action;
+    /// What the policy is doing after its last action, for captions (a hierarchical
+    /// planner's current skill and its step in it); `None` (the default) for none.
+    fn status(&self) -> Option<String> {
+        None
+    }
 }

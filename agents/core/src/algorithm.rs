@@ -197,6 +197,12 @@ pub trait LearnedPolicy: Send {
         self.stateless()
     }
 
+    /// What the policy is doing after its last [`LearnedPolicy::act`], for captions (a
+    /// hierarchical planner's current skill); `None` (the default) for none.
+    fn status(&self) -> Option<String> {
+        None
+    }
+
     /// Starts one episode per seed, in slots `0..seeds.len()`, for
     /// [`LearnedPolicy::act_episodes`]. Default: [`LearnedPolicy::reset`] with the first seed
     /// (a stateless policy has nothing per episode).
@@ -254,6 +260,10 @@ where
 
     fn reset(&mut self, seed: u64) {
         self.policy.reset(seed);
+    }
+
+    fn status(&self) -> Option<String> {
+        self.policy.status()
     }
 
     fn act(&mut self, input: &PolicyInput<'_>) -> Action {

@@ -284,6 +284,9 @@ pub type HighLevelFn = Box<dyn Fn(&Tensor) -> candle_core::Result<Tensor> + Send
 pub type LowLevelFn =
     Box<dyn Fn(&Tensor, &Tensor, &Tensor) -> candle_core::Result<(Tensor, Tensor)> + Send>;
 
+/// The widest skill whose value [`SkillPolicy`]'s caption shows ([`LearnedPolicy::status`]).
+pub const STATUS_MAX_DIMS: usize = 8;
+
 /// One episode's state in a [`SkillPolicy`].
 #[derive(Clone, Debug)]
 struct Slot {
@@ -313,6 +316,7 @@ pub struct SkillPolicy {
     parts: Vec<(String, VarMap)>,
     config: serde_json::Value,
     slots: Vec<Slot>,
+    skill_noun: &'static str,
 }
 
 impl SkillPolicy {
@@ -337,7 +341,14 @@ impl SkillPolicy {
             parts,
             config,
             slots: Vec::new(),
+            skill_noun: "skill",
         }
+    }
+
+    /// The same policy with its skills called `noun` in captions ("goal" for IRIS).
+    pub fn with_skill_noun(mut self, noun: &'static str) -> Self {
+        self.skill_noun = noun;
+        self
     }
 
     /// The shapes.
@@ -420,6 +431,29 @@ impl LearnedPolicy for SkillPolicy {
             self.reset(0);
         }
         Ok(self.act_episodes(std::slice::from_ref(obs), &[0])?[0])
+    }
+
+    /// Episode slot 0's skill after its last step: "skill n, step k/c" (n counted from 1 in
+    /// the episode) and, for a latent of at most [`STATUS_MAX_DIMS`] entries, a second line
+    /// with its first three values.
+    fn status(&self) -> Option<String> {
+        let slot = self.slots.first().filter(|s| s.step > 0)?;
+        let c = self.shape.skill_len.max(1);
+        let (n, k) = ((slot.step - 1) / c + 1, (slot.step - 1) % c + 1);
+        let mut text = format!("{} {n}, step {k}/{c}", self.skill_noun);
+        if slot.skill.len() <= STATUS_MAX_DIMS {
+            let mut z: Vec<String> = slot
+                .skill
+                .iter()
+                .take(3)
+                .map(|v| format!("{v:.2}"))
+                .collect();
+            if slot.skill.len() > 3 {
+                z.push("…".into());
+            }
+            text.push_str(&format!("\nz = ({})", z.join(", ")));
+        }
+        Some(text)
     }
 
     /// Without slots, each observation is taken as the next step of its own episode in

@@ -717,7 +717,8 @@ fn policy_from(
         low,
         parts,
         serde_json::to_value(config)?,
-    ))
+    )
+    .with_skill_noun("goal"))
 }
 
 /// Concatenates phase histories, each phase's steps after the previous phase's last.

@@ -343,6 +343,15 @@ fn trains_on_features_reloads_and_acts_in_lockstep() {
     let steps: Vec<usize> = trained.history.iter().map(|(s, _)| *s).collect();
     assert_eq!(steps, [10, 20, 30, 40, 50, 60], "history steps");
     agent_core::testing::check_lockstep_matches_alone(&alg, &data, &obs, 4).unwrap();
+    // The caption of render: the goal's number and the step in it (c = 3), no value for a
+    // feature-wide goal.
+    let mut policy = trained.policy;
+    policy.reset(0);
+    assert_eq!(policy.status(), None, "a status before the first step");
+    for o in &obs[..4] {
+        policy.act(o).unwrap();
+    }
+    assert_eq!(policy.status().as_deref(), Some("goal 2, step 1/3"));
 }
 
 /// The `paper` mode: on BEV rasters the low level trains its own encoder end to end, the

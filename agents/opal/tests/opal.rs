@@ -6,7 +6,7 @@
 
 use agent_core::skills::{silhouette, window_actions_tensor, window_features};
 use agent_core::testing::{bev_task, cached_bev_features, skill_task};
-use agent_core::{agent_rng, fit_windows, BatchSource, StateInput};
+use agent_core::{agent_rng, fit_windows, Algorithm, BatchSource, StateInput};
 use agent_opal::{Opal, OpalConfig, SkillLearner};
 
 fn small() -> OpalConfig {
@@ -106,6 +106,15 @@ fn trains_reloads_and_acts_in_lockstep_as_one_policy_per_episode() {
     let (a, b, _) = agent_core::testing::save_load_actions(&alg, &data, &obs, 4).unwrap();
     assert_eq!(a, b, "reloaded policy acts differently");
     agent_core::testing::check_lockstep_matches_alone(&alg, &data, &obs, 4).unwrap();
+    // The caption of render: the skill's number, the step in it and its latent (d_z = 4).
+    let mut policy = alg.train(&data, 4, &mut |_| {}).unwrap().policy;
+    policy.reset(0);
+    policy.act(&obs[0]).unwrap();
+    policy.act(&obs[1]).unwrap();
+    let status = policy.status().unwrap();
+    assert!(status.starts_with("skill 1, step 2/3\nz = ("), "{status}");
+    assert!(status.ends_with(", …)"), "{status}");
+    assert_eq!(status.matches(", ").count(), 1 + 3, "{status}");
 }
 
 /// Unknown keys are refused, at the top level and in the high level's table.
