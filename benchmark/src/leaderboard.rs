@@ -812,9 +812,13 @@ fn training_source(
         ));
         f
     };
-    let bar = bars.stage("encode features".to_string(), 1, "");
+    let bar = bars.stage("encode features".to_string(), 1, "states");
     let t0 = Instant::now();
-    let cached = CachedFeatures::build(&bev, featuriser, 256).context("encoding the dataset")?;
+    let cached = CachedFeatures::build_with_progress(&bev, featuriser, 256, &mut |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })
+    .context("encoding the dataset")?;
     bar.finish_and_clear();
     bars.log(format!(
         "features: {} states encoded in {:.1} s",

@@ -88,8 +88,18 @@ impl Sources {
             None => Box::new(bev),
             Some(f) => {
                 let t0 = std::time::Instant::now();
-                let cached = agent_core::CachedFeatures::build(&bev, f.clone(), 256)
-                    .with_context(|| format!("encoding the {role:?} data"))?;
+                let bar = bars.stage(format!("encode features ({role:?} data)"), 1, "states");
+                let cached = agent_core::CachedFeatures::build_with_progress(
+                    &bev,
+                    f.clone(),
+                    256,
+                    &mut |done, total| {
+                        bar.set_length(total as u64);
+                        bar.set_position(done as u64);
+                    },
+                )
+                .with_context(|| format!("encoding the {role:?} data"))?;
+                bar.finish_and_clear();
                 bars.log(format!(
                     "features ({role:?} data): {} states encoded in {:.1} s",
                     cached.len() + cached.episodes().len(),

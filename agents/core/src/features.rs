@@ -510,6 +510,17 @@ impl CachedFeatures {
         featuriser: Featuriser,
         chunk: usize,
     ) -> anyhow::Result<Self> {
+        Self::build_with_progress(source, featuriser, chunk, &mut |_, _| {})
+    }
+
+    /// [`CachedFeatures::build`], telling `progress` (states encoded, states in all) after
+    /// every episode.
+    pub fn build_with_progress(
+        source: &dyn BatchSource,
+        featuriser: Featuriser,
+        chunk: usize,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> anyhow::Result<Self> {
         let chunk = chunk.max(1);
         if !matches!(source.spec().state, StateKind::Bev { .. }) {
             anyhow::bail!("CachedFeatures encodes a BEV source, this one already serves features");
@@ -521,7 +532,11 @@ impl CachedFeatures {
             measurement_dim: source.spec().measurement_dim,
         };
         let mut episodes = Vec::new();
-        for range in source.episodes() {
+        let all = source.episodes();
+        let total: usize = all.iter().map(|r| r.len() + 1).sum();
+        let mut done = 0;
+        for range in all {
+            done += range.len() + 1;
             let mut ep = Episode::default();
             let idx: Vec<usize> = range.clone().collect();
             for (k, part) in idx.chunks(chunk).enumerate() {
@@ -544,6 +559,7 @@ impl CachedFeatures {
                 }
             }
             episodes.push(ep);
+            progress(done, total);
         }
         Ok(Self {
             featuriser,

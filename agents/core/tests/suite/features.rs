@@ -24,7 +24,15 @@ fn pretraining_learns_and_the_cache_follows_the_source() {
         pretrain_featuriser(&raw, &cfg, 1, &mut |p| curve.push(p.metrics["bc_mse"])).unwrap();
     assert!(curve.last().unwrap() < &(0.5 * curve[0]), "{curve:?}");
 
-    let cached = CachedFeatures::build(&raw, f.clone(), 50).unwrap();
+    // Progress after every episode, up to every state (T + 1 per episode).
+    let mut seen = Vec::new();
+    let cached =
+        CachedFeatures::build_with_progress(&raw, f.clone(), 50, &mut |d, t| seen.push((d, t)))
+            .unwrap();
+    let states = raw.len() + raw.episodes().len();
+    assert_eq!(seen.len(), raw.episodes().len(), "{seen:?}");
+    assert!(seen.windows(2).all(|w| w[0].0 < w[1].0), "{seen:?}");
+    assert_eq!(seen.last(), Some(&(states, states)));
     assert_eq!(
         cached.spec().state,
         StateKind::Features {
