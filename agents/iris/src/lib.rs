@@ -844,7 +844,12 @@ impl Algorithm for Iris {
 
     fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>> {
         let config: IrisConfig = load_config(dir)?;
-        config.check()?;
+        config.check().with_context(|| {
+            format!(
+                "loading {}",
+                dir.join(agent_core::checkpoint::CONFIG_FILE).display()
+            )
+        })?;
         let featuriser = Featuriser::load(&dir.join("encoder"))?;
         let fdim = featuriser.feature_dim();
         let dev = Device::Cpu;
