@@ -812,20 +812,34 @@ fn training_source(
         ));
         f
     };
-    let bar = bars.stage("encode features".to_string(), 1, "states");
+    let cached = encode_features(&bev, featuriser, bars, "", "the dataset")?;
+    Ok(Box::new(cached))
+}
+
+/// `bev`'s states through the frozen `featuriser` (256 a pass), with a progress bar
+/// "encode features{label}" and the line "features{label}: N states encoded in T s" after;
+/// an error says it was encoding `what`.
+pub(crate) fn encode_features(
+    bev: &dyn agent_core::BatchSource,
+    featuriser: Featuriser,
+    bars: &Bars,
+    label: &str,
+    what: &str,
+) -> Result<CachedFeatures> {
+    let bar = bars.stage(format!("encode features{label}"), 1, "states");
     let t0 = Instant::now();
-    let cached = CachedFeatures::build_with_progress(&bev, featuriser, 256, &mut |done, total| {
+    let cached = CachedFeatures::build_with_progress(bev, featuriser, 256, &mut |done, total| {
         bar.set_length(total as u64);
         bar.set_position(done as u64);
     })
-    .context("encoding the dataset")?;
+    .with_context(|| format!("encoding {what}"))?;
     bar.finish_and_clear();
     bars.log(format!(
-        "features: {} states encoded in {:.1} s",
+        "features{label}: {} states encoded in {:.1} s",
         cached.len() + cached.episodes().len(),
         t0.elapsed().as_secs_f64()
     ));
-    Ok(Box::new(cached))
+    Ok(cached)
 }
 
 /// The planners' training source of `preset` (its training towns' data and, in the feature

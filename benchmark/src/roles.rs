@@ -86,27 +86,13 @@ impl Sources {
         };
         Ok(Some(match featuriser {
             None => Box::new(bev),
-            Some(f) => {
-                let t0 = std::time::Instant::now();
-                let bar = bars.stage(format!("encode features ({role:?} data)"), 1, "states");
-                let cached = agent_core::CachedFeatures::build_with_progress(
-                    &bev,
-                    f.clone(),
-                    256,
-                    &mut |done, total| {
-                        bar.set_length(total as u64);
-                        bar.set_position(done as u64);
-                    },
-                )
-                .with_context(|| format!("encoding the {role:?} data"))?;
-                bar.finish_and_clear();
-                bars.log(format!(
-                    "features ({role:?} data): {} states encoded in {:.1} s",
-                    cached.len() + cached.episodes().len(),
-                    t0.elapsed().as_secs_f64()
-                ));
-                Box::new(cached)
-            }
+            Some(f) => Box::new(crate::leaderboard::encode_features(
+                &bev,
+                f.clone(),
+                bars,
+                &format!(" ({role:?} data)"),
+                &format!("the {role:?} data"),
+            )?),
         }))
     }
 

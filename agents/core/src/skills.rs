@@ -852,7 +852,7 @@ pub fn embed_windows(
             }
         });
     }
-    let mut e = all.expect("at least one chunk");
+    let mut e = all.context("no window to embed")?;
     let n = indices.len() as f64;
     e.kl_per_dim.iter_mut().for_each(|k| *k /= n);
     if let Some(k) = e.kl_options.as_mut() {
