@@ -276,8 +276,30 @@ pub fn relabel<'a>(
     LatentDataset::new(base, c, latents, dim, returns)
 }
 
-/// A high level at evaluation: features (n, F) → latent skills (n, d_z).
-pub type HighLevelFn = Box<dyn Fn(&Tensor) -> candle_core::Result<Tensor> + Send>;
+/// What a high level chooses for the episodes whose skill ends.
+#[derive(Clone, Debug)]
+pub struct HighChoice {
+    /// The latent skills (or goals), (n, d_z).
+    pub skills: Tensor,
+    /// Each skill's discrete option, (n,) u32, for a planner whose skills belong to options
+    /// (HsO-VP: the mixture component it took the skill from); `None` for continuous skills
+    /// only. Shown in [`SkillPolicy`]'s caption.
+    pub options: Option<Tensor>,
+}
+
+impl From<Tensor> for HighChoice {
+    /// Continuous skills without options.
+    fn from(skills: Tensor) -> Self {
+        Self {
+            skills,
+            options: None,
+        }
+    }
+}
+
+/// A high level at evaluation: features (n, F) → its choice (latent skills (n, d_z) and
+/// their options, if it has any).
+pub type HighLevelFn = Box<dyn Fn(&Tensor) -> candle_core::Result<HighChoice> + Send>;
 
 /// A low level at evaluation: (features (n, F), skills (n, d_z), hidden (n, H)) → (actions
 /// (n, 2) before the clip, next hidden (n, H)).
@@ -292,6 +314,7 @@ pub const STATUS_MAX_DIMS: usize = 8;
 struct Slot {
     step: usize,
     skill: Vec<f32>,
+    option: Option<u32>,
     hidden: Vec<f32>,
 }
 
@@ -360,6 +383,7 @@ impl SkillPolicy {
         Slot {
             step: 0,
             skill: vec![0.0; self.shape.latent_dim],
+            option: None,
             hidden: vec![0.0; self.shape.hidden_dim],
         }
     }
@@ -382,15 +406,32 @@ impl SkillPolicy {
                 due.len(),
                 f.device(),
             )?;
-            let z = (self.high)(&f.index_select(&rows, 0)?)?.to_vec2::<f32>()?;
+            let choice = (self.high)(&f.index_select(&rows, 0)?)?;
+            let z = choice.skills.to_vec2::<f32>()?;
             anyhow::ensure!(
-                z.first().is_none_or(|r| r.len() == d),
-                "the high level returned skills of width {}, expected {d}",
-                z[0].len()
+                z.len() == due.len() && z.first().is_none_or(|r| r.len() == d),
+                "the high level returned {} skills of width {}, expected {} of width {d}",
+                z.len(),
+                z.first().map_or(0, Vec::len),
+                due.len()
             );
-            for (&i, zi) in due.iter().zip(z) {
+            let options = match choice.options {
+                Some(o) => {
+                    let o = o.to_vec1::<u32>()?;
+                    anyhow::ensure!(
+                        o.len() == due.len(),
+                        "the high level returned {} options for {} skills",
+                        o.len(),
+                        due.len()
+                    );
+                    o.into_iter().map(Some).collect()
+                }
+                None => vec![None; due.len()],
+            };
+            for ((&i, zi), oi) in due.iter().zip(z).zip(options) {
                 let s = &mut self.slots[slots[i]];
                 s.skill = zi;
+                s.option = oi;
                 s.hidden.iter_mut().for_each(|v| *v = 0.0);
             }
         }
@@ -434,13 +475,17 @@ impl LearnedPolicy for SkillPolicy {
     }
 
     /// Episode slot 0's skill after its last step: "skill n, step k/c" (n counted from 1 in
-    /// the episode) and, for a latent of at most [`STATUS_MAX_DIMS`] entries, a second line
-    /// with its first three values.
+    /// the episode), with ", option o" where the high level names the skill's option (o
+    /// counted from 0, as in `skills.png`), and, for a latent of at most [`STATUS_MAX_DIMS`]
+    /// entries, a second line with its first three values.
     fn status(&self) -> Option<String> {
         let slot = self.slots.first().filter(|s| s.step > 0)?;
         let c = self.shape.skill_len.max(1);
         let (n, k) = ((slot.step - 1) / c + 1, (slot.step - 1) % c + 1);
         let mut text = format!("{} {n}, step {k}/{c}", self.skill_noun);
+        if let Some(o) = slot.option {
+            text.push_str(&format!(", option {o}"));
+        }
         if slot.skill.len() <= STATUS_MAX_DIMS {
             let mut z: Vec<String> = slot
                 .skill

@@ -39,7 +39,7 @@ use agent_core::candle_nn::VarMap;
 use agent_core::checkpoint::{load_config, load_parts, read_json, save_checkpoint, weight_budget};
 use agent_core::filter::{kmeans, select, Selection};
 use agent_core::rng::{derive_seed, sample_indices};
-use agent_core::skills::{HighLevelFn, LowLevelFn};
+use agent_core::skills::{HighChoice, HighLevelFn, LowLevelFn};
 use agent_core::train::{run_updates, scalar};
 use agent_core::{
     agent_rng, config_from_toml, fit, fit_windows, relabel, Adam, Algorithm, BatchSource,
@@ -288,7 +288,11 @@ fn policy_from(
         latent_dim: s.latent_dim,
         hidden_dim: s.gru_hidden,
     };
-    let high: HighLevelFn = Box::new(move |f| actor.mean(f));
+    // The skill's option is the mixture component the actor took it from (render's caption).
+    let high: HighLevelFn = Box::new(move |f| {
+        let (skills, options) = actor.mean_and_component(f)?;
+        Ok(HighChoice { skills, options })
+    });
     let low: LowLevelFn = Box::new(move |f, z, h| nets.decoder().step(f, z, h));
     Ok(SkillPolicy::new(
         variant.name(),

@@ -84,6 +84,21 @@ fn every_row_trains_reloads_and_the_ablations_differ() {
         "w/o BC acts as Raw: the high level did not train"
     );
     assert_ne!(first[1], first[2], "the fine-tune changed nothing");
+    // The caption of render names the option the high level took the skill from (K = 3).
+    let alg = HsoVp {
+        config: small(),
+        variant: Variant::Full,
+    };
+    let mut policy = alg.train(&data, 4, &mut |_| {}).unwrap().policy;
+    policy.reset(0);
+    policy.act(&obs[0]).unwrap();
+    policy.act(&obs[1]).unwrap();
+    let status = policy.status().unwrap();
+    let first_line = status.lines().next().unwrap();
+    let option = first_line
+        .strip_prefix("skill 1, step 2/3, option ")
+        .unwrap_or_else(|| panic!("{status}"));
+    assert!(option.parse::<usize>().unwrap() < 3, "{status}");
     let alg = HsoVp {
         config: small(),
         variant: Variant::Transfer,
@@ -129,4 +144,10 @@ fn the_high_level_starts_as_the_priors() {
         .max_all()
         .unwrap();
     assert!(diff.to_scalar::<f32>().unwrap() < 1e-6);
+    // The option it names is the priors' most likely one.
+    let (_, option) = actor.mean_and_component(&f).unwrap();
+    assert_eq!(
+        option.unwrap().to_vec1::<u32>().unwrap(),
+        p.logits.argmax(1).unwrap().to_vec1::<u32>().unwrap()
+    );
 }

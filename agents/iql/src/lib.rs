@@ -212,13 +212,23 @@ impl Actor {
 
     /// The deterministic action, (n, |A|): μ(f), or the mean of the most likely component.
     pub fn mean(&self, f: &Tensor) -> agent_core::candle_core::Result<Tensor> {
+        Ok(self.mean_and_component(f)?.0)
+    }
+
+    /// [`Actor::mean`] and, for a mixture, the index of the component it is the mean of,
+    /// (n,) u32 (`None` for one Gaussian).
+    pub fn mean_and_component(
+        &self,
+        f: &Tensor,
+    ) -> agent_core::candle_core::Result<(Tensor, Option<Tensor>)> {
         match &self.net {
             ActorNet::Gaussian { mlp, mean_kind, .. } => {
                 let out = mlp.forward(f)?;
-                match mean_kind {
-                    ActorMean::Tanh => out.tanh(),
-                    ActorMean::Linear => Ok(out),
-                }
+                let mean = match mean_kind {
+                    ActorMean::Tanh => out.tanh()?,
+                    ActorMean::Linear => out,
+                };
+                Ok((mean, None))
             }
             ActorNet::Mixture {
                 trunk,
@@ -229,7 +239,8 @@ impl Actor {
             } => {
                 let (logits, mean, _) = Self::components(trunk, option, heads, *k, *d, f)?;
                 let y = agent_core::dist::one_hot_argmax(&logits)?;
-                mean.broadcast_mul(&y.unsqueeze(2)?)?.sum(1)
+                let mean = mean.broadcast_mul(&y.unsqueeze(2)?)?.sum(1)?;
+                Ok((mean, Some(logits.argmax(1)?)))
             }
         }
     }

@@ -77,7 +77,8 @@ use agent_core::checkpoint::{load_config, load_parts, weight_budget};
 use agent_core::dist::{gaussian_kl_standard, td_target};
 use agent_core::rng::{derive_seed, normal_tensor};
 use agent_core::skills::{
-    gaussian_split, window_actions_tensor, window_features, HighLevelFn, LowLevelFn, SkillDecoder,
+    gaussian_split, window_actions_tensor, window_features, HighChoice, HighLevelFn, LowLevelFn,
+    SkillDecoder,
 };
 use agent_core::train::scalar;
 use agent_core::{
@@ -707,7 +708,7 @@ fn policy_from(
         latent_dim: featuriser.feature_dim(),
         hidden_dim: config.gru_hidden,
     };
-    let high: HighLevelFn = Box::new(move |f| planner.plan(f));
+    let high: HighLevelFn = Box::new(move |f| planner.plan(f).map(HighChoice::from));
     let low: LowLevelFn = Box::new(move |f, g, h| decoder.step(f, g, h));
     Ok(SkillPolicy::new(
         NAME,

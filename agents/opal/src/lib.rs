@@ -61,7 +61,8 @@ use agent_core::checkpoint::{load_config, load_parts, weight_budget};
 use agent_core::nn::{Linear, StackedGru};
 use agent_core::rng::{derive_seed, normal_tensor};
 use agent_core::skills::{
-    gaussian_split, window_actions_tensor, window_features, HighLevelFn, LowLevelFn, SkillDecoder,
+    gaussian_split, window_actions_tensor, window_features, HighChoice, HighLevelFn, LowLevelFn,
+    SkillDecoder,
 };
 use agent_core::train::scalar;
 use agent_core::{
@@ -433,8 +434,8 @@ pub struct Opal {
 /// The high level at evaluation: its actor's deterministic latent.
 fn high_fn(actor: HighActor) -> HighLevelFn {
     match actor {
-        HighActor::Iql(a) => Box::new(move |f| a.mean(f)),
-        HighActor::Cql(a) => Box::new(move |f| a.mode(f)),
+        HighActor::Iql(a) => Box::new(move |f| a.mean(f).map(HighChoice::from)),
+        HighActor::Cql(a) => Box::new(move |f| a.mode(f).map(HighChoice::from)),
     }
 }
 
