@@ -5,6 +5,13 @@
 //! single line. [`ProgressMode::Lines`] keeps the bars' state (position, rate, ETA, all from
 //! indicatif) but prints it as one line per stage every [`LINE_INTERVAL`] and at every tenth of
 //! the stage, plus a line when it ends, so a log shows where a run is and how long is left.
+//!
+//! A training run's bar goes through phases (OPAL: the skill model, then the high level), each
+//! counting its own updates from zero, and names the phase in its message. The rate and the
+//! ETA of a line are those of the current phase, measured from the first time the reporter saw
+//! its message; the elapsed time is the stage's. (Measured from the stage's start, the
+//! high level of OPAL's first default run read 13.9 updates/s when it ran at ~90, with an ETA
+//! of 19 min for 2 min of work: the skill stage's 4 minutes counted as the high level's.)
 
 use std::io::Write;
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
@@ -54,6 +61,10 @@ struct Watched {
     bar: ProgressBar,
     unit: String,
     started: Instant,
+    /// The bar's message when last looked at (a new one starts a new phase).
+    message: String,
+    /// Position and time at which the current phase was first seen: its rate's origin.
+    phase_origin: (u64, Instant),
     last_line: Instant,
     last_tenth: u64,
     /// Whether a running line was printed (only then is the end printed too).
@@ -113,6 +124,8 @@ impl LineReporter {
     fn watch(&self, bar: ProgressBar, unit: &str) {
         let now = Instant::now();
         lock(&self.watch.0).stages.push(Watched {
+            message: bar.message(),
+            phase_origin: (0, now),
             bar,
             unit: unit.to_string(),
             started: now,
@@ -148,6 +161,11 @@ fn report(stages: &mut Vec<Watched>, now: Instant) {
             return false;
         }
         let (pos, len) = (s.bar.position(), s.bar.length().unwrap_or(0));
+        let message = s.bar.message();
+        if message != s.message {
+            s.message = message;
+            s.phase_origin = (pos, now);
+        }
         let tenth = (pos * 10).checked_div(len).unwrap_or(0);
         let since = now.duration_since(s.last_line);
         if since >= LINE_INTERVAL || (tenth > s.last_tenth && since >= LINE_MIN_GAP) {
@@ -172,8 +190,10 @@ fn unit(s: &Watched) -> String {
 fn running_line(s: &Watched, now: Instant) -> String {
     let (pos, len) = (s.bar.position(), s.bar.length().unwrap_or(0));
     let elapsed = now.duration_since(s.started).as_secs_f64();
-    let rate = if elapsed > 0.0 {
-        pos as f64 / elapsed
+    let (origin_pos, origin_time) = s.phase_origin;
+    let phase_elapsed = now.duration_since(origin_time).as_secs_f64();
+    let rate = if phase_elapsed > 0.0 {
+        pos.saturating_sub(origin_pos) as f64 / phase_elapsed
     } else {
         0.0
     };
@@ -294,6 +314,8 @@ mod tests {
         bar.set_position(pos);
         bar.set_message("train bc seed 1");
         Watched {
+            message: bar.message(),
+            phase_origin: (0, started),
             bar,
             unit: "updates".into(),
             started,
@@ -341,6 +363,28 @@ mod tests {
         stages[0].bar.finish();
         report(&mut stages, t2 + Duration::from_secs(1));
         assert!(stages.is_empty());
+    }
+
+    /// A new phase (a new message, its own count from 0) is timed from when it was first
+    /// seen, not from the stage's start; the elapsed time stays the stage's.
+    #[test]
+    fn the_rate_and_eta_are_the_current_phase_s() {
+        let t0 = Instant::now();
+        let mut stages = vec![watched(3000, 3000, t0)];
+        stages[0].bar.set_message("train opal seed 0 (skills)");
+        report(&mut stages, t0 + Duration::from_secs(1));
+        // 240 s later the high level begins and reports its first 1000 of 20000 updates.
+        let t1 = t0 + Duration::from_secs(240);
+        stages[0].bar.set_message("train opal seed 0 (high)");
+        stages[0].bar.set_length(20000);
+        stages[0].bar.set_position(1000);
+        report(&mut stages, t1);
+        stages[0].bar.set_position(2000);
+        let line = running_line(&stages[0], t1 + Duration::from_secs(10));
+        assert_eq!(
+            line,
+            "train opal seed 0 (high): 2000/20000 updates (10 %), 4 min 10 s, 100.0 updates/s, eta 3 min 00 s"
+        );
     }
 
     #[test]
