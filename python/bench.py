@@ -1,12 +1,12 @@
 """Throughput of the Python package beside the Rust figure, same machine, same run.
 
 For each round: ``benchmark perf bev`` (the Rust ``Env`` stepping with 64 px observations, one
-thread: its ``env_steps_per_sec_64``), then ``DrivingEnv`` (one environment, one thread) and
+thread: its ``env_steps_per_sec_64``), then ``DrivingEnv`` (one environment, one thread) driven
+by its route follower as ``perf bev`` is and driven by random actions, and
 ``DrivingVectorEnv`` with 16 environments (the machine's cores), all in downtown with 50
-vehicles and 30 walkers and 64 px observations. Python drives with uniform random actions drawn
-before the clock starts, so only the environment is timed; the Rust figure drives the route
-follower. Rounds alternate the three so that a change in the machine's load shows in all of
-them; the report gives every round and the median.
+vehicles and 30 walkers and 64 px observations. The random actions are drawn before the clock
+starts, so only the environment is timed. Rounds alternate the measurements so that a change
+in the machine's load shows in all of them; the report gives every round and the median.
 
 Usage: python bench.py [--benchmark target/release/benchmark] [--steps 5000] [--rounds 3]
        [--json]
@@ -57,6 +57,20 @@ def single_rate(steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def follower_rate(steps: int, seed: int) -> float:
+    """``DrivingEnv`` driven by its route follower, the driver of ``perf bev``: the same
+    workload as the Rust figure (random actions end episodes every few hundred steps, and each
+    reset builds a new scenario), so the ratio is the cost of the Python layer alone."""
+    env = urbandrive.DrivingEnv(**SCENE)
+    env.reset(seed=seed)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(env.follower_action())
+        if terminated or truncated:
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
 def vector_rate(n: int, steps: int, seed: int, copy: bool) -> float:
     env = urbandrive.DrivingVectorEnv(num_envs=n, copy=copy, **SCENE)
     rounds = max(1, steps // n)
@@ -76,9 +90,16 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     a = p.parse_args()
-    rows = {"rust_perf_bev": [], "python_1_env": [], "python_16_envs": [], "python_16_envs_copy": []}
+    rows = {
+        "rust_perf_bev": [],
+        "python_1_env_follower": [],
+        "python_1_env": [],
+        "python_16_envs": [],
+        "python_16_envs_copy": [],
+    }
     for r in range(a.rounds):
         rows["rust_perf_bev"].append(rust_rate(a.benchmark, a.steps))
+        rows["python_1_env_follower"].append(follower_rate(a.steps, 100 + r))
         rows["python_1_env"].append(single_rate(a.steps, 100 + r))
         rows["python_16_envs"].append(vector_rate(16, 4 * a.steps, 100 + r, copy=False))
         rows["python_16_envs_copy"].append(vector_rate(16, 4 * a.steps, 100 + r, copy=True))

@@ -211,6 +211,16 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     )?;
     add(
         m,
+        c"core_follower_action",
+        c"core_follower_action(core, i) -> (steer, accel): the route follower's action for environment i now.",
+        |args, kw| -> PyResult<(f32, f32)> {
+            no_kwargs(kw)?;
+            let i: usize = arg(args, 1, "i")?;
+            with_core(args, |c, _| c.follower_action(i).map(|[s, a]| (s, a)))
+        },
+    )?;
+    add(
+        m,
         c"core_time",
         c"core_time(core, i) -> float: simulated time of environment i's episode [s].",
         |args, kw| -> PyResult<f32> {

@@ -551,6 +551,19 @@ impl Core {
         Ok(self.slot(i)?.seed)
     }
 
+    /// The route follower's action for environment `i` now, `[steer, accel]`:
+    /// [`sim::pilot::RouteFollower`] (pure pursuit along the route at 8 m/s, blind to traffic,
+    /// lights and signs), the driver of `benchmark perf bev`.
+    pub fn follower_action(&self, i: usize) -> PyResult<[f32; 2]> {
+        let env = &self.slot(i)?.env;
+        let a = sim::pilot::RouteFollower::default().act(
+            &env.scenario().route,
+            env.monitor().route_index(),
+            &env.ego_state(),
+        );
+        Ok([a.steer, a.accel])
+    }
+
     /// Simulated time of environment `i`'s episode [s].
     pub fn time(&self, i: usize) -> PyResult<f32> {
         Ok(self.slot(i)?.env.time())

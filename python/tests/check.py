@@ -197,6 +197,34 @@ def check_vector(n: int = 3, steps: int = 150) -> None:
     )
 
 
+def check_follower(steps: int = 150) -> None:
+    """The route follower drives along the route (no traffic: it is blind to it), the same in
+    a single and a vector environment."""
+    kw = dict(town="hamlet", vehicles=0, walkers=0)
+    env = urbandrive.DrivingEnv(**kw)
+    _, info = env.reset(seed=3)
+    length, actions = info["route_length_m"], []
+    for _ in range(steps):
+        a = env.follower_action()
+        if a.shape != (2,) or a.dtype != np.float32 or not np.all(np.abs(a) <= 1.0):
+            fail(f"follower_action() gave {a!r}, expected float32 [steer, accel] in [-1, 1]")
+        actions.append(a)
+        _, _, term, trunc, info = env.step(a)
+        if term or trunc:
+            break
+    driven = length * info["route_completion"] / 100.0
+    if driven < 40.0:
+        fail(f"the route follower drove {driven:.1f} m of its route in {len(actions)} steps (expected >= 40)")
+    venv = urbandrive.DrivingVectorEnv(num_envs=2, **kw)
+    venv.reset(seed=3)
+    for a in actions[:20]:
+        both = venv.follower_actions()
+        if both.shape != (2, 2) or not np.array_equal(both[0], a):
+            fail("the vector environment's follower actions differ from DrivingEnv's")
+        venv.step(both)
+    print(f"route follower: {driven:.0f} m along its route in {len(actions)} steps, the same in a vector environment")
+
+
 def expect_error(kind, words, **kw) -> None:
     try:
         urbandrive.DrivingEnv(**kw)
@@ -253,6 +281,7 @@ if __name__ == "__main__":
     check_random_run()
     check_determinism()
     check_vector()
+    check_follower()
     check_errors()
     check_sumo()
     print(f"python package: all checks passed in {time.perf_counter() - t0:.1f} s")

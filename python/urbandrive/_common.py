@@ -122,6 +122,10 @@ class Core:
         """The seed of environment ``i``'s episode."""
         return _core.core_episode_seed(self._h, i)
 
+    def follower_action(self, i: int) -> tuple:
+        """The route follower's ``(steer, accel)`` for environment ``i`` now."""
+        return _core.core_follower_action(self._h, i)
+
     def time(self, i: int) -> float:
         """Simulated time of environment ``i``'s episode [s]."""
         return _core.core_time(self._h, i)

@@ -74,6 +74,15 @@ class DrivingEnv(gym.Env):
         """``sim::Env::state_digest`` of the world now (ego, vehicles, walkers, time)."""
         return self._core.state_digest(0)
 
+    def follower_action(self) -> np.ndarray:
+        """The route follower's action for the current state, float32 ``[steer, accel]``: pure
+        pursuit along the route at 8 m/s, blind to traffic, lights and signs
+        (``sim::pilot::RouteFollower``, the driver of ``benchmark perf bev``). A baseline, and
+        the way to time this environment on the workload of the Rust figure."""
+        if not self._started:
+            raise RuntimeError("call reset() before follower_action()")
+        return np.array(self._core.follower_action(0), np.float32)
+
     def _obs(self) -> dict:
         return {"bev": self._bev.copy(), "measurements": self._meas.copy()}
 

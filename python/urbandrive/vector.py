@@ -89,6 +89,13 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
         ``DrivingEnv``'s ``info["score"]``), else None."""
         return self._core.score(i)
 
+    def follower_actions(self) -> np.ndarray:
+        """The route follower's action for every sub-environment now, float32 (N, 2) (see
+        :meth:`urbandrive.DrivingEnv.follower_action`)."""
+        if not self._started:
+            raise RuntimeError("call reset() before follower_actions()")
+        return np.array([self._core.follower_action(i) for i in range(self.num_envs)], np.float32)
+
     def _obs(self) -> dict:
         b = self._buf
         if self._copy:
