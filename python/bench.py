@@ -59,8 +59,8 @@ def single_rate(steps: int, seed: int) -> float:
 
 def follower_rate(steps: int, seed: int) -> float:
     """``DrivingEnv`` driven by its route follower, the driver of ``perf bev``: the same
-    workload as the Rust figure (random actions end episodes every few hundred steps, and each
-    reset builds a new scenario), so the ratio is the cost of the Python layer alone."""
+    simulation as the Rust figure (random actions keep the ego wiggling near its start, another
+    scene with other contacts), so the ratio is the cost of the Python layer alone."""
     env = urbandrive.DrivingEnv(**SCENE)
     env.reset(seed=seed)
     t0 = time.perf_counter()
