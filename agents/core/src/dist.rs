@@ -121,18 +121,26 @@ pub fn gumbel_softmax(
 
 /// One-hot of the argmax over the last dimension, same shape and dtype (no gradient).
 pub fn one_hot_argmax(x: &Tensor) -> Result<Tensor> {
+    Ok(argmax_one_hot(x)?.1)
+}
+
+/// The argmax over the last dimension (the leading dimensions, u32) and its one-hot (same
+/// shape and dtype as `x`, no gradient), from one argmax.
+pub fn argmax_one_hot(x: &Tensor) -> Result<(Tensor, Tensor)> {
     let k = x.dim(D::Minus1)?;
     let idx = x.argmax_keepdim(D::Minus1)?; // (…, 1) u32
     let range = Tensor::arange(0u32, k as u32, x.device())?;
-    idx.broadcast_eq(
-        &range.reshape(
-            vec![1; x.rank() - 1]
-                .into_iter()
-                .chain([k])
-                .collect::<Vec<_>>(),
-        )?,
-    )?
-    .to_dtype(x.dtype())
+    let one_hot = idx
+        .broadcast_eq(
+            &range.reshape(
+                vec![1; x.rank() - 1]
+                    .into_iter()
+                    .chain([k])
+                    .collect::<Vec<_>>(),
+            )?,
+        )?
+        .to_dtype(x.dtype())?;
+    Ok((idx.squeeze(D::Minus1)?, one_hot))
 }
 
 /// The one-step TD target y = r + γ·(1 − terminal)·next_value of a batch (all (B,)): a

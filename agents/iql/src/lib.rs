@@ -238,9 +238,9 @@ impl Actor {
                 d,
             } => {
                 let (logits, mean, _) = Self::components(trunk, option, heads, *k, *d, f)?;
-                let y = agent_core::dist::one_hot_argmax(&logits)?;
+                let (component, y) = agent_core::dist::argmax_one_hot(&logits)?;
                 let mean = mean.broadcast_mul(&y.unsqueeze(2)?)?.sum(1)?;
-                Ok((mean, Some(logits.argmax(1)?)))
+                Ok((mean, Some(component)))
             }
         }
     }
