@@ -1156,10 +1156,20 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         Arc::new(towns[0].graph.clone()),
         Arc::new(towns[1].graph.clone()),
     ];
-    let threads = (preset.eval.threads > 0).then_some(preset.eval.threads);
-    let mut rows = Vec::new();
+    let threads = match preset.eval.threads {
+        0 => rayon::current_num_threads(),
+        n => n,
+    };
+    // Every job's config, checkpoint and cache file first; the cached ones are read here, the
+    // others evaluated side by side below.
+    struct EvalJob<'j> {
+        job: &'j Job,
+        cfg: EvalConfig,
+        train_dir: Option<PathBuf>,
+        path: PathBuf,
+    }
+    let mut specs = Vec::with_capacity(mine.len());
     for job in &mine {
-        let ti = job.table as usize;
         let cfg = eval_config(preset, &job.agent, job.table, job.seed)?;
         let (train_key, train_dir) = if job.agent == EXPERT {
             ("expert".to_string(), None)
@@ -1188,51 +1198,99 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
             "eval",
             &format!("{}-{:?}-s{}-{key}.jsonl", job.agent, job.table, job.seed),
         );
-        let t_job = Instant::now();
-        let job_rows = if opts.cache.hit(&path) {
-            eval::read_jsonl_file(&path).context("a cached evaluation")?
+        specs.push(EvalJob {
+            job,
+            cfg,
+            train_dir,
+            path,
+        });
+    }
+    let mut job_rows: Vec<Option<Vec<EpisodeRow>>> = Vec::with_capacity(specs.len());
+    for spec in &specs {
+        job_rows.push(if opts.cache.hit(&spec.path) {
+            bars.overall().inc(1);
+            Some(eval::read_jsonl_file(&spec.path).context("a cached evaluation")?)
         } else {
-            let bar = bars.stage(
-                format!("eval {} table {:?} seed {}", job.agent, job.table, job.seed),
-                routes[ti].len() as u64,
-                "episodes",
-            );
-            let per_episode = |make: &eval::DynPolicyFactory<'_>| {
-                eval::run_grid_with(graphs[ti].clone(), &routes[ti], &cfg, threads, &bar, make)
-            };
-            let rows = match &train_dir {
-                None => {
-                    // The demonstrator of the data, noise off.
-                    let expert = sim::expert::ExpertConfig {
-                        perception_range: preset.data.expert_perception_m,
-                        ..sim::expert::ExpertConfig::default()
-                    };
-                    per_episode(&|| Ok(Box::new(sim::expert::Expert::new(expert))))?
-                }
-                Some(dir) => run_planner_grid(
-                    preset,
-                    &job.agent,
-                    dir,
-                    graphs[ti].clone(),
-                    &routes[ti],
-                    &cfg,
-                    threads,
-                    &bar,
-                )?,
-            };
-            let mut buf = Vec::new();
-            eval::write_jsonl(&rows, &mut buf)?;
-            cache::write_atomic(&path, &buf)?;
-            bar.finish_and_clear();
-            killer.finished(Stage::Eval);
-            rows
-        };
-        bars.overall().inc(1);
-        timings.add(
-            &format!("eval {} table {:?}", job.agent, job.table),
-            t_job.elapsed().as_secs_f64(),
+            None
+        });
+    }
+    let todo: Vec<usize> = (0..specs.len())
+        .filter(|&i| job_rows[i].is_none())
+        .collect();
+    let shared_killer = std::sync::Mutex::new(&mut killer);
+    let evaluate = |i: usize| -> Result<(Vec<EpisodeRow>, f64)> {
+        let EvalJob {
+            job,
+            cfg,
+            train_dir,
+            path,
+        } = &specs[todo[i]];
+        let ti = job.table as usize;
+        let t_job = Instant::now();
+        let bar = bars.stage(
+            format!("eval {} table {:?} seed {}", job.agent, job.table, job.seed),
+            routes[ti].len() as u64,
+            "episodes",
         );
-        rows.extend(job_rows);
+        // The worker's own pool (see below) sets the episodes' threads.
+        let pool_threads = Some(rayon::current_num_threads());
+        let per_episode = |make: &eval::DynPolicyFactory<'_>| {
+            eval::run_grid_with(
+                graphs[ti].clone(),
+                &routes[ti],
+                cfg,
+                pool_threads,
+                &bar,
+                make,
+            )
+        };
+        let rows = match train_dir {
+            None => {
+                // The demonstrator of the data, noise off.
+                let expert = sim::expert::ExpertConfig {
+                    perception_range: preset.data.expert_perception_m,
+                    ..sim::expert::ExpertConfig::default()
+                };
+                per_episode(&|| Ok(Box::new(sim::expert::Expert::new(expert))))?
+            }
+            Some(dir) => run_planner_grid(
+                preset,
+                &job.agent,
+                dir,
+                graphs[ti].clone(),
+                &routes[ti],
+                cfg,
+                pool_threads,
+                &bar,
+            )?,
+        };
+        let mut buf = Vec::new();
+        eval::write_jsonl(&rows, &mut buf)?;
+        cache::write_atomic(path, &buf)?;
+        bar.finish_and_clear();
+        shared_killer
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .finished(Stage::Eval);
+        bars.overall().inc(1);
+        Ok((rows, t_job.elapsed().as_secs_f64()))
+    };
+    // Jobs side by side, one pool each (crate::workers): a lockstep job does not scale with
+    // threads (1.68× on two), jobs do. Rows do not depend on the thread count.
+    let t_eval = Instant::now();
+    let (workers, per_worker) = crate::workers::split(threads, todo.len());
+    let computed = crate::workers::run(todo.len(), workers, per_worker, &evaluate)?;
+    if !todo.is_empty() {
+        timings.stage("evaluation (together)", t_eval);
+    }
+    for (&i, (rows, secs)) in todo.iter().zip(computed) {
+        let job = specs[i].job;
+        timings.add(&format!("eval {} table {:?}", job.agent, job.table), secs);
+        job_rows[i] = Some(rows);
+    }
+    let mut rows = Vec::new();
+    for r in job_rows {
+        rows.extend(r.expect("every job is cached or computed"));
     }
     bars.overall().finish_and_clear();
     sort_rows(&mut rows, &jobs, preset);
@@ -1458,7 +1516,7 @@ pub fn leaderboard_md(preset: &Preset, rows: &[EpisodeRow], jobs: &[Job], stats:
 /// planners' networks are small and their updates bound by per-operation overhead, so on a
 /// CPU one run per core does more work per second than one run spread over all cores (BC:
 /// 756 updates/s on one thread against 595 on two). Each of `rayon::current_num_threads()`
-/// workers owns a one-thread rayon pool and takes the next run from the list, so a run's
+/// workers ([`crate::workers`]) owns a one-thread rayon pool and takes the next run from the list, so a run's
 /// matmuls never split across cores: nested in one shared pool the runs wait on each other's
 /// work (measured: BC beside CQL made 120 updates/s, a quarter of its rate alone). The bits of
 /// each run do not depend on that (the training is thread-count independent, see
@@ -1511,47 +1569,12 @@ fn train_runs(
     bars: &Bars,
     data: &DataFor<'_>,
 ) -> Result<Vec<f64>> {
-    let workers = rayon::current_num_threads().clamp(1, runs.len().max(1));
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let results: Vec<std::sync::Mutex<Option<Result<f64>>>> =
-        runs.iter().map(|_| std::sync::Mutex::new(None)).collect();
-    std::thread::scope(|scope| -> Result<()> {
-        let mut handles = Vec::new();
-        for _ in 0..workers {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
-            let (next, results) = (&next, &results);
-            handles.push(scope.spawn(move || loop {
-                let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                let Some(&(agent, s, dir)) = runs.get(i) else {
-                    break;
-                };
-                let r = pool.install(|| train_one(preset, data, agent, s, dir, bars));
-                let failed = r.is_err();
-                *results[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
-                if failed {
-                    // Let the other workers finish their run; take no new one.
-                    next.store(runs.len(), std::sync::atomic::Ordering::SeqCst);
-                    break;
-                }
-            }));
-        }
-        for h in handles {
-            h.join()
-                .map_err(|_| anyhow::anyhow!("a training worker panicked"))?;
-        }
-        Ok(())
-    })?;
-    let mut times = Vec::with_capacity(runs.len());
-    for (r, &(agent, s, _)) in results.into_iter().zip(runs) {
-        match r.into_inner().unwrap_or_else(|e| e.into_inner()) {
-            Some(Ok(t)) => times.push(t),
-            Some(Err(e)) => return Err(e),
-            None => anyhow::bail!(
-                "training agent '{agent}' (seed {s}) did not run: an earlier run failed"
-            ),
-        }
-    }
-    Ok(times)
+    // One single-thread worker per core, whatever the number of runs: a run's matmuls never
+    // split across cores (see [`train_together`]).
+    crate::workers::run(runs.len(), rayon::current_num_threads(), 1, &|i| {
+        let (agent, s, dir) = runs[i];
+        train_one(preset, data, agent, s, dir, bars)
+    })
 }
 
 /// One training run of [`train_together`]: trains, saves into `dir`, returns its wall time.

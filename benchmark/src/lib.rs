@@ -8,7 +8,8 @@
 //! registry), [`cache`] (keys, atomic writes), [`leaderboard`] (the stages, shards, merge),
 //! [`tables`] (the paper's tables from rows), [`stats`] (IQM, bootstrap intervals and
 //! probabilities of improvement from rows), [`charts`] (PNG charts), [`curves`] (learning
-//! curves from the training histories), [`progress`] (bars on a terminal, lines in a log).
+//! curves from the training histories), [`progress`] (bars on a terminal, lines in a log),
+//! [`workers`] (independent runs and jobs side by side, one pool each).
 
 pub mod agents;
 pub mod cache;
@@ -32,3 +33,4 @@ pub mod source;
 pub mod stats;
 pub mod tables;
 pub mod timings;
+pub mod workers;

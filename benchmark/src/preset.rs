@@ -233,7 +233,7 @@ pub enum StateInputKind {
 pub struct EvalPreset {
     /// Evaluation seeds.
     pub seeds: usize,
-    /// Worker threads per job (0: one per core).
+    /// Threads of the evaluation, shared out to the jobs that run side by side (0: one per core).
     #[serde(default)]
     pub threads: usize,
     /// Table I: the training town.

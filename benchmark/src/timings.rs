@@ -1,6 +1,8 @@
 //! `results/<preset>/timings.json`: where a leaderboard run's wall time went, per stage (data,
 //! encoder and features, training, evaluation per planner and table) and per training run,
-//! with the CPU model and thread count it ran on. Written by every run; never compared by
+//! with the CPU model and thread count it ran on. Training runs and evaluation jobs run side by
+//! side (`benchmark::workers`): their own times overlap, and the stages `training (together)`
+//! and `evaluation (together)` are the wall times. Written by every run; never compared by
 //! tests (timings are not results).
 
 use std::time::Instant;
