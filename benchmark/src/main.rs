@@ -270,7 +270,9 @@ enum PerfCommand {
         #[arg(long)]
         json: bool,
     },
-    /// Training throughput: encoder images/s and updates/s per agent.
+    /// Training throughput of a preset (`--preset`, default `default`): its encoder pre-training
+    /// step on its own data stage by stage (data collected or loaded from the cache first), the
+    /// encoder micro-figure, and updates/s per planner with the preset's configs.
     Train(perf_train::PerfTrainArgs),
     /// Training seeds one after another against together (one per core) on the preset's own
     /// training data (collected, pre-trained or loaded from the cache first), with a check
@@ -555,7 +557,12 @@ fn run(cli: Cli) -> Result<()> {
         }
         Some(Command::Perf {
             what: PerfCommand::Train(args),
-        }) => perf_train::run(&args),
+        }) => perf_train::run(
+            &args,
+            &cli.run.preset()?,
+            &cli.run.cache(),
+            cli.run.progress(),
+        ),
         Some(Command::Perf {
             what: PerfCommand::SeedAxis(args),
         }) => {

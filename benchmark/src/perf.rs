@@ -279,13 +279,9 @@ pub fn data_throughput(
     batch: usize,
 ) -> Result<DataPerf> {
     use agent_core::BatchSource;
-    let parts: Vec<_> = data
-        .into_iter()
-        .filter(|d| d.role == crate::preset::Role::Train)
-        .map(|d| (d.graph, d.dataset))
-        .collect();
-    let source = crate::datasource::DatasetSource::new(parts, sim::BevConfig::new(preset.bev_size));
-    anyhow::ensure!(source.len() > 0, "the preset has no training data");
+    let source = crate::roles::role_bev(preset, &data, crate::preset::Role::Train)
+        .filter(|s| s.len() > 0)
+        .ok_or_else(|| anyhow::anyhow!("the preset has no training data"))?;
     let batch = batch.max(1);
     let batches = frames.div_ceil(batch).max(1);
     let mut rng = agent_core::agent_rng(1);

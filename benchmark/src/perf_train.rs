@@ -1,11 +1,22 @@
-//! `perf train`: training throughput of the learning stack.
+//! `perf train`: training throughput of the learning stack, for a preset (`--preset`, default
+//! `default`).
 //!
-//! Prints the BEV encoder's training step rate (u8 batch → tokens, forward, backward, Adam;
-//! see `agent_core::encoder`) and, per agent (`bc`, `marwil`, `cql`, `iql`), updates per
-//! second: the agent's own `update` with its default config (networks, losses, every
-//! optimiser and target update) on batches of `--batch` cached 256-d features, batch sampling
-//! included, the `default` preset's setting. `mlp_head_on_features` (a 256 → 256 → 256 → 2
-//! tanh MLP with MSE + Adam) stays as the cost floor of one actor update.
+//! **`pretrain`**: the preset's own encoder pre-training step ([`agent_core::pretrain_step_profile`]:
+//! the preset's encoder widths, measurement inputs, three heads and hazard targets, on batches
+//! drawn and rendered from the preset's training data, collected or loaded from the cache
+//! first), stage by stage: sample (render), targets, forward, backward, Adam. It is the code of
+//! the real step cut into its stages, over `--pretrain-steps` timed steps (300: a 40-step window
+//! read 25 % slower than 300). The leaderboard's pre-training is this step `steps` times.
+//!
+//! **`encoder_micro`**: the encoder's default shape (widths 32-64-64-64, one linear head) on
+//! ready-made random rasters ([`agent_core::encoder_train_throughput`]): the kernel figure,
+//! without data, targets or heads.
+//!
+//! **`updates_per_sec`**, per agent: the agent's own `update` with the preset's config of it
+//! (`[agents.<name>]` with `[training.common]` merged: networks, losses, every optimiser and
+//! target update) on batches of cached features of the preset encoder's width, batch sampling
+//! included. `mlp_head_on_features` (a 256 → 256 → 256 → 2 tanh MLP with MSE + Adam) stays as
+//! the cost floor of one actor update.
 //!
 //! `gru_step_ms` times one training step of a GRU layer (sequence 10, batch `--batch`,
 //! 256 → 256; forward, MSE backward, Adam) with the fused recurrence (`agent_core::gru`), and
@@ -24,18 +35,23 @@ use agent_core::{
 use anyhow::Result;
 use serde::Serialize;
 
-/// Arguments of `perf train`.
+/// Arguments of `perf train` (the preset and cache folder are the global `--preset`,
+/// `--preset-file` and `--cache-dir`).
 #[derive(clap::Args, Debug, Clone)]
 pub struct PerfTrainArgs {
-    /// Batch size.
+    /// Batch size of the micro-benchmarks (the encoder micro-figure, the MLP floor, the GRU
+    /// step); the planners and the pre-training use the preset's.
     #[arg(long, default_value_t = 64)]
     pub batch: usize,
-    /// BEV side [px].
-    #[arg(long, default_value_t = 64)]
-    pub size: usize,
-    /// Timed encoder steps (after 5 warm-up steps).
-    #[arg(long, default_value_t = 40)]
+    /// Timed steps of the preset's pre-training step (after 20 warm-up steps).
+    #[arg(long, default_value_t = 300)]
+    pub pretrain_steps: usize,
+    /// Timed steps of the encoder micro-figure (after 5 warm-up steps).
+    #[arg(long, default_value_t = 300)]
     pub steps: usize,
+    /// Timed updates per planner (after 10 warm-up updates).
+    #[arg(long, default_value_t = 200)]
+    pub updates: usize,
     /// Seed of the random weights and inputs.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -47,19 +63,28 @@ pub struct PerfTrainArgs {
 /// What `perf train` reports.
 #[derive(Serialize, Debug)]
 pub struct PerfTrainReport {
-    /// Encoder training images per second (forward, backward, Adam).
-    pub encoder_images_per_sec: f64,
-    /// The encoder measurement in detail.
-    pub encoder: Throughput,
-    /// The encoder config measured.
-    pub encoder_config: EncoderConfig,
-    /// Batch size.
+    /// The preset measured.
+    pub preset: String,
+    /// The preset's pre-training step on its own data, stage by stage (None when the preset
+    /// trains its planners end to end on rasters, `state = "bev"`).
+    pub pretrain: Option<agent_core::PretrainProfile>,
+    /// The pre-training config measured.
+    pub pretrain_config: Option<agent_core::PretrainConfig>,
+    /// The encoder micro-figure: the default shape on random rasters.
+    pub encoder_micro: Throughput,
+    /// The encoder config of the micro-figure.
+    pub encoder_micro_config: EncoderConfig,
+    /// Batch size of the micro-benchmarks.
     pub batch: usize,
-    /// Threads candle's matmul uses (`RAYON_NUM_THREADS`, else the physical cores).
+    /// Threads candle's matmul uses (`RAYON_NUM_THREADS`, else the physical cores); the
+    /// planners' updates run on one thread, as the leaderboard trains them.
     pub threads: usize,
     /// `CANDLE_NUM_THREADS` (candle's elementwise barrier pool).
     pub candle_num_threads: String,
-    /// Updates per second, per agent, on cached features (plus the MLP floor).
+    /// Width of the features the planners were timed on (the preset encoder's).
+    pub feature_dim: usize,
+    /// Updates per second, per agent with the preset's config, on one thread (plus the MLP
+    /// floor).
     pub updates_per_sec: BTreeMap<String, f64>,
     /// One GRU training step (sequence [`GRU_SEQ`], batch `batch`, [`GRU_WIDTH`] →
     /// [`GRU_WIDTH`]; forward, MSE backward, Adam) with the fused recurrence [ms], on
@@ -123,112 +148,140 @@ pub fn mlp_head_updates_per_sec(batch: usize, steps: usize, seed: u64) -> Result
     Ok(steps as f64 / t0.elapsed().as_secs_f64())
 }
 
-/// Updates per second of each flat agent (default config), of OPAL's skill model and of
-/// IRIS's three parts on a synthetic 256-d feature set.
+/// Updates per second of each flat agent, of OPAL's skill model and of IRIS's three parts,
+/// each with `preset`'s config of it, on a synthetic feature set of width `dim`, on one
+/// thread (the leaderboard trains every run on a one-thread pool, `benchmark::workers`).
 pub fn agent_updates_per_sec(
-    batch: usize,
+    preset: &crate::preset::Preset,
+    dim: usize,
     steps: usize,
     seed: u64,
 ) -> Result<BTreeMap<String, f64>> {
-    let data = agent_core::testing::features_task(256).dataset(seed, 8, 500);
-    let mut out = BTreeMap::new();
-    let mut time = |name: &str, learner: &mut dyn agent_core::Learner| -> Result<()> {
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    pool.install(|| agent_updates_on_this_thread(preset, dim, steps, seed))
+}
+
+fn agent_updates_on_this_thread(
+    preset: &crate::preset::Preset,
+    dim: usize,
+    steps: usize,
+    seed: u64,
+) -> Result<BTreeMap<String, f64>> {
+    use agent_core::config_from_toml;
+    let data = agent_core::testing::features_task(dim).dataset(seed, 8, 500);
+    let table = |name: &str| preset.agent_table(name);
+    let mut out: BTreeMap<String, f64> = BTreeMap::new();
+    let mut time = |name: &str, batch: usize, learner: &mut dyn agent_core::Learner| {
         let mut r = agent_rng(seed ^ 3);
         let ups = agent_core::updates_per_sec(learner, &data, &mut r, batch, 10, steps)?;
         out.insert(name.to_string(), ups);
-        Ok(())
+        anyhow::Ok(())
     };
-    let bc = agent_bc::BcConfig {
-        batch,
-        ..Default::default()
-    };
-    time("bc", &mut agent_bc::BcLearner::new(&bc, &data, seed)?)?;
-    let marwil = agent_marwil::MarwilConfig {
-        batch,
-        ..Default::default()
-    };
+    let bc: agent_bc::BcConfig = config_from_toml(&table("bc"))?;
     time(
-        "marwil",
-        &mut agent_marwil::MarwilLearner::new(&marwil, &data, seed)?,
+        "bc",
+        bc.batch,
+        &mut agent_bc::BcLearner::new(&bc, &data, seed)?,
     )?;
-    let cql = agent_cql::CqlConfig {
-        batch,
-        ..Default::default()
-    };
-    time("cql", &mut agent_cql::CqlLearner::new(&cql, &data, seed)?)?;
-    let iql = agent_iql::IqlConfig {
-        batch,
-        ..Default::default()
-    };
-    time("iql", &mut agent_iql::IqlLearner::new(&iql, &data, seed)?)?;
-    // OPAL's skill model on windows of c = 10: OPAL's GRU width (200) and the default
-    // preset's (128).
-    for (name, gru_hidden) in [("opal_skills", 200), ("opal_skills_gru128", 128)] {
-        let cfg = agent_opal::OpalConfig {
-            batch,
-            gru_hidden,
-            ..Default::default()
-        };
-        let mut learner = agent_opal::SkillLearner::new(&cfg, &data, seed)?;
-        let mut r = agent_rng(seed ^ 3);
-        let ups = agent_core::skills::window_updates_per_sec(
-            &mut learner,
-            &data,
-            &mut r,
-            batch,
-            cfg.skill_len,
-            5,
-            steps / 4,
-        )?;
-        out.insert(name.to_string(), ups);
-    }
-    // IRIS's three parts at their default sizes: the low level and the goal proposal on
-    // windows of c = 10, the value (sampler and BCQ critics) on transitions.
-    let iris = agent_iris::IrisConfig {
-        batch,
-        ..Default::default()
-    };
-    let window_ups = |learner: &mut dyn agent_core::WindowLearner| {
-        agent_core::skills::window_updates_per_sec(
-            learner,
-            &data,
-            &mut agent_rng(seed ^ 3),
-            batch,
-            iris.skill_len,
-            5,
-            steps / 4,
-        )
-    };
-    out.insert(
-        "iris_actor".into(),
-        window_ups(&mut agent_iris::ActorLearner::new(&iris, &data, seed)?)?,
-    );
-    out.insert(
-        "iris_goals".into(),
-        window_ups(&mut agent_iris::GoalLearner::new(&iris, &data, seed)?)?,
-    );
+    let marwil: agent_marwil::MarwilConfig = config_from_toml(&table("marwil"))?;
+    let mut learner = agent_marwil::MarwilLearner::new(&marwil, &data, seed)?;
+    time("marwil", marwil.batch, &mut learner)?;
+    let cql: agent_cql::CqlConfig = config_from_toml(&table("cql"))?;
+    time(
+        "cql",
+        cql.batch,
+        &mut agent_cql::CqlLearner::new(&cql, &data, seed)?,
+    )?;
+    let iql: agent_iql::IqlConfig = config_from_toml(&table("iql"))?;
+    time(
+        "iql",
+        iql.batch,
+        &mut agent_iql::IqlLearner::new(&iql, &data, seed)?,
+    )?;
+    let iris: agent_iris::IrisConfig = config_from_toml(&table("iris"))?;
     out.insert(
         "iris_value".into(),
         agent_core::updates_per_sec(
             &mut agent_iris::ValueLearner::new(&iris, &data, seed)?,
             &data,
             &mut agent_rng(seed ^ 3),
-            batch,
+            iris.batch,
             10,
             steps,
         )?,
     );
+    // The skill models and IRIS's two recurrent parts on windows of their c.
+    let mut windows =
+        |name: &str, batch: usize, c: usize, learner: &mut dyn agent_core::WindowLearner| {
+            let ups = agent_core::skills::window_updates_per_sec(
+                learner,
+                &data,
+                &mut agent_rng(seed ^ 3),
+                batch,
+                c,
+                5,
+                steps / 4,
+            )?;
+            out.insert(name.to_string(), ups);
+            anyhow::Ok(())
+        };
+    let opal: agent_opal::OpalConfig = config_from_toml(&table("opal"))?;
+    let mut learner = agent_opal::SkillLearner::new(&opal, &data, seed)?;
+    windows("opal_skills", opal.batch, opal.skill_len, &mut learner)?;
+    let hsovp: agent_hsovp::HsoVpConfig = config_from_toml(&table("hsovp"))?;
+    let mut learner = agent_hsovp::SkillLearner::new(&hsovp.skill, &data, seed)?;
+    windows(
+        "hsovp_skills",
+        hsovp.skill.batch,
+        hsovp.skill.skill_len,
+        &mut learner,
+    )?;
+    let mut learner = agent_iris::ActorLearner::new(&iris, &data, seed)?;
+    windows("iris_actor", iris.batch, iris.skill_len, &mut learner)?;
+    let mut learner = agent_iris::GoalLearner::new(&iris, &data, seed)?;
+    windows("iris_goals", iris.batch, iris.skill_len, &mut learner)?;
     Ok(out)
 }
 
-/// Runs the measurements.
-pub fn perf_train(args: &PerfTrainArgs) -> Result<PerfTrainReport> {
-    let config = EncoderConfig {
-        size: args.size,
+/// Runs the measurements for `preset`, its data collected or loaded from `cache`.
+pub fn perf_train(
+    args: &PerfTrainArgs,
+    preset: &crate::preset::Preset,
+    cache: &crate::cache::Cache,
+    progress: crate::progress::ProgressMode,
+) -> Result<PerfTrainReport> {
+    let pretrain_config: Option<agent_core::PretrainConfig> = match preset.training.state {
+        crate::preset::StateInputKind::Features => Some(
+            agent_core::config_from_toml(&preset.training.pretrain)
+                .map_err(|e| anyhow::anyhow!("preset [training.pretrain]: {e}"))?,
+        ),
+        crate::preset::StateInputKind::Bev => None,
+    };
+    let pretrain = match &pretrain_config {
+        Some(cfg) => {
+            let data = crate::leaderboard::collect_data(preset, cache, None, progress)?;
+            let source = crate::roles::role_bev(preset, &data, crate::preset::Role::Train)
+                .ok_or_else(|| anyhow::anyhow!("preset '{}' has no training town", preset.name))?;
+            Some(agent_core::pretrain_step_profile(
+                &source,
+                cfg,
+                args.seed,
+                20,
+                args.pretrain_steps,
+            )?)
+        }
+        None => None,
+    };
+    let feature_dim = pretrain_config
+        .as_ref()
+        .map_or(EncoderConfig::default().feature, |c| c.encoder.feature);
+    let micro_config = EncoderConfig {
+        size: preset.bev_size,
         ..Default::default()
     };
-    let encoder = encoder_train_throughput(&config, args.batch, 5, args.steps, args.seed)?;
-    let mut updates_per_sec = agent_updates_per_sec(args.batch, 200, args.seed)?;
+    let encoder_micro =
+        encoder_train_throughput(&micro_config, args.batch, 5, args.steps, args.seed)?;
+    let mut updates_per_sec = agent_updates_per_sec(preset, feature_dim, args.updates, args.seed)?;
     updates_per_sec.insert(
         "mlp_head_on_features".to_string(),
         mlp_head_updates_per_sec(args.batch, 300, args.seed)?,
@@ -236,12 +289,15 @@ pub fn perf_train(args: &PerfTrainArgs) -> Result<PerfTrainReport> {
     let gru_step_ms = gru_train_step_ms(args.batch, 40, args.seed, true)?;
     let gru_step_ms_composed = gru_train_step_ms(args.batch, 20, args.seed, false)?;
     Ok(PerfTrainReport {
-        encoder_images_per_sec: encoder.images_per_sec,
-        encoder,
-        encoder_config: config,
+        preset: preset.name.clone(),
+        pretrain,
+        pretrain_config,
+        encoder_micro,
+        encoder_micro_config: micro_config,
         batch: args.batch,
         threads: agent_core::candle_core::utils::get_num_threads(),
         candle_num_threads: std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(),
+        feature_dim,
         updates_per_sec,
         gru_step_ms,
         gru_step_ms_composed,
@@ -250,25 +306,45 @@ pub fn perf_train(args: &PerfTrainArgs) -> Result<PerfTrainReport> {
 
 /// Runs `perf train` and prints the report (JSON with `json`). Sets `CANDLE_NUM_THREADS=1`
 /// unless given (see `agent_core::rng::configure_cpu_threads`).
-pub fn run(args: &PerfTrainArgs) -> Result<()> {
+pub fn run(
+    args: &PerfTrainArgs,
+    preset: &crate::preset::Preset,
+    cache: &crate::cache::Cache,
+    progress: crate::progress::ProgressMode,
+) -> Result<()> {
     rng::configure_cpu_threads();
-    let r = perf_train(args)?;
+    let r = perf_train(args, preset, cache, progress)?;
     if args.json {
         println!("{}", serde_json::to_string(&r)?);
-    } else {
-        let e = &r.encoder;
-        println!(
-            "encoder: {:.0} images/s at batch {} ({:.1} ms a step: convert {:.1}, forward {:.1}, backward {:.1}, adam {:.1}; {} parameters, {} threads)",
-            r.encoder_images_per_sec, r.batch, e.step_ms, e.convert_ms, e.forward_ms, e.backward_ms, e.adam_ms, e.parameters, r.threads
-        );
-        for (k, v) in &r.updates_per_sec {
-            println!("{k}: {v:.0} updates/s");
-        }
-        println!(
-            "gru step (seq {GRU_SEQ}, batch {}, {GRU_WIDTH} → {GRU_WIDTH}, forward + backward + Adam, {} threads): fused {:.1} ms, composed {:.1} ms",
-            r.batch, r.threads, r.gru_step_ms, r.gru_step_ms_composed
-        );
+        return Ok(());
     }
+    println!("preset {}, {} threads", r.preset, r.threads);
+    match &r.pretrain {
+        Some(p) => println!(
+            "pre-training step (the preset's encoder, heads and data): {:.1} ms at batch {} ({:.0} images/s): \
+             sample {:.1}, targets {:.1}, forward {:.1}, backward {:.1}, adam {:.1}; {} parameters, {} steps timed",
+            p.step_ms, p.batch, p.images_per_sec, p.sample_ms, p.targets_ms, p.forward_ms,
+            p.backward_ms, p.adam_ms, p.parameters, p.steps
+        ),
+        None => println!("pre-training: none (the preset trains its planners end to end on rasters)"),
+    }
+    let e = &r.encoder_micro;
+    println!(
+        "encoder micro-figure (default shape, random rasters, one linear head): {:.0} images/s at batch {} \
+         ({:.1} ms a step: convert {:.1}, forward {:.1}, backward {:.1}, adam {:.1}; {} parameters)",
+        e.images_per_sec, r.batch, e.step_ms, e.convert_ms, e.forward_ms, e.backward_ms, e.adam_ms, e.parameters
+    );
+    println!(
+        "planner updates on one thread, {}-d features, the preset's configs:",
+        r.feature_dim
+    );
+    for (k, v) in &r.updates_per_sec {
+        println!("  {k}: {v:.0} updates/s");
+    }
+    println!(
+        "gru step (seq {GRU_SEQ}, batch {}, {GRU_WIDTH} → {GRU_WIDTH}, forward + backward + Adam, {} threads): fused {:.1} ms, composed {:.1} ms",
+        r.batch, r.threads, r.gru_step_ms, r.gru_step_ms_composed
+    );
     Ok(())
 }
 

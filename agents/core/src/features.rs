@@ -375,12 +375,78 @@ impl Pretrainer {
     }
 }
 
-impl Learner for Pretrainer {
-    fn update(
-        &mut self,
+impl Pretrainer {
+    /// The learner of [`pretrain_featuriser`] for `data` and `config`, with the sampling
+    /// generator that follows its set-up (the reward normaliser's sample is drawn from it).
+    fn new(
+        data: &dyn BatchSource,
+        config: &PretrainConfig,
+        seed: u64,
+    ) -> anyhow::Result<(Self, crate::rng::AgentRng)> {
+        anyhow::ensure!(
+            config.action_weights.len() == crate::data::ACTION_DIM,
+            "pretrain action_weights: {} values, one per action dimension (steer, accel) is needed",
+            config.action_weights.len()
+        );
+        if config.hazard_weight > 0.0 {
+            anyhow::ensure!(
+                matches!(data.spec().state, StateKind::Bev { channels, size }
+                    if channels == sim::bev::CHANNELS && size >= 16),
+                "pretrain hazard_weight = {}: the route-hazard targets read the simulator's \
+                 {}-channel BEV, this source serves {:?} (set hazard_weight = 0)",
+                config.hazard_weight,
+                sim::bev::CHANNELS,
+                data.spec().state
+            );
+        }
+        let featuriser = Featuriser::for_source(&config.encoder, data, derive_seed(seed, 0))?;
+        let heads = VarMap::new();
+        let pb = ParamBuilder::new(&heads, agent_rng(derive_seed(seed, 1)), &Device::Cpu);
+        let fdim = featuriser.feature_dim();
+        let h = config.head_hidden;
+        let action_head = Mlp::new(&pb.pp("action"), fdim, &[h], 2, Activation::Relu)?;
+        let reward_head = Mlp::new(&pb.pp("reward"), fdim + 2, &[h], 1, Activation::Relu)?;
+        let hazard_head = Mlp::new(&pb.pp("hazard"), fdim, &[h], HAZARD_KINDS, Activation::Relu)?;
+        let adam = Adam::over(
+            &[featuriser.varmap(), &heads],
+            AdamConfig {
+                lr: config.lr,
+                ..Default::default()
+            },
+        )?;
+        let mut rng = agent_rng(derive_seed(seed, 2));
+        let sample = data.sample_transitions(&mut rng, config.reward_fit_samples.max(2));
+        let rn = Normaliser::fit(&sample.rewards, 1);
+        let learner = Pretrainer {
+            featuriser,
+            action_head,
+            reward_head,
+            hazard_head,
+            heads,
+            adam,
+            reward_mean: rn.mean[0],
+            reward_std: rn.std[0],
+            reward_weight: config.reward_weight,
+            action_weights: config.action_weights.clone(),
+            hazard_weight: config.hazard_weight,
+        };
+        Ok((learner, rng))
+    }
+
+    /// The targets of the hazard term for batch `b` (None when the term is off).
+    fn targets(&self, b: &crate::data::TransitionBatch) -> Result<Option<Tensor>> {
+        (self.hazard_weight > 0.0)
+            .then(|| self.hazard_targets(b))
+            .transpose()
+    }
+
+    /// The objective of batch `b` (see the module docs) with the hazard targets `z` of
+    /// [`Pretrainer::targets`], and its metrics; no step.
+    fn loss(
+        &self,
         b: &crate::data::TransitionBatch,
-        _indices: &[usize],
-    ) -> anyhow::Result<Metrics> {
+        z: Option<&Tensor>,
+    ) -> anyhow::Result<(Tensor, Metrics)> {
         let dev = Device::Cpu;
         let f = self.featuriser.forward(&b.obs, b.len)?;
         let a = b.actions_tensor(&dev)?;
@@ -394,19 +460,31 @@ impl Learner for Pretrainer {
         let rw = crate::dist::mse(&r_pred, &r)?;
         let mut loss = (&bc + (&rw * self.reward_weight)?)?;
         let mut m = Metrics::new();
-        if self.hazard_weight > 0.0 {
-            let z = self.hazard_targets(b)?;
+        if let Some(z) = z {
             let z_pred = candle_nn::ops::sigmoid(&self.hazard_head.forward(&f)?)?;
-            let hz = crate::dist::mse(&z_pred, &z)?;
+            let hz = crate::dist::mse(&z_pred, z)?;
             m.insert("hazard_mse".into(), hz.to_scalar::<f32>()? as f64);
             loss = (loss + (&hz * self.hazard_weight)?)?;
         }
-        self.adam.backward_step(&loss, None)?;
         m.insert("bc_mse".into(), bc_mse);
         m.insert("bc_mse_steer".into(), per_dim[0] as f64);
         m.insert("bc_mse_accel".into(), per_dim[1] as f64);
         m.insert("reward_mse".into(), rw.to_scalar::<f32>()? as f64);
         m.insert("loss".into(), loss.to_scalar::<f32>()? as f64);
+        Ok((loss, m))
+    }
+}
+
+impl Learner for Pretrainer {
+    fn update(
+        &mut self,
+        b: &crate::data::TransitionBatch,
+        _indices: &[usize],
+    ) -> anyhow::Result<Metrics> {
+        let z = self.targets(b)?;
+        let (loss, m) = self.loss(b, z.as_ref())?;
+        let grads = loss.backward()?;
+        self.adam.step(&grads)?;
         Ok(m)
     }
 
@@ -435,53 +513,7 @@ pub fn pretrain_featuriser(
     seed: u64,
     progress: &mut ProgressFn<'_>,
 ) -> anyhow::Result<(Featuriser, Metrics)> {
-    anyhow::ensure!(
-        config.action_weights.len() == crate::data::ACTION_DIM,
-        "pretrain action_weights: {} values, one per action dimension (steer, accel) is needed",
-        config.action_weights.len()
-    );
-    if config.hazard_weight > 0.0 {
-        anyhow::ensure!(
-            matches!(data.spec().state, StateKind::Bev { channels, size }
-                if channels == sim::bev::CHANNELS && size >= 16),
-            "pretrain hazard_weight = {}: the route-hazard targets read the simulator's \
-             {}-channel BEV, this source serves {:?} (set hazard_weight = 0)",
-            config.hazard_weight,
-            sim::bev::CHANNELS,
-            data.spec().state
-        );
-    }
-    let featuriser = Featuriser::for_source(&config.encoder, data, derive_seed(seed, 0))?;
-    let heads = VarMap::new();
-    let pb = ParamBuilder::new(&heads, agent_rng(derive_seed(seed, 1)), &Device::Cpu);
-    let fdim = featuriser.feature_dim();
-    let h = config.head_hidden;
-    let action_head = Mlp::new(&pb.pp("action"), fdim, &[h], 2, Activation::Relu)?;
-    let reward_head = Mlp::new(&pb.pp("reward"), fdim + 2, &[h], 1, Activation::Relu)?;
-    let hazard_head = Mlp::new(&pb.pp("hazard"), fdim, &[h], HAZARD_KINDS, Activation::Relu)?;
-    let adam = Adam::over(
-        &[featuriser.varmap(), &heads],
-        AdamConfig {
-            lr: config.lr,
-            ..Default::default()
-        },
-    )?;
-    let mut rng = agent_rng(derive_seed(seed, 2));
-    let sample = data.sample_transitions(&mut rng, config.reward_fit_samples.max(2));
-    let rn = Normaliser::fit(&sample.rewards, 1);
-    let mut learner = Pretrainer {
-        featuriser,
-        action_head,
-        reward_head,
-        hazard_head,
-        heads,
-        adam,
-        reward_mean: rn.mean[0],
-        reward_std: rn.std[0],
-        reward_weight: config.reward_weight,
-        action_weights: config.action_weights.clone(),
-        hazard_weight: config.hazard_weight,
-    };
+    let (mut learner, mut rng) = Pretrainer::new(data, config, seed)?;
     let (metrics, _) = fit(
         &mut learner,
         data,
@@ -493,6 +525,90 @@ pub fn pretrain_featuriser(
         progress,
     )?;
     Ok((learner.featuriser, metrics))
+}
+
+/// Where the time of one step of [`pretrain_featuriser`] goes (see [`pretrain_step_profile`]),
+/// mean milliseconds per step over the timed steps.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct PretrainProfile {
+    /// Timed steps (after the warm-up).
+    pub steps: usize,
+    /// Transitions per step.
+    pub batch: usize,
+    /// The whole step.
+    pub step_ms: f64,
+    /// Images (transitions) per second over the timed steps.
+    pub images_per_sec: f64,
+    /// Drawing the batch: indices, the states' BEVs rendered from the dataset, actions and
+    /// rewards.
+    pub sample_ms: f64,
+    /// The hazard term's targets read from the batch's BEVs (0 when the term is off).
+    pub targets_ms: f64,
+    /// The forward pass: u8 → tokens, encoder, three heads, the losses and their metrics.
+    pub forward_ms: f64,
+    /// `backward` of the loss.
+    pub backward_ms: f64,
+    /// The Adam step over the encoder and the heads.
+    pub adam_ms: f64,
+    /// Trainable parameters (encoder and heads).
+    pub parameters: usize,
+}
+
+/// Times the steps of [`pretrain_featuriser`] on `data` with `config` itself (its encoder,
+/// heads, batch, targets and optimiser; the same code as the real step, cut into its stages):
+/// `warmup` untimed then `steps` timed steps from `seed`.
+pub fn pretrain_step_profile(
+    data: &dyn BatchSource,
+    config: &PretrainConfig,
+    seed: u64,
+    warmup: usize,
+    steps: usize,
+) -> anyhow::Result<PretrainProfile> {
+    use std::time::Instant;
+    let (mut learner, mut rng) = Pretrainer::new(data, config, seed)?;
+    let parameters = learner
+        .varmaps()
+        .iter()
+        .flat_map(|(_, vm)| vm.all_vars())
+        .map(|v| v.elem_count())
+        .sum();
+    let mut sums = [0f64; 5];
+    for i in 0..warmup + steps {
+        let t0 = Instant::now();
+        let idx = crate::rng::sample_indices(&mut rng, data.len(), config.batch);
+        let b = data.transitions_without_next(&idx);
+        let t1 = Instant::now();
+        let z = learner.targets(&b)?;
+        let t2 = Instant::now();
+        let (loss, _) = learner.loss(&b, z.as_ref())?;
+        let t3 = Instant::now();
+        let grads = loss.backward()?;
+        let t4 = Instant::now();
+        learner.adam.step(&grads)?;
+        let t5 = Instant::now();
+        if i >= warmup {
+            for (s, (a, b)) in
+                sums.iter_mut()
+                    .zip([(t0, t1), (t1, t2), (t2, t3), (t3, t4), (t4, t5)])
+            {
+                *s += (b - a).as_secs_f64();
+            }
+        }
+    }
+    let ms = |s: f64| 1e3 * s / steps.max(1) as f64;
+    let total: f64 = sums.iter().sum();
+    Ok(PretrainProfile {
+        steps,
+        batch: config.batch,
+        step_ms: ms(total),
+        images_per_sec: (steps * config.batch) as f64 / total.max(1e-12),
+        sample_ms: ms(sums[0]),
+        targets_ms: ms(sums[1]),
+        forward_ms: ms(sums[2]),
+        backward_ms: ms(sums[3]),
+        adam_ms: ms(sums[4]),
+        parameters,
+    })
 }
 
 /// A feature source: every state of a BEV source encoded once by a frozen [`Featuriser`]

@@ -65,7 +65,10 @@ pub use data::{
     TransitionBatch, WindowBatch, ACTION_DIM,
 };
 pub use encoder::{encoder_train_throughput, EncoderConfig, PatchLayout, StateEncoder, Throughput};
-pub use features::{pretrain_featuriser, CachedFeatures, Featuriser, PretrainConfig, StateInput};
+pub use features::{
+    pretrain_featuriser, pretrain_step_profile, CachedFeatures, Featuriser, PretrainConfig,
+    PretrainProfile, StateInput,
+};
 pub use flat::{flat_algorithm, FlatAgent, FlatAlgorithm, PolicyParts, Schedule};
 pub use nn::{
     Activation, BiGru, GaussianHead, Gru, Init, Linear, Mlp, ParamBuilder, StackedGru,

@@ -438,3 +438,52 @@ fn the_readme_shows_the_python_that_ci_runs() {
     );
     assert!(read(&root.join(".ci/run")).contains("benchmark/python/read_export.py"));
 }
+
+#[test]
+fn perf_train_times_the_preset_s_own_step_and_planners() {
+    // The smoke preset's data from the shared reference cache (collected there already).
+    let (cache, _) = reference();
+    let o = bench(
+        &[
+            "perf",
+            "train",
+            "--preset",
+            "smoke",
+            "--cache-dir",
+            cache.to_str().unwrap(),
+            "--pretrain-steps",
+            "2",
+            "--steps",
+            "2",
+            "--updates",
+            "4",
+            "--json",
+        ],
+        None,
+    );
+    ok(&o);
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).expect("one JSON object");
+    assert_eq!(r["preset"], "smoke");
+    // The smoke preset's encoder reads the speed only (measurement_inputs = [4, 5]).
+    assert_eq!(
+        r["pretrain_config"]["encoder"]["measurement_inputs"],
+        serde_json::json!([4, 5]),
+        "the pre-training measured is the preset's"
+    );
+    let p = &r["pretrain"];
+    assert_eq!(p["steps"], 2);
+    assert!(p["step_ms"].as_f64().unwrap() > 0.0, "{p}");
+    assert!(r["encoder_micro"]["step_ms"].as_f64().unwrap() > 0.0);
+    let ups = r["updates_per_sec"].as_object().unwrap();
+    for agent in [
+        "bc",
+        "marwil",
+        "cql",
+        "iql",
+        "iris_value",
+        "opal_skills",
+        "hsovp_skills",
+    ] {
+        assert!(ups[agent].as_f64().unwrap() > 0.0, "{agent}: {ups:?}");
+    }
+}

@@ -190,3 +190,58 @@ fn pretraining_learns_the_route_hazards_and_refuses_them_on_a_foreign_raster() {
     };
     assert!(err.to_string().contains("hazard_weight"), "{err}");
 }
+
+#[test]
+fn the_step_profile_times_the_real_step_and_its_stages_add_up() {
+    let raw = stop_line_dataset(2, 30);
+    let cfg = PretrainConfig {
+        encoder: agent_core::EncoderConfig {
+            channels: sim::bev::CHANNELS,
+            measurement_dim: 1,
+            ..tiny_encoder()
+        },
+        batch: 8,
+        head_hidden: 16,
+        reward_fit_samples: 32,
+        ..Default::default()
+    };
+    let p = agent_core::pretrain_step_profile(&raw, &cfg, 1, 2, 5).unwrap();
+    assert_eq!((p.steps, p.batch), (5, 8));
+    let stages = [
+        p.sample_ms,
+        p.targets_ms,
+        p.forward_ms,
+        p.backward_ms,
+        p.adam_ms,
+    ];
+    assert!(stages.iter().all(|&s| s >= 0.0), "{p:?}");
+    assert!(
+        (stages.iter().sum::<f64>() - p.step_ms).abs() < 1e-9,
+        "{p:?}"
+    );
+    assert!((p.images_per_sec - 8e3 / p.step_ms).abs() < 1e-6 * p.images_per_sec);
+    // Every trainable value of the real pre-training: the encoder and its three heads.
+    let (f, _) = pretrain_featuriser(
+        &raw,
+        &PretrainConfig {
+            steps: 1,
+            ..cfg.clone()
+        },
+        1,
+        &mut |_| {},
+    )
+    .unwrap();
+    let encoder: usize = f.varmap().all_vars().iter().map(|v| v.elem_count()).sum();
+    let fdim = f.feature_dim();
+    let heads = (fdim * 16 + 16 + 16 * 2 + 2)
+        + ((fdim + 2) * 16 + 16 + 16 + 1)
+        + (fdim * 16 + 16 + 16 * sim::bev::HAZARD_KINDS + sim::bev::HAZARD_KINDS);
+    assert_eq!(p.parameters, encoder + heads);
+    // It refuses what the real step refuses.
+    let bad = PretrainConfig {
+        action_weights: vec![1.0],
+        ..cfg
+    };
+    let err = agent_core::pretrain_step_profile(&raw, &bad, 1, 0, 1).unwrap_err();
+    assert!(err.to_string().contains("action_weights"), "{err}");
+}
