@@ -250,6 +250,13 @@ pub fn perf_train(
     cache: &crate::cache::Cache,
     progress: crate::progress::ProgressMode,
 ) -> Result<PerfTrainReport> {
+    // The micro-figure first, in a fresh process, as the command measured it before.
+    let micro_config = EncoderConfig {
+        size: preset.bev_size,
+        ..Default::default()
+    };
+    let encoder_micro =
+        encoder_train_throughput(&micro_config, args.batch, 5, args.steps, args.seed)?;
     let pretrain_config: Option<agent_core::PretrainConfig> = match preset.training.state {
         crate::preset::StateInputKind::Features => Some(
             agent_core::config_from_toml(&preset.training.pretrain)
@@ -275,12 +282,6 @@ pub fn perf_train(
     let feature_dim = pretrain_config
         .as_ref()
         .map_or(EncoderConfig::default().feature, |c| c.encoder.feature);
-    let micro_config = EncoderConfig {
-        size: preset.bev_size,
-        ..Default::default()
-    };
-    let encoder_micro =
-        encoder_train_throughput(&micro_config, args.batch, 5, args.steps, args.seed)?;
     let mut updates_per_sec = agent_updates_per_sec(preset, feature_dim, args.updates, args.seed)?;
     updates_per_sec.insert(
         "mlp_head_on_features".to_string(),
