@@ -1,14 +1,17 @@
 """Throughput of the Python package beside the Rust figure, same machine, same run.
 
-For each round: ``benchmark perf bev`` (the Rust ``Env`` stepping with 64 px observations, one
-thread: its ``env_steps_per_sec_64``), then ``DrivingEnv`` (one environment, one thread) driven
-by its route follower as ``perf bev`` is and driven by random actions, and
-``DrivingVectorEnv`` with 16 environments (the machine's cores), all in downtown with 50
-vehicles and 30 walkers and 64 px observations. The random actions are drawn before the clock
-starts, so only the environment is timed. Rounds alternate the measurements so that a change
-in the machine's load shows in all of them; the report gives every round and the median.
+Each round runs ``benchmark perf bev`` (the Rust ``Env`` stepping with 64 px observations, one
+thread, driven by the route follower: its ``env_steps_per_sec_64``) and ``DrivingEnv`` driven
+by the same follower through the same episodes (perf bev's routes and scenario seeds, a new
+environment at each episode's end as perf bev makes one, whose set-up neither side times),
+back to back, in alternating order
+(ABBA), so that the pair's ratio is the cost of the Python layer alone and a change in the
+host's load falls on both sides of it. Then ``DrivingEnv`` with random actions (drawn before
+the clock starts) and ``DrivingVectorEnv`` with 16 environments (the machine's cores). All in
+downtown with 50 vehicles and 30 walkers and 64 px observations. The report gives every round,
+the medians and the median of the per-round ratios.
 
-Usage: python bench.py [--benchmark target/release/benchmark] [--steps 5000] [--rounds 3]
+Usage: python bench.py [--benchmark target/release/benchmark] [--steps 3000] [--rounds 10]
        [--json]
 """
 
@@ -57,18 +60,37 @@ def single_rate(steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def follower_rate(steps: int, seed: int) -> float:
-    """``DrivingEnv`` driven by its route follower, the driver of ``perf bev``: the same
-    simulation as the Rust figure (random actions keep the ego wiggling near its start, another
-    scene with other contacts), so the ratio is the cost of the Python layer alone."""
-    env = urbandrive.DrivingEnv(**SCENE)
-    env.reset(seed=seed)
+#: ``perf bev``'s scenario seed (its ``--seed`` default) and first episode index: episode k
+#: drives route ``k % ROUTES`` with scenario seed ``PERF_SEED + k``.
+PERF_SEED, PERF_FIRST_EPISODE = 1, 100
+#: Evaluation routes of every embedded town (``benchmark towns``).
+ROUTES = 24
+
+
+def follower_rate(steps: int) -> float:
+    """``DrivingEnv`` driven by its route follower through ``perf bev``'s episodes (route
+    ``k % 24``, scenario seed ``1 + k`` from k = 100, a new environment at each end): the
+    simulation the Rust figure times, so the ratio is the cost of the Python layer alone."""
+    k = PERF_FIRST_EPISODE
+
+    def start(k: int) -> urbandrive.DrivingEnv:
+        env = urbandrive.DrivingEnv(route=k % ROUTES, **SCENE)
+        env.reset(seed=PERF_SEED + k)
+        return env
+
+    # As in perf bev, only the steps are timed, not the set-up of each new episode.
+    env = start(k)
+    stepping = 0.0
     t0 = time.perf_counter()
     for _ in range(steps):
         _, _, terminated, truncated, _ = env.step(env.follower_action())
         if terminated or truncated:
-            env.reset()
-    return steps / (time.perf_counter() - t0)
+            stepping += time.perf_counter() - t0
+            k += 1
+            env = start(k)
+            t0 = time.perf_counter()
+    stepping += time.perf_counter() - t0
+    return steps / stepping
 
 
 def vector_rate(n: int, steps: int, seed: int, copy: bool) -> float:
@@ -86,8 +108,8 @@ def main() -> None:
     repo = pathlib.Path(__file__).resolve().parents[1]
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--benchmark", default=str(repo / "target" / "release" / "benchmark"))
-    p.add_argument("--steps", type=int, default=5000, help="steps timed per measurement")
-    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--steps", type=int, default=3000, help="steps timed per measurement")
+    p.add_argument("--rounds", type=int, default=10)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     a = p.parse_args()
     rows = {
@@ -97,9 +119,18 @@ def main() -> None:
         "python_16_envs": [],
         "python_16_envs_copy": [],
     }
+    pair_ratio = []
     for r in range(a.rounds):
-        rows["rust_perf_bev"].append(rust_rate(a.benchmark, a.steps))
-        rows["python_1_env_follower"].append(follower_rate(a.steps, 100 + r))
+        # ABBA: Rust first in even rounds, Python first in odd ones.
+        if r % 2 == 0:
+            rust = rust_rate(a.benchmark, a.steps)
+            py = follower_rate(a.steps)
+        else:
+            py = follower_rate(a.steps)
+            rust = rust_rate(a.benchmark, a.steps)
+        rows["rust_perf_bev"].append(rust)
+        rows["python_1_env_follower"].append(py)
+        pair_ratio.append(py / rust)
         rows["python_1_env"].append(single_rate(a.steps, 100 + r))
         rows["python_16_envs"].append(vector_rate(16, 4 * a.steps, 100 + r, copy=False))
         rows["python_16_envs_copy"].append(vector_rate(16, 4 * a.steps, 100 + r, copy=True))
@@ -111,6 +142,8 @@ def main() -> None:
         "steps_per_sec": rows,
         "median": med,
         "share_of_rust": {k: v / rust for k, v in med.items()},
+        "follower_pair_ratios": pair_ratio,
+        "follower_pair_ratio_median": statistics.median(pair_ratio),
     }
     if a.json:
         print(json.dumps(result))
@@ -118,6 +151,10 @@ def main() -> None:
     print(f"env steps/s with 64 px observations, {a.rounds} rounds (load {os.getloadavg()[0]:.2f}, {os.cpu_count()} cores)")
     for k, v in rows.items():
         print(f"  {k:22s} median {med[k]:8.0f}  ({med[k] / rust:6.1%} of Rust)  rounds {', '.join(f'{x:.0f}' for x in v)}")
+    print(
+        f"  follower-driven DrivingEnv / perf bev, per round: median {statistics.median(pair_ratio):.1%}"
+        f" (rounds {', '.join(f'{x:.0%}' for x in pair_ratio)})"
+    )
 
 
 if __name__ == "__main__":
