@@ -9,7 +9,9 @@
 //! agents and seeds its jobs need, and writes its rows and job list to its own folder;
 //! [`merge`] checks the parts against the full job list (no row twice, none missing) and
 //! builds the tables. Rows are ordered by agent, table, seed and route, whatever the order
-//! in which jobs ran, so a merged run equals a single one byte for byte.
+//! in which jobs ran, so a merged run equals a single one byte for byte. Within a run, the
+//! training runs and then the evaluation jobs that are not cached run side by side, one per
+//! core ([`crate::workers`]); neither depends on the thread count for its bits.
 //!
 //! **Caching and recovery.** Every dataset chunk, training run and evaluation job is a
 //! [`crate::cache`] entry keyed by its inputs and the code version, written atomically; a
