@@ -32,7 +32,7 @@ use agent_core::{
     agent_rng, encoder_train_throughput, rng, Activation, Adam, AdamConfig, EncoderConfig, Gru,
     Mlp, ParamBuilder, Throughput,
 };
-use anyhow::Result;
+use anyhow::{Context, Result};
 use serde::Serialize;
 
 /// Arguments of `perf train` (the preset and cache folder are the global `--preset`,
@@ -199,17 +199,8 @@ fn agent_updates_on_this_thread(
         &mut agent_iql::IqlLearner::new(&iql, &data, seed)?,
     )?;
     let iris: agent_iris::IrisConfig = config_from_toml(&table("iris"))?;
-    out.insert(
-        "iris_value".into(),
-        agent_core::updates_per_sec(
-            &mut agent_iris::ValueLearner::new(&iris, &data, seed)?,
-            &data,
-            &mut agent_rng(seed ^ 3),
-            iris.batch,
-            10,
-            steps,
-        )?,
-    );
+    let mut learner = agent_iris::ValueLearner::new(&iris, &data, seed)?;
+    time("iris_value", iris.batch, &mut learner)?;
     // The skill models and IRIS's two recurrent parts on windows of their c.
     let mut windows =
         |name: &str, batch: usize, c: usize, learner: &mut dyn agent_core::WindowLearner| {
@@ -260,7 +251,7 @@ pub fn perf_train(
     let pretrain_config: Option<agent_core::PretrainConfig> = match preset.training.state {
         crate::preset::StateInputKind::Features => Some(
             agent_core::config_from_toml(&preset.training.pretrain)
-                .map_err(|e| anyhow::anyhow!("preset [training.pretrain]: {e}"))?,
+                .context("preset [training.pretrain]")?,
         ),
         crate::preset::StateInputKind::Bev => None,
     };
