@@ -63,11 +63,7 @@ pub fn sim_throughput(
     // Warm-up: one short episode, not timed.
     let mut env = make(0)?;
     for _ in 0..50 {
-        let a = follower.act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        );
+        let a = follower.drive(&env);
         env.step(a);
     }
     let mut episode = 1usize;
@@ -75,11 +71,7 @@ pub fn sim_throughput(
     let t0 = Instant::now();
     let mut done = 0u64;
     while done < steps {
-        let a = follower.act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        );
+        let a = follower.drive(&env);
         let r = env.step(a);
         done += 1;
         if r.termination.is_some() {
@@ -180,11 +172,7 @@ pub fn bev_throughput(
     let mut episode = 0usize;
     let mut env = make(episode, None)?;
     for k in 0..frames + 20 {
-        let a = follower.act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        );
+        let a = follower.drive(&env);
         let r = env.step(a);
         let ego = env.ego_state().pose;
         for (i, (rd, bev)) in renderers.iter_mut().zip(bevs.iter_mut()).enumerate() {
@@ -225,11 +213,7 @@ pub fn bev_throughput(
         let mut stepping = 0f64;
         let mut t0 = Instant::now();
         for _ in 0..steps {
-            let a = follower.act(
-                &env.scenario().route,
-                env.monitor().route_index(),
-                &env.ego_state(),
-            );
+            let a = follower.drive(&env);
             let r = env.step(a);
             std::hint::black_box(r.observation.as_ref().map(|o| o.bev.data()[0]));
             if r.termination.is_some() {

@@ -34,11 +34,7 @@ fn main() {
     );
     let f = RouteFollower::default();
     for k in 0..steps {
-        let a = f.act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        );
+        let a = f.drive(&env);
         let r = env.step(a);
         for c in env.last_contacts() {
             if let (BodyKind::Vehicle(a), BodyKind::Vehicle(b)) = (c.a, c.b) {

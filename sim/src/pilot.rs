@@ -2,7 +2,7 @@
 //! controller. It ignores traffic, lights and signs; it exists to drive the ego through
 //! performance runs, pictures and tests before (and besides) the scripted expert.
 
-use crate::env::{Action, EgoState};
+use crate::env::{Action, EgoState, Env};
 use crate::geom::wrap_angle;
 use crate::map::Route;
 use crate::policy::{Policy, PolicyInput};
@@ -62,6 +62,16 @@ impl RouteFollower {
         let accel = (0.5 * (v_target - ego.speed)).clamp(-1.0, 1.0);
         Action::new(steer, accel)
     }
+
+    /// The action for `env`'s current state: [`RouteFollower::act`] on its route, its route
+    /// monitor's index and its ego.
+    pub fn drive(&self, env: &Env) -> Action {
+        self.act(
+            &env.scenario().route,
+            env.monitor().route_index(),
+            &env.ego_state(),
+        )
+    }
 }
 
 /// The route follower as a [`Policy`] (registered as `follower`): it reads the route, the
@@ -81,11 +91,6 @@ impl Policy for RouteFollowerPolicy {
     fn reset(&mut self, _seed: u64) {}
 
     fn act(&mut self, input: &PolicyInput<'_>) -> Action {
-        let env = input.privileged();
-        self.follower.act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        )
+        self.follower.drive(input.privileged())
     }
 }

@@ -20,11 +20,7 @@ fn downtown_route_observations_show_road_route_and_a_light() {
     let follower = RouteFollower::default();
     let mut saw_light = false;
     for k in 0..60 {
-        let a = follower.act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        );
+        let a = follower.drive(&env);
         let r = env.step(a);
         let obs = r.observation.expect("observations asked for");
         assert_eq!(

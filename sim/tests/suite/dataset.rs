@@ -30,11 +30,7 @@ fn record(steps: usize, size: usize) -> (Arc<sim::map::LaneGraph>, Dataset, Vec<
     let mut rec = EpisodeRecorder::start(&env);
     let f = RouteFollower::default();
     for _ in 0..steps {
-        let a = f.act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        );
+        let a = f.drive(&env);
         let r = env.step(a);
         rec.step(
             &env,

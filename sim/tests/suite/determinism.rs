@@ -60,11 +60,7 @@ fn run(env: &mut Env) -> [u64; 3] {
     };
     let mut chains = [Digest::default(), Digest::default(), Digest::default()];
     for _ in 0..STEPS {
-        let a = f.act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        );
+        let a = f.drive(env);
         if env.step(a).termination.is_some() {
             env.reset();
         }

@@ -92,11 +92,7 @@ fn follower_completes_the_route_without_infractions() {
     let mut events = Vec::new();
     let mut end = None;
     for _ in 0..2000 {
-        let a = follower.act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        );
+        let a = follower.drive(&env);
         let r = env.step(a);
         events.extend(r.events);
         if let Some(t) = r.termination {
@@ -235,11 +231,7 @@ fn reset_and_recreate_give_the_same_episode() {
         let f = RouteFollower::default();
         (0..300)
             .map(|_| {
-                let a = f.act(
-                    &env.scenario().route,
-                    env.monitor().route_index(),
-                    &env.ego_state(),
-                );
+                let a = f.drive(env);
                 env.step(a);
                 env.state_digest()
             })
@@ -278,11 +270,7 @@ fn driving_into_a_vehicle_gives_one_collision_event_naming_it() {
     };
     let mut hits = Vec::new();
     for _ in 0..1500 {
-        let a = fast.act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        );
+        let a = fast.drive(&env);
         let r = env.step(a);
         hits.extend(
             r.events

@@ -203,11 +203,7 @@ fn drive_on(g: &LaneGraph) -> Result<(), String> {
     let mut env = Env::new(graph, Scenario::new(route, Weather::WetNoon, 3, 3, 11));
     let f = RouteFollower::default();
     for _ in 0..20 {
-        let a = f.act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        );
+        let a = f.drive(&env);
         let r = env.step(a);
         if !(r.ego.pose.pos.is_finite() && r.ego.pose.yaw.is_finite()) {
             return Err(format!("the ego's pose became {:?}", r.ego.pose));
@@ -423,11 +419,7 @@ fn recorded_chunk() -> (Arc<LaneGraph>, Dataset) {
         let mut rec = EpisodeRecorder::start(&env);
         let f = RouteFollower::default();
         for _ in 0..steps {
-            let a = f.act(
-                &env.scenario().route,
-                env.monitor().route_index(),
-                &env.ego_state(),
-            );
+            let a = f.drive(&env);
             let r = env.step(a);
             rec.step(
                 &env,

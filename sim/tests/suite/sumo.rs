@@ -422,11 +422,7 @@ fn carla_traffic_runs_without_deadlock() {
         let follower = sim::pilot::RouteFollower::default();
         let mut moving = 0.0;
         for k in 0..1000 {
-            let a = follower.act(
-                &env.scenario().route,
-                env.monitor().route_index(),
-                &env.ego_state(),
-            );
+            let a = follower.drive(&env);
             if env.step(a).termination.is_some() {
                 env.reset();
             }

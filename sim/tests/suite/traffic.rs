@@ -31,11 +31,7 @@ fn run_town(name: &str, weather: Weather, seed: u64) {
     let follower = RouteFollower::default();
     let (mut vv, mut runs, mut moving) = (0, 0, 0.0);
     for k in 0..1000 {
-        let a = follower.act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        );
+        let a = follower.drive(&env);
         let ended = env.step(a).termination.is_some();
         if k >= 800 {
             let v = &env.traffic().vehicles;
