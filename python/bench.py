@@ -1,18 +1,27 @@
 """Throughput of the Python package beside the Rust figure, same machine, same run.
 
-Each round runs ``benchmark perf bev`` (the Rust ``Env`` stepping with 64 px observations, one
-thread, driven by the route follower: its ``env_steps_per_sec_64``) and ``DrivingEnv`` driven
-by the same follower through the same episodes (perf bev's routes and scenario seeds, a new
-environment at each episode's end as perf bev makes one, whose set-up neither side times),
-back to back, in alternating order
-(ABBA), so that the pair's ratio is the cost of the Python layer alone and a change in the
-host's load falls on both sides of it. Then ``DrivingEnv`` with random actions (drawn before
-the clock starts) and ``DrivingVectorEnv`` with 16 environments (the machine's cores). All in
-downtown with 50 vehicles and 30 walkers and 64 px observations. The report gives every round,
-the medians and the median of the per-round ratios.
+Two measurements of the one-environment rate against Rust's:
+
+- **Paired, in one process** (the precise one): ``perf bev``'s episodes (route ``k % 24``,
+  scenario seed ``1 + k`` from k = 100), each driven twice by the route follower: once in Rust
+  by the native core's ``follow`` (``benchmark perf bev``'s loop: the follower's action and
+  ``Env::step``, no Python in between) and once through ``DrivingEnv.step`` from Python, in
+  alternating blocks of 50 steps (ABBA), so that both sides simulate the same states within
+  milliseconds of each other and the host's load, which moves single-thread rates by a third
+  from one second to the next on a shared machine, falls on both. The figure is the ratio of
+  the two sides' total times; the episodes' state digests must agree at each end (the same
+  work on both sides).
+- **Rounds against the ``perf bev`` binary**: each round runs ``benchmark perf bev`` (its
+  ``env_steps_per_sec_64``) and ``DrivingEnv`` driven by the same follower through the same
+  episodes, back to back in alternating order; then ``DrivingEnv`` with random actions (drawn
+  before the clock starts) and ``DrivingVectorEnv`` with 16 environments. Two processes a
+  few seconds apart: their ratios carry the host's noise.
+
+All in downtown with 50 vehicles and 30 walkers and 64 px observations; a new environment at
+each episode's end as ``perf bev`` makes one, whose set-up neither side times.
 
 Usage: python bench.py [--benchmark target/release/benchmark] [--steps 3000] [--rounds 10]
-       [--json]
+       [--episodes 24] [--json]
 """
 
 from __future__ import annotations
@@ -93,6 +102,65 @@ def follower_rate(steps: int) -> float:
     return steps / stepping
 
 
+#: Steps per block of the paired measurement (about 15 ms of simulation).
+BLOCK = 50
+
+
+def paired_episode(k: int) -> tuple[float, float, int]:
+    """Episode ``k`` of ``perf bev`` driven by the follower in Rust and from Python in
+    alternating blocks: ``(Rust seconds, Python seconds, steps)``."""
+
+    def start() -> urbandrive.DrivingEnv:
+        env = urbandrive.DrivingEnv(route=k % ROUTES, **SCENE)
+        env.reset(seed=PERF_SEED + k)
+        return env
+
+    native, env = start(), start()
+    rust = python = 0.0
+    steps = block = 0
+    ended = False
+
+    def python_block(n: int) -> tuple[int, float]:
+        nonlocal ended
+        done = 0
+        t0 = time.perf_counter()
+        while done < n and not ended:
+            _, _, terminated, truncated, _ = env.step(env.follower_action())
+            done += 1
+            ended = terminated or truncated
+        return done, time.perf_counter() - t0
+
+    while not ended:
+        if block % 2 == 0:
+            n, r = native._core.follow(0, BLOCK)
+            m, p = python_block(n)
+        else:
+            m, p = python_block(BLOCK)
+            n, r = native._core.follow(0, m)
+        if n != m:
+            raise RuntimeError(f"episode {k}: Rust took {n} steps of a block, Python {m}")
+        rust, python, steps, block = rust + r, python + p, steps + n, block + 1
+    if native.state_digest() != env.state_digest():
+        raise RuntimeError(f"episode {k}: the Rust and Python runs ended in different states")
+    return rust, python, steps
+
+
+def paired(episodes: int) -> dict:
+    """The paired measurement over ``episodes`` of ``perf bev``'s episodes."""
+    rows = [paired_episode(PERF_FIRST_EPISODE + e) for e in range(episodes)]
+    rust = sum(r for r, _, _ in rows)
+    python = sum(p for _, p, _ in rows)
+    steps = sum(n for _, _, n in rows)
+    return {
+        "episodes": episodes,
+        "steps": steps,
+        "rust_steps_per_sec": steps / rust,
+        "python_steps_per_sec": steps / python,
+        "python_share": rust / python,
+        "episode_shares": [r / p for r, p, _ in rows],
+    }
+
+
 def vector_rate(n: int, steps: int, seed: int, copy: bool) -> float:
     env = urbandrive.DrivingVectorEnv(num_envs=n, copy=copy, **SCENE)
     rounds = max(1, steps // n)
@@ -110,6 +178,7 @@ def main() -> None:
     p.add_argument("--benchmark", default=str(repo / "target" / "release" / "benchmark"))
     p.add_argument("--steps", type=int, default=3000, help="steps timed per measurement")
     p.add_argument("--rounds", type=int, default=10)
+    p.add_argument("--episodes", type=int, default=24, help="episodes of the paired measurement")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     a = p.parse_args()
     rows = {
@@ -120,6 +189,7 @@ def main() -> None:
         "python_16_envs_copy": [],
     }
     pair_ratio = []
+    same_process = paired(a.episodes)
     for r in range(a.rounds):
         # ABBA: Rust first in even rounds, Python first in odd ones.
         if r % 2 == 0:
@@ -144,10 +214,17 @@ def main() -> None:
         "share_of_rust": {k: v / rust for k, v in med.items()},
         "follower_pair_ratios": pair_ratio,
         "follower_pair_ratio_median": statistics.median(pair_ratio),
+        "paired_in_process": same_process,
     }
     if a.json:
         print(json.dumps(result))
         return
+    sp = same_process
+    print(
+        f"paired in one process, {sp['episodes']} episodes ({sp['steps']} steps): Rust {sp['rust_steps_per_sec']:.0f}"
+        f" steps/s, DrivingEnv {sp['python_steps_per_sec']:.0f} steps/s = {sp['python_share']:.1%} of Rust"
+        f" (episodes {min(sp['episode_shares']):.0%} to {max(sp['episode_shares']):.0%})"
+    )
     print(f"env steps/s with 64 px observations, {a.rounds} rounds (load {os.getloadavg()[0]:.2f}, {os.cpu_count()} cores)")
     for k, v in rows.items():
         print(f"  {k:22s} median {med[k]:8.0f}  ({med[k] / rust:6.1%} of Rust)  rounds {', '.join(f'{x:.0f}' for x in v)}")

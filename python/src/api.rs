@@ -156,6 +156,17 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     )?;
     add(
         m,
+        c"core_step_single",
+        c"core_step_single(core) -> (reward, terminated, truncated, infractions, route_completion, time): steps a one-environment core (no autoreset).",
+        |args, kw| -> PyResult<Py<PyAny>> {
+            no_kwargs(kw)?;
+            with_core(args, |c, py| {
+                Ok(c.step_single(py)?.into_pyobject(py)?.into_any().unbind())
+            })
+        },
+    )?;
+    add(
+        m,
         c"core_last_infractions",
         c"core_last_infractions(core, i) -> list of dicts: environment i's infractions of the last step.",
         |args, kw| -> PyResult<Py<PyAny>> {
@@ -217,6 +228,17 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
             no_kwargs(kw)?;
             let i: usize = arg(args, 1, "i")?;
             with_core(args, |c, _| c.follower_action(i).map(|[s, a]| (s, a)))
+        },
+    )?;
+    add(
+        m,
+        c"core_follow",
+        c"core_follow(core, i, steps) -> (steps, seconds): drives environment i with the route follower in Rust (perf bev's loop) until steps or the episode's end, without writing the outputs; bench.py's reference.",
+        |args, kw| -> PyResult<(usize, f64)> {
+            no_kwargs(kw)?;
+            let i: usize = arg(args, 1, "i")?;
+            let steps: usize = arg(args, 2, "steps")?;
+            with_core(args, |c, py| c.follow(py, i, steps))
         },
     )?;
     add(

@@ -14,6 +14,8 @@
 //! [`crate::reference_rollout`], which drives a bare `Env`). After an episode with seed `s`,
 //! the next one (an automatic reset, or `reset()` without a seed) has seed `sim::rng::mix(s)`.
 
+use std::time::Instant;
+
 use pyo3::exceptions::{PyIndexError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyByteArray, PyDict, PyList};
@@ -22,7 +24,7 @@ use crate::world::{World, WorldArgs};
 use rayon::prelude::*;
 use sim::infractions::{Infraction, Party, Termination};
 use sim::score::RouteScore;
-use sim::{Action, Env};
+use sim::{Action, Env, StepResult};
 
 /// The infraction kinds in the order of `sim::infractions::InfractionKind` (the columns of the
 /// `infractions` buffer).
@@ -184,6 +186,8 @@ pub struct Slot {
     pub last_events: Vec<Infraction>,
     /// Sum of the rewards.
     pub ret: f64,
+    /// The last step's reward and route completion [%].
+    pub last: (f64, f32),
     /// The leaderboard score and how the episode ended, once it has.
     pub end: Option<(Termination, RouteScore)>,
 }
@@ -198,6 +202,7 @@ impl Slot {
             events: Vec::new(),
             last_events: Vec::new(),
             ret: 0.0,
+            last: (0.0, 0.0),
             end: None,
         })
     }
@@ -224,11 +229,7 @@ impl Slot {
 
     /// Steps with the action in the buffer and writes the outputs.
     fn step(&mut self, out: &mut Out) {
-        let r = self.env.step(out.action());
-        self.ret += r.reward.total as f64;
-        self.events.extend_from_slice(&r.events);
-        self.last_events.clear();
-        self.last_events.extend_from_slice(&r.events);
+        let r = self.advance(out.action());
         self.write_obs(out);
         out.f64(Buf::Reward, r.reward.total as f64);
         let mut counts = [0i32; 8];
@@ -251,6 +252,18 @@ impl Slot {
             out.i32s(Buf::EpLength, &[self.env.steps() as i32]);
             self.end = Some((t, score));
         }
+    }
+
+    /// Steps the simulator with `a` and keeps the episode's totals (return, infractions);
+    /// writes no output and leaves the end of the episode to the caller.
+    fn advance(&mut self, a: Action) -> StepResult {
+        let r = self.env.step(a);
+        self.ret += r.reward.total as f64;
+        self.last = (r.reward.total as f64, r.progress.completion);
+        self.events.extend_from_slice(&r.events);
+        self.last_events.clear();
+        self.last_events.extend_from_slice(&r.events);
+        r
     }
 }
 
@@ -470,6 +483,35 @@ impl Core {
         })
     }
 
+    /// Steps the one environment of a single-environment core (as [`Core::step`] without
+    /// autoreset) and returns what `DrivingEnv.step` needs besides the observation, in one
+    /// call: `(reward, terminated, truncated, infractions, route_completion, time)`, the
+    /// infractions as [`Core::last_infractions`] gives them.
+    #[allow(clippy::type_complexity)]
+    pub fn step_single<'py>(
+        &mut self,
+        py: Python<'py>,
+    ) -> PyResult<(f64, bool, bool, Bound<'py, PyList>, f32, f32)> {
+        if self.slots.len() != 1 {
+            return Err(PyRuntimeError::new_err(format!(
+                "step_single: the core has {} environments, not one",
+                self.slots.len()
+            )));
+        }
+        self.step(py, false)?;
+        let infractions = self.last_infractions(py, 0)?;
+        let s = &self.slots[0];
+        let t = s.end.as_ref().map(|(t, _)| *t);
+        Ok((
+            s.last.0,
+            t.is_some_and(|t| !is_truncation(t)),
+            t.is_some_and(is_truncation),
+            infractions,
+            s.last.1,
+            s.env.time(),
+        ))
+    }
+
     /// The infractions of environment `i`'s last step, as dicts.
     pub fn last_infractions<'py>(&self, py: Python<'py>, i: usize) -> PyResult<Bound<'py, PyList>> {
         let s = self.slot(i)?;
@@ -551,16 +593,52 @@ impl Core {
         Ok(self.slot(i)?.seed)
     }
 
+    /// Drives environment `i` with the route follower for up to `steps` steps in Rust,
+    /// stopping where its episode ends, and returns the steps taken and the seconds they took:
+    /// the loop that `benchmark perf bev` times (the follower's action, `Env::step`), run
+    /// inside the Python process so that `bench.py` can time the Python layer against it block
+    /// by block on the same states. The episode's totals are kept (its score at the end is the
+    /// one stepping from Python gives), but no output buffer is written: they keep what they
+    /// held before the call.
+    pub fn follow(&mut self, py: Python<'_>, i: usize, steps: usize) -> PyResult<(usize, f64)> {
+        let n = self.slots.len();
+        let slot = self.slots.get_mut(i).ok_or_else(|| {
+            PyIndexError::new_err(format!("environment {i}: there are {n} environments"))
+        })?;
+        if slot.end.is_some() {
+            return Err(PyRuntimeError::new_err(format!(
+                "environment {i}: the episode has ended; call reset() first"
+            )));
+        }
+        let follower = sim::pilot::RouteFollower::default();
+        let (done, seconds) = py.detach(|| {
+            let t0 = Instant::now();
+            let mut done = 0;
+            let mut last = None;
+            while done < steps {
+                let r = slot.advance(follower.drive(&slot.env));
+                std::hint::black_box(r.observation.as_ref().map(|o| o.bev.data()[0]));
+                done += 1;
+                if r.termination.is_some() {
+                    last = Some(r);
+                    break;
+                }
+            }
+            let seconds = t0.elapsed().as_secs_f64();
+            if let Some(r) = last {
+                let t = r.termination.expect("kept only when the episode ended");
+                slot.end = Some((t, RouteScore::new(&r.progress, &slot.events, Some(t))));
+            }
+            (done, seconds)
+        });
+        Ok((done, seconds))
+    }
+
     /// The route follower's action for environment `i` now, `[steer, accel]`:
     /// [`sim::pilot::RouteFollower`] (pure pursuit along the route at 8 m/s, blind to traffic,
     /// lights and signs), the driver of `benchmark perf bev`.
     pub fn follower_action(&self, i: usize) -> PyResult<[f32; 2]> {
-        let env = &self.slot(i)?.env;
-        let a = sim::pilot::RouteFollower::default().act(
-            &env.scenario().route,
-            env.monitor().route_index(),
-            &env.ego_state(),
-        );
+        let a = sim::pilot::RouteFollower::default().drive(&self.slot(i)?.env);
         Ok([a.steer, a.accel])
     }
 

@@ -9,7 +9,9 @@
 4. The vector environment: its sub-environment ``i`` reset with ``seed + i`` and autoreset
    repeats ``DrivingEnv``'s episodes bit for bit (for 1 and 2 threads); Gymnasium's
    ``make`` / ``make_vec`` with the registered id.
-5. Bad arguments fail with the exception and the message a user needs.
+5. The route follower, from Python and natively in Rust (``bench.py``'s reference): the same
+   episode either way.
+6. Bad arguments fail with the exception and the message a user needs.
 
 Usage: python check.py   (exit 1 on the first failure, with what failed)
 """
@@ -225,6 +227,38 @@ def check_follower(steps: int = 150) -> None:
     print(f"route follower: {driven:.0f} m along its route in {len(actions)} steps, the same in a vector environment")
 
 
+def check_native_follow(max_steps: int = 120) -> None:
+    """The Rust reference of ``bench.py`` (``Core.follow``: the follower driving in Rust)
+    simulates what stepping ``DrivingEnv`` with ``follower_action()`` does: the same steps, the
+    same final world and the same score; and it refuses an ended episode."""
+    kw = dict(town="downtown", route=5, max_steps=max_steps)
+    env, native = urbandrive.DrivingEnv(**kw), urbandrive.DrivingEnv(**kw)
+    env.reset(seed=11)
+    native.reset(seed=11)
+    steps, ended = 0, False
+    while not ended:
+        _, _, term, trunc, info = env.step(env.follower_action())
+        steps, ended = steps + 1, term or trunc
+    done = 0
+    while done < steps:
+        n, seconds = native._core.follow(0, 7)
+        if n == 0 or seconds < 0.0:
+            fail(f"Core.follow gave ({n}, {seconds}) in a running episode")
+        done += n
+    if done != steps or native.state_digest() != env.state_digest():
+        fail(f"Core.follow drove {done} steps to another state than DrivingEnv's {steps} steps")
+    if native._core.score(0) != info["score"]:
+        fail("Core.follow's episode scored differently from DrivingEnv's")
+    try:
+        native._core.follow(0, 1)
+    except RuntimeError as e:
+        if "ended" not in str(e):
+            fail(f"Core.follow on an ended episode: {e}")
+    else:
+        fail("Core.follow stepped an ended episode")
+    print(f"native follower: the same {steps} steps, final state and score as DrivingEnv's")
+
+
 def expect_error(kind, words, **kw) -> None:
     try:
         urbandrive.DrivingEnv(**kw)
@@ -282,6 +316,7 @@ if __name__ == "__main__":
     check_determinism()
     check_vector()
     check_follower()
+    check_native_follow()
     check_errors()
     check_sumo()
     print(f"python package: all checks passed in {time.perf_counter() - t0:.1f} s")

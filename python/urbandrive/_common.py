@@ -102,6 +102,11 @@ class Core:
         """Steps every environment with the actions buffer (see ``DrivingVectorEnv``)."""
         _core.core_step(self._h, autoreset)
 
+    def step_single(self) -> tuple:
+        """Steps a one-environment core: ``(reward, terminated, truncated, infractions,
+        route_completion, time)`` in one native call (``DrivingEnv.step``'s path)."""
+        return _core.core_step_single(self._h)
+
     def last_infractions(self, i: int) -> list:
         """Environment ``i``'s infractions of the last step."""
         return _core.core_last_infractions(self._h, i)
@@ -125,6 +130,12 @@ class Core:
     def follower_action(self, i: int) -> tuple:
         """The route follower's ``(steer, accel)`` for environment ``i`` now."""
         return _core.core_follower_action(self._h, i)
+
+    def follow(self, i: int, steps: int) -> tuple:
+        """Drives environment ``i`` with the route follower in Rust for up to ``steps`` steps
+        (until its episode ends), writing no output: ``(steps taken, seconds)``, the Rust
+        reference that ``bench.py`` times the Python layer against."""
+        return _core.core_follow(self._h, i, steps)
 
     def time(self, i: int) -> float:
         """Simulated time of environment ``i``'s episode [s]."""
