@@ -13,8 +13,11 @@ use std::sync::OnceLock;
 
 const BIN: &str = env!("CARGO_BIN_EXE_benchmark");
 
+/// A fresh scratch folder for `name`, under cargo's folder for integration-test files
+/// (`target/tmp`): each run clears what the last one left (whole caches and outputs, ~1 GB in
+/// all) instead of piling them up in the system's temporary folder.
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("bench-pipeline-{}-{name}", std::process::id()));
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("pipeline-{name}"));
     std::fs::remove_dir_all(&d).ok();
     std::fs::create_dir_all(&d).unwrap();
     d
