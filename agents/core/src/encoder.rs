@@ -158,18 +158,9 @@ pub struct PatchLayout {
     patch: usize,
     levels: usize,
     grid: usize,
-    /// For token r of one image (in token order), the offset in the (C, S, S) raster of its
-    /// top-left pixel in channel 0; its values are then C·P rows of P contiguous pixels.
-    token_base: Vec<u32>,
-}
-
-/// u8 → f32 / 255, exactly as `v as f32 / 255.0`.
-fn u8_lut() -> [f32; 256] {
-    let mut lut = [0f32; 256];
-    for (i, x) in lut.iter_mut().enumerate() {
-        *x = i as f32 / 255.0;
-    }
-    lut
+    /// For the patch at (ty, tx) of the raster's grid of patches (row-major), its token's
+    /// index r in the image's token order (the hierarchical Z-order).
+    token_of_patch: Vec<u32>,
 }
 
 impl PatchLayout {
@@ -182,7 +173,7 @@ impl PatchLayout {
         let side = size / patch; // tokens per side
         let grid = side / cells;
         let per_cell = cells * cells;
-        let mut token_base = Vec::with_capacity(side * side);
+        let mut token_of_patch = vec![0u32; side * side];
         for r in 0..side * side {
             let (g, m) = (r / per_cell, r % per_cell);
             let (gy, gx) = (g / grid, g % grid);
@@ -192,7 +183,7 @@ impl PatchLayout {
                 lx |= ((m >> (2 * j)) & 1) << j;
             }
             let (ty, tx) = (gy * cells + ly, gx * cells + lx);
-            token_base.push((ty * patch * size + tx * patch) as u32);
+            token_of_patch[ty * side + tx] = r as u32;
         }
         Ok(Self {
             channels,
@@ -200,7 +191,7 @@ impl PatchLayout {
             patch,
             levels,
             grid,
-            token_base,
+            token_of_patch,
         })
     }
 
@@ -242,23 +233,33 @@ impl PatchLayout {
     pub fn write_image(&self, bev: &[u8], out: &mut [f32]) {
         assert_eq!(bev.len(), self.image_len(), "raster length");
         assert_eq!(out.len(), self.image_len(), "token buffer length");
-        self.write_image_lut(bev, out, &u8_lut());
+        // The common patch sides get a copy of the loop with P a constant (its runs become
+        // fixed-size moves): 31 µs a 15×64×64 image against 43–46 µs for the per-token gather
+        // through a lookup table this replaced (2-core AMD EPYC, one thread).
+        match self.patch {
+            2 => self.write_runs(bev, out, 2),
+            4 => self.write_runs(bev, out, 4),
+            8 => self.write_runs(bev, out, 8),
+            p => self.write_runs(bev, out, p),
+        }
     }
 
-    /// [`PatchLayout::write_image`] with the conversion table given: per token, C·P runs of P
-    /// contiguous pixels (the gather reads rows, not scattered bytes).
-    fn write_image_lut(&self, bev: &[u8], out: &mut [f32], lut: &[f32; 256]) {
-        let (p, s) = (self.patch, self.size);
-        let plane = s * s;
-        let k = self.token_dim();
-        for (o, &base) in out.chunks_exact_mut(k).zip(&self.token_base) {
-            let mut row_out = o.chunks_exact_mut(p);
-            for c in 0..self.channels {
-                for py in 0..p {
-                    let src = base as usize + c * plane + py * s;
-                    let dst = row_out.next().expect("token length");
-                    for (d, &v) in dst.iter_mut().zip(&bev[src..src + p]) {
-                        *d = lut[v as usize];
+    /// [`PatchLayout::write_image`]'s loop: row by row, each raster row cut into its S/P runs
+    /// of P pixels, each run converted (`v as f32 / 255.0`) straight into its token (row y of
+    /// channel c lands at offset c·P² + (y mod P)·P of the tokens of patch row y / P), so
+    /// the reads are contiguous. Inlined into each call so that a constant P specialises it.
+    #[inline(always)]
+    fn write_runs(&self, bev: &[u8], out: &mut [f32], p: usize) {
+        let s = self.size;
+        let (k, side) = (self.token_dim(), s / p);
+        for (c, channel) in bev.chunks_exact(s * s).enumerate() {
+            for (y, row) in channel.chunks_exact(s).enumerate() {
+                let at = c * p * p + (y % p) * p;
+                let tokens = &self.token_of_patch[(y / p) * side..][..side];
+                for (run, &r) in row.chunks_exact(p).zip(tokens) {
+                    let dst = &mut out[r as usize * k + at..][..p];
+                    for (d, &v) in dst.iter_mut().zip(run) {
+                        *d = v as f32 / 255.0;
                     }
                 }
             }
@@ -277,10 +278,9 @@ impl PatchLayout {
         }
         let n = bevs.len() / len;
         let mut out = vec![0f32; bevs.len()];
-        let lut = u8_lut();
         out.par_chunks_mut(len)
             .zip(bevs.par_chunks(len))
-            .for_each(|(o, b)| self.write_image_lut(b, o, &lut));
+            .for_each(|(o, b)| self.write_image(b, o));
         Tensor::from_vec(out, (n * self.tokens(), self.token_dim()), device)
     }
 }
