@@ -76,19 +76,20 @@ PERF_SEED, PERF_FIRST_EPISODE = 1, 100
 ROUTES = 24
 
 
+def perf_episode(k: int) -> urbandrive.DrivingEnv:
+    """A ``DrivingEnv`` reset to ``perf bev``'s episode ``k``."""
+    env = urbandrive.DrivingEnv(route=k % ROUTES, **SCENE)
+    env.reset(seed=PERF_SEED + k)
+    return env
+
+
 def follower_rate(steps: int) -> float:
     """``DrivingEnv`` driven by its route follower through ``perf bev``'s episodes (route
     ``k % 24``, scenario seed ``1 + k`` from k = 100, a new environment at each end): the
     simulation the Rust figure times, so the ratio is the cost of the Python layer alone."""
     k = PERF_FIRST_EPISODE
-
-    def start(k: int) -> urbandrive.DrivingEnv:
-        env = urbandrive.DrivingEnv(route=k % ROUTES, **SCENE)
-        env.reset(seed=PERF_SEED + k)
-        return env
-
     # As in perf bev, only the steps are timed, not the set-up of each new episode.
-    env = start(k)
+    env = perf_episode(k)
     stepping = 0.0
     t0 = time.perf_counter()
     for _ in range(steps):
@@ -96,7 +97,7 @@ def follower_rate(steps: int) -> float:
         if terminated or truncated:
             stepping += time.perf_counter() - t0
             k += 1
-            env = start(k)
+            env = perf_episode(k)
             t0 = time.perf_counter()
     stepping += time.perf_counter() - t0
     return steps / stepping
@@ -110,12 +111,7 @@ def paired_episode(k: int) -> tuple[float, float, int]:
     """Episode ``k`` of ``perf bev`` driven by the follower in Rust and from Python in
     alternating blocks: ``(Rust seconds, Python seconds, steps)``."""
 
-    def start() -> urbandrive.DrivingEnv:
-        env = urbandrive.DrivingEnv(route=k % ROUTES, **SCENE)
-        env.reset(seed=PERF_SEED + k)
-        return env
-
-    native, env = start(), start()
+    native, env = perf_episode(k), perf_episode(k)
     rust = python = 0.0
     steps = block = 0
     ended = False

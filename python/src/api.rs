@@ -156,17 +156,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     )?;
     add(
         m,
-        c"core_step_single",
-        c"core_step_single(core) -> (reward, terminated, truncated, infractions, route_completion, time): steps a one-environment core (no autoreset).",
-        |args, kw| -> PyResult<Py<PyAny>> {
-            no_kwargs(kw)?;
-            with_core(args, |c, py| {
-                Ok(c.step_single(py)?.into_pyobject(py)?.into_any().unbind())
-            })
-        },
-    )?;
-    add(
-        m,
         c"core_last_infractions",
         c"core_last_infractions(core, i) -> list of dicts: environment i's infractions of the last step.",
         |args, kw| -> PyResult<Py<PyAny>> {

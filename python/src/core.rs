@@ -186,8 +186,6 @@ pub struct Slot {
     pub last_events: Vec<Infraction>,
     /// Sum of the rewards.
     pub ret: f64,
-    /// The last step's reward and route completion [%].
-    pub last: (f64, f32),
     /// The leaderboard score and how the episode ended, once it has.
     pub end: Option<(Termination, RouteScore)>,
 }
@@ -202,7 +200,6 @@ impl Slot {
             events: Vec::new(),
             last_events: Vec::new(),
             ret: 0.0,
-            last: (0.0, 0.0),
             end: None,
         })
     }
@@ -242,27 +239,27 @@ impl Slot {
         let t = r.termination;
         out.flag(Buf::Terminated, t.is_some_and(|t| !is_truncation(t)));
         out.flag(Buf::Truncated, t.is_some_and(is_truncation));
-        if let Some(t) = t {
-            let score = RouteScore::new(&r.progress, &self.events, Some(t));
+        if let Some((_, score)) = &self.end {
             out.f64(Buf::DrivingScore, score.driving_score);
             out.f64(Buf::EpRouteCompletion, score.route_completion);
             out.f64(Buf::InfractionScore, 100.0 * score.infraction_penalty);
             out.flag(Buf::Success, score.success);
             out.f64(Buf::EpReturn, self.ret);
             out.i32s(Buf::EpLength, &[self.env.steps() as i32]);
-            self.end = Some((t, score));
         }
     }
 
-    /// Steps the simulator with `a` and keeps the episode's totals (return, infractions);
-    /// writes no output and leaves the end of the episode to the caller.
+    /// Steps the simulator with `a` and keeps the episode's totals (return, infractions, and
+    /// the score and how it ended once it has); writes no output.
     fn advance(&mut self, a: Action) -> StepResult {
         let r = self.env.step(a);
         self.ret += r.reward.total as f64;
-        self.last = (r.reward.total as f64, r.progress.completion);
         self.events.extend_from_slice(&r.events);
         self.last_events.clear();
         self.last_events.extend_from_slice(&r.events);
+        if let Some(t) = r.termination {
+            self.end = Some((t, RouteScore::new(&r.progress, &self.events, Some(t))));
+        }
         r
     }
 }
@@ -483,35 +480,6 @@ impl Core {
         })
     }
 
-    /// Steps the one environment of a single-environment core (as [`Core::step`] without
-    /// autoreset) and returns what `DrivingEnv.step` needs besides the observation, in one
-    /// call: `(reward, terminated, truncated, infractions, route_completion, time)`, the
-    /// infractions as [`Core::last_infractions`] gives them.
-    #[allow(clippy::type_complexity)]
-    pub fn step_single<'py>(
-        &mut self,
-        py: Python<'py>,
-    ) -> PyResult<(f64, bool, bool, Bound<'py, PyList>, f32, f32)> {
-        if self.slots.len() != 1 {
-            return Err(PyRuntimeError::new_err(format!(
-                "step_single: the core has {} environments, not one",
-                self.slots.len()
-            )));
-        }
-        self.step(py, false)?;
-        let infractions = self.last_infractions(py, 0)?;
-        let s = &self.slots[0];
-        let t = s.end.as_ref().map(|(t, _)| *t);
-        Ok((
-            s.last.0,
-            t.is_some_and(|t| !is_truncation(t)),
-            t.is_some_and(is_truncation),
-            infractions,
-            s.last.1,
-            s.env.time(),
-        ))
-    }
-
     /// The infractions of environment `i`'s last step, as dicts.
     pub fn last_infractions<'py>(&self, py: Python<'py>, i: usize) -> PyResult<Bound<'py, PyList>> {
         let s = self.slot(i)?;
@@ -611,27 +579,16 @@ impl Core {
             )));
         }
         let follower = sim::pilot::RouteFollower::default();
-        let (done, seconds) = py.detach(|| {
+        Ok(py.detach(|| {
             let t0 = Instant::now();
             let mut done = 0;
-            let mut last = None;
-            while done < steps {
+            while done < steps && slot.end.is_none() {
                 let r = slot.advance(follower.drive(&slot.env));
                 std::hint::black_box(r.observation.as_ref().map(|o| o.bev.data()[0]));
                 done += 1;
-                if r.termination.is_some() {
-                    last = Some(r);
-                    break;
-                }
             }
-            let seconds = t0.elapsed().as_secs_f64();
-            if let Some(r) = last {
-                let t = r.termination.expect("kept only when the episode ended");
-                slot.end = Some((t, RouteScore::new(&r.progress, &slot.events, Some(t))));
-            }
-            (done, seconds)
-        });
-        Ok((done, seconds))
+            (done, t0.elapsed().as_secs_f64())
+        }))
     }
 
     /// The route follower's action for environment `i` now, `[steer, accel]`:

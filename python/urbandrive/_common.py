@@ -102,11 +102,6 @@ class Core:
         """Steps every environment with the actions buffer (see ``DrivingVectorEnv``)."""
         _core.core_step(self._h, autoreset)
 
-    def step_single(self) -> tuple:
-        """Steps a one-environment core: ``(reward, terminated, truncated, infractions,
-        route_completion, time)`` in one native call (``DrivingEnv.step``'s path)."""
-        return _core.core_step_single(self._h)
-
     def last_infractions(self, i: int) -> list:
         """Environment ``i``'s infractions of the last step."""
         return _core.core_last_infractions(self._h, i)

@@ -50,6 +50,11 @@ class DrivingEnv(gym.Env):
         self._bev = self._buf["bev"][0]
         self._meas = self._buf["measurements"][0]
         self._act = self._buf["actions"][0]
+        self._reward = self._buf["reward"]
+        self._term = self._buf["terminated"]
+        self._trunc = self._buf["truncated"]
+        self._events = self._buf["events"]
+        self._completion = self._buf["route_completion"]
         self.observation_space = _common.observation_space(self._core.bev_size)
         self.action_space = _common.action_space()
         self._started = False
@@ -109,11 +114,13 @@ class DrivingEnv(gym.Env):
         if self._ended:
             raise RuntimeError("the episode has ended; call reset() before step()")
         self._act[:] = action
-        reward, terminated, truncated, infractions, completion, t = self._core.step_single()
+        self._core.step(False)
+        terminated = bool(self._term[0])
+        truncated = bool(self._trunc[0])
         info = {
-            "infractions": infractions,
-            "route_completion": completion,
-            "time": t,
+            "infractions": self._core.last_infractions(0) if self._events[0] else [],
+            "route_completion": float(self._completion[0]),
+            "time": self._core.time(0),
             "termination": None,
         }
         if terminated or truncated:
@@ -121,7 +128,7 @@ class DrivingEnv(gym.Env):
             score = self._core.score(0)
             info["termination"] = score["termination"]
             info["score"] = score
-        return self._obs(), reward, terminated, truncated, info
+        return self._obs(), float(self._reward[0]), terminated, truncated, info
 
     def render(self):
         """The BEV as an RGB array (H·scale × W·scale × 3, uint8) in the palette of
