@@ -302,6 +302,8 @@ fn main() {
     // that pool halved the encoder's step on 2 cores, and runs trained together (one per core)
     // contended for it (BC beside CQL made a quarter of its rate alone). Matmuls keep rayon.
     agent_core::rng::configure_cpu_threads();
+    // Freed tensor memory is reused instead of faulted in again (agent_core::alloc).
+    agent_core::alloc::keep_freed_memory();
     if let Err(e) = run(Cli::parse()) {
         eprintln!("error: {e:#}");
         std::process::exit(1);

@@ -10,12 +10,15 @@
 //!   benchmark;
 //! - [`nn`]: seeded parameter builder, linear / MLP / Gaussian / tanh-Gaussian heads, twin
 //!   critics (and the GRUs, re-exported);
+//! - [`lean`]: candle's bias add, grouped broadcast add and ReLU as one-pass custom ops with
+//!   the same bits (the planners' MLPs spend a third of an update in candle's backward of them);
 //! - [`gru`]: GRU, bidirectional and stacked GRU, the recurrence as one fused op with its own
 //!   backward through time;
 //! - [`dist`]: log-probs, KLs, expectile loss, capped exponential advantage weights, TD
 //!   targets, Gumbel-softmax;
 //! - [`optim`]: Adam (weight decay 0 unless asked), gradient clipping, Polyak targets,
 //!   weight digests;
+//! - [`alloc`]: the allocator settings that keep freed tensor memory for reuse;
 //! - [`rng`]: the seeded generator and noise tensors (candle's CPU generator cannot be seeded);
 //! - [`checkpoint`]: safetensors + config JSON;
 //! - [`numerics`]: why every matmul gives the same bits on every x86-64 AVX2+FMA machine
@@ -36,6 +39,7 @@
 #![warn(missing_docs)]
 
 pub mod algorithm;
+pub mod alloc;
 pub mod checkpoint;
 pub mod data;
 pub mod dist;
@@ -45,6 +49,7 @@ pub mod filter;
 pub mod flat;
 pub mod fused;
 pub mod gru;
+pub mod lean;
 pub mod nn;
 pub mod numerics;
 pub mod obs;

@@ -241,7 +241,7 @@ impl Module for Linear {
         let rows = x.elem_count() / in_dim;
         let y = x.reshape((rows, in_dim))?.matmul(&self.weight)?;
         let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
+            Some(b) => crate::lean::add_bias(&y, b)?,
             None => y,
         };
         let mut out = dims;
@@ -264,7 +264,7 @@ impl Activation {
     /// Applies the nonlinearity.
     pub fn apply(self, x: &Tensor) -> Result<Tensor> {
         match self {
-            Activation::Relu => x.relu(),
+            Activation::Relu => crate::lean::relu(x),
             Activation::Tanh => x.tanh(),
         }
     }
@@ -331,7 +331,7 @@ impl Mlp {
         let (n, fdim) = state.dims2()?;
         let (rows, edim) = extra.dims2()?;
         let w = first.weight();
-        let (w_in, hidden) = w.dims2()?;
+        let w_in = w.dim(0)?;
         if rows != n * k || w_in != fdim + edim {
             candle_core::bail!(
                 "forward_repeated: {n} states × {k} vs {rows} rows, widths {fdim} + {edim} vs {w_in}"
@@ -339,12 +339,9 @@ impl Mlp {
         }
         let hs = state.matmul(&w.narrow(0, 0, fdim)?)?;
         let he = extra.matmul(&w.narrow(0, fdim, edim)?)?;
-        let mut h = he
-            .reshape((n, k, hidden))?
-            .broadcast_add(&hs.unsqueeze(1)?)?
-            .reshape((n * k, hidden))?;
+        let mut h = crate::lean::add_grouped(&he, &hs, k)?;
         if let Some(b) = first.bias() {
-            h = h.broadcast_add(b)?;
+            h = crate::lean::add_bias(&h, b)?;
         }
         for layer in &self.layers[1..] {
             h = layer.forward(&self.activation.apply(&h)?)?;

@@ -10,6 +10,7 @@ mod features;
 mod filter;
 mod fuzz;
 mod gru;
+mod lean;
 mod losses;
 mod nn;
 mod optim;
