@@ -62,6 +62,7 @@
 //! candle's separate barrier pool, used by quantised kernels, not by f32 training. Elementwise
 //! ops are single-threaded. The host-side token gather uses rayon too.
 
+use std::mem::MaybeUninit;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -231,6 +232,16 @@ impl PatchLayout {
 
     /// Writes one raster (C·S·S u8, channel-major) as tokens/255 into `out`.
     pub fn write_image(&self, bev: &[u8], out: &mut [f32]) {
+        // SAFETY: `MaybeUninit<f32>` has f32's layout, and only initialised values are written
+        // through the cast, so `out` stays initialised.
+        let out = unsafe { &mut *(out as *mut [f32] as *mut [MaybeUninit<f32>]) };
+        self.write_image_uninit(bev, out);
+    }
+
+    /// [`PatchLayout::write_image`] into memory that need not be initialised: every one of
+    /// the C·S·S values of `out` is written exactly once (the token order is a permutation of
+    /// the raster's patches and each patch's C·P² values are its C·P rows of P pixels).
+    fn write_image_uninit(&self, bev: &[u8], out: &mut [MaybeUninit<f32>]) {
         assert_eq!(bev.len(), self.image_len(), "raster length");
         assert_eq!(out.len(), self.image_len(), "token buffer length");
         // The common patch sides get a copy of the loop with P a constant (its runs become
@@ -249,7 +260,7 @@ impl PatchLayout {
     /// channel c lands at offset c·P² + (y mod P)·P of the tokens of patch row y / P), so
     /// the reads are contiguous. Inlined into each call so that a constant P specialises it.
     #[inline(always)]
-    fn write_runs(&self, bev: &[u8], out: &mut [f32], p: usize) {
+    fn write_runs(&self, bev: &[u8], out: &mut [MaybeUninit<f32>], p: usize) {
         let s = self.size;
         let (k, side) = (self.token_dim(), s / p);
         for (c, channel) in bev.chunks_exact(s * s).enumerate() {
@@ -259,7 +270,7 @@ impl PatchLayout {
                 for (run, &r) in row.chunks_exact(p).zip(tokens) {
                     let dst = &mut out[r as usize * k + at..][..p];
                     for (d, &v) in dst.iter_mut().zip(run) {
-                        *d = v as f32 / 255.0;
+                        d.write(v as f32 / 255.0);
                     }
                 }
             }
@@ -277,10 +288,15 @@ impl PatchLayout {
             );
         }
         let n = bevs.len() / len;
-        let mut out = vec![0f32; bevs.len()];
-        out.par_chunks_mut(len)
+        // No zero fill first (a memset of the whole batch, ~4 % of an evaluation step's
+        // profile): every value is written once by `write_image_uninit`.
+        let mut out: Vec<f32> = Vec::with_capacity(bevs.len());
+        out.spare_capacity_mut()[..bevs.len()]
+            .par_chunks_mut(len)
             .zip(bevs.par_chunks(len))
-            .for_each(|(o, b)| self.write_image(b, o));
+            .for_each(|(o, b)| self.write_image_uninit(b, o));
+        // SAFETY: the n images' `write_image_uninit` calls above wrote all n·len values.
+        unsafe { out.set_len(bevs.len()) };
         Tensor::from_vec(out, (n * self.tokens(), self.token_dim()), device)
     }
 }
