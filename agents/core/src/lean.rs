@@ -1,5 +1,6 @@
-//! Candle's bias add, row-group broadcast add and ReLU as custom ops: the same values bit for
-//! bit, forward and backward, with one pass each where candle's CPU backward makes several.
+//! Candle's dense layer (matmul + bias add), row-group broadcast add and ReLU as custom ops:
+//! the same values bit for bit, forward and backward, with one node and one pass each where
+//! candle's CPU backward makes several.
 //!
 //! Why: a profile of a CQL update (`perf record`, one thread, 2-core AMD EPYC) spent 18 % of
 //! its time in candle's reduction of bias gradients and 15 % in elementwise passes, against
@@ -11,6 +12,12 @@
 //!
 //! Same bits: each op here computes, per element, the very floating-point operations candle's
 //! composed ops do, in the same order.
+//! - The dense layer's product is one `gemm` call with candle's arguments (the destination
+//!   overwritten, α = 0, β = 1, the operands' own strides), then `+ b` per element; its
+//!   backward calls candle's own `matmul` for ∂x = g·Wᵀ and ∂W = xᵀ·g, as candle's matmul
+//!   backward does. As one node it also spares the gradient store's zero tensor and add of
+//!   the product's and the sum's own nodes, and it skips ∂x when x is data (candle computes the
+//!   gradient of both operands of every product, e.g. g·Wᵀ for a first layer fed with features).
 //! - The add is `x + y` per element.
 //! - A broadcast operand's gradient is the sum of its rows' gradients, started at 0 and taken
 //!   in row order (candle's `ReduceSum` folds the contiguous source in memory order into a zeroed
@@ -25,9 +32,101 @@
 //! proof: they did not change when the networks switched to these ops. Other devices use
 //! candle's composed ops.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
-use crate::fused::op_f32;
+use crate::fused::{op_f32, parallelism};
+
+/// x·W + b with x: (rows, in), W: (in, out), b: (out,).
+struct Dense;
+
+impl CustomOp3 for Dense {
+    fn name(&self) -> &'static str {
+        "dense"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = op_f32(s1, l1, "dense", "x")?;
+        let w = op_f32(s2, l2, "dense", "W")?;
+        let b = op_f32(s3, l3, "dense", "b")?;
+        let (rows, k) = l1.shape().dims2()?;
+        let (k2, n) = l2.shape().dims2()?;
+        if k != k2 || l3.shape().dims() != [n] {
+            candle_core::bail!(
+                "dense: shapes {:?} {:?} {:?}",
+                l1.shape(),
+                l2.shape(),
+                l3.shape()
+            );
+        }
+        let mut dst = vec![0f32; rows * n];
+        // SAFETY: x (rows, k), W (k, n) and dst (rows, n) are contiguous row-major buffers of
+        // those sizes, described by the strides given. The arguments are candle's matmul's.
+        unsafe {
+            gemm::gemm(
+                rows,
+                n,
+                k,
+                dst.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                x.as_ptr(),
+                1,
+                k as isize,
+                w.as_ptr(),
+                1,
+                n as isize,
+                0.0f32,
+                1.0f32,
+                false,
+                false,
+                false,
+                parallelism(rows * n * k),
+            );
+        }
+        for row in dst.chunks_exact_mut(n.max(1)) {
+            for (v, &bj) in row.iter_mut().zip(b) {
+                *v += bj;
+            }
+        }
+        Ok((CpuStorage::F32(dst), Shape::from((rows, n))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let gx = match x.track_op() {
+            true => Some(grad.matmul(&w.t()?)?.detach()),
+            false => None,
+        };
+        let gw = match w.track_op() {
+            true => Some(x.t()?.matmul(grad)?.detach()),
+            false => None,
+        };
+        let gb = match b.track_op() {
+            true => Some(
+                grad.contiguous()?
+                    .apply_op1_no_bwd(&GroupSum { k: grad.dim(0)? })?
+                    .squeeze(0)?,
+            ),
+            false => None,
+        };
+        Ok((gx, gw, gb))
+    }
+}
 
 /// `x + y[r / k]` for every row r of x: (g·k, h), y: (g, h).
 struct GroupAdd {
@@ -162,6 +261,16 @@ impl CustomOp2 for ReluGrad {
 
 fn is_cpu_f32(t: &Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == candle_core::DType::F32
+}
+
+/// x·W + b for rows x: (rows, in), W: (in, out) and b: (out,), as one node; the same values
+/// and gradients as `x.matmul(W)?.broadcast_add(b)`.
+pub fn dense(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if !(is_cpu_f32(x) && is_cpu_f32(w) && is_cpu_f32(b)) {
+        return x.matmul(w)?.broadcast_add(b);
+    }
+    x.contiguous()?
+        .apply_op3(&w.contiguous()?, &b.contiguous()?, Dense)
 }
 
 /// x + b for rows x: (rows, h) and a bias b: (h,); the same values and gradients as

@@ -242,10 +242,10 @@ impl Module for Linear {
         let dims = x.dims().to_vec();
         let in_dim = *dims.last().expect("Linear on a scalar");
         let rows = x.elem_count() / in_dim;
-        let y = x.reshape((rows, in_dim))?.matmul(&self.weight)?;
+        let x = x.reshape((rows, in_dim))?;
         let y = match &self.bias {
-            Some(b) => crate::lean::add_bias(&y, b)?,
-            None => y,
+            Some(b) => crate::lean::dense(&x, &self.weight, b)?,
+            None => x.matmul(&self.weight)?,
         };
         let mut out = dims;
         *out.last_mut().unwrap() = self.weight.dim(1)?;

@@ -1,4 +1,4 @@
-//! `agent_core::lean`: the bias add, grouped add and ReLU give candle's composed ops' bits,
+//! `agent_core::lean`: the dense layer, bias add, grouped add and ReLU give candle's composed ops' bits,
 //! values and gradients alike; `agent_core::alloc` applies its settings.
 
 use agent_core::candle_core::{Device, Tensor, Var};
@@ -82,6 +82,40 @@ fn bias_add_and_relu_give_candles_bits() {
         g.get(z.as_tensor()).unwrap().to_vec1::<f32>().unwrap(),
         vec![1.0, 1.0, 0.0, 1.0]
     );
+}
+
+#[test]
+fn dense_layer_gives_candles_bits() {
+    // Widths past gemm's register tiles and a depth past one reduction block would show
+    // another order of summation; the input as a variable and as data (no gradient).
+    let x = awkward(300, 1100, 7);
+    let w = awkward(1100, 37, 8);
+    let b = Var::from_tensor(&awkward(1, 37, 9).as_tensor().squeeze(0).unwrap()).unwrap();
+    let up = awkward(300, 37, 10).as_tensor().clone();
+    let ours = forward_and_grads(
+        &|| lean::dense(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap(),
+        &[&x, &w, &b],
+        &up,
+    );
+    let candle = forward_and_grads(
+        &|| {
+            x.as_tensor()
+                .matmul(w.as_tensor())
+                .unwrap()
+                .broadcast_add(b.as_tensor())
+                .unwrap()
+        },
+        &[&x, &w, &b],
+        &up,
+    );
+    assert_eq!(ours, candle);
+    // With x as data the weights' gradients are the same and x gets none.
+    let data = x.as_tensor().detach();
+    let out = lean::dense(&data, w.as_tensor(), b.as_tensor()).unwrap();
+    let g = (&out * &up).unwrap().sum_all().unwrap().backward().unwrap();
+    assert!(g.get(&data).is_none());
+    assert_eq!(bits(g.get(w.as_tensor()).unwrap()), candle[2]);
+    assert_eq!(bits(g.get(b.as_tensor()).unwrap()), candle[3]);
 }
 
 #[test]
