@@ -10,8 +10,9 @@
 //!   benchmark;
 //! - [`nn`]: seeded parameter builder, linear / MLP / Gaussian / tanh-Gaussian heads, twin
 //!   critics (and the GRUs, re-exported);
-//! - [`lean`]: candle's bias add, grouped broadcast add and ReLU as one-pass custom ops with
-//!   the same bits (the planners' MLPs spend a third of an update in candle's backward of them);
+//! - [`lean`]: candle's dense layer, bias add, grouped broadcast add and ReLU as one-node,
+//!   one-pass custom ops with the same bits (candle's backward of them was a third of a CQL
+//!   update);
 //! - [`gru`]: GRU, bidirectional and stacked GRU, the recurrence as one fused op with its own
 //!   backward through time;
 //! - [`dist`]: log-probs, KLs, expectile loss, capped exponential advantage weights, TD

@@ -10,10 +10,11 @@
 //! **Layouts.** [`Linear`] stores its weight as `(in, out)` so the forward pass is one
 //! `(rows, in) × (in, out)` matmul with no transpose; inputs of rank > 2 are flattened to
 //! rows (a free reshape) first. Initialisation follows PyTorch's `nn.Linear` defaults
-//! (weight and bias ~ U(±1/√in)), which is what CORL's networks start from. The bias add
-//! and the ReLU are [`crate::lean`]'s ops: candle's values and gradients bit for bit, with
-//! a backward of one pass each (candle's reduction of a bias gradient over the batch was 18 %
-//! of a CQL update).
+//! (weight and bias ~ U(±1/√in)), which is what CORL's networks start from. The layer
+//! (matmul and bias add as one node) and the ReLU are [`crate::lean`]'s ops: candle's values
+//! and gradients bit for bit, with a backward of one pass each and no gradient for a data
+//! input (candle's reduction of a bias gradient over the batch alone was 18 % of a CQL
+//! update).
 //!
 //! **GRUs** live in [`crate::gru`] (the recurrence is a fused op there); they are re-exported
 //! here so `nn::Gru` and the other GRU paths stay.
