@@ -50,6 +50,60 @@ pub(crate) fn parallelism(work: usize) -> gemm::Parallelism {
     }
 }
 
+/// dst (m × n, row stride `dst_rs`) ← (dst if `accumulate`) + a·b, with a: m × k and b: k × n
+/// given by their (column, row) strides: the one safe `gemm` call of this crate's ops (the
+/// fused layers here, [`crate::lean`], [`crate::gru`]). Without `accumulate` it passes
+/// candle's own matmul arguments (gemm ignores α when it does not read dst), so a product
+/// gives candle's bits.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_into(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    a: &[f32],
+    (a_cs, a_rs): (usize, usize),
+    b: &[f32],
+    (b_cs, b_rs): (usize, usize),
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    // Every element read or written lies inside the slices.
+    assert!(dst.len() > (m - 1) * dst_rs + (n - 1));
+    if k > 0 {
+        assert!(a.len() > (m - 1) * a_rs + (k - 1) * a_cs);
+        assert!(b.len() > (k - 1) * b_rs + (n - 1) * b_cs);
+    }
+    // SAFETY: the asserts above keep every access of the strided views inside the slices, and
+    // dst does not alias a or b (it is borrowed mutably).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            a.as_ptr(),
+            a_cs as isize,
+            a_rs as isize,
+            b.as_ptr(),
+            b_cs as isize,
+            b_rs as isize,
+            1.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            parallelism(m * n * k),
+        );
+    }
+}
+
 impl CustomOp3 for DenseRelu {
     fn name(&self) -> &'static str {
         "dense_relu"
@@ -81,31 +135,7 @@ impl CustomOp3 for DenseRelu {
         for _ in 0..rows {
             dst.extend_from_slice(b);
         }
-        // SAFETY: all three buffers are contiguous row-major with the strides given, and dst
-        // has rows·n elements.
-        unsafe {
-            gemm::gemm(
-                rows,
-                n,
-                k,
-                dst.as_mut_ptr(),
-                1,
-                n as isize,
-                true,
-                x.as_ptr(),
-                1,
-                k as isize,
-                w.as_ptr(),
-                1,
-                n as isize,
-                1.0f32,
-                1.0f32,
-                false,
-                false,
-                false,
-                parallelism(rows * n * k),
-            );
-        }
+        gemm_into(rows, n, k, &mut dst, n, true, x, (1, k), w, (1, n));
         for v in dst.iter_mut() {
             *v = v.max(0.0);
         }
@@ -180,43 +210,31 @@ impl CustomOp2 for MatMulT {
         let (br, bc) = l2.shape().dims2()?;
         // op(a): m×k with (column, row) strides; op(b): k×n.
         let (m, k, a_cs, a_rs) = if self.transpose_lhs {
-            (ac, ar, ac as isize, 1)
+            (ac, ar, ac, 1)
         } else {
-            (ar, ac, 1, ac as isize)
+            (ar, ac, 1, ac)
         };
         let (k2, n, b_cs, b_rs) = if self.transpose_rhs {
-            (bc, br, bc as isize, 1)
+            (bc, br, bc, 1)
         } else {
-            (br, bc, 1, bc as isize)
+            (br, bc, 1, bc)
         };
         if k != k2 {
             candle_core::bail!("matmul_t: inner dimensions {k} and {k2}");
         }
         let mut dst = vec![0f32; m * n];
-        // SAFETY: the strides describe the contiguous buffers read; dst has m·n elements.
-        unsafe {
-            gemm::gemm(
-                m,
-                n,
-                k,
-                dst.as_mut_ptr(),
-                1,
-                n as isize,
-                false,
-                a.as_ptr(),
-                a_cs,
-                a_rs,
-                b.as_ptr(),
-                b_cs,
-                b_rs,
-                0.0f32,
-                1.0f32,
-                false,
-                false,
-                false,
-                parallelism(m * n * k),
-            );
-        }
+        gemm_into(
+            m,
+            n,
+            k,
+            &mut dst,
+            n,
+            false,
+            a,
+            (a_cs, a_rs),
+            b,
+            (b_cs, b_rs),
+        );
         Ok((CpuStorage::F32(dst), Shape::from((m, n))))
     }
 }

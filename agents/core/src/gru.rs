@@ -514,62 +514,11 @@ impl<'a> CpuValues<'a> {
     }
 }
 
-use crate::fused::parallelism;
+use crate::fused::gemm_into;
 
 /// Whether a gate loop over `values` elements is split across rayon's threads (by batch row).
 fn parallel_gates(values: usize) -> bool {
     values >= 1 << 13 && candle_core::utils::get_num_threads() > 1
-}
-
-/// dst (m × n, row stride `dst_rs`) ← (dst if `accumulate`) + a·b, with a: m × k and b: k × n
-/// given by their (column, row) strides.
-#[allow(clippy::too_many_arguments)]
-fn gemm_into(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    dst_rs: usize,
-    accumulate: bool,
-    a: &[f32],
-    (a_cs, a_rs): (usize, usize),
-    b: &[f32],
-    (b_cs, b_rs): (usize, usize),
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    // Every element read or written lies inside the slices.
-    assert!(dst.len() > (m - 1) * dst_rs + (n - 1));
-    if k > 0 {
-        assert!(a.len() > (m - 1) * a_rs + (k - 1) * a_cs);
-        assert!(b.len() > (k - 1) * b_rs + (n - 1) * b_cs);
-    }
-    // SAFETY: the asserts above keep every access of the strided views inside the slices, and
-    // dst does not alias a or b (it is borrowed mutably).
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            dst_rs as isize,
-            accumulate,
-            a.as_ptr(),
-            a_cs as isize,
-            a_rs as isize,
-            b.as_ptr(),
-            b_cs as isize,
-            b_rs as isize,
-            1.0f32,
-            1.0f32,
-            false,
-            false,
-            false,
-            parallelism(m * n * k),
-        );
-    }
 }
 
 /// e^x for the gates, in plain f32 arithmetic that the compiler vectorises (glibc's `tanhf`

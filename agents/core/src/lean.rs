@@ -34,7 +34,7 @@
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
-use crate::fused::{op_f32, parallelism};
+use crate::fused::{gemm_into, op_f32};
 
 /// x·W + b with x: (rows, in), W: (in, out), b: (out,).
 struct Dense;
@@ -66,32 +66,9 @@ impl CustomOp3 for Dense {
                 l3.shape()
             );
         }
+        // candle's matmul arguments (`gemm_into` without accumulation), then the bias.
         let mut dst = vec![0f32; rows * n];
-        // SAFETY: x (rows, k), W (k, n) and dst (rows, n) are contiguous row-major buffers of
-        // those sizes, described by the strides given. The arguments are candle's matmul's.
-        unsafe {
-            gemm::gemm(
-                rows,
-                n,
-                k,
-                dst.as_mut_ptr(),
-                1,
-                n as isize,
-                false,
-                x.as_ptr(),
-                1,
-                k as isize,
-                w.as_ptr(),
-                1,
-                n as isize,
-                0.0f32,
-                1.0f32,
-                false,
-                false,
-                false,
-                parallelism(rows * n * k),
-            );
-        }
+        gemm_into(rows, n, k, &mut dst, n, false, x, (1, k), w, (1, n));
         for row in dst.chunks_exact_mut(n.max(1)) {
             for (v, &bj) in row.iter_mut().zip(b) {
                 *v += bj;
