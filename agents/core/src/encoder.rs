@@ -26,6 +26,11 @@
 //! the input happens once, on the host, fused with the u8 → f32/255 conversion (one gathered
 //! pass over the batch), and the stem's input needs no gradient.
 //!
+//! The BEV is mostly zeros (3–5 % of its values nonzero), so on the machines whose matmuls the
+//! project reproduces, [`StateEncoder::forward_u8`] skips the token matrix altogether: it reads
+//! the rasters' nonzeros ([`PatchLayout::sparse_tokens`]) and the stem multiplies only those
+//! ([`crate::sparse`]), with the dense path's bits.
+//!
 //! Sizes other than 64 work when S = P · 2^L · G for L = `widths.len() − 1` merges and some
 //! final grid G (192 px with P = 4 and four widths gives G = 6).
 //!
@@ -73,6 +78,7 @@ use rayon::prelude::*;
 use crate::nn::{Activation, Linear, Mlp, ParamBuilder};
 use crate::optim::{Adam, AdamConfig};
 use crate::rng::{agent_rng, AgentRng};
+use crate::sparse::{self, RowsPart, SparseRows, SPARSE_MAX_DENSITY};
 
 /// The encoder's shape.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -277,6 +283,93 @@ impl PatchLayout {
         }
     }
 
+    /// A batch of rasters (n·C·S·S u8, image after image) as the nonzero values of the stem's
+    /// input (the rows and values of [`PatchLayout::batch_tensor`], zeros left out), or `None`
+    /// when more than [`SPARSE_MAX_DENSITY`] of them are nonzero. A BEV is mostly empty (3–5 %
+    /// nonzero in the presets' data), so this skips both the f32 conversion of every zero and
+    /// the stem's products with them; images are converted in parallel.
+    pub fn sparse_tokens(&self, bevs: &[u8]) -> Result<Option<SparseRows>> {
+        let len = self.image_len();
+        if bevs.len() % len != 0 {
+            candle_core::bail!(
+                "batch of {} bytes is not a whole number of {len}-byte rasters",
+                bevs.len()
+            );
+        }
+        let budget = (SPARSE_MAX_DENSITY * len as f64) as usize;
+        let parts: Option<Vec<_>> = bevs
+            .par_chunks(len)
+            .map(|bev| self.image_nonzeros(bev, budget))
+            .collect();
+        Ok(parts.map(|parts| SparseRows::concat(self.token_dim(), parts)))
+    }
+
+    /// One raster's tokens as (row starts, (column, value) entries), or `None` past `budget`
+    /// entries. Column c·P² + dy·P + dx of token r holds pixel (dy, dx) of channel c of r's
+    /// patch, as in [`PatchLayout::write_image`], and the value is `v as f32 / 255.0`. Two
+    /// passes over the raster in memory order (count per token, then place), each skipping
+    /// eight zero bytes at a time; a token's entries come in column order because the raster
+    /// is read channel by channel and row by row.
+    fn image_nonzeros(&self, bev: &[u8], budget: usize) -> Option<RowsPart> {
+        static LEVELS: std::sync::OnceLock<[f32; 256]> = std::sync::OnceLock::new();
+        let levels = LEVELS.get_or_init(|| std::array::from_fn(|v| v as f32 / 255.0));
+        assert_eq!(bev.len(), self.image_len(), "raster length");
+        let tokens = self.tokens();
+        let mut starts = vec![0usize; tokens + 1];
+        self.each_nonzero(bev, |token, _, _| starts[token + 1] += 1);
+        for t in 0..tokens {
+            starts[t + 1] += starts[t];
+        }
+        if starts[tokens] > budget {
+            return None;
+        }
+        let mut entries = vec![(0u32, 0f32); starts[tokens]];
+        let mut next = starts[..tokens].to_vec();
+        self.each_nonzero(bev, |token, col, v| {
+            entries[next[token]] = (col, levels[v as usize]);
+            next[token] += 1;
+        });
+        Some((starts, entries))
+    }
+
+    /// Calls `f(token, column, value)` for every nonzero byte of a raster, in memory order
+    /// (the common patch side 4 gets its own copy of the loop, without divisions).
+    #[inline(always)]
+    fn each_nonzero(&self, bev: &[u8], f: impl FnMut(usize, u32, u8)) {
+        match self.patch {
+            4 => self.each_nonzero_with(bev, 4, f),
+            p => self.each_nonzero_with(bev, p, f),
+        }
+    }
+
+    /// [`PatchLayout::each_nonzero`]'s loop for patch side `p`.
+    #[inline(always)]
+    fn each_nonzero_with(&self, bev: &[u8], p: usize, mut f: impl FnMut(usize, u32, u8)) {
+        let s = self.size;
+        let side = s / p;
+        for (c, channel) in bev.chunks_exact(s * s).enumerate() {
+            for (y, row) in channel.chunks_exact(s).enumerate() {
+                let col = (c * p + y % p) * p;
+                let tokens = &self.token_of_patch[(y / p) * side..][..side];
+                for (w, word) in row.chunks(8).enumerate() {
+                    let zero = match <[u8; 8]>::try_from(word) {
+                        Ok(bytes) => u64::from_ne_bytes(bytes) == 0,
+                        Err(_) => word.iter().all(|&v| v == 0),
+                    };
+                    if zero {
+                        continue;
+                    }
+                    for (i, &v) in word.iter().enumerate() {
+                        if v != 0 {
+                            let x = 8 * w + i;
+                            f(tokens[x / p] as usize, (col + x % p) as u32, v);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
     /// A batch of rasters (n·C·S·S u8, image after image) as the stem's input tensor
     /// (n·tokens, token_dim), images converted in parallel.
     pub fn batch_tensor(&self, bevs: &[u8], device: &Device) -> Result<Tensor> {
@@ -381,7 +474,11 @@ impl StateEncoder {
     /// The image branch alone: tokens (B·tokens, token_dim) → (B, image_feature).
     pub fn encode_image(&self, tokens: &Tensor) -> Result<Tensor> {
         // The tokens are data: no gradient for the stem's input.
-        let mut h = self.stem.forward_relu(tokens, false)?;
+        self.encode_from_stem(self.stem.forward_relu(tokens, false)?)
+    }
+
+    /// The image branch after the stem: the merges and the flatten layer.
+    fn encode_from_stem(&self, mut h: Tensor) -> Result<Tensor> {
         for m in &self.merges {
             let (rows, w) = h.dims2()?;
             h = m.forward_relu(&h.reshape((rows / 4, 4 * w))?, true)?;
@@ -395,7 +492,11 @@ impl StateEncoder {
     /// f(s): tokens (B·tokens, token_dim) from [`PatchLayout::batch_tensor`] and normalised
     /// measurements (B, M) → (B, feature).
     pub fn forward(&self, tokens: &Tensor, measurements: &Tensor) -> Result<Tensor> {
-        let img = self.encode_image(tokens)?;
+        self.fuse(self.encode_image(tokens)?, measurements)
+    }
+
+    /// The measurement branch and the fusion layer on the image feature.
+    fn fuse(&self, img: Tensor, measurements: &Tensor) -> Result<Tensor> {
         let fused = match &self.measurements {
             Some(mlp) => Tensor::cat(&[img, mlp.forward(measurements)?.relu()?], 1)?,
             None => img,
@@ -403,8 +504,16 @@ impl StateEncoder {
         self.fusion.forward_relu(&fused, true)
     }
 
-    /// f(s) straight from u8 rasters (B·C·S·S) and measurements (B, M).
+    /// f(s) straight from u8 rasters (B·C·S·S) and measurements (B, M). On a CPU that runs
+    /// the [`crate::sparse`] kernels the stem reads the rasters' nonzeros
+    /// ([`PatchLayout::sparse_tokens`]) and gives the same bits as the dense path.
     pub fn forward_u8(&self, bevs: &[u8], measurements: &Tensor) -> Result<Tensor> {
+        if measurements.device().is_cpu() && sparse::available() {
+            if let Some(tokens) = self.layout.sparse_tokens(bevs)? {
+                let h = self.stem.forward_relu_sparse(Arc::new(tokens))?;
+                return self.fuse(self.encode_from_stem(h)?, measurements);
+            }
+        }
         let tokens = self.layout.batch_tensor(bevs, measurements.device())?;
         self.forward(&tokens, measurements)
     }

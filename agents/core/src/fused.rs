@@ -13,8 +13,17 @@
 //! not the input, decides the mask: y > 0 ⇔ x·W + b > 0), ∂W = xᵀ·g, ∂b = 1ᵀ·g, and
 //! ∂x = g·Wᵀ only when the layer is told its input needs a gradient. Other devices fall back
 //! to candle's composed ops (same maths).
+//!
+//! The stem's tokens are mostly zeros, so its layer has a second form, [`sparse_dense_relu`]:
+//! the same layer on the tokens' nonzeros ([`crate::sparse`]), with the same bits.
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use std::sync::Arc;
+
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
+};
+
+use crate::sparse::{self, SparseRows};
 
 /// relu(x·W + b) with W: (in, out), b: (out,), x: (rows, in).
 struct DenseRelu {
@@ -131,15 +140,9 @@ impl CustomOp3 for DenseRelu {
         let x = contiguous_f32(s1, l1, "x")?;
         let w = contiguous_f32(s2, l2, "W")?;
         let b = contiguous_f32(s3, l3, "b")?;
-        let mut dst = Vec::with_capacity(rows * n);
-        for _ in 0..rows {
-            dst.extend_from_slice(b);
-        }
+        let mut dst = bias_rows(b, rows);
         gemm_into(rows, n, k, &mut dst, n, true, x, (1, k), w, (1, n));
-        for v in dst.iter_mut() {
-            *v = v.max(0.0);
-        }
-        Ok((CpuStorage::F32(dst), Shape::from((rows, n))))
+        relu_output(dst, rows, n)
     }
 
     fn bwd(
@@ -151,7 +154,6 @@ impl CustomOp3 for DenseRelu {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let g = relu_mask(res, grad)?;
-        let rows = g.dim(0)?;
         let x = x.contiguous()?;
         let gw = x.apply_op2_no_bwd(
             &g,
@@ -160,16 +162,7 @@ impl CustomOp3 for DenseRelu {
                 transpose_rhs: false,
             },
         )?;
-        let ones = Tensor::ones((1, rows), g.dtype(), g.device())?;
-        let gb = ones
-            .apply_op2_no_bwd(
-                &g,
-                &MatMulT {
-                    transpose_lhs: false,
-                    transpose_rhs: false,
-                },
-            )?
-            .squeeze(0)?;
+        let gb = bias_grad(&g)?;
         let gx = if self.input_grad {
             Some(g.apply_op2_no_bwd(
                 &w.contiguous()?,
@@ -239,6 +232,132 @@ impl CustomOp2 for MatMulT {
     }
 }
 
+/// relu(x·W + b) for a data input x kept as its nonzeros (the stem's tokens, built straight
+/// from the u8 rasters by [`crate::PatchLayout::sparse_tokens`]), W: (in, out), b: (out,):
+/// [`DenseRelu`]'s values and gradients (∂W, ∂b; x has none), computed by the
+/// [`crate::sparse`] kernels with gemm's bits.
+struct SparseDenseRelu(Arc<SparseRows>);
+
+impl CustomOp2 for SparseDenseRelu {
+    fn name(&self) -> &'static str {
+        "sparse_dense_relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = &self.0;
+        let (rows, k) = (x.rows(), x.cols());
+        let (k2, n) = l1.shape().dims2()?;
+        if k != k2 || l2.shape().dims() != [n] {
+            candle_core::bail!(
+                "sparse_dense_relu: {rows} × {k} input, W {:?}, b {:?}",
+                l1.shape(),
+                l2.shape()
+            );
+        }
+        let w = contiguous_f32(s1, l1, "W")?;
+        let b = contiguous_f32(s2, l2, "b")?;
+        let mut dst = bias_rows(b, rows);
+        if sparse::accumulate_product(x, w, n, &mut dst).is_none() {
+            // A machine or shape the sparse kernel does not follow: DenseRelu's gemm call.
+            let x = x.to_dense();
+            gemm_into(rows, n, k, &mut dst, n, true, &x, (1, k), w, (1, n));
+        }
+        relu_output(dst, rows, n)
+    }
+
+    fn bwd(
+        &self,
+        _w: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = relu_mask(res, grad)?;
+        let gw = g.apply_op1_no_bwd(&SparseWeightGrad(self.0.clone()))?;
+        let gb = bias_grad(&g)?;
+        Ok((Some(gw), Some(gb)))
+    }
+}
+
+/// xᵀ·g for a sparse data input x (the stem's weight gradient), with gemm's bits.
+struct SparseWeightGrad(Arc<SparseRows>);
+
+impl CustomOp1 for SparseWeightGrad {
+    fn name(&self) -> &'static str {
+        "sparse_weight_grad"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = contiguous_f32(s, l, "gradient")?;
+        let x = &self.0;
+        let (rows, n) = l.shape().dims2()?;
+        if rows != x.rows() {
+            candle_core::bail!(
+                "sparse_weight_grad: {rows} gradient rows for {} input rows",
+                x.rows()
+            );
+        }
+        let k = x.cols();
+        let dst = match sparse::transposed_product(x, g, n) {
+            Some(dst) => dst,
+            None => {
+                // MatMulT's gemm call for xᵀ·g.
+                let mut dst = vec![0f32; k * n];
+                gemm_into(
+                    k,
+                    n,
+                    rows,
+                    &mut dst,
+                    n,
+                    false,
+                    &x.to_dense(),
+                    (k, 1),
+                    g,
+                    (1, n),
+                );
+                dst
+            }
+        };
+        Ok((CpuStorage::F32(dst), Shape::from((k, n))))
+    }
+}
+
+/// `rows` copies of the bias, the fused layers' accumulator.
+fn bias_rows(b: &[f32], rows: usize) -> Vec<f32> {
+    let mut dst = Vec::with_capacity(rows * b.len());
+    for _ in 0..rows {
+        dst.extend_from_slice(b);
+    }
+    dst
+}
+
+/// relu of a fused layer's (rows × n) pre-activation, in place, as the op's output.
+fn relu_output(mut dst: Vec<f32>, rows: usize, n: usize) -> Result<(CpuStorage, Shape)> {
+    for v in dst.iter_mut() {
+        *v = v.max(0.0);
+    }
+    Ok((CpuStorage::F32(dst), Shape::from((rows, n))))
+}
+
+/// ∂b = 1ᵀ·g of a fused layer (one gemm call).
+fn bias_grad(g: &Tensor) -> Result<Tensor> {
+    let ones = Tensor::ones((1, g.dim(0)?), g.dtype(), g.device())?;
+    ones.apply_op2_no_bwd(
+        g,
+        &MatMulT {
+            transpose_lhs: false,
+            transpose_rhs: false,
+        },
+    )?
+    .squeeze(0)
+}
+
 /// grad ⊙ 1[res > 0] in one pass (no backward of its own).
 struct ReluMask;
 
@@ -271,6 +390,15 @@ fn relu_mask(res: &Tensor, grad: &Tensor) -> Result<Tensor> {
     } else {
         grad.mul(&res.gt(0.0)?.to_dtype(grad.dtype())?)
     }
+}
+
+/// relu(x·W + b) for a sparse data input x: (rows, in) (see [`SparseDenseRelu`]), W: (in, out),
+/// b: (out,), on the CPU. The backward pass computes ∂W and ∂b.
+pub fn sparse_dense_relu(x: Arc<SparseRows>, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if !w.device().is_cpu() || w.dtype() != DType::F32 {
+        candle_core::bail!("sparse_dense_relu: f32 weights on the CPU only");
+    }
+    w.apply_op2(b, SparseDenseRelu(x))
 }
 
 /// relu(x·W + b) for x: (rows, in), W: (in, out), b: (out,). With `input_grad = false` the

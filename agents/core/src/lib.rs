@@ -58,6 +58,7 @@ pub mod optim;
 pub mod policy;
 pub mod rng;
 pub mod skills;
+pub mod sparse;
 pub mod testing;
 pub mod train;
 

@@ -236,6 +236,22 @@ impl Linear {
             None => x.matmul(&self.weight)?.relu(),
         }
     }
+
+    /// relu(x·W + b) for a data input kept as its nonzeros (the stem's tokens): the values and
+    /// gradients of [`Linear::forward_relu`] with `input_grad = false`, on the CPU.
+    pub fn forward_relu_sparse(
+        &self,
+        x: std::sync::Arc<crate::sparse::SparseRows>,
+    ) -> Result<Tensor> {
+        match &self.bias {
+            Some(b) => crate::fused::sparse_dense_relu(x, &self.weight, b),
+            None => {
+                let dense =
+                    Tensor::from_vec(x.to_dense(), (x.rows(), x.cols()), self.weight.device())?;
+                self.forward_relu(&dense, false)
+            }
+        }
+    }
 }
 
 impl Module for Linear {

@@ -2,17 +2,9 @@
 //! values and gradients alike; `agent_core::alloc` applies its settings.
 
 use agent_core::candle_core::{Device, Tensor, Var};
-use agent_core::{agent_rng, lean, rng};
 
-fn bits(t: &Tensor) -> Vec<u32> {
-    t.flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap()
-        .iter()
-        .map(|v| v.to_bits())
-        .collect()
-}
+use crate::bits;
+use agent_core::{agent_rng, lean, rng};
 
 /// A (rows, cols) variable of normal values with exact zeros, negative zeros and repeated
 /// values mixed in (the cases where a reordered sum or another mask would differ).

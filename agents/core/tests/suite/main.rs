@@ -14,3 +14,15 @@ mod lean;
 mod losses;
 mod nn;
 mod optim;
+mod sparse;
+
+/// The bit patterns of a tensor's values (for tests that compare results bit for bit).
+pub(crate) fn bits(t: &agent_core::candle_core::Tensor) -> Vec<u32> {
+    t.flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .map(|v| v.to_bits())
+        .collect()
+}
