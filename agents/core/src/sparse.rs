@@ -71,7 +71,8 @@ pub struct SparseRows {
 
 impl SparseRows {
     /// The nonzero entries of `x` (rows × cols, row-major), or `None` when more than
-    /// `max_density` of its values are nonzero.
+    /// `max_density` of its values are nonzero (a plain scan: the encoder builds its input
+    /// from the rasters instead, [`crate::PatchLayout::sparse_tokens`]).
     pub fn from_dense(x: &[f32], cols: usize, max_density: f64) -> Option<Self> {
         assert!(
             cols > 0 && x.len() % cols == 0,
@@ -84,7 +85,11 @@ impl SparseRows {
         let mut entries = Vec::with_capacity(budget.min(x.len()) + 1);
         starts.push(0);
         for row in x.chunks_exact(cols) {
-            push_nonzeros(row, &mut entries);
+            for (c, &v) in row.iter().enumerate() {
+                if v != 0.0 {
+                    entries.push((c as u32, v));
+                }
+            }
             if entries.len() > budget {
                 return None;
             }
@@ -145,21 +150,6 @@ impl SparseRows {
 
     fn row(&self, r: usize) -> &[(u32, f32)] {
         &self.entries[self.starts[r]..self.starts[r + 1]]
-    }
-}
-
-/// Appends (column, value) of the nonzero values of `row`.
-fn push_nonzeros(row: &[f32], entries: &mut Vec<(u32, f32)>) {
-    #[cfg(target_arch = "x86_64")]
-    if available() {
-        // SAFETY: `available()` checked that the CPU has AVX2.
-        unsafe { fma::push_nonzeros(row, entries) };
-        return;
-    }
-    for (c, &v) in row.iter().enumerate() {
-        if v != 0.0 {
-            entries.push((c as u32, v));
-        }
     }
 }
 
@@ -256,34 +246,7 @@ pub fn transposed_product(x: &SparseRows, g: &[f32], n: usize) -> Option<Vec<f32
 mod fma {
     //! The kernels, compiled with FMA so that `mul_add` is one `vfmadd` (as gemm's kernel).
 
-    use std::arch::x86_64::{
-        _mm256_cmp_ps, _mm256_loadu_ps, _mm256_movemask_ps, _mm256_setzero_ps, _CMP_NEQ_UQ,
-    };
-
     use super::SparseRows;
-
-    /// Appends (column, value) of the nonzero values of `row`, eight values per compare: most
-    /// groups of eight are all zeros and cost one compare.
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn push_nonzeros(row: &[f32], entries: &mut Vec<(u32, f32)>) {
-        let zero = _mm256_setzero_ps();
-        let groups = row.len() / 8;
-        for g in 0..groups {
-            // SAFETY: 8·g + 8 ≤ row.len().
-            let v = unsafe { _mm256_loadu_ps(row.as_ptr().add(8 * g)) };
-            let mut mask = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_NEQ_UQ>(v, zero)) as u32;
-            while mask != 0 {
-                let c = 8 * g + mask.trailing_zeros() as usize;
-                entries.push((c as u32, row[c]));
-                mask &= mask - 1;
-            }
-        }
-        for (c, &v) in row.iter().enumerate().skip(8 * groups) {
-            if v != 0.0 {
-                entries.push((c as u32, v));
-            }
-        }
-    }
 
     /// acc ← fma(a, x, acc) element by element, eight lanes at a time.
     #[inline(always)]
