@@ -230,3 +230,60 @@ fn encoder_reads_the_rasters_nonzeros_with_the_dense_bits() {
     };
     assert!(encoder.layout().sparse_tokens(&noise).unwrap().is_none());
 }
+
+/// `sparse_tokens` against `batch_tensor` on layouts that take the word scans (patch 4: rows
+/// of one 64-pixel segment, of three 8-byte words, of a 64- and an 8-pixel segment) and on
+/// layouts that take the byte-by-byte scan (patch 8; rows of 20 pixels), with every byte value
+/// (0x80 and 0x7F included: the nonzero-byte mask's edge cases) and runs that cross words.
+#[test]
+fn raster_nonzeros_match_the_dense_tokens_on_every_layout() {
+    use agent_core::encoder::PatchLayout;
+    for (channels, size, patch, levels) in [
+        (15, 64, 4, 3),
+        (3, 24, 4, 1),
+        (2, 72, 4, 1),
+        (63, 8, 4, 1),
+        (15, 64, 8, 2),
+        (2, 20, 4, 0),
+    ] {
+        let layout = PatchLayout::new(channels, size, patch, levels).unwrap();
+        let mut r = agent_rng(90 + size as u64);
+        let len = channels * size * size;
+        let mut bevs = vec![0u8; 3 * len];
+        for (i, v) in bevs.iter_mut().enumerate() {
+            // Every ninth byte counts 0, 1, 2, … (each value at least once), the others are
+            // sparse values in runs of 1-5 pixels.
+            *v = if i % 9 == 0 {
+                (i / 9) as u8
+            } else if r.random_bool(0.02) {
+                [0x80, 0x7F, 0x01, 0xFF][r.random_range(0..4)]
+            } else {
+                0
+            };
+        }
+        for i in (1..bevs.len()).step_by(7) {
+            if bevs[i] != 0 && i % 9 != 0 {
+                let run = r.random_range(1..6).min(bevs.len() - i);
+                let v = bevs[i];
+                for j in (i..i + run).filter(|j| j % 9 != 0) {
+                    bevs[j] = v;
+                }
+            }
+        }
+        let tokens = layout.batch_tensor(&bevs, &Device::Cpu).unwrap();
+        let nonzeros = layout
+            .sparse_tokens(&bevs)
+            .unwrap()
+            .expect("sparse rasters");
+        assert_eq!(
+            nonzeros.rows(),
+            3 * layout.tokens(),
+            "{channels}x{size} patch {patch}"
+        );
+        let dense: Vec<u32> = nonzeros.to_dense().iter().map(|v| v.to_bits()).collect();
+        assert!(
+            dense == bits(&tokens),
+            "{channels}x{size}x{size}, patch {patch}: the nonzeros differ from the tokens"
+        );
+    }
+}
