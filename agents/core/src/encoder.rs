@@ -310,8 +310,9 @@ impl PatchLayout {
     /// passes over the raster (count per token, then place); a token's entries come in column
     /// order because the placing pass reads the raster channel by channel and row by row. For
     /// patch side 4 both passes read 8-byte words with bit tricks instead of a branch per
-    /// byte or word ([`PatchLayout::has_word_runs`]): 42–50 µs a 15×64×64 BEV against 69–85 µs
-    /// for the byte loop that skipped zero words (one thread, AMD EPYC, smoke-preset rasters).
+    /// byte or word ([`PatchLayout::has_word_runs`]): 48–56 µs a 15×64×64 BEV in cache against
+    /// 58–65 µs for the byte loop that skipped zero words, 58–60 against 70–81 µs read from
+    /// memory (one thread, AMD EPYC, smoke-preset rasters, alternated).
     fn image_nonzeros(&self, bev: &[u8], budget: usize) -> Option<RowsPart> {
         static LEVELS: std::sync::OnceLock<[f32; 256]> = std::sync::OnceLock::new();
         let levels = LEVELS.get_or_init(|| std::array::from_fn(|v| v as f32 / 255.0));
@@ -345,10 +346,10 @@ impl PatchLayout {
     }
 
     /// Whether the word scans serve this layout: patch side 4, rows of whole 8-byte words
-    /// (two 4-pixel runs, one token each) and at most 63 channels (a byte counts the nonzeros
-    /// of one pixel column of a patch row, at most 4·C of them).
+    /// (two 4-pixel runs, one token each) and tokens of at most 255 values (C ≤ 15: the count
+    /// pass sums a token's nonzeros in one byte).
     fn has_word_runs(&self) -> bool {
-        self.patch == 4 && self.size % 8 == 0 && self.channels * 4 < 256
+        self.patch == 4 && self.size % 8 == 0 && self.token_dim() < 256
     }
 
     /// Adds each token's number of nonzero values to `counts[token]`, without a branch on the
@@ -372,7 +373,8 @@ impl PatchLayout {
             }
             let tokens = &self.token_of_patch[py * side..][..side];
             for (pair, &sum) in tokens.chunks_exact(2).zip(&sums) {
-                // The four bytes of a half summed into its top byte (each ≤ 4·C < 64).
+                // The four bytes of a half summed into its top byte: no partial sum carries
+                // out of its byte, as the whole is a token's count, ≤ 16·C < 256.
                 let bytes = |half: u32| (half.wrapping_mul(0x0101_0101) >> 24) as usize;
                 counts[pair[0] as usize] += bytes(sum as u32);
                 counts[pair[1] as usize] += bytes((sum >> 32) as u32);

@@ -232,9 +232,11 @@ fn encoder_reads_the_rasters_nonzeros_with_the_dense_bits() {
 }
 
 /// `sparse_tokens` against `batch_tensor` on layouts that take the word scans (patch 4: rows
-/// of one 64-pixel segment, of three 8-byte words, of a 64- and an 8-pixel segment) and on
-/// layouts that take the byte-by-byte scan (patch 8; rows of 20 pixels), with every byte value
-/// (0x80 and 0x7F included: the nonzero-byte mask's edge cases) and runs that cross words.
+/// of one 64-pixel segment, of three 8-byte words, of a 64- and an 8-pixel segment; 15
+/// channels, the most whose token count fits the count pass's byte) and on layouts that take
+/// the byte-by-byte scan (patch 8; rows of 20 pixels; 16 channels, tokens of 256 values), with
+/// every byte value (0x80 and 0x7F included: the nonzero-byte mask's edge cases), runs that
+/// cross words, and one token of the first image lit in every value.
 #[test]
 fn raster_nonzeros_match_the_dense_tokens_on_every_layout() {
     use agent_core::encoder::PatchLayout;
@@ -242,9 +244,10 @@ fn raster_nonzeros_match_the_dense_tokens_on_every_layout() {
         (15, 64, 4, 3),
         (3, 24, 4, 1),
         (2, 72, 4, 1),
-        (63, 8, 4, 1),
+        (15, 24, 4, 1),
         (15, 64, 8, 2),
         (2, 20, 4, 0),
+        (16, 32, 4, 1),
     ] {
         let layout = PatchLayout::new(channels, size, patch, levels).unwrap();
         let mut r = agent_rng(90 + size as u64);
@@ -268,6 +271,12 @@ fn raster_nonzeros_match_the_dense_tokens_on_every_layout() {
                 for j in (i..i + run).filter(|j| j % 9 != 0) {
                     bevs[j] = v;
                 }
+            }
+        }
+        // The patch at the first image's top-left corner, every channel.
+        for c in 0..channels {
+            for y in 0..patch {
+                bevs[c * size * size + y * size..][..patch].fill(0xFF);
             }
         }
         let tokens = layout.batch_tensor(&bevs, &Device::Cpu).unwrap();
