@@ -308,9 +308,10 @@ impl PatchLayout {
     /// entries. Column c·P² + dy·P + dx of token r holds pixel (dy, dx) of channel c of r's
     /// patch, as in [`PatchLayout::write_image`], and the value is `v as f32 / 255.0`. Two
     /// passes over the raster (count per token, then place); a token's entries come in column
-    /// order because the placing pass reads the raster channel by channel and row by row. For
-    /// patch side 4 both passes read 8-byte words with bit tricks instead of a branch per
-    /// byte or word ([`PatchLayout::has_word_runs`]): 48–56 µs a 15×64×64 BEV in cache against
+    /// order because the placing pass reads the raster channel by channel and row by row. Both
+    /// passes read 8-byte words with bit tricks instead of a branch per byte or word (the count
+    /// pass where [`PatchLayout::has_word_runs`], else through the placing pass's scan):
+    /// 48–56 µs a 15×64×64 BEV in cache against
     /// 58–65 µs for the byte loop that skipped zero words, 58–60 against 70–81 µs read from
     /// memory (one thread, AMD EPYC, smoke-preset rasters, alternated).
     fn image_nonzeros(&self, bev: &[u8], budget: usize) -> Option<RowsPart> {
@@ -319,8 +320,7 @@ impl PatchLayout {
         assert_eq!(bev.len(), self.image_len(), "raster length");
         let tokens = self.tokens();
         let mut starts = vec![0usize; tokens + 1];
-        let words = self.has_word_runs();
-        if words {
+        if self.has_word_runs() {
             self.count_by_words(bev, &mut starts[1..]);
         } else {
             self.each_nonzero(bev, |token, _, _| starts[token + 1] += 1);
@@ -333,21 +333,16 @@ impl PatchLayout {
         }
         let mut entries = vec![(0u32, 0f32); starts[tokens]];
         let mut next = starts[..tokens].to_vec();
-        let place = |token: usize, col: u32, v: u8| {
+        self.each_nonzero(bev, |token, col, v| {
             entries[next[token]] = (col, levels[v as usize]);
             next[token] += 1;
-        };
-        if words {
-            self.each_nonzero_by_rows(bev, place);
-        } else {
-            self.each_nonzero(bev, place);
-        }
+        });
         Some((starts, entries))
     }
 
-    /// Whether the word scans serve this layout: patch side 4, rows of whole 8-byte words
-    /// (two 4-pixel runs, one token each) and tokens of at most 255 values (C ≤ 15: the count
-    /// pass sums a token's nonzeros in one byte).
+    /// Whether [`PatchLayout::count_by_words`] serves this layout: patch side 4, rows of whole
+    /// 8-byte words (two 4-pixel runs, one token each) and tokens of at most 255 values
+    /// (C ≤ 15: it sums a token's nonzeros in one byte).
     fn has_word_runs(&self) -> bool {
         self.patch == 4 && self.size % 8 == 0 && self.token_dim() < 256
     }
@@ -366,7 +361,6 @@ impl PatchLayout {
             for channel in bev.chunks_exact(s * s) {
                 for row in channel[py * P * s..][..P * s].chunks_exact(s) {
                     for (sum, word) in sums.iter_mut().zip(row.chunks_exact(8)) {
-                        let word = u64::from_le_bytes(word.try_into().expect("8-byte chunk"));
                         *sum += nonzero_bytes(word) >> 7;
                     }
                 }
@@ -382,48 +376,45 @@ impl PatchLayout {
         }
     }
 
-    /// Calls `f(token, column, value)` for every nonzero byte of a raster in memory order, for
-    /// a layout the word scans serve: each raster row's (up to) 64-pixel segments as a bit mask
-    /// of their nonzero pixels (one branch per segment, not per word), then its set bits.
+    /// Calls `f(token, column, value)` for every nonzero byte of a raster, in memory order:
+    /// each raster row's (up to) 64-pixel segments as a bit mask of their nonzero pixels (8-byte
+    /// words through [`nonzero_bytes`], a tail shorter than a word byte by byte; one branch per
+    /// segment, not per byte), then its set bits. The common patch side 4 gets its own copy of
+    /// the loop, without divisions.
     #[inline(always)]
-    fn each_nonzero_by_rows(&self, bev: &[u8], mut f: impl FnMut(usize, u32, u8)) {
-        const P: usize = 4;
-        let s = self.size;
-        let side = s / P;
-        for (c, channel) in bev.chunks_exact(s * s).enumerate() {
-            for (y, row) in channel.chunks_exact(s).enumerate() {
-                let col = ((c * P + y % P) * P) as u32;
-                let tokens = &self.token_of_patch[(y / P) * side..][..side];
-                for (k, segment) in row.chunks(64).enumerate() {
-                    let mut mask = 0u64;
-                    for (w, word) in segment.chunks_exact(8).enumerate() {
-                        let word = u64::from_le_bytes(word.try_into().expect("8-byte chunk"));
-                        // The words' high bits gathered into one byte (bit i: pixel i).
-                        let bits = nonzero_bytes(word).wrapping_mul(0x0002_0408_1020_4081) >> 56;
-                        mask |= bits << (8 * w);
-                    }
-                    while mask != 0 {
-                        let x = 64 * k + mask.trailing_zeros() as usize;
-                        f(tokens[x / P] as usize, col + (x % P) as u32, row[x]);
-                        mask &= mask - 1;
-                    }
-                }
-            }
+    fn each_nonzero(&self, bev: &[u8], f: impl FnMut(usize, u32, u8)) {
+        match self.patch {
+            4 => self.each_nonzero_with(bev, 4, f),
+            p => self.each_nonzero_with(bev, p, f),
         }
     }
 
-    /// Calls `f(token, column, value)` for every nonzero byte of a raster, byte by byte in
-    /// memory order: any patch side (the word scans serve side 4).
-    fn each_nonzero(&self, bev: &[u8], mut f: impl FnMut(usize, u32, u8)) {
-        let (s, p) = (self.size, self.patch);
+    /// [`PatchLayout::each_nonzero`]'s loop for patch side `p`.
+    #[inline(always)]
+    fn each_nonzero_with(&self, bev: &[u8], p: usize, mut f: impl FnMut(usize, u32, u8)) {
+        let s = self.size;
         let side = s / p;
         for (c, channel) in bev.chunks_exact(s * s).enumerate() {
             for (y, row) in channel.chunks_exact(s).enumerate() {
-                let col = (c * p + y % p) * p;
+                let col = ((c * p + y % p) * p) as u32;
                 let tokens = &self.token_of_patch[(y / p) * side..][..side];
-                for (x, &v) in row.iter().enumerate() {
-                    if v != 0 {
-                        f(tokens[x / p] as usize, (col + x % p) as u32, v);
+                for (k, segment) in row.chunks(64).enumerate() {
+                    let words = segment.chunks_exact(8);
+                    let tail = words.remainder();
+                    let mut mask = 0u64;
+                    for (w, word) in words.enumerate() {
+                        // The word's high bits gathered into one byte (bit i: pixel i).
+                        let bits = nonzero_bytes(word).wrapping_mul(0x0002_0408_1020_4081) >> 56;
+                        mask |= bits << (8 * w);
+                    }
+                    let at = segment.len() - tail.len();
+                    for (i, &v) in tail.iter().enumerate() {
+                        mask |= u64::from(v != 0) << (at + i);
+                    }
+                    while mask != 0 {
+                        let x = 64 * k + mask.trailing_zeros() as usize;
+                        f(tokens[x / p] as usize, col + (x % p) as u32, row[x]);
+                        mask &= mask - 1;
                     }
                 }
             }
@@ -454,10 +445,12 @@ impl PatchLayout {
     }
 }
 
-/// The high bit of every nonzero byte of `x` (the others clear): (b & 0x7F) + 0x7F carries
-/// into bit 7 exactly when b & 0x7F ≠ 0, and `| x` adds b = 0x80; no sum leaves its byte.
-fn nonzero_bytes(x: u64) -> u64 {
+/// The 8 bytes of `word` as a little-endian u64 (byte i at bits 8i..8i + 8) with only the high
+/// bit of every nonzero byte set: (b & 0x7F) + 0x7F carries into bit 7 exactly when
+/// b & 0x7F ≠ 0, and `| x` adds b = 0x80; no sum leaves its byte.
+fn nonzero_bytes(word: &[u8]) -> u64 {
     const LOW7: u64 = 0x7F7F_7F7F_7F7F_7F7F;
+    let x = u64::from_le_bytes(word.try_into().expect("an 8-byte word"));
     (((x & LOW7) + LOW7) | x) & !LOW7
 }
 
