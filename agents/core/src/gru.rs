@@ -572,23 +572,11 @@ fn tanh(x: f32) -> f32 {
     }
 }
 
-/// [`forward_row_plain`] compiled for AVX2 where the CPU has it (8 lanes instead of SSE2's
-/// 4; the same IEEE operations lane by lane, so the same bits).
+/// [`forward_row_plain`] compiled for AVX2 where the CPU has it
+/// ([`crate::numerics::vectorised`]: 8 lanes instead of SSE2's 4, the same bits).
 #[inline]
 fn forward_row(gi: &[f32], gh: &[f32], h_prev: &[f32], out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2 (checked above).
-        unsafe { forward_row_avx2(gi, gh, h_prev, out) };
-        return;
-    }
-    forward_row_plain(gi, gh, h_prev, out)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn forward_row_avx2(gi: &[f32], gh: &[f32], h_prev: &[f32], out: &mut [f32]) {
-    forward_row_plain(gi, gh, h_prev, out)
+    crate::numerics::vectorised(move || forward_row_plain(gi, gh, h_prev, out))
 }
 
 /// One batch row of one step: h′ (H values, into `out`) from the row's gi and gh (3H) and
@@ -627,27 +615,7 @@ fn backward_row(
     dgi: &mut [f32],
     dgh: &mut [f32],
 ) {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2 (checked above).
-        unsafe { backward_row_avx2(gi, gh, h_prev, dout, carry, dgi, dgh) };
-        return;
-    }
-    backward_row_plain(gi, gh, h_prev, dout, carry, dgi, dgh)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn backward_row_avx2(
-    gi: &[f32],
-    gh: &[f32],
-    h_prev: &[f32],
-    dout: &[f32],
-    carry: &mut [f32],
-    dgi: &mut [f32],
-    dgh: &mut [f32],
-) {
-    backward_row_plain(gi, gh, h_prev, dout, carry, dgi, dgh)
+    crate::numerics::vectorised(move || backward_row_plain(gi, gh, h_prev, dout, carry, dgi, dgh))
 }
 
 /// One batch row of one step backwards: from ∂L/∂h′ = `dout` + `carry`, the gradients of the

@@ -296,16 +296,20 @@ impl candle_core::InplaceOp2 for MomentStep {
                 g.len()
             );
         }
-        let o = self.op;
-        if self.second {
-            for (x, &gi) in d.iter_mut().zip(g) {
-                *x = flush_subnormal(o.b2 * *x + o.one_m_b2 * gi * gi);
+        // Constants and slices moved into the closure: read through references, the update
+        // loop's constants would be reloaded per element and the loop stay scalar.
+        let (o, second) = (self.op, self.second);
+        crate::numerics::vectorised(move || {
+            if second {
+                for (x, &gi) in d.iter_mut().zip(g) {
+                    *x = flush_subnormal(o.b2 * *x + o.one_m_b2 * gi * gi);
+                }
+            } else {
+                for (x, &gi) in d.iter_mut().zip(g) {
+                    *x = flush_subnormal(o.b1 * *x + o.one_m_b1 * gi);
+                }
             }
-        } else {
-            for (x, &gi) in d.iter_mut().zip(g) {
-                *x = flush_subnormal(o.b1 * *x + o.one_m_b1 * gi);
-            }
-        }
+        });
         Ok(())
     }
 }
@@ -333,14 +337,17 @@ impl candle_core::InplaceOp3 for AdamCpuStep {
         if th.len() != m.len() || th.len() != v.len() {
             candle_core::bail!("Adam: weights, moments and gradient differ in size");
         }
-        for ((t, &mi), &vi) in th.iter_mut().zip(m).zip(v) {
-            let update = (mi / self.bc1) / ((vi / self.bc2).sqrt() + self.eps);
-            let decayed = match self.decay {
-                Some(d) => *t * d,
-                None => *t,
-            };
-            *t = decayed - self.lr * update;
-        }
+        let o = *self;
+        crate::numerics::vectorised(move || {
+            for ((t, &mi), &vi) in th.iter_mut().zip(m).zip(v) {
+                let update = (mi / o.bc1) / ((vi / o.bc2).sqrt() + o.eps);
+                let decayed = match o.decay {
+                    Some(d) => *t * d,
+                    None => *t,
+                };
+                *t = decayed - o.lr * update;
+            }
+        });
         Ok(())
     }
 }
@@ -410,10 +417,61 @@ pub fn polyak_update(online: &VarMap, target: &VarMap, tau: f64) -> Result<()> {
         let Some(o) = src.get(name) else {
             candle_core::bail!("polyak: {name} missing from the online map")
         };
-        let new = ((o.as_tensor() * tau)? + (t.as_tensor() * (1.0 - tau))?)?;
-        t.set(&new)?;
+        let (ot, tt) = (o.as_tensor(), t.as_tensor());
+        let plain_f32 = |x: &Tensor| x.dtype() == DType::F32 && x.is_contiguous();
+        if t.device().is_cpu() && o.dims() == t.dims() && plain_f32(ot) && plain_f32(tt) {
+            tt.inplace_op2(
+                ot,
+                &PolyakStep {
+                    take: tau as f32,
+                    keep: (1.0 - tau) as f32,
+                },
+            )?;
+            continue;
+        }
+        t.set(&((ot * tau)? + (tt * (1.0 - tau))?)?)?;
     }
     Ok(())
+}
+
+/// θ′ ← τθ + (1 − τ)θ′ in place on the CPU, one pass: the bits of candle's composed
+/// `(θ * τ) + (θ′ * (1 − τ))`, whose scalings are affine maps x·a + 0 (the + 0 turns a −0 into
+/// +0, so it is kept), without its three fresh tensors and the copy back.
+struct PolyakStep {
+    /// τ as candle rounds it (f64 → f32).
+    take: f32,
+    /// 1 − τ, computed in f64 and rounded, as candle does.
+    keep: f32,
+}
+
+impl candle_core::InplaceOp2 for PolyakStep {
+    fn name(&self) -> &'static str {
+        "polyak"
+    }
+
+    fn cpu_fwd(
+        &self,
+        dst: &mut candle_core::CpuStorage,
+        dst_l: &candle_core::Layout,
+        src: &candle_core::CpuStorage,
+        src_l: &candle_core::Layout,
+    ) -> Result<()> {
+        let (t, o) = (f32_span_mut(dst, dst_l)?, f32_span(src, src_l)?);
+        if t.len() != o.len() {
+            candle_core::bail!(
+                "polyak: target of {} values, online of {}",
+                t.len(),
+                o.len()
+            );
+        }
+        let (take, keep) = (self.take, self.keep);
+        crate::numerics::vectorised(move || {
+            for (t, &o) in t.iter_mut().zip(o) {
+                *t = (o * take + 0.0) + (*t * keep + 0.0);
+            }
+        });
+        Ok(())
+    }
 }
 
 /// The variables of a map by name (sorted), for digests and comparisons.

@@ -147,6 +147,71 @@ fn polyak_target_is_a_real_copy() {
     assert_eq!(got, again);
 }
 
+#[test]
+fn polyak_in_place_has_the_bits_of_candles_composed_ops() {
+    // Values of every magnitude, signed zeros and subnormals (the +0 of candle's affine maps
+    // turns −0 into +0), over a length that is not a multiple of the vector width.
+    let mut r = agent_rng(7);
+    let mut draw = |n: usize| {
+        let mut v = rng::normal_tensor(&mut r, n, &Device::Cpu)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        for (i, x) in v.iter_mut().enumerate() {
+            *x *= [1.0, 1e-30, 1e30, 1e-41][i % 4];
+        }
+        v[..4].copy_from_slice(&[-0.0, 0.0, -0.0, f32::MIN_POSITIVE / 3.0]);
+        v
+    };
+    let n = 1003;
+    let (a, b) = (draw(n), draw(n));
+    for tau in [5e-3, 0.1, 1.0 / 3.0] {
+        let online = VarMap::new();
+        scalar_var(&online, "w", &a);
+        let target = VarMap::new();
+        scalar_var(&target, "w", &b);
+        polyak_update(&online, &target, tau).unwrap();
+        let (ta, tb) = (
+            Tensor::new(a.as_slice(), &Device::Cpu).unwrap(),
+            Tensor::new(b.as_slice(), &Device::Cpu).unwrap(),
+        );
+        let composed = ((ta * tau).unwrap() + (tb * (1.0 - tau)).unwrap()).unwrap();
+        let bits = |v: Vec<f32>| v.into_iter().map(f32::to_bits).collect::<Vec<_>>();
+        assert_eq!(
+            bits(values(&named_tensors(&target)["w"])),
+            bits(values(&composed)),
+            "tau {tau}"
+        );
+    }
+}
+
+#[test]
+fn vectorised_loops_keep_the_bits_of_the_plain_loop() {
+    // Adam's update expression on values of every magnitude: the loop compiled for AVX2
+    // (where the CPU has it) gives the baseline loop's bits.
+    let mut r = agent_rng(9);
+    let m = rng::normal_tensor(&mut r, 4099, &Device::Cpu)
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let v: Vec<f32> = m
+        .iter()
+        .enumerate()
+        .map(|(i, x)| x * x * [1.0, 1e-20, 1e20][i % 3])
+        .collect();
+    let run = |out: &mut Vec<f32>| {
+        for ((o, &mi), &vi) in out.iter_mut().zip(&m).zip(&v) {
+            *o -= 1e-4 * ((mi / 0.19) / ((vi / 0.0199).sqrt() + 1e-8));
+        }
+    };
+    let mut plain = vec![0.5f32; m.len()];
+    run(&mut plain);
+    let mut wide = vec![0.5f32; m.len()];
+    agent_core::numerics::vectorised(|| run(&mut wide));
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&plain), bits(&wide));
+}
+
 fn small_encoder() -> EncoderConfig {
     EncoderConfig {
         size: 32,
