@@ -1044,7 +1044,7 @@ pub fn run_on_folder(
     target: &str,
     cases: usize,
     seed: &Files,
-    work: std::path::PathBuf,
+    work: ScratchDir,
     check: impl Fn(&std::path::Path, &[String]) -> Result<Verdict, String> + Send + Sync + 'static,
 ) -> Report {
     let paths: Vec<String> = seed
@@ -1148,8 +1148,10 @@ impl Files {
     }
 }
 
-/// A scratch folder for `what`, unique to this process and thread, created empty.
-pub fn scratch_dir(what: &str) -> std::path::PathBuf {
+/// A scratch folder for `what`, unique to this process and thread, created empty and removed
+/// with everything in it when the returned guard is dropped (a test run leaves nothing in the
+/// temporary folder; before, every run left some forty folders of checkpoints and data there).
+pub fn scratch_dir(what: &str) -> ScratchDir {
     let d = std::env::temp_dir().join(format!(
         "fuzz-{what}-{}-{:?}",
         std::process::id(),
@@ -1157,7 +1159,30 @@ pub fn scratch_dir(what: &str) -> std::path::PathBuf {
     ));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).expect("a scratch folder");
-    d
+    ScratchDir(d)
+}
+
+/// A folder of [`scratch_dir`]: reads as its path, removed (with its contents) on drop.
+#[derive(Debug)]
+pub struct ScratchDir(std::path::PathBuf);
+
+impl std::ops::Deref for ScratchDir {
+    type Target = std::path::Path;
+    fn deref(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+impl AsRef<std::path::Path> for ScratchDir {
+    fn as_ref(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+impl Drop for ScratchDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
 
 // ---- Dataset files ------------------------------------------------------------------------

@@ -217,7 +217,7 @@ fn fuzz_merge_parts() {
             Files::from_bytes(input)
                 .write_to(&dir)
                 .map_err(|e| e.to_string())?;
-            match read_parts(std::slice::from_ref(&dir)) {
+            match read_parts(&[dir.to_path_buf()]) {
                 Ok((info, preset, rows)) => {
                     check_rows(&preset, &rows, &info.jobs);
                     Ok(Verdict::Accepted)
@@ -663,12 +663,12 @@ fn regression_part_files_are_checked_against_their_preset() {
     assert_ne!(routes, part);
     bad.0[0].1 = Some(routes.into_bytes());
     bad.write_to(&dir).unwrap();
-    let e = format!("{:#}", read_parts(std::slice::from_ref(&dir)).unwrap_err());
+    let e = format!("{:#}", read_parts(&[dir.to_path_buf()]).unwrap_err());
     assert!(e.contains("part.json") && e.contains("routes"), "{e}");
     let mut bad = seed.clone();
     bad.0[0].1 = Some(part.replacen("\"seed\": 2", "\"seed\": 7", 1).into_bytes());
     bad.write_to(&dir).unwrap();
-    let e = format!("{:#}", read_parts(std::slice::from_ref(&dir)).unwrap_err());
+    let e = format!("{:#}", read_parts(&[dir.to_path_buf()]).unwrap_err());
     assert!(e.contains("part.json") && e.contains("jobs"), "{e}");
     // A duplicated row names the runs file.
     let rows = String::from_utf8(seed.0[1].1.clone().unwrap()).unwrap();
@@ -676,7 +676,7 @@ fn regression_part_files_are_checked_against_their_preset() {
     let mut bad = seed.clone();
     bad.0[1].1 = Some(format!("{first}\n{rows}").into_bytes());
     bad.write_to(&dir).unwrap();
-    let e = format!("{:#}", read_parts(std::slice::from_ref(&dir)).unwrap_err());
+    let e = format!("{:#}", read_parts(&[dir.to_path_buf()]).unwrap_err());
     assert!(
         e.contains("runs.jsonl") && e.contains("duplicate row"),
         "{e}"

@@ -773,7 +773,8 @@ fn regression_non_utf8_net_names_the_position() {
     let mut bytes = TINY.as_bytes().to_vec();
     let at = TINY.find("<edge id=\"in\"").unwrap();
     bytes[at + 3] = 0xff;
-    let path = scratch_dir("utf8").join("bad.net.xml");
+    let dir = scratch_dir("utf8");
+    let path = dir.join("bad.net.xml");
     std::fs::write(&path, bytes).unwrap();
     let e = load_net(&path).unwrap_err().to_string();
     let line = TINY[..at].matches('\n').count() + 1;

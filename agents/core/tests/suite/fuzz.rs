@@ -167,7 +167,7 @@ fn fuzz_policy_checkpoints() {
 // ---- Regressions: one test per bug the fuzzers found ---------------------------------------
 
 /// A checkpoint folder for a regression test: the seed with one file replaced.
-fn checkpoint_with(name: &str, file: &str, content: &[u8]) -> std::path::PathBuf {
+fn checkpoint_with(name: &str, file: &str, content: &[u8]) -> fuzzing::ScratchDir {
     let dir = scratch_dir(name);
     save_policy(&dir);
     std::fs::write(dir.join(file), content).unwrap();
