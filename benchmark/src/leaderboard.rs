@@ -1335,8 +1335,16 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
 
 /// The git revision of the working tree (`-dirty` when it has changes), or "unknown".
 pub fn git_revision() -> String {
+    git_revision_in(std::path::Path::new("."))
+}
+
+/// [`git_revision`] of the checkout that holds `dir`. Changes under the checkout's `results/`
+/// do not make it dirty: the results are outputs, and the README's command redirects the run's
+/// log into `results/<preset>/run.log` before the run starts.
+pub fn git_revision_in(dir: &std::path::Path) -> String {
     let run = |args: &[&str]| {
         std::process::Command::new("git")
+            .current_dir(dir)
             .args(args)
             .output()
             .ok()
@@ -1345,8 +1353,15 @@ pub fn git_revision() -> String {
     };
     match run(&["rev-parse", "HEAD"]) {
         Some(rev) => {
-            let dirty = run(&["status", "--porcelain", "--untracked-files=no"])
-                .is_some_and(|s| !s.is_empty());
+            let dirty = run(&[
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+                "--",
+                ":/",
+                ":(top,exclude)results",
+            ])
+            .is_some_and(|s| !s.is_empty());
             format!("{rev}{}", if dirty { "-dirty" } else { "" })
         }
         None => "unknown".into(),

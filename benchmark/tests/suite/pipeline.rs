@@ -490,3 +490,40 @@ fn perf_train_times_the_preset_s_own_step_and_planners() {
         assert!(ups[agent].as_f64().unwrap() > 0.0, "{agent}: {ups:?}");
     }
 }
+
+#[test]
+fn the_revision_is_dirty_for_changed_code_but_not_for_changed_results() {
+    let dir = tmp("revision");
+    let git = |args: &[&str]| {
+        let o = Command::new("git")
+            .current_dir(&dir)
+            .args(["-c", "user.name=t", "-c", "user.email=t@t"])
+            .args(args)
+            .output()
+            .expect("git runs");
+        assert!(o.status.success(), "git {args:?}: {}", failed(&o));
+    };
+    std::fs::create_dir_all(dir.join("results/default")).unwrap();
+    std::fs::create_dir_all(dir.join("src")).unwrap();
+    std::fs::write(dir.join("results/default/run.log"), "old").unwrap();
+    std::fs::write(dir.join("src/lib.rs"), "// code").unwrap();
+    git(&["init", "-q"]);
+    git(&["add", "."]);
+    git(&["commit", "-qm", "first"]);
+    let clean = benchmark::leaderboard::git_revision_in(&dir);
+    assert_eq!(clean.len(), 40, "{clean}");
+    // The log redirected into results/ before the run starts leaves it clean, also when the
+    // run is started from a subfolder.
+    std::fs::write(dir.join("results/default/run.log"), "new").unwrap();
+    assert_eq!(benchmark::leaderboard::git_revision_in(&dir), clean);
+    assert_eq!(
+        benchmark::leaderboard::git_revision_in(&dir.join("src")),
+        clean
+    );
+    std::fs::write(dir.join("src/lib.rs"), "// changed").unwrap();
+    assert_eq!(
+        benchmark::leaderboard::git_revision_in(&dir),
+        format!("{clean}-dirty")
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
