@@ -270,6 +270,30 @@ fn f32_span_mut<'a>(
     }
 }
 
+/// `f(x, y)` for every element x of the in-place op's destination and y of its source (both
+/// contiguous f32 of one size), compiled for AVX2 where the CPU has it
+/// ([`crate::numerics::vectorised`]); `names` (op, destination, source) word the size error.
+fn zip_in_place(
+    dst: &mut candle_core::CpuStorage,
+    dst_l: &candle_core::Layout,
+    src: &candle_core::CpuStorage,
+    src_l: &candle_core::Layout,
+    names: (&str, &str, &str),
+    f: impl Fn(&mut f32, f32),
+) -> Result<()> {
+    let (d, s) = (f32_span_mut(dst, dst_l)?, f32_span(src, src_l)?);
+    if d.len() != s.len() {
+        let (op, to, from) = names;
+        candle_core::bail!("{op}: {to} of {} values, {from} of {}", d.len(), s.len());
+    }
+    crate::numerics::vectorised(move || {
+        for (x, &y) in d.iter_mut().zip(s) {
+            f(x, y);
+        }
+    });
+    Ok(())
+}
+
 /// m ← β₁m + (1 − β₁)g, or v ← β₂v + (1 − β₂)g², in place.
 struct MomentStep {
     op: AdamCpuStep,
@@ -288,29 +312,19 @@ impl candle_core::InplaceOp2 for MomentStep {
         g: &candle_core::CpuStorage,
         g_l: &candle_core::Layout,
     ) -> Result<()> {
-        let (d, g) = (f32_span_mut(dst, dst_l)?, f32_span(g, g_l)?);
-        if d.len() != g.len() {
-            candle_core::bail!(
-                "Adam: moment of {} values, gradient of {}",
-                d.len(),
-                g.len()
-            );
+        // The constants are copied into the closures: read through `self`, they would be
+        // reloaded per element and the loop stay scalar.
+        let o = self.op;
+        let names = ("Adam", "moment", "gradient");
+        if self.second {
+            zip_in_place(dst, dst_l, g, g_l, names, move |x, gi| {
+                *x = flush_subnormal(o.b2 * *x + o.one_m_b2 * gi * gi)
+            })
+        } else {
+            zip_in_place(dst, dst_l, g, g_l, names, move |x, gi| {
+                *x = flush_subnormal(o.b1 * *x + o.one_m_b1 * gi)
+            })
         }
-        // Constants and slices moved into the closure: read through references, the update
-        // loop's constants would be reloaded per element and the loop stay scalar.
-        let (o, second) = (self.op, self.second);
-        crate::numerics::vectorised(move || {
-            if second {
-                for (x, &gi) in d.iter_mut().zip(g) {
-                    *x = flush_subnormal(o.b2 * *x + o.one_m_b2 * gi * gi);
-                }
-            } else {
-                for (x, &gi) in d.iter_mut().zip(g) {
-                    *x = flush_subnormal(o.b1 * *x + o.one_m_b1 * gi);
-                }
-            }
-        });
-        Ok(())
     }
 }
 
@@ -456,21 +470,15 @@ impl candle_core::InplaceOp2 for PolyakStep {
         src: &candle_core::CpuStorage,
         src_l: &candle_core::Layout,
     ) -> Result<()> {
-        let (t, o) = (f32_span_mut(dst, dst_l)?, f32_span(src, src_l)?);
-        if t.len() != o.len() {
-            candle_core::bail!(
-                "polyak: target of {} values, online of {}",
-                t.len(),
-                o.len()
-            );
-        }
         let (take, keep) = (self.take, self.keep);
-        crate::numerics::vectorised(move || {
-            for (t, &o) in t.iter_mut().zip(o) {
-                *t = (o * take + 0.0) + (*t * keep + 0.0);
-            }
-        });
-        Ok(())
+        zip_in_place(
+            dst,
+            dst_l,
+            src,
+            src_l,
+            ("polyak", "target", "online"),
+            move |t, o| *t = (o * take + 0.0) + (*t * keep + 0.0),
+        )
     }
 }
 
