@@ -493,7 +493,8 @@ fn perf_train_times_the_preset_s_own_step_and_planners() {
 
 #[test]
 fn the_revision_is_dirty_for_changed_code_but_not_for_changed_results() {
-    let dir = tmp("revision");
+    // Outside the project's checkout, removed by its guard even when an assertion fails.
+    let dir = sim::fuzzing::scratch_dir("revision");
     let git = |args: &[&str]| {
         let o = Command::new("git")
             .current_dir(&dir)
@@ -525,5 +526,4 @@ fn the_revision_is_dirty_for_changed_code_but_not_for_changed_results() {
         benchmark::leaderboard::git_revision_in(&dir),
         format!("{clean}-dirty")
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
