@@ -4,8 +4,9 @@
 //! **`pretrain`**: the preset's own encoder pre-training step ([`agent_core::pretrain_step_profile`]:
 //! the preset's encoder widths, measurement inputs, three heads and hazard targets, on batches
 //! drawn and rendered from the preset's training data, collected or loaded from the cache
-//! first), stage by stage: sample (render), targets, forward, backward, Adam. It is the code of
-//! the real step cut into its stages, over `--pretrain-steps` timed steps (300: a 40-step window
+//! first), stage by stage: the two half-batches side by side (wall clock) and their sample
+//! (render), targets, forward and backward summed over both (CPU time), the gradient sum, Adam.
+//! It is the code of the real step cut into its stages, over `--pretrain-steps` timed steps (300: a 40-step window
 //! read 25 % slower than 300). The leaderboard's pre-training is this step `steps` times.
 //!
 //! **`encoder_micro`**: the encoder's default shape (widths 32-64-64-64, one linear head) on
@@ -314,9 +315,10 @@ pub fn run(
     match &r.pretrain {
         Some(p) => println!(
             "pre-training step (the preset's encoder, heads and data): {:.1} ms at batch {} ({:.0} images/s): \
-             sample {:.1}, targets {:.1}, forward {:.1}, backward {:.1}, adam {:.1}; {} parameters, {} steps timed",
-            p.step_ms, p.batch, p.images_per_sec, p.sample_ms, p.targets_ms, p.forward_ms,
-            p.backward_ms, p.adam_ms, p.parameters, p.steps
+             the two half-batches side by side {:.1} (CPU time summed over them: sample {:.1}, targets {:.1}, \
+             forward {:.1}, backward {:.1}), gradient sum {:.1}, adam {:.1}; {} parameters, {} steps timed",
+            p.step_ms, p.batch, p.images_per_sec, p.halves_ms, p.sample_ms, p.targets_ms, p.forward_ms,
+            p.backward_ms, p.grad_sum_ms, p.adam_ms, p.parameters, p.steps
         ),
         None => println!("pre-training: none (the preset trains its planners end to end on rasters)"),
     }

@@ -50,9 +50,10 @@
 //! imitation) is shared by every planner, as the paper's "same state input for all" asks.
 
 use std::path::Path;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use candle_core::{Device, Module, Result, Tensor};
+use candle_core::{backprop::GradStore, Device, Module, Result, Tensor};
 use candle_nn::VarMap;
 use sim::bev::{route_hazards, HAZARD_KINDS};
 
@@ -62,8 +63,9 @@ use crate::encoder::{EncoderConfig, StateEncoder};
 use crate::nn::{Activation, Mlp, ParamBuilder};
 use crate::obs::{Normaliser, Observation};
 use crate::optim::{Adam, AdamConfig};
+use crate::rng::sample_indices;
 use crate::rng::{agent_rng, derive_seed};
-use crate::train::{fit, Learner};
+use crate::train::run_updates;
 
 /// A BEV encoder + measurement MLP with the normaliser of its measurement input: states →
 /// features f(s). Its weights live in their own [`VarMap`].
@@ -351,7 +353,6 @@ struct Pretrainer {
     action_head: Mlp,
     reward_head: Mlp,
     hazard_head: Mlp,
-    heads: VarMap,
     adam: Adam,
     reward_mean: f32,
     reward_std: f32,
@@ -422,7 +423,6 @@ impl Pretrainer {
             action_head,
             reward_head,
             hazard_head,
-            heads,
             adam,
             reward_mean: rn.mean[0],
             reward_std: rn.std[0],
@@ -475,33 +475,109 @@ impl Pretrainer {
     }
 }
 
-impl Learner for Pretrainer {
-    fn update(
+/// What one half of a pre-training step produced: the gradients of its share of the
+/// batch-mean loss, its metrics, and where its time went.
+struct HalfStep {
+    grads: GradStore,
+    metrics: Metrics,
+    /// Render, hazard targets, forward, backward.
+    times: [Duration; 4],
+}
+
+/// Where the time of one [`Pretrainer::step`] went.
+#[derive(Default)]
+struct StepTimes {
+    /// Render, hazard targets, forward, backward, each summed over the two halves.
+    stages: [Duration; 4],
+    /// The two halves side by side (wall clock).
+    halves: Duration,
+    /// Summing the halves' gradients.
+    grad_sum: Duration,
+    /// The Adam step.
+    adam: Duration,
+}
+
+impl Pretrainer {
+    /// The rows `idx` of `data` rendered, their loss scaled by `share` (their part of the
+    /// batch) and its gradients.
+    fn half_step(
+        &self,
+        data: &dyn BatchSource,
+        idx: &[usize],
+        share: f64,
+    ) -> anyhow::Result<HalfStep> {
+        let t0 = Instant::now();
+        let b = data.transitions_without_next(idx);
+        let t1 = Instant::now();
+        let z = self.targets(&b)?;
+        let t2 = Instant::now();
+        let (loss, metrics) = self.loss(&b, z.as_ref())?;
+        let t3 = Instant::now();
+        let grads = (loss * share)?.backward()?;
+        let t4 = Instant::now();
+        Ok(HalfStep {
+            grads,
+            metrics,
+            times: [t1 - t0, t2 - t1, t3 - t2, t4 - t3],
+        })
+    }
+
+    /// One gradient step on the rows `idx` of `data`, data-parallel (see the module docs):
+    /// the first ⌈n/2⌉ rows and the rest are rendered, forwarded and back-propagated side by
+    /// side, each with its share of the batch-mean loss; the second half's gradients are added
+    /// to the first's, then Adam steps. The metrics are the halves' weighted by their shares.
+    fn step(
         &mut self,
-        b: &crate::data::TransitionBatch,
-        _indices: &[usize],
-    ) -> anyhow::Result<Metrics> {
-        let z = self.targets(b)?;
-        let (loss, m) = self.loss(b, z.as_ref())?;
-        let grads = loss.backward()?;
+        data: &dyn BatchSource,
+        idx: &[usize],
+    ) -> anyhow::Result<(Metrics, StepTimes)> {
+        let n = idx.len();
+        let (first, second) = idx.split_at(n.div_ceil(2));
+        let share = |rows: &[usize]| rows.len() as f64 / n as f64;
+        let t0 = Instant::now();
+        let (a, b) = if second.is_empty() {
+            (self.half_step(data, first, 1.0)?, None)
+        } else {
+            let this = &*self;
+            let (a, b) = rayon::join(
+                || this.half_step(data, first, share(first)),
+                || this.half_step(data, second, share(second)),
+            );
+            (a?, Some(b?))
+        };
+        let t1 = Instant::now();
+        let mut times = StepTimes {
+            halves: t1 - t0,
+            stages: a.times,
+            ..StepTimes::default()
+        };
+        let mut grads = a.grads;
+        let mut metrics: Metrics = a
+            .metrics
+            .into_iter()
+            .map(|(k, v)| (k, v * share(first)))
+            .collect();
+        if let Some(b) = b {
+            for var in self.adam.vars() {
+                let sum = match (grads.get(var), b.grads.get(var)) {
+                    (Some(x), Some(y)) => (x + y)?,
+                    (None, Some(y)) => y.clone(),
+                    _ => continue,
+                };
+                grads.insert(var, sum);
+            }
+            for (k, v) in b.metrics {
+                *metrics.entry(k).or_insert(0.0) += v * share(second);
+            }
+            for (sum, t) in times.stages.iter_mut().zip(b.times) {
+                *sum += t;
+            }
+        }
+        let t2 = Instant::now();
         self.adam.step(&grads)?;
-        Ok(m)
-    }
-
-    fn act(&self, states: &StateBatch, n: usize) -> anyhow::Result<Tensor> {
-        let f = self.featuriser.encode(states, n)?;
-        Ok(self.action_head.forward(&f)?.tanh()?)
-    }
-
-    fn varmaps(&self) -> Vec<(&str, &VarMap)> {
-        vec![
-            ("encoder", self.featuriser.varmap()),
-            ("heads", &self.heads),
-        ]
-    }
-
-    fn reads_next_states(&self) -> bool {
-        false
+        times.grad_sum = t2 - t1;
+        times.adam = t2.elapsed();
+        Ok((metrics, times))
     }
 }
 
@@ -514,40 +590,46 @@ pub fn pretrain_featuriser(
     progress: &mut ProgressFn<'_>,
 ) -> anyhow::Result<(Featuriser, Metrics)> {
     let (mut learner, mut rng) = Pretrainer::new(data, config, seed)?;
-    let (metrics, _) = fit(
-        &mut learner,
-        data,
-        &mut rng,
+    let (metrics, _) = run_updates(
         config.steps,
-        config.batch,
         config.log_every,
         "encoder",
         progress,
+        &mut || {
+            let idx = sample_indices(&mut rng, data.len(), config.batch);
+            Ok(learner.step(data, &idx)?.0)
+        },
     )?;
     Ok((learner.featuriser, metrics))
 }
 
 /// Where the time of one step of [`pretrain_featuriser`] goes (see [`pretrain_step_profile`]),
-/// mean milliseconds per step over the timed steps.
+/// mean milliseconds per step over the timed steps. The step runs its two half-batches side
+/// by side, so the stages of the halves (`sample_ms` … `backward_ms`, each the sum over both
+/// halves, i.e. CPU time) add up to more than `halves_ms`, their wall clock.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct PretrainProfile {
     /// Timed steps (after the warm-up).
     pub steps: usize,
     /// Transitions per step.
     pub batch: usize,
-    /// The whole step.
+    /// The whole step (wall clock).
     pub step_ms: f64,
     /// Images (transitions) per second over the timed steps.
     pub images_per_sec: f64,
-    /// Drawing the batch: indices, the states' BEVs rendered from the dataset, actions and
-    /// rewards.
+    /// Drawing the batch: the indices, then per half the states' BEVs rendered from the
+    /// dataset, actions and rewards.
     pub sample_ms: f64,
-    /// The hazard term's targets read from the batch's BEVs (0 when the term is off).
+    /// The hazard term's targets read from the halves' BEVs (0 when the term is off).
     pub targets_ms: f64,
-    /// The forward pass: u8 → tokens, encoder, three heads, the losses and their metrics.
+    /// The forward passes: u8 → tokens, encoder, three heads, the losses and their metrics.
     pub forward_ms: f64,
-    /// `backward` of the loss.
+    /// `backward` of the halves' losses.
     pub backward_ms: f64,
+    /// The two halves (render to backward) side by side, wall clock.
+    pub halves_ms: f64,
+    /// Adding the second half's gradients to the first's.
+    pub grad_sum_ms: f64,
     /// The Adam step over the encoder and the heads.
     pub adam_ms: f64,
     /// Trainable parameters (encoder and heads).
@@ -564,49 +646,45 @@ pub fn pretrain_step_profile(
     warmup: usize,
     steps: usize,
 ) -> anyhow::Result<PretrainProfile> {
-    use std::time::Instant;
     let (mut learner, mut rng) = Pretrainer::new(data, config, seed)?;
-    let parameters = learner
-        .varmaps()
-        .iter()
-        .flat_map(|(_, vm)| vm.all_vars())
-        .map(|v| v.elem_count())
-        .sum();
-    let mut sums = [0f64; 5];
+    let parameters = learner.adam.vars().map(|v| v.elem_count()).sum();
+    // Step, indices, render, targets, forward, backward, halves, gradient sum, Adam.
+    let mut sums = [Duration::ZERO; 9];
     for i in 0..warmup + steps {
         let t0 = Instant::now();
-        let idx = crate::rng::sample_indices(&mut rng, data.len(), config.batch);
-        let b = data.transitions_without_next(&idx);
+        let idx = sample_indices(&mut rng, data.len(), config.batch);
         let t1 = Instant::now();
-        let z = learner.targets(&b)?;
-        let t2 = Instant::now();
-        let (loss, _) = learner.loss(&b, z.as_ref())?;
-        let t3 = Instant::now();
-        let grads = loss.backward()?;
-        let t4 = Instant::now();
-        learner.adam.step(&grads)?;
-        let t5 = Instant::now();
+        let (_, t) = learner.step(data, &idx)?;
         if i >= warmup {
-            for (s, (a, b)) in
-                sums.iter_mut()
-                    .zip([(t0, t1), (t1, t2), (t2, t3), (t3, t4), (t4, t5)])
-            {
-                *s += (b - a).as_secs_f64();
+            let parts = [
+                t0.elapsed(),
+                t1 - t0,
+                t.stages[0],
+                t.stages[1],
+                t.stages[2],
+                t.stages[3],
+                t.halves,
+                t.grad_sum,
+                t.adam,
+            ];
+            for (s, p) in sums.iter_mut().zip(parts) {
+                *s += p;
             }
         }
     }
-    let ms = |s: f64| 1e3 * s / steps.max(1) as f64;
-    let total: f64 = sums.iter().sum();
+    let ms = |d: Duration| 1e3 * d.as_secs_f64() / steps.max(1) as f64;
     Ok(PretrainProfile {
         steps,
         batch: config.batch,
-        step_ms: ms(total),
-        images_per_sec: (steps * config.batch) as f64 / total.max(1e-12),
-        sample_ms: ms(sums[0]),
-        targets_ms: ms(sums[1]),
-        forward_ms: ms(sums[2]),
-        backward_ms: ms(sums[3]),
-        adam_ms: ms(sums[4]),
+        step_ms: ms(sums[0]),
+        images_per_sec: (steps * config.batch) as f64 / sums[0].as_secs_f64().max(1e-12),
+        sample_ms: ms(sums[1] + sums[2]),
+        targets_ms: ms(sums[3]),
+        forward_ms: ms(sums[4]),
+        backward_ms: ms(sums[5]),
+        halves_ms: ms(sums[6]),
+        grad_sum_ms: ms(sums[7]),
+        adam_ms: ms(sums[8]),
         parameters,
     })
 }
