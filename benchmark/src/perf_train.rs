@@ -315,9 +315,9 @@ pub fn run(
     match &r.pretrain {
         Some(p) => println!(
             "pre-training step (the preset's encoder, heads and data): {:.1} ms at batch {} ({:.0} images/s): \
-             the two half-batches side by side {:.1} (CPU time summed over them: sample {:.1}, targets {:.1}, \
+             indices {:.1}, the two half-batches side by side {:.1} (CPU time summed over them: sample {:.1}, targets {:.1}, \
              forward {:.1}, backward {:.1}), gradient sum {:.1}, adam {:.1}; {} parameters, {} steps timed",
-            p.step_ms, p.batch, p.images_per_sec, p.halves_ms, p.sample_ms, p.targets_ms, p.forward_ms,
+            p.step_ms, p.batch, p.images_per_sec, p.indices_ms, p.halves_ms, p.sample_ms, p.targets_ms, p.forward_ms,
             p.backward_ms, p.grad_sum_ms, p.adam_ms, p.parameters, p.steps
         ),
         None => println!("pre-training: none (the preset trains its planners end to end on rasters)"),

@@ -613,12 +613,13 @@ pub struct PretrainProfile {
     pub steps: usize,
     /// Transitions per step.
     pub batch: usize,
-    /// The whole step (wall clock).
+    /// The whole step (wall clock): `indices_ms + halves_ms + grad_sum_ms + adam_ms`.
     pub step_ms: f64,
     /// Images (transitions) per second over the timed steps.
     pub images_per_sec: f64,
-    /// Drawing the batch: the indices, then per half the states' BEVs rendered from the
-    /// dataset, actions and rewards.
+    /// Drawing the batch's indices.
+    pub indices_ms: f64,
+    /// Per half, the states' BEVs rendered from the dataset, actions and rewards.
     pub sample_ms: f64,
     /// The hazard term's targets read from the halves' BEVs (0 when the term is off).
     pub targets_ms: f64,
@@ -648,8 +649,8 @@ pub fn pretrain_step_profile(
 ) -> anyhow::Result<PretrainProfile> {
     let (mut learner, mut rng) = Pretrainer::new(data, config, seed)?;
     let parameters = learner.adam.vars().map(|v| v.elem_count()).sum();
-    // Step, indices, render, targets, forward, backward, halves, gradient sum, Adam.
-    let mut sums = [Duration::ZERO; 9];
+    // Indices, render, targets, forward, backward, halves, gradient sum, Adam.
+    let mut sums = [Duration::ZERO; 8];
     for i in 0..warmup + steps {
         let t0 = Instant::now();
         let idx = sample_indices(&mut rng, data.len(), config.batch);
@@ -657,7 +658,6 @@ pub fn pretrain_step_profile(
         let (_, t) = learner.step(data, &idx)?;
         if i >= warmup {
             let parts = [
-                t0.elapsed(),
                 t1 - t0,
                 t.stages[0],
                 t.stages[1],
@@ -673,18 +673,21 @@ pub fn pretrain_step_profile(
         }
     }
     let ms = |d: Duration| 1e3 * d.as_secs_f64() / steps.max(1) as f64;
+    let (indices, halves, grad_sum, adam) = (ms(sums[0]), ms(sums[5]), ms(sums[6]), ms(sums[7]));
+    let step_ms = indices + halves + grad_sum + adam;
     Ok(PretrainProfile {
         steps,
         batch: config.batch,
-        step_ms: ms(sums[0]),
-        images_per_sec: (steps * config.batch) as f64 / sums[0].as_secs_f64().max(1e-12),
-        sample_ms: ms(sums[1] + sums[2]),
-        targets_ms: ms(sums[3]),
-        forward_ms: ms(sums[4]),
-        backward_ms: ms(sums[5]),
-        halves_ms: ms(sums[6]),
-        grad_sum_ms: ms(sums[7]),
-        adam_ms: ms(sums[8]),
+        step_ms,
+        images_per_sec: 1e3 * config.batch as f64 / step_ms.max(1e-12),
+        indices_ms: indices,
+        sample_ms: ms(sums[1]),
+        targets_ms: ms(sums[2]),
+        forward_ms: ms(sums[3]),
+        backward_ms: ms(sums[4]),
+        halves_ms: halves,
+        grad_sum_ms: grad_sum,
+        adam_ms: adam,
         parameters,
     })
 }

@@ -207,18 +207,15 @@ fn the_step_profile_times_the_real_step_and_its_stages_add_up() {
     };
     let p = agent_core::pretrain_step_profile(&raw, &cfg, 1, 2, 5).unwrap();
     assert_eq!((p.steps, p.batch), (5, 8));
-    let stages = [
-        p.sample_ms,
-        p.targets_ms,
-        p.forward_ms,
-        p.backward_ms,
-        p.adam_ms,
-    ];
-    assert!(stages.iter().all(|&s| s >= 0.0), "{p:?}");
+    // The step is its serial parts; the halves' stages (CPU time) are timed inside them.
+    let serial = [p.indices_ms, p.halves_ms, p.grad_sum_ms, p.adam_ms];
+    let halves = [p.sample_ms, p.targets_ms, p.forward_ms, p.backward_ms];
+    assert!(serial.iter().chain(&halves).all(|&s| s >= 0.0), "{p:?}");
     assert!(
-        (stages.iter().sum::<f64>() - p.step_ms).abs() < 1e-9,
+        (serial.iter().sum::<f64>() - p.step_ms).abs() < 1e-9,
         "{p:?}"
     );
+    assert!(halves.iter().sum::<f64>() > 0.0, "{p:?}");
     assert!((p.images_per_sec - 8e3 / p.step_ms).abs() < 1e-6 * p.images_per_sec);
     // Every trainable value of the real pre-training: the encoder and its three heads.
     let (f, _) = pretrain_featuriser(
