@@ -13,7 +13,8 @@
 //! 1. (ã, log π(ã|s)) ~ π(·|s), reparameterised;
 //! 2. L_α = −mean(log α · sg(log π(ã|s) + target_entropy));
 //! 3. L_π = mean(α log π(ã|s) − min(Q₁, Q₂)(s, ã)) (during `bc_steps`: − log π(a_data|s));
-//! 4. y = r + (1 − terminal)·γ·min(Q̄₁, Q̄₂)(s′, a′), a′ ~ π(·|s′) (optionally − α log π(a′|s′));
+//! 4. y = r̃ + (1 − terminal)·γ·min(Q̄₁, Q̄₂)(s′, a′), a′ ~ π(·|s′) (optionally − α log π(a′|s′)),
+//!    with r̃ = `reward_scale`·r + `reward_bias` (CORL's `modify_reward`; 1 and 0 by default);
 //! 5. L_TD,i = MSE(Qᵢ(s, a), y);
 //! 6. conservative term ([`cql_diff`]): N uniform actions, N from π(·|s), N from π(·|s′), all
 //!    detached and all evaluated at s; with importance sampling the 3N values
@@ -89,6 +90,11 @@ pub struct CqlConfig {
     pub steps: usize,
     /// Discount γ (default: 0.99).
     pub gamma: f64,
+    /// The critics learn from r·`reward_scale` + `reward_bias` (default: 1.0; CORL's AntMaze
+    /// config 10 with bias −5): the reward's scale against the conservative term's.
+    pub reward_scale: f64,
+    /// Added to the scaled reward (default: 0.0; see `reward_scale`).
+    pub reward_bias: f64,
     /// Polyak rate of the target critics (default: 5e-3, `soft_target_update_rate`).
     pub soft_target_update_rate: f64,
     /// Multiplier of the SAC temperature (default: 1.0).
@@ -137,6 +143,8 @@ impl Default for CqlConfig {
             batch: 64,
             steps: 20_000,
             gamma: 0.99,
+            reward_scale: 1.0,
+            reward_bias: 0.0,
             soft_target_update_rate: 5e-3,
             alpha_multiplier: 1.0,
             use_automatic_entropy_tuning: true,
@@ -546,7 +554,13 @@ impl Learner for CqlLearner {
         if c.backup_entropy {
             target_q = (target_q - (next_logp.detach() * alpha)?)?;
         }
-        let y = agent_core::dist::td_target(&b.rewards, &b.terminals, &target_q, c.gamma)?;
+        let y = if c.reward_scale == 1.0 && c.reward_bias == 0.0 {
+            agent_core::dist::td_target(&b.rewards, &b.terminals, &target_q, c.gamma)?
+        } else {
+            let (scale, bias) = (c.reward_scale as f32, c.reward_bias as f32);
+            let r: Vec<f32> = b.rewards.iter().map(|&r| r * scale + bias).collect();
+            agent_core::dist::td_target(&r, &b.terminals, &target_q, c.gamma)?
+        };
         let (q1, q2) = self.critic.both(&f, &a_data)?;
         let td1 = agent_core::dist::mse(&q1, &y)?;
         let td2 = agent_core::dist::mse(&q2, &y)?;

@@ -1,7 +1,8 @@
 //! CQL: the checks every agent runs (`agent_core::testing::check_flat_agent`: the loss falls and
 //! the policy finds a* on a tiny dataset, same seed → same weights, save + load → same actions end
 //! to end and on cached frozen features, unknown config keys refused), its conservative term
-//! against known values, and on mostly poor data the rewards beat imitation.
+//! against known values, on mostly poor data the rewards beat imitation, and the critics learn
+//! the reward as `reward_scale` and `reward_bias` make it.
 //! Run: `cargo test --release -p agent-cql`.
 
 use agent_core::testing::{check_flat_agent, flat_learner, tiny_encoder};
@@ -164,4 +165,52 @@ fn latent_actions_live_in_the_relabelled_box() {
     let flat = agent_cql::CqlLearner::new(&cfg, &data, 3).unwrap();
     assert!((flat.actor().log_uniform() - 2.0 * 0.5f64.ln()).abs() < 1e-12);
     let _ = learner.act(&b.obs, b.len).unwrap();
+}
+
+/// `reward_scale` and `reward_bias` are what the critics learn from: with γ = 0 and no
+/// conservative term Q(s, a) regresses on the reward alone, so Q of the data's actions ends near
+/// the mean of r·scale + bias (here 10·r − 5, CORL's AntMaze setting), and near the mean of r
+/// with the defaults.
+#[test]
+fn the_critics_learn_the_scaled_reward() {
+    use agent_core::BatchSource;
+    let data = agent_core::testing::features_task(8).dataset(1, 4, 20);
+    let all = data.transitions(&(0..data.len()).collect::<Vec<_>>());
+    let mean_r = all.rewards.iter().map(|&r| r as f64).sum::<f64>() / all.len as f64;
+    let q_data = |reward_scale: f64, reward_bias: f64| {
+        let cfg = CqlConfig {
+            gamma: 0.0,
+            cql_alpha: 0.0,
+            reward_scale,
+            reward_bias,
+            steps: 600,
+            log_every: 100,
+            batch: 32,
+            ..config()
+        };
+        let mut learner = agent_cql::CqlLearner::new(&cfg, &data, 3).unwrap();
+        let mut rng = agent_core::agent_rng(2);
+        let (last, _) = agent_core::fit(
+            &mut learner,
+            &data,
+            &mut rng,
+            600,
+            32,
+            100,
+            "t",
+            &mut |_| {},
+        )
+        .unwrap();
+        last["q_data"]
+    };
+    let (plain, scaled) = (q_data(1.0, 0.0), q_data(10.0, -5.0));
+    let want = 10.0 * mean_r - 5.0;
+    assert!(
+        (plain - mean_r).abs() < 0.1,
+        "q_data {plain} against the mean reward {mean_r}"
+    );
+    assert!(
+        (scaled - want).abs() < 0.5,
+        "q_data {scaled} against the mean scaled reward {want}"
+    );
 }
