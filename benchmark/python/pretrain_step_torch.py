@@ -13,7 +13,7 @@ from one day to the next, so a figure from another session says little):
   with weights 1;
 - batch 64, Adam at 3e-4, ``torch.set_num_threads(threads)``.
 
-Two layouts of the image branch, both the same function class as ours:
+Three layouts of the image branch, all the same function class as ours:
 
 - ``conv``: ``Conv2d`` with kernel = stride (4, then 2, 2, 2), channels-first, as one writes it
   in PyTorch;
@@ -30,7 +30,7 @@ step's ``sample_ms`` and ``targets_ms`` have no counterpart here, so compare PyT
 with Rust's whole step (``step_ms``, render and targets included), which favours PyTorch.
 
 With ``--benchmark PATH`` the script alternates ``PATH perf train --json`` (its
-``pretrain.step_ms``) with the two replicas for ``--rounds`` rounds (ABAB), so that both
+``pretrain.step_ms``) with the three replicas for ``--rounds`` rounds (ABAB), so that both
 sides see the same load.
 
 Usage: python pretrain_step_torch.py [--steps 300] [--warmup 20] [--threads 2] [--rounds 2]

@@ -554,13 +554,10 @@ impl Learner for CqlLearner {
         if c.backup_entropy {
             target_q = (target_q - (next_logp.detach() * alpha)?)?;
         }
-        let y = if c.reward_scale == 1.0 && c.reward_bias == 0.0 {
-            agent_core::dist::td_target(&b.rewards, &b.terminals, &target_q, c.gamma)?
-        } else {
-            let (scale, bias) = (c.reward_scale as f32, c.reward_bias as f32);
-            let r: Vec<f32> = b.rewards.iter().map(|&r| r * scale + bias).collect();
-            agent_core::dist::td_target(&r, &b.terminals, &target_q, c.gamma)?
-        };
+        // r·1 + 0 is r for every finite r (the defaults give the unscaled target's values).
+        let (scale, bias) = (c.reward_scale as f32, c.reward_bias as f32);
+        let r: Vec<f32> = b.rewards.iter().map(|&r| r * scale + bias).collect();
+        let y = agent_core::dist::td_target(&r, &b.terminals, &target_q, c.gamma)?;
         let (q1, q2) = self.critic.both(&f, &a_data)?;
         let td1 = agent_core::dist::mse(&q1, &y)?;
         let td2 = agent_core::dist::mse(&q2, &y)?;

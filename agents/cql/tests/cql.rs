@@ -183,9 +183,6 @@ fn the_critics_learn_the_scaled_reward() {
             cql_alpha: 0.0,
             reward_scale,
             reward_bias,
-            steps: 600,
-            log_every: 100,
-            batch: 32,
             ..config()
         };
         let mut learner = agent_cql::CqlLearner::new(&cfg, &data, 3).unwrap();
