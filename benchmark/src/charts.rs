@@ -359,7 +359,7 @@ fn tick_labels(values: &[f64]) -> Vec<String> {
 }
 
 /// A grid of line panels under one `title`, `columns` wide, with a legend of the series
-/// names of the first panel; PNG bytes of `size` pixels.
+/// names of the first panel with the most series; PNG bytes of `size` pixels.
 pub fn lines_png(
     title: &str,
     panels: &[LinePanel],
@@ -369,17 +369,21 @@ pub fn lines_png(
     png(size, |root| {
         let mut labels = vec![Label::new(title, (10, 14), 16.0, Align::Left)];
         // The legend: one coloured name per series of the first panel, top right.
-        if let Some(first) = panels.first() {
-            let k = first.series.len() as i32;
-            for (i, s) in first.series.iter().enumerate() {
-                let mut l = Label::new(
-                    format!("— {}", s.name),
-                    (size.0 as i32 - 80 * (k - i as i32), 14),
-                    13.0,
-                    Align::Left,
-                );
+        let most = panels.iter().map(|p| p.series.len()).max().unwrap_or(0);
+        if let Some(first) = panels.iter().find(|p| p.series.len() == most) {
+            // Each name gets the room its characters need (about 7 px each at 13 pt), at
+            // least 80 px, laid out from the right edge.
+            let widths: Vec<i32> = first
+                .series
+                .iter()
+                .map(|s| (s.name.chars().count() as i32 * 7 + 24).max(80))
+                .collect();
+            let mut x = size.0 as i32 - widths.iter().sum::<i32>();
+            for (i, (s, w)) in first.series.iter().zip(&widths).enumerate() {
+                let mut l = Label::new(format!("— {}", s.name), (x, 14), 13.0, Align::Left);
                 l.colour = colour(i);
                 labels.push(l);
+                x += w;
             }
         }
         let (_, body) = root.split_vertically(28);

@@ -136,24 +136,45 @@ pub fn parse_csv(agent: &str, text: &str, file: &str) -> Result<Vec<History>> {
     Ok(runs)
 }
 
-/// The chart of one agent's runs: a panel per metric, a line per seed.
+/// The prefix of a held-out metric (`agent_core::validation`): `val_x` is metric `x` on the
+/// validation episodes.
+pub const VALIDATION_PREFIX: &str = "val_";
+
+/// The chart of one agent's runs: a panel per metric, a line per seed, and in the panel of
+/// every training metric `x` that has a held-out counterpart `val_x` a second line per seed
+/// for it ("seed k val"); a held-out metric with no training counterpart has a panel of its
+/// own.
 pub fn png(agent: &str, runs: &[&History]) -> Result<Vec<u8>> {
     let names = metric_names(runs);
+    let has = |n: &str| names.iter().any(|m| m == n);
+    let series = |n: &str, suffix: &str| -> Vec<Series> {
+        runs.iter()
+            .map(|h| Series {
+                name: format!("seed {}{suffix}", h.seed),
+                points: h
+                    .points
+                    .iter()
+                    .filter_map(|(step, m)| m.get(n).map(|v| (*step as f64, *v)))
+                    .collect(),
+            })
+            .collect()
+    };
     let panels: Vec<LinePanel> = names
         .iter()
-        .map(|n| LinePanel {
-            title: n.clone(),
-            series: runs
-                .iter()
-                .map(|h| Series {
-                    name: format!("seed {}", h.seed),
-                    points: h
-                        .points
-                        .iter()
-                        .filter_map(|(step, m)| m.get(n).map(|v| (*step as f64, *v)))
-                        .collect(),
-                })
-                .collect(),
+        .filter(|n| match n.strip_prefix(VALIDATION_PREFIX) {
+            Some(train) => !has(train),
+            None => true,
+        })
+        .map(|n| {
+            let held_out = format!("{VALIDATION_PREFIX}{n}");
+            let mut lines = series(n, "");
+            if has(&held_out) {
+                lines.extend(series(&held_out, " val"));
+            }
+            LinePanel {
+                title: n.clone(),
+                series: lines,
+            }
         })
         .collect();
     let columns = match panels.len() {

@@ -284,4 +284,11 @@ impl BatchSource for DatasetSource {
         }
         out
     }
+
+    fn rewards(&self) -> Vec<f32> {
+        self.episodes
+            .iter()
+            .flat_map(|(_, e)| e.steps.iter().map(|s| s.reward))
+            .collect()
+    }
 }

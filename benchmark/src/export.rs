@@ -15,6 +15,7 @@
 //! | `timeouts` | u8 | (N,) | 1 where the episode was cut after the step |
 //! | `episode_starts` | i64 | (E + 1,) | first step of each episode, then N |
 //! | `state_starts` | i64 | (E + 1,) | first state of each episode, then S (= episode_starts + e) |
+//! | `held_out` | u8 | (E,) | 1 for the episodes the leaderboard's learners hold out for validation (`crate::split`) |
 //!
 //! Step t of episode e has state `state_starts[e] + t` before it and that + 1 after it, so the
 //! next observation is always the real one (no copy at episode ends). The file's metadata
@@ -89,6 +90,7 @@ pub fn export_town(td: &TownData, size: usize, out: &Path) -> Result<Exported> {
     let r = f32_bytes(&rewards);
     let es = i64_bytes(&ep_starts);
     let ss = i64_bytes(&st_starts);
+    let held_out: Vec<u8> = td.held_out.iter().map(|&h| u8::from(h)).collect();
     let views = vec![
         (
             "bev",
@@ -116,6 +118,10 @@ pub fn export_town(td: &TownData, size: usize, out: &Path) -> Result<Exported> {
         (
             "state_starts",
             TensorView::new(Dtype::I64, vec![e + 1], &ss)?,
+        ),
+        (
+            "held_out",
+            TensorView::new(Dtype::U8, vec![e], &held_out)?,
         ),
     ];
     let mut meta = HashMap::new();

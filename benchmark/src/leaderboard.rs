@@ -51,7 +51,7 @@ use crate::progress::{Bars, ProgressMode};
 use crate::skill_analysis;
 use crate::stats::{self, Stats};
 use crate::tables::{self, TableSpec};
-use agent_core::{pretrain_featuriser, BatchSource, CachedFeatures, Featuriser, PretrainConfig};
+use agent_core::{BatchSource, CachedFeatures, Featuriser, PretrainConfig};
 
 /// The Expert's policy name (the data's demonstrator, noise off).
 pub const EXPERT: &str = "expert";
@@ -272,11 +272,24 @@ pub struct TownData {
     pub graph: Arc<LaneGraph>,
     /// All episodes (the chunks joined, cut to the amount).
     pub dataset: Dataset,
-    /// Cache keys of the chunks used and the episodes kept (part of training keys).
+    /// Per episode of `dataset`, whether it is held out from training ([`crate::split`]).
+    pub held_out: Vec<bool>,
+    /// Cache keys of the chunks used and the episodes kept, and the held-out share when
+    /// above zero (part of training keys).
     pub chunk_keys: Vec<String>,
 }
 
 impl TownData {
+    /// The episodes training reads (all but the held-out ones).
+    pub fn training_part(&self) -> Dataset {
+        crate::split::part(&self.dataset, &self.held_out, false)
+    }
+
+    /// The held-out episodes (never read by an update).
+    pub fn validation_part(&self) -> Dataset {
+        crate::split::part(&self.dataset, &self.held_out, true)
+    }
+
     /// The town's name, with its role when that is not `train` (e.g. `hamlet (skills)`).
     pub fn label(&self) -> String {
         match self.role {
@@ -371,12 +384,18 @@ fn collect_all(
             dataset.episodes.extend(c.episodes);
         }
         dataset.config = serde_json::json!({ "town": town.name, "chunks": keys }).to_string();
+        let share = preset.training.validation_share;
+        let held_out = crate::split::held_out(&dataset, share);
+        if share > 0.0 {
+            keys.push(format!("validation-share:{share}"));
+        }
         bar.finish_and_clear();
         let secs = t0.elapsed().as_secs_f64();
         bars.log(format!(
-            "data {}: {} episodes, {} steps ({:.2} h); {} chunk(s) reused, {} collected{}",
+            "data {}: {} episodes ({} held out), {} steps ({:.2} h); {} chunk(s) reused, {} collected{}",
             label,
             dataset.episodes.len(),
+            held_out.iter().filter(|&&h| h).count(),
             dataset.transitions(),
             dataset.transitions() as f64 / collect::STEPS_PER_HOUR,
             reused,
@@ -395,6 +414,7 @@ fn collect_all(
             role: town.role,
             graph,
             dataset,
+            held_out,
             chunk_keys: keys,
         });
     }
@@ -770,12 +790,16 @@ fn training_histories(
 fn training_source(
     preset: &Preset,
     bev: DatasetSource,
+    held_out: Option<DatasetSource>,
     train_keys: &[(&str, &Vec<String>)],
     cache: &Cache,
     bars: &Bars,
-) -> Result<Box<dyn agent_core::BatchSource>> {
+) -> Result<TrainingSources> {
     if preset.training.state == StateInputKind::Bev {
-        return Ok(Box::new(bev));
+        return Ok((
+            Box::new(bev),
+            held_out.map(|h| Box::new(h) as Box<dyn BatchSource>),
+        ));
     }
     let cfg: PretrainConfig = agent_core::config_from_toml(&preset.training.pretrain)
         .context("preset [training.pretrain]")?;
@@ -793,8 +817,14 @@ fn training_source(
             bar.set_position(p.step as u64);
             history.push((p.step, p.metrics.clone()));
         };
-        let (f, metrics) = pretrain_featuriser(&bev, &cfg, ENCODER_SEED, &mut progress)
-            .context("pre-training the shared encoder")?;
+        let (f, metrics) = agent_core::pretrain_featuriser_validated(
+            &bev,
+            held_out.as_ref().map(|h| h as &dyn BatchSource),
+            &cfg,
+            ENCODER_SEED,
+            &mut progress,
+        )
+        .context("pre-training the shared encoder")?;
         cache::write_dir_atomic(&dir, |tmp| {
             f.save(tmp)?;
             std::fs::write(
@@ -814,9 +844,22 @@ fn training_source(
         ));
         f
     };
+    let held_out = match held_out {
+        Some(h) => Some(Box::new(encode_features(
+            &h,
+            featuriser.clone(),
+            bars,
+            " (held out)",
+            "the held-out episodes",
+        )?) as Box<dyn BatchSource>),
+        None => None,
+    };
     let cached = encode_features(&bev, featuriser, bars, "", "the dataset")?;
-    Ok(Box::new(cached))
+    Ok((Box::new(cached), held_out))
 }
+
+/// The training towns' source and its held-out episodes' (in the same state input).
+type TrainingSources = (Box<dyn BatchSource>, Option<Box<dyn BatchSource>>);
 
 /// `bev`'s states through the frozen `featuriser` (256 a pass), with a progress bar
 /// "encode features{label}" and the line "features{label}: N states encoded in T s" after;
@@ -855,8 +898,9 @@ pub fn preset_training_source(
     let data = collect_data(preset, cache, None, progress)?;
     let train_keys = training_keys(&data);
     let bev = training_bev(preset, &data);
+    let held_out = crate::roles::role_validation_bev(preset, &data, Role::Train);
     let bars = Bars::new(progress, 1);
-    training_source(preset, bev, &train_keys, cache, &bars)
+    Ok(training_source(preset, bev, held_out, &train_keys, cache, &bars)?.0)
 }
 
 /// The sources of a run whose rows need `needs` (their union): the training source and,
@@ -870,17 +914,30 @@ fn build_sources(
     bars: &Bars,
     needs: agent_core::DataNeeds,
 ) -> Result<crate::roles::Sources> {
-    let train = training_source(preset, training_bev(preset, data), train_keys, cache, bars)?;
+    let held_out = crate::roles::role_validation_bev(preset, data, Role::Train);
+    let (train, train_held_out) = training_source(
+        preset,
+        training_bev(preset, data),
+        held_out,
+        train_keys,
+        cache,
+        bars,
+    )?;
     let featuriser = train.frozen_encoder().cloned();
-    let role = |wanted: bool, role: Role| -> Result<Option<Box<dyn BatchSource>>> {
+    let role = |wanted: bool, role: Role, held: bool| -> Result<Option<Box<dyn BatchSource>>> {
         if !wanted {
             return Ok(None);
         }
-        crate::roles::Sources::role_source(preset, data, role, featuriser.as_ref(), bars)
+        crate::roles::Sources::role_source(preset, data, role, held, featuriser.as_ref(), bars)
     };
     Ok(crate::roles::Sources {
-        skills: role(needs.skills, Role::Skills)?,
-        transfer: role(needs.transfer, Role::Transfer)?,
+        skills: role(needs.skills, Role::Skills, false)?,
+        transfer: role(needs.transfer, Role::Transfer, false)?,
+        validation: crate::roles::HeldOutSources {
+            train: train_held_out,
+            skills: role(needs.skills, Role::Skills, true)?,
+            transfer: role(needs.transfer, Role::Transfer, true)?,
+        },
         train,
     })
 }
@@ -1311,6 +1368,7 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
         opts.shard.is_none(),
     )?;
     curves::write(&opts.out, &histories)?;
+    crate::budgets::write(&opts.out, &histories)?;
     cache::write_atomic(
         &opts.out.join("timings.json"),
         timings.finish_json()?.as_bytes(),
@@ -1557,6 +1615,7 @@ pub fn train_together(
             train: src,
             skills: None,
             stages: &stages,
+            validation: agent_core::HeldOut::default(),
         })
     };
     train_runs(preset, runs, bars, &data)
@@ -1699,6 +1758,7 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Vec<EpisodeRow>> {
         runs.extend(curves::read_dir(dir).context("merge: learning curves")?);
     }
     curves::write(out, &runs)?;
+    crate::budgets::write(out, &runs)?;
     Ok(rows)
 }
 

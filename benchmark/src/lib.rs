@@ -4,14 +4,15 @@
 //! The binary (`cargo run --release -p benchmark -- --help`) is the front door of the project;
 //! this library holds what its subcommands do, so that tests can call the same code. The
 //! pipeline's modules, one job each: [`preset`] (the run's TOML), [`collect`] (expert data),
-//! [`datasource`] (batches for training), [`export`] (arrays for Python), [`agents`] (the
+//! [`datasource`] (batches for training), [`split`] (the held-out validation episodes), [`export`] (arrays for Python), [`agents`] (the
 //! registry), [`cache`] (keys, atomic writes), [`leaderboard`] (the stages, shards, merge),
 //! [`tables`] (the paper's tables from rows), [`stats`] (IQM, bootstrap intervals and
 //! probabilities of improvement from rows), [`charts`] (PNG charts), [`curves`] (learning
-//! curves from the training histories), [`progress`] (bars on a terminal, lines in a log),
+//! curves from the training histories), [`budgets`] (where the held-out losses stop improving), [`progress`] (bars on a terminal, lines in a log),
 //! [`workers`] (independent runs and jobs side by side, one pool each).
 
 pub mod agents;
+pub mod budgets;
 pub mod cache;
 pub mod charts;
 pub mod collect;
@@ -30,6 +31,7 @@ pub mod render;
 pub mod roles;
 pub mod skill_analysis;
 pub mod source;
+pub mod split;
 pub mod stats;
 pub mod tables;
 pub mod timings;

@@ -213,6 +213,15 @@ pub struct TrainingPreset {
     /// Keys merged into every agent's table (the agent's own keys win).
     #[serde(default)]
     pub common: toml::Table,
+    /// Share of each data town's episodes held out from every update, by episode seed
+    /// ([`crate::split`]): what every learner scores at each log step (default 0.1; 0 holds
+    /// none out).
+    #[serde(default = "default_validation_share")]
+    pub validation_share: f64,
+}
+
+fn default_validation_share() -> f64 {
+    0.1
 }
 
 /// What the planners train on.
@@ -329,6 +338,11 @@ impl Preset {
     /// an error naming its key rather than a run that hangs, allocates without bound or
     /// records NaN actions.
     pub fn validate(&self) -> Result<()> {
+        anyhow::ensure!(
+            (0.0..0.5).contains(&self.training.validation_share),
+            "training.validation_share must be a share in [0, 0.5) (got {})",
+            self.training.validation_share
+        );
         anyhow::ensure!(
             (16..=MAX_BEV_SIZE).contains(&self.bev_size),
             "bev_size must be 16..={MAX_BEV_SIZE} px (got {})",

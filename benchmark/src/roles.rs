@@ -44,17 +44,46 @@ pub fn role_keys(data: &[TownData], role: Role) -> Vec<(&str, &Vec<String>)> {
         .collect()
 }
 
-/// The BEV source over the episodes of the towns of `role`, at the preset's size (`None`
-/// when the preset has no such town).
+/// The BEV source over the training episodes of the towns of `role` (the held-out ones
+/// left out), at the preset's size (`None` when the preset has no such town).
 pub fn role_bev(
     preset: &Preset,
     data: &[TownData],
     role: Role,
 ) -> Option<crate::datasource::DatasetSource> {
+    role_part_bev(preset, data, role, false)
+}
+
+/// The BEV source over the held-out episodes of the towns of `role` (`None` when the preset
+/// has no such town or holds none of its episodes out).
+pub fn role_validation_bev(
+    preset: &Preset,
+    data: &[TownData],
+    role: Role,
+) -> Option<crate::datasource::DatasetSource> {
+    role_part_bev(preset, data, role, true)
+}
+
+/// The BEV source over the towns of `role`, their training (`held = false`) or held-out
+/// episodes; `None` when that part is empty.
+fn role_part_bev(
+    preset: &Preset,
+    data: &[TownData],
+    role: Role,
+    held: bool,
+) -> Option<crate::datasource::DatasetSource> {
     let parts: Vec<_> = data
         .iter()
         .filter(|d| d.role == role)
-        .map(|d| (d.graph.clone(), d.dataset.clone()))
+        .map(|d| {
+            let part = if held {
+                d.validation_part()
+            } else {
+                d.training_part()
+            };
+            (d.graph.clone(), part)
+        })
+        .filter(|(_, p)| !p.episodes.is_empty())
         .collect();
     (!parts.is_empty())
         .then(|| crate::datasource::DatasetSource::new(parts, sim::BevConfig::new(preset.bev_size)))
@@ -69,29 +98,45 @@ pub struct Sources {
     pub skills: Option<Box<dyn BatchSource>>,
     /// The test town's transfer data.
     pub transfer: Option<Box<dyn BatchSource>>,
+    /// The held-out episodes of each of the three ([`crate::split`]), where there are some.
+    pub validation: HeldOutSources,
+}
+
+/// The held-out episodes of each role's source, in the same state input.
+#[derive(Default)]
+pub struct HeldOutSources {
+    /// The training towns' held-out episodes.
+    pub train: Option<Box<dyn BatchSource>>,
+    /// The skill data's.
+    pub skills: Option<Box<dyn BatchSource>>,
+    /// The transfer data's.
+    pub transfer: Option<Box<dyn BatchSource>>,
 }
 
 impl Sources {
     /// Adds the `role` source when `wanted` and the preset has it: the rasters themselves, or
-    /// their features through `featuriser` (the training source's frozen encoder).
+    /// their features through `featuriser` (the training source's frozen encoder); its
+    /// training episodes, or with `held` its held-out ones.
     pub fn role_source(
         preset: &Preset,
         data: &[TownData],
         role: Role,
+        held: bool,
         featuriser: Option<&Featuriser>,
         bars: &crate::progress::Bars,
     ) -> Result<Option<Box<dyn BatchSource>>> {
-        let Some(bev) = role_bev(preset, data, role) else {
+        let Some(bev) = role_part_bev(preset, data, role, held) else {
             return Ok(None);
         };
+        let part = if held { ", held out" } else { "" };
         Ok(Some(match featuriser {
             None => Box::new(bev),
             Some(f) => Box::new(crate::leaderboard::encode_features(
                 &bev,
                 f.clone(),
                 bars,
-                &format!(" ({role:?} data)"),
-                &format!("the {role:?} data"),
+                &format!(" ({role:?} data{part})"),
+                &format!("the {role:?} data{part}"),
             )?),
         }))
     }
@@ -117,11 +162,21 @@ impl Sources {
         } else {
             None
         };
+        let v = &self.validation;
         Ok(agent_core::TrainingData {
             main,
             train: self.train.as_ref(),
             skills,
             stages,
+            validation: agent_core::HeldOut {
+                main: if needs.transfer {
+                    v.transfer.as_deref()
+                } else {
+                    v.train.as_deref()
+                },
+                train: v.train.as_deref(),
+                skills: v.skills.as_deref().filter(|_| needs.skills),
+            },
         })
     }
 }

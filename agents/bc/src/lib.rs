@@ -23,7 +23,7 @@ use agent_core::train::scalar;
 use agent_core::{
     agent_rng, flat_algorithm, Activation, Adam, Algorithm, BatchSource, EncoderConfig, FlatAgent,
     FlatAlgorithm, HeadFn, Learner, Metrics, Mlp, ParamBuilder, PolicyParts, StateBatch,
-    StateInput, TransitionBatch,
+    StateInput, TransitionBatch, ValidationSet,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -162,6 +162,20 @@ impl Learner for BcLearner {
 
     fn reads_next_states(&self) -> bool {
         false
+    }
+
+    /// The held-out action error on the labels, weighted as the training loss (`loss`), and
+    /// per dimension.
+    fn validate(&self, validation: &ValidationSet<'_>) -> Result<Metrics> {
+        let mut m = agent_core::validation::action_errors(
+            validation,
+            &self.config.action_weights,
+            &mut |s, n| self.act(s, n),
+        )?;
+        if let Some(v) = m.remove("action_loss") {
+            m.insert("loss".into(), v);
+        }
+        Ok(m)
     }
 }
 

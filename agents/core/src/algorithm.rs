@@ -55,13 +55,26 @@ pub trait Algorithm {
     fn name(&self) -> &'static str;
     /// The config in use, as JSON (written beside every result and checkpoint).
     fn config_json(&self) -> serde_json::Value;
-    /// Trains on `data` from `seed` (all randomness derives from it), reporting to `progress`.
+    /// Trains on `data` from `seed` (all randomness derives from it), reporting to `progress`
+    /// its training metrics and, when a held-out source `validation` is given (episodes no
+    /// update reads), its losses on a fixed sample of it at every log step
+    /// ([`crate::validation`]). The validation never changes the trained bits.
+    fn train_with(
+        &self,
+        data: &dyn BatchSource,
+        validation: Option<&dyn BatchSource>,
+        seed: u64,
+        progress: &mut ProgressFn<'_>,
+    ) -> Result<Trained>;
+    /// [`Algorithm::train_with`] without held-out data.
     fn train(
         &self,
         data: &dyn BatchSource,
         seed: u64,
         progress: &mut ProgressFn<'_>,
-    ) -> Result<Trained>;
+    ) -> Result<Trained> {
+        self.train_with(data, None, seed, progress)
+    }
     /// Loads a policy saved by [`LearnedPolicy::save`].
     fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>>;
 
@@ -73,14 +86,15 @@ pub trait Algorithm {
     }
 
     /// Trains on every data role it [`Algorithm::needs`], sharing cached stages through
-    /// `data.stages`. Default: [`Algorithm::train`] on `data.main`.
+    /// `data.stages`. Default: [`Algorithm::train_with`] on `data.main`, validated on its
+    /// held-out part.
     fn train_on(
         &self,
         data: &TrainingData<'_>,
         seed: u64,
         progress: &mut ProgressFn<'_>,
     ) -> Result<Trained> {
-        self.train(data.main, seed, progress)
+        self.train_with(data.main, data.validation.main, seed, progress)
     }
 }
 
@@ -106,6 +120,20 @@ pub struct TrainingData<'a> {
     pub skills: Option<&'a dyn BatchSource>,
     /// Where shared stages (a skill model several rows reuse) are cached.
     pub stages: &'a dyn StageStore,
+    /// The held-out episodes of each of these roles (never read by an update).
+    pub validation: HeldOut<'a>,
+}
+
+/// The held-out episodes of the data roles of [`TrainingData`] (`None` where the run holds
+/// none out): what learners score at every log step ([`crate::validation`]).
+#[derive(Clone, Copy, Default)]
+pub struct HeldOut<'a> {
+    /// The held-out part of [`TrainingData::main`]'s role.
+    pub main: Option<&'a dyn BatchSource>,
+    /// The held-out part of the training towns' data.
+    pub train: Option<&'a dyn BatchSource>,
+    /// The held-out part of the traffic-free skill data.
+    pub skills: Option<&'a dyn BatchSource>,
 }
 
 /// A cache of shared training stages (a skill model trained once and read by every row that

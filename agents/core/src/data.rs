@@ -227,6 +227,23 @@ pub trait BatchSource: Sync {
     /// Raw measurements of every transition's sₜ (n·M), to fit the normaliser.
     fn all_measurements(&self) -> Vec<f32>;
 
+    /// The reward of every transition, in order. Default: read through
+    /// [`BatchSource::transitions_without_next`] in chunks; a source that renders its states
+    /// overrides it.
+    fn rewards(&self) -> Vec<f32> {
+        let all: Vec<usize> = (0..self.len()).collect();
+        all.chunks(4096)
+            .flat_map(|c| self.transitions_without_next(c).rewards)
+            .collect()
+    }
+    /// Per transition, the discounted Monte-Carlo return Σ_{k ≥ 0} γᵏ r_{t+k} to the end of
+    /// its episode (what a critic of the data's actions estimates; see
+    /// [`crate::validation`]). Default: from [`BatchSource::rewards`] and
+    /// [`BatchSource::episodes`].
+    fn monte_carlo_returns(&self, gamma: f64) -> Vec<f32> {
+        crate::validation::discounted_returns_to_go(&self.rewards(), &self.episodes(), gamma)
+    }
+
     /// The width of the actions it serves (default: [`ACTION_DIM`]; a source of relabelled
     /// skills serves d_z-dimensional latent actions).
     fn action_dim(&self) -> usize {
@@ -481,6 +498,13 @@ impl BatchSource for InMemoryDataset {
         self.episodes
             .iter()
             .flat_map(|e| e.obs.measurements[..e.len() * m].iter().copied())
+            .collect()
+    }
+
+    fn rewards(&self) -> Vec<f32> {
+        self.episodes
+            .iter()
+            .flat_map(|e| e.rewards.iter().copied())
             .collect()
     }
 }

@@ -589,7 +589,32 @@ pub fn pretrain_featuriser(
     seed: u64,
     progress: &mut ProgressFn<'_>,
 ) -> anyhow::Result<(Featuriser, Metrics)> {
-    let (mut learner, mut rng) = Pretrainer::new(data, config, seed)?;
+    pretrain_featuriser_validated(data, None, config, seed, progress)
+}
+
+/// [`pretrain_featuriser`] with the three heads' losses on the held-out BEV source
+/// `validation` at every log step (`val_bc_mse`, `val_reward_mse`, `val_hazard_mse`,
+/// `val_loss`; see [`crate::validation`]). The validation never changes the trained bits.
+pub fn pretrain_featuriser_validated(
+    data: &dyn BatchSource,
+    validation: Option<&dyn BatchSource>,
+    config: &PretrainConfig,
+    seed: u64,
+    progress: &mut ProgressFn<'_>,
+) -> anyhow::Result<(Featuriser, Metrics)> {
+    let (learner, mut rng) = Pretrainer::new(data, config, seed)?;
+    let validation = validation.map(crate::validation::ValidationSet::new);
+    let learner = std::cell::RefCell::new(learner);
+    let mut validate = validation.as_ref().map(|v| {
+        let learner = &learner;
+        move || -> anyhow::Result<Metrics> {
+            let l = learner.borrow();
+            v.mean_over_transitions(&mut |b, _| {
+                let z = l.targets(b)?;
+                Ok(l.loss(b, z.as_ref())?.1)
+            })
+        }
+    });
     let (metrics, _) = run_updates(
         config.steps,
         config.log_every,
@@ -597,10 +622,13 @@ pub fn pretrain_featuriser(
         progress,
         &mut || {
             let idx = sample_indices(&mut rng, data.len(), config.batch);
-            Ok(learner.step(data, &idx)?.0)
+            Ok(learner.borrow_mut().step(data, &idx)?.0)
         },
+        validate
+            .as_mut()
+            .map(|f| f as &mut dyn FnMut() -> anyhow::Result<Metrics>),
     )?;
-    Ok((learner.featuriser, metrics))
+    Ok((learner.into_inner().featuriser, metrics))
 }
 
 /// Where the time of one step of [`pretrain_featuriser`] goes (see [`pretrain_step_profile`]),
@@ -794,6 +822,9 @@ impl BatchSource for CachedFeatures {
     }
     fn all_measurements(&self) -> Vec<f32> {
         self.data.all_measurements()
+    }
+    fn rewards(&self) -> Vec<f32> {
+        self.data.rewards()
     }
     fn frozen_encoder(&self) -> Option<&Featuriser> {
         Some(&self.featuriser)

@@ -101,18 +101,21 @@ impl<C: FlatAgent> Algorithm for FlatAlgorithm<C> {
         serde_json::to_value(&self.config).expect("config serialises")
     }
 
-    fn train(
+    fn train_with(
         &self,
         data: &dyn BatchSource,
+        validation: Option<&dyn BatchSource>,
         seed: u64,
         progress: &mut ProgressFn<'_>,
     ) -> Result<Trained> {
         let mut learner = self.config.learner(data, seed)?;
         let mut rng = agent_rng(derive_seed(seed, 2));
         let s = Schedule::of(&self.config)?;
+        let validation = validation.map(crate::validation::ValidationSet::new);
         let (metrics, history) = fit(
             &mut learner,
             data,
+            validation.as_ref(),
             &mut rng,
             s.steps,
             s.batch,

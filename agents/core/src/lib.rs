@@ -32,6 +32,8 @@
 //!   data, the stateful lockstep [`skills::SkillPolicy`];
 //! - [`train`]: the shared [`Learner`] loop; [`policy`]: [`FlatPolicy`] (encoder → head);
 //!   [`flat`]: [`FlatAlgorithm`], the `Algorithm` plumbing of every flat planner;
+//! - [`validation`]: the fixed held-out sample every learner scores at every log step, and
+//!   the critics' Monte-Carlo gap;
 //! - [`testing`]: small synthetic datasets with a learnable signal, for agents' tests.
 //!
 //! Determinism contract: the same seed and the same data give bit-identical weights, whatever
@@ -61,10 +63,11 @@ pub mod skills;
 pub mod sparse;
 pub mod testing;
 pub mod train;
+pub mod validation;
 
 pub use algorithm::{
-    config_from_toml, config_from_toml_str, Algorithm, DataNeeds, FolderStages, LearnedPolicy,
-    Metrics, Progress, ProgressFn, SimPolicy, StageStore, Trained, TrainingData,
+    config_from_toml, config_from_toml_str, Algorithm, DataNeeds, FolderStages, HeldOut,
+    LearnedPolicy, Metrics, Progress, ProgressFn, SimPolicy, StageStore, Trained, TrainingData,
 };
 pub use data::window_starts;
 pub use data::{
@@ -73,8 +76,8 @@ pub use data::{
 };
 pub use encoder::{encoder_train_throughput, EncoderConfig, PatchLayout, StateEncoder, Throughput};
 pub use features::{
-    pretrain_featuriser, pretrain_step_profile, CachedFeatures, Featuriser, PretrainConfig,
-    PretrainProfile, StateInput,
+    pretrain_featuriser, pretrain_featuriser_validated, pretrain_step_profile, CachedFeatures,
+    Featuriser, PretrainConfig, PretrainProfile, StateInput,
 };
 pub use flat::{flat_algorithm, FlatAgent, FlatAlgorithm, PolicyParts, Schedule};
 pub use nn::{
@@ -93,6 +96,7 @@ pub use skills::{
     WindowLearner, WindowSubset,
 };
 pub use train::{fit, learner_digest, updates_per_sec, Learner};
+pub use validation::{critic_metrics, CriticPrediction, ValidationSet};
 
 /// Re-exports of candle so agent crates use the same versions.
 pub use candle_core;

@@ -35,6 +35,7 @@ use crate::features::{Featuriser, StateInput};
 use crate::obs::Observation;
 use crate::rng::{sample_indices, AgentRng};
 use crate::train::run_updates;
+use crate::validation::ValidationSet;
 
 /// The share of a latent dimension's range that [`LatentDataset`]'s action box adds on each
 /// side.
@@ -49,14 +50,23 @@ pub trait WindowLearner {
     fn update(&mut self, batch: &WindowBatch) -> Result<Metrics>;
     /// Every weight map, named.
     fn varmaps(&self) -> Vec<(&str, &VarMap)>;
+    /// The model's losses on the held-out windows of `validation` (e.g. through
+    /// [`ValidationSet::mean_over_windows`]), without an update and without drawing from any
+    /// training generator: names ending in `_loss` are its objectives. Default: none.
+    fn validate(&self, validation: &ValidationSet<'_>) -> Result<Metrics> {
+        let _ = validation;
+        Ok(Metrics::new())
+    }
 }
 
 /// Runs `steps` updates of `learner` on batches of `batch` windows of `c` steps drawn
-/// uniformly with replacement from `rng`; reports and returns as [`crate::fit`] does.
+/// uniformly with replacement from `rng`; reports and returns as [`crate::fit`] does, with
+/// the learner's [`WindowLearner::validate`] on `validation` at every log step when given.
 #[allow(clippy::too_many_arguments)]
 pub fn fit_windows(
     learner: &mut dyn WindowLearner,
     data: &dyn BatchSource,
+    validation: Option<&ValidationSet<'_>>,
     rng: &mut AgentRng,
     steps: usize,
     batch: usize,
@@ -70,10 +80,24 @@ pub fn fit_windows(
         n > 0,
         "no window of {c} steps in the data: every episode is shorter than {c} steps"
     );
-    run_updates(steps, log_every, phase, progress, &mut || {
-        let idx = sample_indices(rng, n, batch);
-        learner.update(&data.windows(&idx, c))
-    })
+    let learner = std::cell::RefCell::new(learner);
+    let mut validate = validation.map(|v| {
+        let learner = &learner;
+        move || learner.borrow().validate(v)
+    });
+    run_updates(
+        steps,
+        log_every,
+        phase,
+        progress,
+        &mut || {
+            let idx = sample_indices(rng, n, batch);
+            learner.borrow_mut().update(&data.windows(&idx, c))
+        },
+        validate
+            .as_mut()
+            .map(|f| f as &mut dyn FnMut() -> Result<Metrics>),
+    )
 }
 
 /// The states of a window batch as features, (n, c, F), through `input` (cached features,
@@ -224,6 +248,20 @@ impl BatchSource for LatentDataset<'_> {
     }
     fn action_dim(&self) -> usize {
         self.dim
+    }
+    /// The window returns, one a window.
+    fn rewards(&self) -> Vec<f32> {
+        self.returns.clone()
+    }
+    /// Window j's return of the skill's own c steps and everything after them to the end of
+    /// its episode, Σ_{k ≥ 0} γ_stepᵏ r_{t₀+k} of the base source with γ_step = `gamma`^(1/c)
+    /// (the high level discounts by γ^c a window): the semi-MDP value of window j's start,
+    /// not a sum over the overlapping stride-1 windows that follow it.
+    fn monte_carlo_returns(&self, gamma: f64) -> Vec<f32> {
+        let per_step = self
+            .base
+            .monte_carlo_returns(gamma.powf(1.0 / self.c as f64));
+        self.starts.iter().map(|&s| per_step[s]).collect()
     }
     /// The relabelled latents' box widened by [`LATENT_BOUND_MARGIN`] of its range on each
     /// side, so every dataset latent lies strictly inside (a tanh-squashed actor cannot reach
@@ -745,6 +783,9 @@ impl BatchSource for WindowSubset<'_> {
     fn all_measurements(&self) -> Vec<f32> {
         self.base.all_measurements()
     }
+    fn rewards(&self) -> Vec<f32> {
+        self.base.rewards()
+    }
     fn frozen_encoder(&self) -> Option<&Featuriser> {
         self.base.frozen_encoder()
     }
@@ -793,6 +834,7 @@ pub fn train_on_one_source(
             train: data,
             skills: Some(data),
             stages: &stages,
+            validation: crate::HeldOut::default(),
         },
         seed,
         progress,

@@ -270,6 +270,7 @@ pub fn learn_check(
     let (_, history) = crate::fit(
         learner.as_mut(),
         data,
+        None,
         &mut rng,
         steps,
         batch,
@@ -518,7 +519,8 @@ pub fn check_config_keys(
 /// The four checks every agent's tests run, as one call ([`AgentChecks::run`]): it learns
 /// (`loss` falls below 0.6 of its start over `learn_steps` updates on the feature task, and
 /// the policy's error to a* below 0.3 of its start), same seed → same weights
-/// ([`check_same_seed_same_weights`]), save + load → same actions ([`check_save_load`]) and
+/// ([`check_same_seed_same_weights`]), save + load → same actions ([`check_save_load`]),
+/// held-out validation that changes nothing ([`check_validation_leaves_training`]) and
 /// unknown config keys refused ([`check_config_keys`]).
 pub struct AgentChecks<'a> {
     /// The learner of the learning and reproducibility checks.
@@ -552,8 +554,62 @@ impl AgentChecks<'_> {
         anyhow::ensure!(r.error_after < 0.3 * r.error_before, "a* not learnt: {r:?}");
         check_same_seed_same_weights(self.make).context("same seed, same weights")?;
         check_save_load(self.algorithm).context("save + load")?;
+        check_validation_leaves_training(self.algorithm, &[]).context("held-out validation")?;
         check_config_keys(self.factory, self.good_toml).context("config keys")
     }
+}
+
+/// The held-out check every agent's tests run: `alg` trained on cached features with a
+/// held-out source acts exactly as it does trained without one (validation draws from no
+/// training generator and updates nothing), and its history carries held-out metrics
+/// (`val_…`) at every log step, among them at least one objective (`val_…loss`) and every
+/// name in `expected`.
+pub fn check_validation_leaves_training(
+    alg: &dyn crate::Algorithm,
+    expected: &[&str],
+) -> anyhow::Result<()> {
+    let task = bev_task();
+    let (probe, _) = task.probe(5, 8);
+    let obs = task.observations(&probe, 8);
+    let train = cached_bev_features(2, 3, 30, 10)?;
+    let held_out =
+        crate::CachedFeatures::build(&task.dataset(9, 2, 30), train.featuriser().clone(), 128)?;
+    let mut plain = alg.train(&train, 4, &mut |_| {})?;
+    let mut validated = alg.train_with(&train, Some(&held_out), 4, &mut |_| {})?;
+    anyhow::ensure!(
+        plain.policy.act_batch(&obs)? == validated.policy.act_batch(&obs)?,
+        "training with a held-out source changed the policy"
+    );
+    anyhow::ensure!(!validated.history.is_empty(), "no history was logged");
+    let names: Vec<&String> = validated
+        .history
+        .iter()
+        .flat_map(|(_, m)| m.keys())
+        .filter(|k| k.starts_with("val_"))
+        .collect();
+    anyhow::ensure!(
+        names.iter().any(|k| k.ends_with("loss")),
+        "no held-out objective (val_…loss) in the history: {names:?}"
+    );
+    for want in expected {
+        anyhow::ensure!(
+            names.iter().any(|k| k == want),
+            "no {want} in the history's held-out metrics {names:?}"
+        );
+    }
+    for (step, m) in &validated.history {
+        for (k, v) in m.iter().filter(|(k, _)| k.starts_with("val_")) {
+            anyhow::ensure!(v.is_finite(), "{k} = {v} at step {step}");
+        }
+    }
+    anyhow::ensure!(
+        !plain
+            .history
+            .iter()
+            .any(|(_, m)| m.keys().any(|k| k.starts_with("val_"))),
+        "held-out metrics logged without a held-out source"
+    );
+    Ok(())
 }
 
 /// [`AgentChecks`] of the flat planner `C`, the one call of every flat agent's tests: learning

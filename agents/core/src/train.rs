@@ -1,6 +1,7 @@
 //! The training loop every flat agent shares: a [`Learner`] with one `update(batch) ->
-//! Metrics`, [`fit`] (seeded batches, progress, averaged learning curves), the weight digest
-//! of a learner, and [`updates_per_sec`] for `perf train`.
+//! Metrics` and one `validate(held-out sample) -> Metrics`, [`fit`] (seeded batches,
+//! progress, averaged learning curves with the held-out metrics beside them), the weight
+//! digest of a learner, and [`updates_per_sec`] for `perf train`.
 
 use std::time::Instant;
 
@@ -11,6 +12,7 @@ use candle_nn::VarMap;
 use crate::algorithm::{Metrics, Progress, ProgressFn};
 use crate::data::{BatchSource, StateBatch, TransitionBatch};
 use crate::rng::{sample_indices, AgentRng};
+use crate::validation::{prefixed, ValidationSet};
 
 /// An agent's networks and optimisers, one gradient update at a time.
 pub trait Learner {
@@ -26,6 +28,13 @@ pub trait Learner {
     /// [`BatchSource::transitions_without_next`]. Default: true.
     fn reads_next_states(&self) -> bool {
         true
+    }
+    /// The learner's losses on the held-out sample `validation`, without an update and
+    /// without drawing from any training generator (see [`crate::validation`]): names ending
+    /// in `_loss` are its objectives. Default: none.
+    fn validate(&self, validation: &ValidationSet<'_>) -> Result<Metrics> {
+        let _ = validation;
+        Ok(Metrics::new())
     }
 }
 
@@ -53,12 +62,15 @@ pub fn learner_digest(learner: &dyn Learner) -> Result<u64> {
 
 /// Runs `steps` updates on batches of `batch` transitions drawn uniformly with replacement
 /// from `rng` (the same draws as [`BatchSource::sample_transitions`]). Every `log_every`
-/// updates the metrics averaged over them go to `progress` and into the history; returns the
-/// last averaged metrics (plus `updates` and `train_seconds`) and the history.
+/// updates the metrics averaged over them go to `progress` and into the history, with the
+/// learner's [`Learner::validate`] on `validation` beside them (as `val_<name>`) when a
+/// held-out sample is given; returns the last averaged metrics (plus `updates` and
+/// `train_seconds`) and the history.
 #[allow(clippy::too_many_arguments)]
 pub fn fit(
     learner: &mut dyn Learner,
     data: &dyn BatchSource,
+    validation: Option<&ValidationSet<'_>>,
     rng: &mut AgentRng,
     steps: usize,
     batch: usize,
@@ -66,23 +78,40 @@ pub fn fit(
     phase: &str,
     progress: &mut ProgressFn<'_>,
 ) -> Result<(Metrics, Vec<(usize, Metrics)>)> {
-    run_updates(steps, log_every, phase, progress, &mut || {
-        let idx = sample_indices(rng, data.len(), batch);
-        let b = batch_for(learner, data, &idx);
-        learner.update(&b, &idx)
-    })
+    let learner = std::cell::RefCell::new(learner);
+    let mut validate = validation.map(|v| {
+        let learner = &learner;
+        move || learner.borrow().validate(v)
+    });
+    run_updates(
+        steps,
+        log_every,
+        phase,
+        progress,
+        &mut || {
+            let idx = sample_indices(rng, data.len(), batch);
+            let mut l = learner.borrow_mut();
+            let b = batch_for(&**l, data, &idx);
+            l.update(&b, &idx)
+        },
+        validate
+            .as_mut()
+            .map(|f| f as &mut dyn FnMut() -> Result<Metrics>),
+    )
 }
 
 /// The loop of [`fit`] and [`crate::skills::fit_windows`]: `steps` calls of `update`, the
-/// metrics averaged over every `log_every` of them reported to `progress` (phase `phase`) and
-/// kept as the history; returns the last average (plus `updates` and `train_seconds`) and
-/// the history.
+/// metrics averaged over every `log_every` of them, with `validate`'s held-out metrics
+/// (prefixed `val_`) when given, reported to `progress` (phase `phase`) and kept as the
+/// history; returns the last average (plus `updates`, `train_seconds` and
+/// `validation_seconds`, the time `validate` took) and the history.
 pub fn run_updates(
     steps: usize,
     log_every: usize,
     phase: &str,
     progress: &mut ProgressFn<'_>,
     update: &mut dyn FnMut() -> Result<Metrics>,
+    mut validate: Option<&mut dyn FnMut() -> Result<Metrics>>,
 ) -> Result<(Metrics, Vec<(usize, Metrics)>)> {
     let log_every = log_every.max(1);
     let start = Instant::now();
@@ -90,6 +119,7 @@ pub fn run_updates(
     let mut sum = Metrics::new();
     let mut count = 0usize;
     let mut last = Metrics::new();
+    let mut validation_seconds = 0.0;
     for step in 1..=steps {
         let m = update()?;
         for (k, v) in m {
@@ -97,10 +127,15 @@ pub fn run_updates(
         }
         count += 1;
         if step % log_every == 0 || step == steps {
-            let avg: Metrics = sum
+            let mut avg: Metrics = sum
                 .iter()
                 .map(|(k, v)| (k.clone(), v / count as f64))
                 .collect();
+            if let Some(v) = validate.as_mut() {
+                let t0 = Instant::now();
+                avg.extend(prefixed(v()?));
+                validation_seconds += t0.elapsed().as_secs_f64();
+            }
             progress(&Progress {
                 phase: phase.to_string(),
                 step,
@@ -115,6 +150,9 @@ pub fn run_updates(
     }
     last.insert("updates".into(), steps as f64);
     last.insert("train_seconds".into(), start.elapsed().as_secs_f64());
+    if validate.is_some() {
+        last.insert("validation_seconds".into(), validation_seconds);
+    }
     Ok((last, history))
 }
 

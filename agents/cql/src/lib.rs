@@ -62,7 +62,8 @@ use agent_core::train::scalar;
 use agent_core::{
     agent_rng, flat_algorithm, polyak_update, target_copy, Activation, Adam, AgentRng, Algorithm,
     BatchSource, EncoderConfig, FlatAgent, FlatAlgorithm, HeadFn, Init, Learner, Metrics, Mlp,
-    ParamBuilder, PolicyParts, StateBatch, StateInput, TransitionBatch, TwinQ, ACTION_DIM,
+    ParamBuilder, PolicyParts, StateBatch, StateInput, TransitionBatch, TwinQ, ValidationSet,
+    ACTION_DIM,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -682,6 +683,41 @@ impl Learner for CqlLearner {
             ("alpha", &self.alpha_vm),
             ("alpha_prime", &self.alpha_prime_vm),
         ])
+    }
+
+    /// On held-out transitions: the actor mode's squared error on the labels
+    /// (`action_loss`, per dimension); the critics' TD error and Monte-Carlo gap (`td_loss`,
+    /// `mc_gap`, `mc_abs_gap`: Q the online twins' minimum at the executed action, the target
+    /// r + γ(1 − d)·min Q_target(s′, mode π(s′)), deterministic, so without the entropy
+    /// backup term and without drawing noise). The critics learn the reward scaled by
+    /// `reward_scale`: Q and its target are divided by it so the gap is in reward units (a
+    /// `reward_bias` b ≠ 0 adds b·Σγᵏ to the gap).
+    fn validate(&self, validation: &ValidationSet<'_>) -> Result<Metrics> {
+        let dev = Device::Cpu;
+        let c = &self.config;
+        let mut m =
+            agent_core::validation::action_errors(validation, &[], &mut |s, n| self.act(s, n))?;
+        let (scale, bias) = (c.reward_scale as f32, c.reward_bias as f32);
+        m.extend(agent_core::critic_metrics(validation, c.gamma, &mut |b| {
+            let a = b.executed_tensor(&dev)?;
+            let f = self.input.features(&b.obs, b.len)?.detach();
+            let f_next = self.input.features(&b.next_obs, b.len)?.detach();
+            let next_a = self.actor.mode(&f_next)?;
+            let target_q = self.target.min(&f_next, &next_a)?;
+            let r: Vec<f32> = b.rewards.iter().map(|&r| r * scale + bias).collect();
+            let y = agent_core::dist::td_target(&r, &b.terminals, &target_q, c.gamma)?;
+            let unscale = |t: Tensor| -> Result<Vec<f32>> {
+                Ok(agent_core::validation::values(&t)?
+                    .into_iter()
+                    .map(|v| v / scale)
+                    .collect())
+            };
+            Ok(agent_core::CriticPrediction {
+                q: unscale(self.critic.min(&f, &a)?)?,
+                target: unscale(y)?,
+            })
+        })?);
+        Ok(m)
     }
 }
 

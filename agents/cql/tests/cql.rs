@@ -144,7 +144,18 @@ fn latent_actions_live_in_the_relabelled_box() {
     };
     let mut learner = agent_cql::CqlLearner::new(&cfg, &latent, 3).unwrap();
     let mut rng = agent_core::agent_rng(1);
-    agent_core::fit(&mut learner, &latent, &mut rng, 10, 16, 5, "t", &mut |_| {}).unwrap();
+    agent_core::fit(
+        &mut learner,
+        &latent,
+        None,
+        &mut rng,
+        10,
+        16,
+        5,
+        "t",
+        &mut |_| {},
+    )
+    .unwrap();
     let b = latent.transitions(&(0..latent.len()).collect::<Vec<_>>());
     let f = b.obs.features_tensor(b.len, &Device::Cpu).unwrap();
     let mode = learner.actor().mode(&f).unwrap().to_vec2::<f32>().unwrap();
@@ -190,6 +201,7 @@ fn the_critics_learn_the_scaled_reward() {
         let (last, _) = agent_core::fit(
             &mut learner,
             &data,
+            None,
             &mut rng,
             600,
             32,

@@ -45,7 +45,8 @@ use agent_core::train::scalar;
 use agent_core::{
     agent_rng, flat_algorithm, polyak_update, target_copy, Activation, Adam, Algorithm,
     BatchSource, EncoderConfig, FlatAgent, FlatAlgorithm, HeadFn, Init, Learner, Metrics, Mlp,
-    ParamBuilder, PolicyParts, StateBatch, StateInput, TransitionBatch, TwinQ, ACTION_DIM,
+    ParamBuilder, PolicyParts, StateBatch, StateInput, TransitionBatch, TwinQ, ValidationSet,
+    ACTION_DIM,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -424,6 +425,40 @@ impl Learner for IqlLearner {
             ("target", &self.target_vm),
             ("value", &self.value_vm),
         ])
+    }
+
+    /// On held-out transitions: the actor mean's squared error on the labels
+    /// (`action_loss`, per dimension for driving actions); the critic's TD error to its own
+    /// target r + γ(1 − d)·V(s′) and its gap to the discounted Monte-Carlo return (`td_loss`,
+    /// `mc_gap`, `mc_abs_gap`, with Q the online twins' minimum at the executed action); and
+    /// the value's expectile loss against the target twins (`value_loss`).
+    fn validate(&self, validation: &ValidationSet<'_>) -> Result<Metrics> {
+        let dev = Device::Cpu;
+        let c = &self.config;
+        let mut m =
+            agent_core::validation::action_errors(validation, &[], &mut |s, n| self.act(s, n))?;
+        m.extend(agent_core::critic_metrics(validation, c.gamma, &mut |b| {
+            let a = b.executed_tensor(&dev)?;
+            let f = self.input.features(&b.obs, b.len)?.detach();
+            let f_next = self.input.features(&b.next_obs, b.len)?.detach();
+            let next_v = self.value.forward(&f_next)?.squeeze(1)?;
+            let y = agent_core::dist::td_target(&b.rewards, &b.terminals, &next_v, c.gamma)?;
+            Ok(agent_core::CriticPrediction {
+                q: agent_core::validation::values(&self.critic.min(&f, &a)?)?,
+                target: agent_core::validation::values(&y)?,
+            })
+        })?);
+        m.extend(validation.mean_over_transitions(&mut |b, _| {
+            let a = b.executed_tensor(&dev)?;
+            let f = self.input.features(&b.obs, b.len)?.detach();
+            let adv = (self.target.min(&f, &a)? - self.value.forward(&f)?.squeeze(1)?)?;
+            let value_loss = agent_core::dist::expectile_loss(&adv, c.expectile)?;
+            Ok(Metrics::from([(
+                "value_loss".to_string(),
+                scalar(&value_loss)?,
+            )]))
+        })?);
+        Ok(m)
     }
 }
 

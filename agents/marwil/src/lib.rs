@@ -41,7 +41,7 @@ use agent_core::train::scalar;
 use agent_core::{
     agent_rng, flat_algorithm, Activation, Adam, Algorithm, BatchSource, EncoderConfig, FlatAgent,
     FlatAlgorithm, GaussianHead, HeadFn, Learner, Metrics, Mlp, ParamBuilder, PolicyParts,
-    StateBatch, StateInput, TransitionBatch,
+    StateBatch, StateInput, TransitionBatch, ValidationSet,
 };
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -327,6 +327,41 @@ impl Learner for MarwilLearner {
 
     fn reads_next_states(&self) -> bool {
         false
+    }
+
+    /// On held-out transitions: the policy mean's squared error on the labels
+    /// (`action_loss`), their negative log-likelihood under π (`nll`), and the value net
+    /// against the discounted Monte-Carlo return G of the held-out episode (`vf_loss`
+    /// = ½·mean (G − V)², the training loss without the bootstrap of a truncated episode's
+    /// tail; `v_mc_gap` = mean V − G).
+    fn validate(&self, validation: &ValidationSet<'_>) -> Result<Metrics> {
+        let mut m =
+            agent_core::validation::action_errors(validation, &[], &mut |s, n| self.act(s, n))?;
+        let returns = validation.returns(self.config.gamma);
+        let dev = Device::Cpu;
+        m.extend(validation.mean_over_transitions(&mut |b, at| {
+            let f = self.input.features(&b.obs, b.len)?.detach();
+            let (mean, log_std) = self.nets.policy.forward(&f)?;
+            let nll =
+                agent_core::dist::gaussian_log_prob(&b.actions_tensor(&dev)?, &mean, &log_std)?
+                    .mean_all()?
+                    .neg()?;
+            let v = agent_core::validation::values(&self.nets.value.forward(&f)?)?;
+            let g = &returns[at..at + b.len];
+            let n = b.len.max(1) as f64;
+            let sq: f64 = v
+                .iter()
+                .zip(g)
+                .map(|(&v, &g)| ((g - v) as f64).powi(2))
+                .sum();
+            let gap: f64 = v.iter().zip(g).map(|(&v, &g)| (v - g) as f64).sum();
+            Ok(Metrics::from([
+                ("nll".to_string(), scalar(&nll)?),
+                ("vf_loss".to_string(), 0.5 * sq / n),
+                ("v_mc_gap".to_string(), gap / n),
+            ]))
+        })?);
+        Ok(m)
     }
 }
 

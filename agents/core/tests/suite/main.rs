@@ -15,6 +15,7 @@ mod losses;
 mod nn;
 mod optim;
 mod sparse;
+mod validation;
 
 /// The bit patterns of a tensor's values (for tests that compare results bit for bit).
 pub(crate) fn bits(t: &agent_core::candle_core::Tensor) -> Vec<u32> {
