@@ -119,10 +119,7 @@ pub fn export_town(td: &TownData, size: usize, out: &Path) -> Result<Exported> {
             "state_starts",
             TensorView::new(Dtype::I64, vec![e + 1], &ss)?,
         ),
-        (
-            "held_out",
-            TensorView::new(Dtype::U8, vec![e], &held_out)?,
-        ),
+        ("held_out", TensorView::new(Dtype::U8, vec![e], &held_out)?),
     ];
     let mut meta = HashMap::new();
     meta.insert("config".to_string(), td.dataset.config.clone());

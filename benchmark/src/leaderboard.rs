@@ -1151,13 +1151,25 @@ pub fn run(opts: &Options) -> Result<Vec<EpisodeRow>> {
             needs,
         )?);
         timings.stage("encoder and features", t_sources);
-        let runs: Vec<(&str, usize, &Path)> = todo
+        let mut runs: Vec<(&str, usize, &Path)> = todo
             .iter()
             .map(|&i| {
                 let ((agent, s), dir, _) = &trained[i];
                 (agent.as_str(), *s, dir.as_path())
             })
             .collect();
+        // Longest first, by the times the last run into this folder measured (runs it did not
+        // time first, in registry order), so no core idles at the end while one long run
+        // finishes; every run's bits are its own whatever the order.
+        let previous = crate::timings::previous_run_times(&opts.out.join("timings.json"));
+        let took = |agent: &str, s: usize| {
+            let name = format!("train {agent} seed {s}");
+            previous
+                .iter()
+                .find(|(n, _)| *n == name)
+                .map_or(f64::INFINITY, |r| r.1)
+        };
+        runs.sort_by(|a, b| took(b.0, b.1).total_cmp(&took(a.0, a.1)));
         let t0 = Instant::now();
         let times = train_together_with(preset, built, &stages, &runs, &bars)?;
         let sum: f64 = times.iter().sum();

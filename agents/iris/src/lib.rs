@@ -68,6 +68,24 @@
 //!
 //! Logged metrics: `actor_mse` (low level), `goal_recon`, `goal_kl` (proposal), `q_loss`,
 //! `q_mean`, `sampler_recon`, `sampler_kl` (value), each phase's history one after another.
+//!
+//! **Held-out validation** ([`agent_core::validation`]). Given held-out episodes
+//! ([`Algorithm::train_with`]), every phase scores its own part on one fixed sample of them at
+//! each of its log steps, beside its training metrics: the low level `val_actor_loss` (its
+//! training loss, the squared error of its mean action on held-out windows); the proposal
+//! its ELBO terms `val_goal_recon`, `val_goal_kl` and `val_goal_loss`; the value the
+//! sampler's `val_sampler_recon`, `val_sampler_kl`, `val_sampler_loss` and the critics'
+//! `val_q_loss` (TD error to the learner's own target) with `val_q_mc_gap` and
+//! `val_q_mc_abs_gap` (Q₁ against the held-out episode's discounted return). The three parts
+//! train separately and only meet at planning time, so one weak part hides behind the
+//! others' training losses; on unseen episodes each part says on its own whether it still
+//! generalises (a proposal or a low level that memorises its windows) and whether the
+//! critic's values mean anything (a TD loss alone says only that Q is self-consistent). On
+//! BEV data the held-out episodes are encoded by the low level's trained encoder before the
+//! proposal and the value read them (the same sample: it depends on the episodes' lengths
+//! only). What noise the metrics need (the cVAEs' ε, the target's sampled next actions) comes
+//! from generators seeded by [`VALIDATION_NOISE_SEED`], never a training generator, so a
+//! seed trains to the same bits with or without held-out data.
 
 use std::path::Path;
 
@@ -81,6 +99,7 @@ use agent_core::skills::{
     SkillDecoder,
 };
 use agent_core::train::scalar;
+use agent_core::validation::{critic_metrics, values, CriticPrediction, ValidationSet};
 use agent_core::{
     agent_rng, config_from_toml, fit, fit_windows, polyak_update, target_copy, ActionSource,
     Activation, Adam, Algorithm, BatchSource, CachedFeatures, EncoderConfig, Featuriser,
@@ -96,6 +115,12 @@ pub const NAME: &str = "iris";
 
 /// The seed of the fixed goal and action draws the high level scores at test time.
 pub const EVAL_NOISE_SEED: u64 = 0x1415;
+
+/// The seed of the fixed draws of [`GoalLearner`]'s and [`ValueLearner`]'s held-out
+/// metrics (the cVAEs' reparameterisation noise and the TD target's sampled next actions):
+/// a constant, so every log step and every seed reads the same draws, and never a training
+/// generator.
+pub const VALIDATION_NOISE_SEED: u64 = 0x1415_7661;
 
 /// The most goals, actions per goal, target actions or latent entries a config may ask for
 /// (a bound on the test-time draws, which are made before any weight is read).
@@ -354,6 +379,11 @@ impl ValueNets {
         })
     }
 
+    /// The twin critics.
+    pub fn critic(&self) -> &TwinQ {
+        &self.critic
+    }
+
     /// V(x) = max over the actions the sampler decodes from `u` (n·k, L_a; k per state) of
     /// Q₁(x, a), for states (n, F): (n,).
     pub fn state_value(&self, x: &Tensor, u: &Tensor, k: usize) -> CandleResult<Tensor> {
@@ -488,13 +518,22 @@ impl ActorLearner {
     }
 }
 
-impl WindowLearner for ActorLearner {
-    fn update(&mut self, b: &WindowBatch) -> Result<Metrics> {
+impl ActorLearner {
+    /// The training loss of a batch of windows: the mean squared error of the low level's
+    /// mean action (over the window's steps, from a zero hidden state, towards the window's
+    /// last next state as its goal) against the imitated actions.
+    fn loss(&self, b: &WindowBatch) -> Result<Tensor> {
         let f = window_features(&self.input, b)?;
         let goal = self.input.features(&b.next_obs, b.len)?;
         let a = window_actions_tensor(b, self.config.imitate)?;
         let (mu, _) = self.decoder.decode(&f, &goal)?;
-        let loss = agent_core::dist::mse(&mu, &a)?;
+        Ok(agent_core::dist::mse(&mu, &a)?)
+    }
+}
+
+impl WindowLearner for ActorLearner {
+    fn update(&mut self, b: &WindowBatch) -> Result<Metrics> {
+        let loss = self.loss(b)?;
         let grads = loss.backward()?;
         self.adam.step(&grads)?;
         Ok(Metrics::from([("actor_mse".to_string(), scalar(&loss)?)]))
@@ -502,6 +541,18 @@ impl WindowLearner for ActorLearner {
 
     fn varmaps(&self) -> Vec<(&str, &VarMap)> {
         self.input.with_encoder(vec![("actor", &self.vm)])
+    }
+
+    /// `actor_loss`: the training loss (`actor_mse`'s squared error of the mean action
+    /// against the imitated, by default the label, actions, unweighted) on the held-out
+    /// windows of c steps. Deterministic: the low level's mean, no draw.
+    fn validate(&self, validation: &ValidationSet<'_>) -> Result<Metrics> {
+        validation.mean_over_windows(self.config.skill_len, &mut |b| {
+            Ok(Metrics::from([(
+                "actor_loss".to_string(),
+                scalar(&self.loss(b)?)?,
+            )]))
+        })
     }
 }
 
@@ -542,19 +593,28 @@ impl GoalLearner {
     }
 }
 
-impl WindowLearner for GoalLearner {
-    fn update(&mut self, b: &WindowBatch) -> Result<Metrics> {
+impl GoalLearner {
+    /// (reconstruction, KL, loss) of the proposal on a batch of windows, the pairs (f(s₀),
+    /// f(s_c)), with reparameterisation noise `eps` (n, L_g).
+    fn losses(&self, b: &WindowBatch, eps: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         let f0 = window_features(&self.input, b)?
             .narrow(1, 0, 1)?
             .squeeze(1)?;
         let goal = self.input.features(&b.next_obs, b.len)?;
+        let (recon, kl) = self.nets.vae.losses(&f0, &goal, eps)?;
+        let loss = (&recon + (&kl * self.config.goal_kl_weight)?)?;
+        Ok((recon, kl, loss))
+    }
+}
+
+impl WindowLearner for GoalLearner {
+    fn update(&mut self, b: &WindowBatch) -> Result<Metrics> {
         let eps = normal_tensor(
             &mut self.rng,
             (b.len, self.config.goal_latent_dim),
             &Device::Cpu,
         )?;
-        let (recon, kl) = self.nets.vae.losses(&f0, &goal, &eps)?;
-        let loss = (&recon + (&kl * self.config.goal_kl_weight)?)?;
+        let (recon, kl, loss) = self.losses(b, &eps)?;
         let grads = loss.backward()?;
         self.adam.step(&grads)?;
         Ok(Metrics::from([
@@ -565,6 +625,25 @@ impl WindowLearner for GoalLearner {
 
     fn varmaps(&self) -> Vec<(&str, &VarMap)> {
         vec![("goals", &self.vm)]
+    }
+
+    /// The proposal's ELBO terms on the held-out windows of c steps, as training computes
+    /// them: `goal_recon` (Σ over the feature of (ĝ − g)²), `goal_kl` (KL(q(u|g, s) ‖ N(0,
+    /// I))) and `goal_loss` = recon + `goal_kl_weight`·KL (the objective). The ε of the
+    /// reconstruction are drawn from a generator local to this call, seeded by
+    /// [`VALIDATION_NOISE_SEED`]: a one-draw estimate of the same expectation as the
+    /// training curve's, the same draws at every log step.
+    fn validate(&self, validation: &ValidationSet<'_>) -> Result<Metrics> {
+        let mut rng = agent_rng(VALIDATION_NOISE_SEED);
+        validation.mean_over_windows(self.config.skill_len, &mut |b| {
+            let eps = normal_tensor(&mut rng, (b.len, self.config.goal_latent_dim), &Device::Cpu)?;
+            let (recon, kl, loss) = self.losses(b, &eps)?;
+            Ok(Metrics::from([
+                ("goal_recon".to_string(), scalar(&recon)?),
+                ("goal_kl".to_string(), scalar(&kl)?),
+                ("goal_loss".to_string(), scalar(&loss)?),
+            ]))
+        })
     }
 }
 
@@ -629,29 +708,54 @@ impl ValueLearner {
     }
 }
 
+impl ValueLearner {
+    /// The behaviour model's (reconstruction, KL, loss) at features `f` (n, F) and executed
+    /// actions `a` (n, 2), with reparameterisation noise `eps` (n, L_a).
+    fn sampler_losses(
+        &self,
+        f: &Tensor,
+        a: &Tensor,
+        eps: &Tensor,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let (recon, kl) = self.nets.sampler.losses(f, a, eps)?;
+        let loss = (&recon + (&kl * self.config.sampler_kl_weight)?)?;
+        Ok((recon, kl, loss))
+    }
+
+    /// The critics' TD target of a batch (n,): the λ-mix of the target pair, maximised over
+    /// the K′ next actions the sampler decodes at f(s′) (`f_next`, (n, F)) from `u` (n·K′,
+    /// L_a; row i·K′ + j for state i).
+    fn td_target_of(&self, b: &TransitionBatch, f_next: &Tensor, u: &Tensor) -> Result<Tensor> {
+        let c = &self.config;
+        let k = c.target_action_samples;
+        let a_next = self.nets.sampler.decode_repeated(f_next, u, k)?.detach();
+        let (t1, t2) = self.target.many(f_next, &a_next, k)?;
+        let mix = ((t1.minimum(&t2)? * c.ensemble_lambda)?
+            + (t1.maximum(&t2)? * (1.0 - c.ensemble_lambda))?)?;
+        let next_v = mix.max(1)?.detach();
+        Ok(td_target(&b.rewards, &b.terminals, &next_v, c.gamma)?)
+    }
+}
+
 impl Learner for ValueLearner {
     fn update(&mut self, b: &TransitionBatch, _indices: &[usize]) -> Result<Metrics> {
         let dev = Device::Cpu;
-        let c = &self.config;
         let n = b.len;
+        let (latent, k) = (
+            self.config.sampler_latent_dim,
+            self.config.target_action_samples,
+        );
         let f = self.input.features(&b.obs, n)?;
         let f_next = self.input.features(&b.next_obs, n)?;
         let a = b.executed_tensor(&dev)?;
 
         // The behaviour model: a cVAE over the executed action.
-        let eps = normal_tensor(&mut self.rng, (n, c.sampler_latent_dim), &dev)?;
-        let (recon, kl) = self.nets.sampler.losses(&f, &a, &eps)?;
-        let sampler_loss = (&recon + (&kl * c.sampler_kl_weight)?)?;
+        let eps = normal_tensor(&mut self.rng, (n, latent), &dev)?;
+        let (recon, kl, sampler_loss) = self.sampler_losses(&f, &a, &eps)?;
 
         // The critics: TD to the λ-mix of the target pair, maximised over K′ sampled actions.
-        let k = c.target_action_samples;
-        let u = normal_tensor(&mut self.rng, (n * k, c.sampler_latent_dim), &dev)?;
-        let a_next = self.nets.sampler.decode_repeated(&f_next, &u, k)?.detach();
-        let (t1, t2) = self.target.many(&f_next, &a_next, k)?;
-        let mix = ((t1.minimum(&t2)? * c.ensemble_lambda)?
-            + (t1.maximum(&t2)? * (1.0 - c.ensemble_lambda))?)?;
-        let next_v = mix.max(1)?.detach();
-        let y = td_target(&b.rewards, &b.terminals, &next_v, c.gamma)?;
+        let u = normal_tensor(&mut self.rng, (n * k, latent), &dev)?;
+        let y = self.td_target_of(b, &f_next, &u)?;
         let (q1, q2) = self.nets.critic.both(&f, &a)?;
         let q_loss = (agent_core::dist::mse(&q1, &y)? + agent_core::dist::mse(&q2, &y)?)?;
 
@@ -659,7 +763,7 @@ impl Learner for ValueLearner {
         let gq = q_loss.backward()?;
         self.sampler_adam.step(&gs)?;
         self.critic_adam.step(&gq)?;
-        polyak_update(&self.critic_vm, &self.target_vm, c.tau)?;
+        polyak_update(&self.critic_vm, &self.target_vm, self.config.tau)?;
         Ok(Metrics::from([
             ("q_loss".to_string(), scalar(&q_loss)?),
             ("q_mean".to_string(), scalar(&q1)?),
@@ -685,6 +789,70 @@ impl Learner for ValueLearner {
             ("sampler", &self.sampler_vm),
             ("critic_target", &self.target_vm),
         ]
+    }
+
+    /// The value's losses on the held-out transitions, as training computes them:
+    ///
+    /// - the behaviour model's ELBO terms `sampler_recon`, `sampler_kl` and `sampler_loss` =
+    ///   recon + `sampler_kl_weight`·KL (an objective);
+    /// - the critics through [`critic_metrics`]: `q_loss`, the sum over Q₁ and Q₂ of the mean
+    ///   squared TD error (training's `q_loss`, the objective), and `q_mc_gap`, `q_mc_abs_gap`,
+    ///   Q₁ (the critic V(g) reads) at the executed action against the held-out episode's
+    ///   discounted Monte-Carlo return.
+    ///
+    /// The TD target is the learner's own (the target pair's λ-mix maximised over K′ sampled
+    /// next actions), its K′ sampler latents, like the cVAE's ε, drawn from generators local
+    /// to this call seeded by [`VALIDATION_NOISE_SEED`] (not the sampler's mode: K′ = 1 at
+    /// u = 0 would be another target than the one the critics regress on); every log step
+    /// reads the same draws.
+    fn validate(&self, validation: &ValidationSet<'_>) -> Result<Metrics> {
+        let dev = Device::Cpu;
+        let (latent, k) = (
+            self.config.sampler_latent_dim,
+            self.config.target_action_samples,
+        );
+        let mut rng = agent_rng(VALIDATION_NOISE_SEED);
+        let mut out = validation.mean_over_transitions(&mut |b, _| {
+            let f = self.input.features(&b.obs, b.len)?;
+            let a = b.executed_tensor(&dev)?;
+            let eps = normal_tensor(&mut rng, (b.len, latent), &dev)?;
+            let (recon, kl, loss) = self.sampler_losses(&f, &a, &eps)?;
+            Ok(Metrics::from([
+                ("sampler_recon".to_string(), scalar(&recon)?),
+                ("sampler_kl".to_string(), scalar(&kl)?),
+                ("sampler_loss".to_string(), scalar(&loss)?),
+            ]))
+        })?;
+        let mut rng = agent_rng(derive_seed(VALIDATION_NOISE_SEED, 1));
+        // Σ (Q₂ − y)² over the sample (critic_metrics scores Q₁).
+        let mut q2_sq = 0f64;
+        let critic = critic_metrics(validation, self.config.gamma, &mut |b| {
+            let f = self.input.features(&b.obs, b.len)?;
+            let f_next = self.input.features(&b.next_obs, b.len)?;
+            let a = b.executed_tensor(&dev)?;
+            let u = normal_tensor(&mut rng, (b.len * k, latent), &dev)?;
+            let y = values(&self.td_target_of(b, &f_next, &u)?)?;
+            let (q1, q2) = self.nets.critic.both(&f, &a)?;
+            q2_sq += values(&q2)?
+                .iter()
+                .zip(&y)
+                .map(|(&q, &t)| ((q - t) as f64).powi(2))
+                .sum::<f64>();
+            Ok(CriticPrediction {
+                q: values(&q1)?,
+                target: y,
+            })
+        })?;
+        if let Some(td) = critic.get("td_loss") {
+            let n = validation.indices().len().max(1) as f64;
+            out.insert("q_loss".into(), td + q2_sq / n);
+        }
+        for key in ["mc_gap", "mc_abs_gap"] {
+            if let Some(v) = critic.get(key) {
+                out.insert(format!("q_{key}"), *v);
+            }
+        }
+        Ok(out)
     }
 }
 
@@ -735,20 +903,32 @@ fn chain_histories(phases: Vec<Vec<(usize, Metrics)>>) -> Vec<(usize, Metrics)> 
 }
 
 impl Iris {
-    /// Trains the three parts on `data` (see the module docs); returns the policy, its last
-    /// metrics and the phases' histories.
+    /// Trains the three parts on `data` (see the module docs), each scored at every log step
+    /// on the held-out source `validation` when given; returns the policy, its last metrics
+    /// and the phases' histories.
     fn fit_all(
         &self,
         data: &dyn BatchSource,
+        validation: Option<&dyn BatchSource>,
         seed: u64,
         progress: &mut ProgressFn<'_>,
     ) -> Result<Trained> {
         let c = &self.config;
+        if let Some(v) = validation {
+            anyhow::ensure!(
+                v.spec() == data.spec(),
+                "IRIS's held-out data serves {:?}, its training data {:?}",
+                v.spec(),
+                data.spec()
+            );
+        }
         // 1. The low level (and, on BEV data, the encoder every part then reads).
         let mut actor = ActorLearner::new(c, data, seed)?;
+        let raw_validation = validation.map(ValidationSet::new);
         let (actor_metrics, actor_history) = fit_windows(
             &mut actor,
             data,
+            raw_validation.as_ref(),
             &mut agent_rng(derive_seed(seed, 20)),
             c.actor_steps,
             c.batch,
@@ -757,20 +937,30 @@ impl Iris {
             "actor",
             progress,
         )?;
-        let encoded;
-        let features: &dyn BatchSource = match &actor.input {
-            StateInput::EndToEnd(f) => {
-                encoded = CachedFeatures::build(data, f.clone(), 256)?;
-                &encoded
-            }
-            StateInput::Cached { .. } => data,
-        };
+        let (encoded, encoded_validation);
+        let (features, validation_features): (&dyn BatchSource, Option<&dyn BatchSource>) =
+            match &actor.input {
+                StateInput::EndToEnd(f) => {
+                    encoded = CachedFeatures::build(data, f.clone(), 256)?;
+                    encoded_validation = validation
+                        .map(|v| CachedFeatures::build(v, f.clone(), 256))
+                        .transpose()?;
+                    (
+                        &encoded,
+                        encoded_validation.as_ref().map(|v| v as &dyn BatchSource),
+                    )
+                }
+                StateInput::Cached { .. } => (data, validation),
+            };
+        // The same held-out sample (it depends on the source's shape only), on features.
+        let validation = validation_features.map(ValidationSet::new);
         let featuriser = actor.input.featuriser()?;
         // 2. The goal proposal.
         let mut goals = GoalLearner::new(c, features, seed)?;
         let (goal_metrics, goal_history) = fit_windows(
             &mut goals,
             features,
+            validation.as_ref(),
             &mut agent_rng(derive_seed(seed, 21)),
             c.goal_steps,
             c.batch,
@@ -784,6 +974,7 @@ impl Iris {
         let (value_metrics, value_history) = fit(
             &mut value,
             features,
+            validation.as_ref(),
             &mut agent_rng(derive_seed(seed, 22)),
             c.steps,
             c.batch,
@@ -793,16 +984,19 @@ impl Iris {
         )?;
         let mut metrics = value_metrics;
         for (k, v) in actor_metrics.iter().chain(&goal_metrics) {
-            if k.starts_with("actor_") || k.starts_with("goal_") {
+            let name = k.strip_prefix("val_").unwrap_or(k);
+            if name.starts_with("actor_") || name.starts_with("goal_") {
                 metrics.insert(k.clone(), *v);
             }
         }
-        for key in ["updates", "train_seconds"] {
-            let total: f64 = [&actor_metrics, &goal_metrics]
+        for key in ["updates", "train_seconds", "validation_seconds"] {
+            let earlier: Vec<f64> = [&actor_metrics, &goal_metrics]
                 .iter()
-                .filter_map(|m| m.get(key))
-                .sum();
-            *metrics.entry(key.into()).or_default() += total;
+                .filter_map(|m| m.get(key).copied())
+                .collect();
+            if !earlier.is_empty() {
+                *metrics.entry(key.into()).or_default() += earlier.iter().sum::<f64>();
+            }
         }
         let planner = Planner::new(goals.nets.clone(), value.nets.clone(), c)?;
         let parts = vec![
@@ -829,9 +1023,10 @@ impl Algorithm for Iris {
         serde_json::to_value(&self.config).expect("config serialises")
     }
 
-    fn train(
+    fn train_with(
         &self,
         data: &dyn BatchSource,
+        validation: Option<&dyn BatchSource>,
         seed: u64,
         progress: &mut ProgressFn<'_>,
     ) -> Result<Trained> {
@@ -840,7 +1035,7 @@ impl Algorithm for Iris {
             "IRIS needs windows of {} steps: every episode of the data is shorter",
             self.config.skill_len
         );
-        self.fit_all(data, seed, progress)
+        self.fit_all(data, validation, seed, progress)
     }
 
     fn load(&self, dir: &Path) -> Result<Box<dyn LearnedPolicy>> {

@@ -5,14 +5,20 @@
 //! the planner picks it among its proposals, and the goal-conditioned low level drives to
 //! any of the four; the whole algorithm trains on cached frozen features and end to end on
 //! rasters, reloads to the same actions, acts in lockstep as one policy per episode, and
-//! refuses unknown config keys.
+//! refuses unknown config keys. Held-out episodes are scored by each of the three parts at
+//! every log step without changing a trained bit, and the scores are what a hand computation
+//! gives.
 //! Run: `cargo test --release -p agent-iris`.
 
 use agent_core::candle_core::{Device, Tensor};
 use agent_core::data::{DataSpec, Episode, InMemoryDataset, StateKind};
 use agent_core::rng::standard_normal;
 use agent_core::testing::{bev_task, cached_bev_features};
-use agent_core::{agent_rng, fit, fit_windows, Algorithm, Observation};
+use agent_core::validation::ValidationSet;
+use agent_core::{
+    agent_rng, fit, fit_windows, learner_digest, weight_digest, Algorithm, BatchSource,
+    CachedFeatures, LearnedPolicy, Learner, Metrics, Observation, WindowLearner,
+};
 use agent_iris::{ActorLearner, GoalLearner, Iris, IrisConfig, Planner, ValueLearner};
 use rand::Rng;
 
@@ -120,6 +126,7 @@ fn planner(cfg: &IrisConfig, train: bool) -> Planner {
         let (gm, _) = fit_windows(
             &mut goals,
             &data,
+            None,
             &mut agent_rng(4),
             cfg.goal_steps,
             64,
@@ -132,6 +139,7 @@ fn planner(cfg: &IrisConfig, train: bool) -> Planner {
         let (vm, _) = fit(
             &mut value,
             &data,
+            None,
             &mut agent_rng(5),
             cfg.steps,
             64,
@@ -240,6 +248,7 @@ fn the_low_level_reaches_a_given_goal() {
     let (m, _) = fit_windows(
         &mut actor,
         &data,
+        None,
         &mut agent_rng(6),
         cfg.actor_steps,
         64,
@@ -381,4 +390,280 @@ fn unknown_config_keys_and_bad_values_are_refused() {
         format!("{err:#}").contains("windows of 10 steps"),
         "{err:#}"
     );
+}
+
+/// Every file of a saved policy (weights, config, encoder), by path, sorted.
+fn saved_files(policy: &dyn LearnedPolicy, name: &str) -> Vec<(String, Vec<u8>)> {
+    fn walk(dir: &std::path::Path, root: &std::path::Path, out: &mut Vec<(String, Vec<u8>)>) {
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                walk(&path, root, out);
+            } else {
+                let rel = path.strip_prefix(root).unwrap().display().to_string();
+                out.push((rel, std::fs::read(&path).unwrap()));
+            }
+        }
+    }
+    let dir = std::env::temp_dir().join(format!("iris-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    policy.save(&dir).unwrap();
+    let mut out = Vec::new();
+    walk(&dir, &dir, &mut out);
+    let _ = std::fs::remove_dir_all(&dir);
+    out.sort();
+    out
+}
+
+/// The held-out metrics every history entry of each phase of the tiny config carries (20
+/// updates a phase, logged every 10: two entries each, actor, goals, value).
+const PHASE_VAL_KEYS: [&[&str]; 3] = [
+    &["val_actor_loss"],
+    &["val_goal_recon", "val_goal_kl", "val_goal_loss"],
+    &[
+        "val_q_loss",
+        "val_q_mc_gap",
+        "val_q_mc_abs_gap",
+        "val_sampler_recon",
+        "val_sampler_kl",
+        "val_sampler_loss",
+    ],
+];
+
+/// Trains the tiny config on `data` from seed 4 without and with the held-out `held`: the
+/// saved policies are the same bytes, they act alike, the training metrics of every log step
+/// are the same, and each phase's log steps carry its part's held-out metrics.
+fn check_validation_changes_nothing(data: &dyn BatchSource, held: &dyn BatchSource, name: &str) {
+    let alg = Iris { config: tiny() };
+    let plain = alg.train(data, 4, &mut |_| {}).unwrap();
+    let mut phases = Vec::new();
+    let validated = alg
+        .train_with(data, Some(held), 4, &mut |p| phases.push(p.phase.clone()))
+        .unwrap();
+    assert_eq!(
+        phases,
+        ["actor", "actor", "goals", "goals", "value", "value"]
+    );
+    assert!(
+        saved_files(plain.policy.as_ref(), &format!("{name}-plain"))
+            == saved_files(validated.policy.as_ref(), &format!("{name}-validated")),
+        "{name}: held-out data changed the trained weights"
+    );
+    let obs = probe_observations(4);
+    let (mut a, mut b) = (plain.policy, validated.policy);
+    assert_eq!(a.act_batch(&obs).unwrap(), b.act_batch(&obs).unwrap());
+
+    let strip = |m: &Metrics| -> Metrics {
+        m.iter()
+            .filter(|(k, _)| !k.starts_with("val_"))
+            .map(|(k, v)| (k.clone(), *v))
+            .collect()
+    };
+    assert_eq!(plain.history.len(), 6, "{:?}", plain.history);
+    assert_eq!(validated.history.len(), 6);
+    for (i, ((s0, m0), (s1, m1))) in plain.history.iter().zip(&validated.history).enumerate() {
+        assert_eq!(s0, s1, "{name}: history steps");
+        assert_eq!(m0, &strip(m1), "{name}: training metrics at step {s0}");
+        assert!(!m0.keys().any(|k| k.starts_with("val_")), "{m0:?}");
+        let own = PHASE_VAL_KEYS[i / 2];
+        for key in own {
+            let v = m1.get(*key).copied();
+            assert!(
+                v.is_some_and(f64::is_finite),
+                "{name}: {key} at step {s1}: {m1:?}"
+            );
+        }
+        let val_keys = m1.keys().filter(|k| k.starts_with("val_")).count();
+        assert_eq!(val_keys, own.len(), "{name}: step {s1}: {m1:?}");
+    }
+    for key in [
+        "val_actor_loss",
+        "val_goal_loss",
+        "val_q_loss",
+        "validation_seconds",
+    ] {
+        assert!(
+            validated.metrics.contains_key(key),
+            "{name}: {key}: {:?}",
+            validated.metrics
+        );
+    }
+    assert!(
+        !plain.metrics.keys().any(|k| k.contains("val")),
+        "{:?}",
+        plain.metrics
+    );
+    assert_eq!(plain.metrics["updates"], validated.metrics["updates"]);
+}
+
+/// Held-out episodes change no trained bit, on cached frozen features (`default`) and on
+/// rasters with the low level's encoder trained end to end (`paper`; the held-out rasters
+/// are then encoded by it for the proposal and the value), and every phase's log steps carry
+/// its own part's held-out metrics.
+#[test]
+fn held_out_data_changes_no_weight_and_every_part_is_scored() {
+    let data = cached_bev_features(1, 4, 30, 20).unwrap();
+    let held_raw = bev_task().dataset(7, 2, 30);
+    let held = CachedFeatures::build(&held_raw, data.featuriser().clone(), 128).unwrap();
+    check_validation_changes_nothing(&data, &held, "features");
+    let raw = bev_task().dataset(2, 3, 30);
+    check_validation_changes_nothing(&raw, &held_raw, "rasters");
+    // Held-out data of another kind than the training data is refused.
+    let alg = Iris { config: tiny() };
+    let err = alg
+        .train_with(&data, Some(&held_raw), 4, &mut |_| {})
+        .err()
+        .expect("refused");
+    assert!(format!("{err:#}").contains("held-out"), "{err:#}");
+}
+
+/// On a small held-out set of the goal task (3 episodes of 12 steps: 9 windows of c = 10, 36
+/// transitions, all of them in the sample) the low level's `actor_loss` is the squared error,
+/// by hand, of the actions it takes step by step (its acting path, from a zero hidden state
+/// towards the window's last next state) against the label actions; the value's Monte-Carlo
+/// gaps are Q₁ at the executed actions against the discounted returns summed by hand within
+/// each episode; and every part's validation reads fixed draws (twice the same metrics) and
+/// changes no weight.
+#[test]
+fn held_out_metrics_match_a_hand_computation() {
+    let cfg = small();
+    let data = goal_data(2, 20, 30);
+    let held = goal_data(5, 3, 12);
+    let set = ValidationSet::new(&held);
+    let dev = Device::Cpu;
+
+    // The low level.
+    let mut actor = ActorLearner::new(&cfg, &data, 3).unwrap();
+    fit_windows(
+        &mut actor,
+        &data,
+        None,
+        &mut agent_rng(6),
+        50,
+        64,
+        C,
+        25,
+        "actor",
+        &mut |_| {},
+    )
+    .unwrap();
+    let m = actor.validate(&set).unwrap();
+    let idx = set.window_indices(C);
+    assert_eq!(idx, (0..9).collect::<Vec<_>>());
+    let w = held.windows(&idx, C);
+    let goal = Tensor::from_vec(w.next_obs.features.clone(), (w.len, 4), &dev).unwrap();
+    let mut h = Tensor::zeros(
+        (w.len, cfg.gru_hidden),
+        agent_core::candle_core::DType::F32,
+        &dev,
+    )
+    .unwrap();
+    let mut sq = 0f64;
+    for t in 0..C {
+        let rows: Vec<f32> = (0..w.len)
+            .flat_map(|j| w.obs.features[(j * C + t) * 4..(j * C + t + 1) * 4].to_vec())
+            .collect();
+        let f = Tensor::from_vec(rows, (w.len, 4), &dev).unwrap();
+        let (a, next) = actor.decoder().step(&f, &goal, &h).unwrap();
+        for (j, a) in a.to_vec2::<f32>().unwrap().iter().enumerate() {
+            let label = &w.actions[(j * C + t) * 2..(j * C + t + 1) * 2];
+            for (x, y) in a.iter().zip(label) {
+                sq += ((x - y) as f64).powi(2);
+            }
+        }
+        h = next;
+    }
+    let hand = sq / (w.len * C * 2) as f64;
+    eprintln!("actor_loss {} (hand {hand})", m["actor_loss"]);
+    assert!(
+        (m["actor_loss"] - hand).abs() <= 1e-4 * hand.max(1e-3),
+        "actor_loss {} against {hand} by hand",
+        m["actor_loss"]
+    );
+    let before = weight_digest(actor.varmaps()[0].1).unwrap();
+    assert_eq!(m, actor.validate(&set).unwrap());
+    assert_eq!(before, weight_digest(actor.varmaps()[0].1).unwrap());
+
+    // The proposal: fixed draws, no weight changed.
+    let mut goals = GoalLearner::new(&cfg, &data, 3).unwrap();
+    fit_windows(
+        &mut goals,
+        &data,
+        None,
+        &mut agent_rng(4),
+        50,
+        64,
+        C,
+        25,
+        "goals",
+        &mut |_| {},
+    )
+    .unwrap();
+    let before = weight_digest(goals.varmaps()[0].1).unwrap();
+    let m = goals.validate(&set).unwrap();
+    assert_eq!(
+        m,
+        goals.validate(&set).unwrap(),
+        "the proposal's draws are fixed"
+    );
+    assert_eq!(before, weight_digest(goals.varmaps()[0].1).unwrap());
+    let elbo = m["goal_recon"] + cfg.goal_kl_weight * m["goal_kl"];
+    assert!(
+        (m["goal_loss"] - elbo).abs() <= 1e-5 * elbo.abs().max(1.0),
+        "{m:?}"
+    );
+
+    // The value.
+    let mut value = ValueLearner::new(&cfg, &data, 3).unwrap();
+    fit(
+        &mut value,
+        &data,
+        None,
+        &mut agent_rng(5),
+        50,
+        64,
+        25,
+        "value",
+        &mut |_| {},
+    )
+    .unwrap();
+    let before = learner_digest(&value).unwrap();
+    let m = value.validate(&set).unwrap();
+    assert_eq!(
+        m,
+        value.validate(&set).unwrap(),
+        "the value's draws are fixed"
+    );
+    assert_eq!(before, learner_digest(&value).unwrap());
+    assert_eq!(set.indices(), (0..36).collect::<Vec<_>>().as_slice());
+    let b = held.transitions(set.indices());
+    let f = Tensor::from_vec(b.obs.features.clone(), (b.len, 4), &dev).unwrap();
+    let a = Tensor::from_vec(b.executed.clone(), (b.len, 2), &dev).unwrap();
+    let q1 = value.nets().critic().both(&f, &a).unwrap().0;
+    let q1 = q1.to_vec1::<f32>().unwrap();
+    let mut g = vec![0f64; 36];
+    for ep in 0..3 {
+        let mut acc = 0f64;
+        for t in (0..12).rev() {
+            acc = b.rewards[ep * 12 + t] as f64 + cfg.gamma * acc;
+            g[ep * 12 + t] = acc;
+        }
+    }
+    let gap = q1.iter().zip(&g).map(|(&q, g)| q as f64 - g).sum::<f64>() / 36.0;
+    let abs = q1
+        .iter()
+        .zip(&g)
+        .map(|(&q, g)| (q as f64 - g).abs())
+        .sum::<f64>()
+        / 36.0;
+    eprintln!("value: {m:?}; by hand mc_gap {gap}, mc_abs_gap {abs}");
+    assert!(
+        (m["q_mc_gap"] - gap).abs() < 1e-4 * abs.max(1.0),
+        "{m:?} against {gap}"
+    );
+    assert!(
+        (m["q_mc_abs_gap"] - abs).abs() < 1e-4 * abs.max(1.0),
+        "{m:?} against {abs}"
+    );
+    assert!(m["q_loss"] >= 0.0 && m["sampler_loss"].is_finite(), "{m:?}");
 }

@@ -470,6 +470,7 @@ fn fuzz_cached_chunks_and_export() {
                         town: town_name.clone(),
                         role: Role::Train,
                         graph: graph.clone(),
+                        held_out: vec![false; dataset.episodes.len()],
                         dataset,
                         chunk_keys: Vec::new(),
                     };

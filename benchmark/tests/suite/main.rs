@@ -5,6 +5,7 @@
 //! one per file keeps CI's build short. Run one part with a filter, e.g.
 //! `cargo test --release -p benchmark --test suite determinism`.
 
+mod budgets;
 mod curves;
 mod datasource;
 mod eval;

@@ -527,3 +527,105 @@ fn the_revision_is_dirty_for_changed_code_but_not_for_changed_results() {
         format!("{clean}-dirty")
     );
 }
+
+/// The seeds of the episodes of a BEV source.
+fn episode_seeds(src: Option<&benchmark::datasource::DatasetSource>) -> Vec<u64> {
+    src.map(|s| {
+        (0..s.num_episodes())
+            .map(|e| s.episode(e).meta.seed)
+            .collect()
+    })
+    .unwrap_or_default()
+}
+
+#[test]
+fn held_out_episodes_never_reach_a_training_source() {
+    use benchmark::preset::Role;
+    let (cache, _) = reference();
+    let preset = benchmark::preset::Preset::named("smoke").unwrap();
+    let share = preset.training.validation_share;
+    assert!(share > 0.0, "the smoke preset holds episodes out");
+    let cache = benchmark::cache::Cache::new(cache, true);
+    let data = benchmark::leaderboard::collect_data(
+        &preset,
+        &cache,
+        None,
+        benchmark::progress::ProgressMode::Off,
+    )
+    .unwrap();
+    for role in [Role::Train, Role::Skills, Role::Transfer] {
+        let train = benchmark::roles::role_bev(&preset, &data, role);
+        let held = benchmark::roles::role_validation_bev(&preset, &data, role);
+        let (train, held) = (episode_seeds(train.as_ref()), episode_seeds(held.as_ref()));
+        assert!(!held.is_empty(), "{role:?}: no episode held out");
+        assert!(
+            held.iter().all(|s| !train.contains(s)),
+            "{role:?}: held-out episodes {held:?} in the training source {train:?}"
+        );
+        let mut all: Vec<u64> = data
+            .iter()
+            .filter(|d| d.role == role)
+            .flat_map(|d| d.dataset.episodes.iter().map(|e| e.meta.seed))
+            .collect();
+        let mut both = [train.clone(), held.clone()].concat();
+        all.sort_unstable();
+        both.sort_unstable();
+        assert_eq!(both, all, "{role:?}: the two parts are the whole data");
+        for d in data.iter().filter(|d| d.role == role) {
+            let n = d.dataset.episodes.len();
+            let count = d.held_out.iter().filter(|&&h| h).count();
+            assert_eq!(
+                count,
+                benchmark::split::held_out_count(n, share),
+                "{}",
+                d.label()
+            );
+            assert!(d
+                .chunk_keys
+                .iter()
+                .any(|k| k.starts_with("validation-share:")));
+        }
+    }
+    // What the planners train on (the frozen encoder's features of the training towns) has
+    // exactly the training part's transitions.
+    let src = benchmark::leaderboard::preset_training_source(
+        &preset,
+        &cache,
+        benchmark::progress::ProgressMode::Off,
+    )
+    .unwrap();
+    let steps: usize = data
+        .iter()
+        .filter(|d| d.role == Role::Train)
+        .map(|d| d.training_part().transitions())
+        .sum();
+    assert_eq!(
+        src.len(),
+        steps,
+        "the training source holds held-out transitions"
+    );
+}
+
+#[test]
+fn every_learner_logs_held_out_losses_and_the_budget_table_lists_them() {
+    let (_, out) = reference();
+    let runs = benchmark::curves::read_dir(out).unwrap();
+    assert!(!runs.is_empty());
+    for h in &runs {
+        let names: Vec<&String> = h.points.iter().flat_map(|(_, m)| m.keys()).collect();
+        assert!(
+            names.iter().any(|n| benchmark::budgets::is_objective(n)),
+            "{} seed {}: no held-out objective among {names:?}",
+            h.agent,
+            h.seed
+        );
+    }
+    let md = read(&out.join(benchmark::budgets::FILE));
+    for h in &runs {
+        assert!(
+            md.contains(&format!("| {} | `val_", h.agent)),
+            "{} has no row in budgets.md:\n{md}",
+            h.agent
+        );
+    }
+}

@@ -1,0 +1,72 @@
+//! The plateau rule of `benchmark::budgets` on curves whose answer is known.
+
+use benchmark::budgets::{markdown, plateau_step};
+use benchmark::curves::{History, Metrics};
+
+#[test]
+fn a_curve_that_flattens_has_its_plateau_where_it_flattens() {
+    // Halves every 100 steps until step 500, then flat: 1000 updates, horizon 200.
+    let points: Vec<(usize, f64)> = (1..=10)
+        .map(|k| {
+            (
+                100 * k,
+                if k <= 5 {
+                    0.5f64.powi(k as i32)
+                } else {
+                    0.5f64.powi(5)
+                },
+            )
+        })
+        .collect();
+    assert_eq!(plateau_step(&points, 1000), Some(500));
+    // An improvement of less than 1 % of the value counts as flat.
+    let mut p = points.clone();
+    p[6].1 *= 0.995;
+    assert_eq!(plateau_step(&p, 1000), Some(500));
+    // More than 1 % later on moves it.
+    p[6].1 = points[6].1 * 0.98;
+    assert_eq!(plateau_step(&p, 1000), Some(700));
+}
+
+#[test]
+fn a_curve_still_falling_in_its_last_fifth_has_no_plateau() {
+    let points: Vec<(usize, f64)> = (1..=10).map(|k| (100 * k, 1.0 / k as f64)).collect();
+    assert_eq!(plateau_step(&points, 1000), None);
+    // Negative losses (a Gaussian NLL): relative to |v|.
+    let nll: Vec<(usize, f64)> = (1..=10)
+        .map(|k| (100 * k, if k <= 3 { -10.0 * k as f64 } else { -30.0 }))
+        .collect();
+    assert_eq!(plateau_step(&nll, 1000), Some(300));
+}
+
+#[test]
+fn the_table_names_each_objective_and_the_seeds_that_still_improve() {
+    let run = |seed: u64, falling: bool| History {
+        agent: "bc".into(),
+        seed,
+        points: (1..=10)
+            .map(|k| {
+                let v = if falling || k < 3 {
+                    1.0 / k as f64
+                } else {
+                    1.0 / 3.0
+                };
+                let m = Metrics::from([
+                    ("loss".to_string(), v),
+                    ("val_loss".to_string(), v),
+                    ("val_action_mse_steer".to_string(), v),
+                ]);
+                (100 * k, m)
+            })
+            .collect(),
+    };
+    let md = markdown(&[run(0, false), run(1, true)]);
+    assert!(
+        md.contains("| bc | `val_loss` | 1000 | s0: 300, s1: still improving | still improving |"),
+        "{md}"
+    );
+    assert!(
+        !md.contains("val_action_mse_steer"),
+        "a diagnostic is no objective:\n{md}"
+    );
+}
