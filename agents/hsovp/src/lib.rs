@@ -29,6 +29,22 @@
 //! stages 2–3 another per training seed and data (`hsovp-high`): HsO-VP and HsO-VP w/o BC
 //! train the same high level on the same relabelled data (they differ in stage 4 only), so
 //! they share it bit for bit instead of training it twice.
+//!
+//! **Held-out validation** ([`agent_core::validation`]). With held-out episodes
+//! ([`agent_core::HeldOut`]) every trained stage scores them at every log step, beside its
+//! training metrics (as `val_<name>`): the skill model, on the held-out traffic-free windows
+//! filtered as the training windows are (the same k-means and balanced selection, from a
+//! constant seed; all of them when they are fewer than the clusters), reports eq. 3's terms
+//! (`val_skill_nll`, `val_skill_kl_y`, `val_skill_kl_z`, `val_skill_loss`) and the decoder's
+//! action error with the relabelling latent (`val_skill_action_mse`; [`model`]); the high
+//! level, on the held-out windows of the row's data relabelled by the same hard rule,
+//! reports IQL's validation (the actor's latent error, the critic's TD error and its gap to
+//! the semi-MDP Monte-Carlo return); the decoder fine-tune reports its NLL and action error
+//! on those windows with their relabelled z (`val_decoder_bc_nll`,
+//! `val_decoder_bc_action_mse`). A VAE's, an IQL's or a BC's training loss cannot tell
+//! learning from memorising, nor say whether what was learnt holds on episodes it did not
+//! see; the held-out curves can. Validation draws from no training generator and writes no
+//! weight: a row trains to the same bits with or without it (tested).
 
 pub mod model;
 
@@ -41,11 +57,12 @@ use agent_core::filter::{kmeans, select, Selection};
 use agent_core::rng::{derive_seed, sample_indices};
 use agent_core::skills::{HighChoice, HighLevelFn, LowLevelFn};
 use agent_core::train::{run_updates, scalar};
+use agent_core::validation::{weighted_mean, ValidationSet, VALIDATION_CHUNK};
 use agent_core::{
     agent_rng, config_from_toml, fit, fit_windows, relabel, Adam, Algorithm, BatchSource,
-    CachedFeatures, DataNeeds, EncoderConfig, Featuriser, LearnedPolicy, Metrics, ParamBuilder,
-    ProgressFn, SkillEmbedding, SkillPolicy, SkillShape, StageStore, StateInput, Trained,
-    TrainingData, WindowSubset,
+    CachedFeatures, DataNeeds, EncoderConfig, Featuriser, HeldOut, LatentDataset, LearnedPolicy,
+    Metrics, ParamBuilder, ProgressFn, SkillEmbedding, SkillPolicy, SkillShape, StageStore,
+    StateInput, Trained, TrainingData, WindowSubset,
 };
 use agent_iql::{Actor, ActorMean, IqlConfig, IqlLearner};
 use anyhow::{Context, Result};
@@ -58,6 +75,10 @@ pub const NAMES: [&str; 4] = ["hsovp_raw", "hsovp_wo_bc", "hsovp", "hsovp_tran"]
 
 /// Windows per forward pass when relabelling.
 const RELABEL_CHUNK: usize = 512;
+
+/// The seed of the filter over the held-out skill windows: a constant, so every training
+/// seed scores the same held-out selection.
+const VALIDATION_FILTER_SEED: u64 = 0x6873_6f76_702d_666c;
 
 /// Which of the four rows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -306,31 +327,47 @@ fn policy_from(
 }
 
 impl HsoVp {
-    /// Stages 0–1 into `dir`.
+    /// Stages 0–1 into `dir`, the skill model scored at every log step on the windows of
+    /// `held_out` the filter keeps when given (see the crate docs).
     fn make_skills(
         &self,
         skills: &dyn BatchSource,
+        held_out: Option<&dyn BatchSource>,
         seed: u64,
         dir: &Path,
         progress: &mut ProgressFn<'_>,
     ) -> Result<()> {
         let cfg = self.config.skill_config();
+        let c = cfg.skill_len;
         let selection = filter_windows(skills, &self.config, seed)?;
+        let held_out_kept = held_out
+            .map(|v| held_out_windows(v, &self.config))
+            .transpose()?;
+        let mut filter = serde_json::json!({
+            "windows": skills.num_windows(c),
+            "kept": selection.kept.len(),
+            "sizes_before": selection.sizes_before,
+            "sizes_after": selection.sizes_after,
+            "thresholds": selection.thresholds,
+        });
+        if let (Some(v), Some(k)) = (held_out, &held_out_kept) {
+            filter["validation"] = serde_json::json!({
+                "windows": v.num_windows(c), "kept": k.num_windows(c),
+            });
+        }
         std::fs::write(
             dir.join("filter.json"),
-            serde_json::to_string_pretty(&serde_json::json!({
-                "windows": skills.num_windows(cfg.skill_len),
-                "kept": selection.kept.len(),
-                "sizes_before": selection.sizes_before,
-                "sizes_after": selection.sizes_after,
-                "thresholds": selection.thresholds,
-            }))?,
+            serde_json::to_string_pretty(&filter)?,
         )?;
-        let kept = WindowSubset::new(skills, cfg.skill_len, selection.kept)?;
+        let kept = WindowSubset::new(skills, c, selection.kept)?;
         let mut learner = SkillLearner::new(&cfg, &kept, seed)?;
+        let validation = held_out_kept
+            .as_ref()
+            .map(|k| ValidationSet::new(k as &dyn BatchSource));
         let (metrics, history) = fit_windows(
             &mut learner,
             &kept,
+            validation.as_ref(),
             &mut agent_rng(derive_seed(seed, 13)),
             cfg.steps,
             cfg.batch,
@@ -350,16 +387,19 @@ impl HsoVp {
     }
 
     /// Stages 0–1, shared by the four rows of the same config and seed: the folder in
-    /// `stages`, made from `skills` first if it is not there.
+    /// `stages`, made from `skills` (validated on `held_out`) first if it is not there. The
+    /// key does not name the held-out data: they change no weight, and the store's key names
+    /// the data (the held-out split included).
     fn skill_stage(
         &self,
         skills: &dyn BatchSource,
+        held_out: Option<&dyn BatchSource>,
         stages: &dyn StageStore,
         seed: u64,
         progress: &mut ProgressFn<'_>,
     ) -> Result<PathBuf> {
         stages.get_or_make("hsovp-skills", &self.config.stage_key(seed), &mut |dir| {
-            self.make_skills(skills, seed, dir, progress)
+            self.make_skills(skills, held_out, seed, dir, progress)
         })
     }
 
@@ -388,14 +428,16 @@ impl Algorithm for HsoVp {
         serde_json::to_value(&self.config).expect("config serialises")
     }
 
-    /// Trains on `data` alone: its windows serve as the skill data and as the row's.
-    fn train(
+    /// Trains on `data` alone: its windows serve as the skill data and as the row's, and
+    /// `validation`'s as the held-out part of both.
+    fn train_with(
         &self,
         data: &dyn BatchSource,
+        validation: Option<&dyn BatchSource>,
         seed: u64,
         progress: &mut ProgressFn<'_>,
     ) -> Result<Trained> {
-        agent_core::skills::train_on_one_source(self, data, seed, progress)
+        train_on_one_source(self, data, validation, seed, progress)
     }
 
     fn needs(&self) -> DataNeeds {
@@ -415,22 +457,31 @@ impl Algorithm for HsoVp {
         let skills = data.skills.context(
             "HsO-VP extracts its skills from the traffic-free data: add towns with role = \"skills\" to the preset's [[data.towns]]",
         )?;
-        let dir = self.skill_stage(skills, data.stages, seed, progress)?;
+        let dir = self.skill_stage(skills, data.validation.skills, data.stages, seed, progress)?;
         let (mut skill, skill_metrics) = self
             .load_skills(&dir, skills)
             .with_context(|| format!("loading the skill model in {}", dir.display()))?;
-        let encoded;
-        let main: &dyn BatchSource = match skill.input().clone() {
-            StateInput::EndToEnd(f) => {
-                encoded = CachedFeatures::build(data.main, f.clone(), 256)?;
-                skill.set_input(StateInput::Cached {
-                    dim: f.feature_dim(),
-                    featuriser: Some(f),
-                });
-                &encoded
-            }
-            StateInput::Cached { .. } => data.main,
-        };
+        let (encoded, encoded_held_out);
+        let (main, held_out): (&dyn BatchSource, Option<&dyn BatchSource>) =
+            match skill.input().clone() {
+                StateInput::EndToEnd(f) => {
+                    encoded = CachedFeatures::build(data.main, f.clone(), 256)?;
+                    encoded_held_out = data
+                        .validation
+                        .main
+                        .map(|v| CachedFeatures::build(v, f.clone(), 256))
+                        .transpose()?;
+                    skill.set_input(StateInput::Cached {
+                        dim: f.feature_dim(),
+                        featuriser: Some(f),
+                    });
+                    (
+                        &encoded,
+                        encoded_held_out.as_ref().map(|v| v as &dyn BatchSource),
+                    )
+                }
+                StateInput::Cached { .. } => (data.main, data.validation.main),
+            };
         let featuriser = main
             .frozen_encoder()
             .cloned()
@@ -440,7 +491,7 @@ impl Algorithm for HsoVp {
         let d = cfg.skill.latent_dim;
         let mut metrics: Metrics = skill_metrics
             .iter()
-            .filter(|(k, _)| k.starts_with("skill_"))
+            .filter(|(k, _)| k.starts_with("skill_") || k.starts_with("val_skill_"))
             .map(|(k, v)| (k.clone(), *v))
             .collect();
         // The row's learning curve: the skill model's (a Raw row's only training), then the
@@ -455,6 +506,12 @@ impl Algorithm for HsoVp {
             // Stages 2–3, a shared stage: HsO-VP and HsO-VP w/o BC differ only in stage 4, so
             // one high level per training seed and data serves both.
             let on_transfer = self.variant == Variant::Transfer;
+            // The held-out windows of the row's data, relabelled as its training windows are
+            // (none without a window of c steps).
+            let held_out_latent = held_out
+                .filter(|v| v.num_windows(cfg.skill.skill_len) > 0)
+                .map(|v| relabel_with(&skill, v, cfg, &high_cfg).map(|l| (v, l)))
+                .transpose()?;
             let mut made = None;
             let high_dir = data.stages.get_or_make(
                 "hsovp-high",
@@ -465,9 +522,13 @@ impl Algorithm for HsoVp {
                     if let Some(p) = &priors {
                         copy_priors(p, learner.actor_weights())?;
                     }
+                    let validation = held_out_latent
+                        .as_ref()
+                        .map(|(_, l)| ValidationSet::new(l as &dyn BatchSource));
                     let (mut m, h) = fit(
                         &mut learner,
                         &latent,
+                        validation.as_ref(),
                         &mut agent_rng(derive_seed(seed, 21)),
                         high_cfg.steps,
                         high_cfg.batch,
@@ -476,6 +537,9 @@ impl Algorithm for HsoVp {
                         progress,
                     )?;
                     m.insert("windows".into(), latent.len() as f64);
+                    if let Some((_, l)) = &held_out_latent {
+                        m.insert("val_windows".into(), l.len() as f64);
+                    }
                     save_checkpoint(dir, &high_cfg, &[("high", learner.actor_weights())])?;
                     std::fs::write(dir.join("metrics.json"), serde_json::to_string_pretty(&m)?)?;
                     agent_core::checkpoint::write_history(dir, &h)?;
@@ -496,8 +560,17 @@ impl Algorithm for HsoVp {
                     Some(l) => l,
                     None => relabel_with(&skill, main, cfg, &high_cfg)?,
                 };
-                let m = fine_tune_decoder(&skill, main, &latent, cfg, seed, progress)?;
+                let (m, h) = fine_tune_decoder(
+                    &skill,
+                    main,
+                    &latent,
+                    held_out_latent.as_ref().map(|(v, l)| (*v, l)),
+                    cfg,
+                    seed,
+                    progress,
+                )?;
                 metrics.extend(m);
+                history.extend(h);
             }
             (actor, actor_vm)
         };
@@ -579,51 +652,151 @@ fn relabel_with<'a>(
 
 /// Stage 4 (eq. 4): `bc_steps` updates of −Σₜ log π_l(aₜ|sₜ, z) on batches of windows of
 /// `main` with their relabelled z, Adam at `bc_lr` over the decoder (the only variables the
-/// loss reaches).
+/// loss reaches); scored at every log step on the held-out windows of `held_out` with their
+/// relabelled z when given ([`decoder_bc_terms`]). Returns the last metrics (`decoder_bc_*`
+/// and `val_decoder_bc_*`) and the history.
 fn fine_tune_decoder(
     skill: &SkillLearner,
     main: &dyn BatchSource,
-    latent: &agent_core::LatentDataset<'_>,
+    latent: &LatentDataset<'_>,
+    held_out: Option<(&dyn BatchSource, &LatentDataset<'_>)>,
     cfg: &HsoVpConfig,
     seed: u64,
     progress: &mut ProgressFn<'_>,
-) -> Result<Metrics> {
+) -> Result<(Metrics, Vec<(usize, Metrics)>)> {
     let c = cfg.skill.skill_len;
-    let d = cfg.skill.latent_dim;
     let n = main.num_windows(c);
     anyhow::ensure!(n == latent.len(), "{n} windows, {} latents", latent.len());
+    if let Some((v, l)) = held_out {
+        let n = v.num_windows(c);
+        anyhow::ensure!(n == l.len(), "{n} held-out windows, {} latents", l.len());
+    }
     let mut adam = Adam::with_lr(&[skill.weights()], cfg.bc_lr)?;
     let mut rng = agent_rng(derive_seed(seed, 40));
-    let (metrics, _) = run_updates(
+    // The held-out sample: a validation set's windows of c steps, scored in its chunks.
+    let sample = held_out.map(|(v, l)| (ValidationSet::new(v).window_indices(c), v, l));
+    let mut validate = sample.as_ref().map(|(idx, v, l)| {
+        move || -> Result<Metrics> {
+            let mut parts = Vec::new();
+            for part in idx.chunks((VALIDATION_CHUNK / c.max(1)).max(1)) {
+                let (nll, mse) = decoder_bc_terms(skill, *v, l, part, c)?;
+                parts.push((
+                    part.len(),
+                    Metrics::from([
+                        ("decoder_bc_nll".to_string(), scalar(&nll)?),
+                        ("decoder_bc_action_mse".to_string(), mse),
+                    ]),
+                ));
+            }
+            Ok(weighted_mean(&parts))
+        }
+    });
+    let (metrics, history) = run_updates(
         cfg.bc_steps,
         cfg.log_every,
         "decoder_bc",
         progress,
         &mut || {
             let idx = sample_indices(&mut rng, n, cfg.batch);
-            let b = main.windows(&idx, c);
-            let (f, a) = skill.window_inputs(&b)?;
-            let z: Vec<f32> = idx
-                .iter()
-                .flat_map(|&j| latent.latents()[j * d..(j + 1) * d].iter().copied())
-                .collect();
-            let z = Tensor::from_vec(z, (idx.len(), d), &Device::Cpu)?;
-            let (mu, log_std) = skill.nets().decoder().decode(&f.detach(), &z)?;
-            let nll = agent_core::dist::gaussian_log_prob(&a, &mu, &log_std)?
-                .sum(1)?
-                .mean_all()?
-                .neg()?;
+            let (nll, mse) = decoder_bc_terms(skill, main, latent, &idx, c)?;
             adam.step(&nll.backward()?)?;
-            Ok(Metrics::from([(
-                "decoder_bc_nll".to_string(),
-                scalar(&nll)?,
-            )]))
+            Ok(Metrics::from([
+                ("decoder_bc_nll".to_string(), scalar(&nll)?),
+                ("decoder_bc_action_mse".to_string(), mse),
+            ]))
         },
+        validate
+            .as_mut()
+            .map(|f| f as &mut dyn FnMut() -> Result<Metrics>),
     )?;
-    Ok(metrics
+    let metrics = metrics
         .into_iter()
-        .filter(|(k, _)| k.starts_with("decoder_bc"))
-        .collect())
+        .filter(|(k, _)| k.starts_with("decoder_bc") || k.starts_with("val_decoder_bc"))
+        .collect();
+    Ok((metrics, history))
+}
+
+/// Eq. 4's loss on the windows `idx` of `source` with their relabelled z from `latent`:
+/// −Σₜ log π_l(aₜ|sₜ, z) averaged over the windows (a tensor the fine-tune differentiates),
+/// and the mean squared error of the decoder's mean action against the imitated actions.
+fn decoder_bc_terms(
+    skill: &SkillLearner,
+    source: &dyn BatchSource,
+    latent: &LatentDataset<'_>,
+    idx: &[usize],
+    c: usize,
+) -> Result<(Tensor, f64)> {
+    let d = latent.action_dim();
+    let b = source.windows(idx, c);
+    let (f, a) = skill.window_inputs(&b)?;
+    let z: Vec<f32> = idx
+        .iter()
+        .flat_map(|&j| latent.latents()[j * d..(j + 1) * d].iter().copied())
+        .collect();
+    let z = Tensor::from_vec(z, (idx.len(), d), &Device::Cpu)?;
+    let (mu, log_std) = skill.nets().decoder().decode(&f.detach(), &z)?;
+    let nll = agent_core::dist::gaussian_log_prob(&a, &mu, &log_std)?
+        .sum(1)?
+        .mean_all()?
+        .neg()?;
+    let mse = scalar(&(&mu - &a)?.sqr()?.mean_all()?)?;
+    Ok((nll, mse))
+}
+
+/// The windows of the held-out skill data `held_out` that the filter keeps, selected as the
+/// training windows are but from a constant seed ([`VALIDATION_FILTER_SEED`]): all of them
+/// when they are fewer than the filter's clusters.
+fn held_out_windows<'a>(
+    held_out: &'a dyn BatchSource,
+    cfg: &HsoVpConfig,
+) -> Result<WindowSubset<'a>> {
+    let c = cfg.skill.skill_len;
+    let n = held_out.num_windows(c);
+    let kept = if n >= cfg.filter_clusters.max(1) {
+        filter_windows(held_out, cfg, VALIDATION_FILTER_SEED)?.kept
+    } else {
+        (0..n).collect()
+    };
+    WindowSubset::new(held_out, c, kept)
+}
+
+/// [`Algorithm::train_on`] with one source for every role: `data` serves as the skill data,
+/// the training towns' and the row's, and `validation` as the held-out part of each; the
+/// shared stages live in a temporary folder of this call alone, removed afterwards (agent-core's
+/// `train_on_one_source` without held-out data; the folder's name counts the calls, so
+/// concurrent trainings of one row and seed in one process keep apart).
+fn train_on_one_source(
+    alg: &dyn Algorithm,
+    data: &dyn BatchSource,
+    validation: Option<&dyn BatchSource>,
+    seed: u64,
+    progress: &mut ProgressFn<'_>,
+) -> Result<Trained> {
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = std::env::temp_dir().join(format!(
+        "{}-stages-{}-{seed}-{call}",
+        alg.name(),
+        std::process::id()
+    ));
+    let stages = agent_core::FolderStages::new(&tmp);
+    let out = alg.train_on(
+        &TrainingData {
+            main: data,
+            train: data,
+            skills: Some(data),
+            stages: &stages,
+            validation: HeldOut {
+                main: validation,
+                train: validation,
+                skills: validation,
+            },
+        },
+        seed,
+        progress,
+    );
+    let _ = std::fs::remove_dir_all(&tmp);
+    out
 }
 
 fn configured(cfg: &toml::Table, variant: Variant) -> Result<Box<dyn Algorithm>> {
@@ -669,7 +842,7 @@ pub fn skill_embedding(
         config,
         variant: Variant::Full,
     };
-    let dir = hsovp.skill_stage(skills, stages, seed, &mut |_| {})?;
+    let dir = hsovp.skill_stage(skills, None, stages, seed, &mut |_| {})?;
     let (skill, _) = hsovp
         .load_skills(&dir, skills)
         .with_context(|| format!("loading the skill model in {}", dir.display()))?;

@@ -28,6 +28,12 @@
 //!
 //! Relabelling is deterministic (algorithms.md §9.3's variant): y* = argmax q(y|τ) and z =
 //! μ_{y*}(h), the same hard rule the high level acts with.
+//!
+//! **Held-out validation** ([`SkillLearner`]'s `validate`): on held-out windows, eq. 3's terms
+//! as training computes them (`skill_nll`, `skill_kl_y`, `skill_kl_z`, and `skill_loss`, the
+//! objective; training logs the same names), with the Gumbel and Gaussian noise drawn from a
+//! generator seeded with a constant of its own, at the temperature of the last update; and
+//! the decoder's action error with the relabelling latent (y*, μ_{y*}), `skill_action_mse`.
 
 use agent_core::candle_core::{Device, Module, Tensor, D};
 use agent_core::candle_nn::VarMap;
@@ -35,6 +41,7 @@ use agent_core::nn::{Linear, StackedGru};
 use agent_core::rng::{derive_seed, gumbel_tensor, normal_tensor};
 use agent_core::skills::{gaussian_split, window_actions_tensor, window_features, SkillDecoder};
 use agent_core::train::scalar;
+use agent_core::validation::ValidationSet;
 use agent_core::{
     agent_rng, ActionSource, Activation, Adam, AgentRng, BatchSource, EncoderConfig, Metrics, Mlp,
     ParamBuilder, StateInput, WindowBatch, WindowLearner,
@@ -44,6 +51,11 @@ use serde::{Deserialize, Serialize};
 
 /// The range of every latent head's log σ.
 pub const LATENT_LOG_STD_RANGE: (f32, f32) = (-10.0, 2.0);
+
+/// The seed of the held-out ELBO's noise (Gumbel and ε; [`SkillLearner`]'s `validate`): a
+/// constant, so every log step and every training seed score the same draw, never the
+/// training generator.
+const VALIDATION_NOISE_SEED: u64 = 0x6873_6f76_702d_7661;
 
 /// The skill model's hyperparameters (paper §V-A where it gives them; see the crate docs).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -298,56 +310,131 @@ impl SkillLearner {
     }
 }
 
-impl WindowLearner for SkillLearner {
-    // ALGO LOGIC: the negative ELBO (eq. 3).
-    fn update(&mut self, b: &WindowBatch) -> Result<Metrics> {
+/// The terms of eq. 3 for windows with features `f` (n, c, F) and actions `a` (n, c, 2):
+/// y a Gumbel-softmax sample of q(y|τ) at `temperature`, z = μ + σ·ε of the y-gated head,
+/// both noises from `rng` (Gumbel first).
+struct Elbo {
+    /// −Σₜ log π_l(aₜ|sₜ, z), averaged over windows.
+    nll: Tensor,
+    /// KL_cat(q(y|τ) ‖ p(y|s₀)), averaged over windows.
+    kl_y: Tensor,
+    /// KL(q(z|τ, y) ‖ p(z|s₀, y)), averaged over windows.
+    kl_z: Tensor,
+    /// nll + β_y·kl_y + β_z·kl_z.
+    loss: Tensor,
+    /// The option sample y (n, K).
+    y: Tensor,
+    /// The decoder's mean action at the sampled z, (n, c, 2).
+    mu_a: Tensor,
+}
+
+// ALGO LOGIC: the negative ELBO (eq. 3).
+fn elbo(
+    nets: &TwoBranchNets,
+    c: &SkillConfig,
+    f: &Tensor,
+    a: &Tensor,
+    temperature: f64,
+    rng: &mut AgentRng,
+) -> Result<Elbo> {
+    let q = nets.posterior(f, a)?;
+    let g = gumbel_tensor(rng, q.logits.shape().clone(), &Device::Cpu)?;
+    let y = agent_core::dist::gumbel_softmax(&q.logits, &g, temperature, c.straight_through)?;
+    let (mu_q, ls_q) = nets.gate(&q.heads, &y)?;
+    let f0 = f.narrow(1, 0, 1)?.squeeze(1)?;
+    let p = nets.prior(&f0)?;
+    let (mu_p, ls_p) = nets.gate(&p.heads, &y)?;
+    let eps = normal_tensor(rng, mu_q.shape().clone(), &Device::Cpu)?;
+    let z = (&mu_q + ls_q.exp()?.mul(&eps)?)?;
+    let (mu_a, ls_a) = nets.decoder.decode(f, &z)?;
+    let nll = agent_core::dist::gaussian_log_prob(a, &mu_a, &ls_a)?
+        .sum(1)?
+        .mean_all()?
+        .neg()?;
+    let kl_y = agent_core::dist::categorical_kl(&q.logits, &p.logits)?.mean_all()?;
+    let kl_z = agent_core::dist::gaussian_kl(&mu_q, &ls_q, &mu_p, &ls_p)?.mean_all()?;
+    let loss = ((&nll + (&kl_y * c.beta_y)?)? + (&kl_z * c.beta_z)?)?;
+    Ok(Elbo {
+        nll,
+        kl_y,
+        kl_z,
+        loss,
+        y,
+        mu_a,
+    })
+}
+
+/// The mean squared error of `mu` against `a` (every window, step and action dimension).
+fn action_mse(mu: &Tensor, a: &Tensor) -> Result<f64> {
+    scalar(&(mu - a)?.sqr()?.mean_all()?)
+}
+
+impl SkillLearner {
+    /// The Gumbel-softmax temperature of update `step` (counted from 0): `temperature_start`
+    /// annealed exponentially to `temperature` over `steps`.
+    pub fn temperature_at(&self, step: usize) -> f64 {
         let c = &self.config;
+        let progress = (step as f64 / c.steps.max(1) as f64).min(1.0);
+        c.temperature_start * (c.temperature / c.temperature_start).powf(progress)
+    }
+}
+
+impl WindowLearner for SkillLearner {
+    fn update(&mut self, b: &WindowBatch) -> Result<Metrics> {
         let (f, a) = self.window_inputs(b)?;
-        let q = self.nets.posterior(&f, &a)?;
-        let g = gumbel_tensor(&mut self.rng, q.logits.shape().clone(), &Device::Cpu)?;
-        let progress = (self.step as f64 / c.steps.max(1) as f64).min(1.0);
-        let temperature =
-            c.temperature_start * (c.temperature / c.temperature_start).powf(progress);
+        let temperature = self.temperature_at(self.step);
         self.step += 1;
-        let y = agent_core::dist::gumbel_softmax(&q.logits, &g, temperature, c.straight_through)?;
-        let (mu_q, ls_q) = self.nets.gate(&q.heads, &y)?;
-        let f0 = f.narrow(1, 0, 1)?.squeeze(1)?;
-        let p = self.nets.prior(&f0)?;
-        let (mu_p, ls_p) = self.nets.gate(&p.heads, &y)?;
-        let eps = normal_tensor(&mut self.rng, mu_q.shape().clone(), &Device::Cpu)?;
-        let z = (&mu_q + ls_q.exp()?.mul(&eps)?)?;
-        let (mu_a, ls_a) = self.nets.decoder.decode(&f, &z)?;
-        let nll = agent_core::dist::gaussian_log_prob(&a, &mu_a, &ls_a)?
-            .sum(1)?
-            .mean_all()?
-            .neg()?;
-        let kl_y = agent_core::dist::categorical_kl(&q.logits, &p.logits)?.mean_all()?;
-        let kl_z = agent_core::dist::gaussian_kl(&mu_q, &ls_q, &mu_p, &ls_p)?.mean_all()?;
-        let loss = ((&nll + (&kl_y * c.beta_y)?)? + (&kl_z * c.beta_z)?)?;
-        let grads = loss.backward()?;
+        let e = elbo(&self.nets, &self.config, &f, &a, temperature, &mut self.rng)?;
+        let grads = e.loss.backward()?;
         self.adam.step(&grads)?;
         // Option usage over the batch (hard y): its entropy falls to 0 when the options
         // collapse to one.
-        let usage = y.detach().mean(0)?.to_vec1::<f32>()?;
+        let usage = e.y.detach().mean(0)?.to_vec1::<f32>()?;
         let entropy: f64 = usage
             .iter()
             .filter(|&&u| u > 0.0)
             .map(|&u| -(u as f64) * (u as f64).ln())
             .sum();
         Ok(Metrics::from([
-            ("skill_nll".to_string(), scalar(&nll)?),
-            ("skill_kl_y".to_string(), scalar(&kl_y)?),
-            ("skill_kl_z".to_string(), scalar(&kl_z)?),
+            ("skill_nll".to_string(), scalar(&e.nll)?),
+            ("skill_kl_y".to_string(), scalar(&e.kl_y)?),
+            ("skill_kl_z".to_string(), scalar(&e.kl_z)?),
+            ("skill_loss".to_string(), scalar(&e.loss)?),
             ("skill_option_entropy".to_string(), entropy),
             ("skill_temperature".to_string(), temperature),
-            (
-                "skill_action_mse".to_string(),
-                scalar(&(&mu_a - &a)?.sqr()?.mean_all()?)?,
-            ),
+            ("skill_action_mse".to_string(), action_mse(&e.mu_a, &a)?),
         ]))
     }
 
     fn varmaps(&self) -> Vec<(&str, &VarMap)> {
         self.input.with_encoder(vec![("skills", &self.vm)])
+    }
+
+    /// On the held-out windows of length c: eq. 3's terms as training computes them
+    /// (`skill_nll`, `skill_kl_y`, `skill_kl_z`, `skill_loss`, the objective) at the last
+    /// update's temperature, one y and one z a window with their Gumbel and Gaussian noise
+    /// drawn from a generator seeded with a constant of its own (the same draws at every
+    /// call, never the training generator: an honest ELBO needs samples of q); and
+    /// `skill_action_mse`, the decoder's mean action with the deterministic relabel
+    /// (y* = argmax q(y|τ), z = μ_{y*}; no sampling) against the imitated actions: the
+    /// reconstruction the high level's skills get (training's metric of that name reads the
+    /// sampled z).
+    fn validate(&self, validation: &ValidationSet<'_>) -> Result<Metrics> {
+        let temperature = self.temperature_at(self.step.saturating_sub(1));
+        let mut rng = agent_rng(VALIDATION_NOISE_SEED);
+        validation.mean_over_windows(self.config.skill_len, &mut |b| {
+            let (f, a) = self.window_inputs(b)?;
+            let f = f.detach();
+            let e = elbo(&self.nets, &self.config, &f, &a, temperature, &mut rng)?;
+            let (_, z) = self.nets.relabel(&f, &a)?;
+            let (mu, _) = self.nets.decoder.decode(&f, &z)?;
+            Ok(Metrics::from([
+                ("skill_nll".to_string(), scalar(&e.nll)?),
+                ("skill_kl_y".to_string(), scalar(&e.kl_y)?),
+                ("skill_kl_z".to_string(), scalar(&e.kl_z)?),
+                ("skill_loss".to_string(), scalar(&e.loss)?),
+                ("skill_action_mse".to_string(), action_mse(&mu, &a)?),
+            ]))
+        })
     }
 }

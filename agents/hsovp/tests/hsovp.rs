@@ -3,12 +3,15 @@
 //! equals the prior's most likely option's mean); every row trains and reloads to the same
 //! actions (acting over episode slots is agent-core's `SkillPolicy`, tested with OPAL); the
 //! ablations differ where they should (Raw is the priors, w/o BC keeps the stage's decoder,
-//! the full row fine-tunes it).
+//! the full row fine-tunes it). Held-out episodes change no bit of a trained row, and every
+//! stage reports on them at every log step.
 //! Run: `cargo test --release -p agent-hsovp`.
+
+use std::path::Path;
 
 use agent_core::candle_core::Device;
 use agent_core::testing::{bev_task, cached_bev_features, skill_task};
-use agent_core::{Algorithm, BatchSource};
+use agent_core::{Algorithm, BatchSource, CachedFeatures, Metrics};
 use agent_hsovp::{filter_windows, HsoVp, HsoVpConfig, SkillConfig, Variant};
 
 fn small() -> HsoVpConfig {
@@ -150,4 +153,167 @@ fn the_high_level_starts_as_the_priors() {
         option.unwrap().to_vec1::<u32>().unwrap(),
         p.logits.argmax(1).unwrap().to_vec1::<u32>().unwrap()
     );
+}
+
+/// Every tensor of `part`.safetensors in `a` and `b` has the same bits.
+fn assert_same_weights(a: &Path, b: &Path, part: &str) {
+    let file = format!("{part}.safetensors");
+    let load = |dir: &Path| {
+        let mut t: Vec<_> =
+            agent_core::candle_core::safetensors::load(dir.join(&file), &Device::Cpu)
+                .unwrap()
+                .into_iter()
+                .collect();
+        t.sort_by(|x, y| x.0.cmp(&y.0));
+        t
+    };
+    let (x, y) = (load(a), load(b));
+    assert_eq!(x.len(), y.len(), "{file}: tensor count");
+    assert!(!x.is_empty(), "{file}: no tensor");
+    for ((nx, tx), (ny, ty)) in x.iter().zip(&y) {
+        assert_eq!(nx, ny, "{file}: tensor names");
+        let bits = |t: &agent_core::candle_core::Tensor| -> Vec<u32> {
+            t.flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+                .into_iter()
+                .map(f32::to_bits)
+                .collect()
+        };
+        assert!(bits(tx) == bits(ty), "{file}: {nx} differs");
+    }
+}
+
+fn has_val(m: &Metrics) -> bool {
+    m.keys().any(|k| k.starts_with("val_"))
+}
+
+/// The full row (all four trained stages) with held-out episodes (the same frozen encoder's
+/// features of other episodes) trains to the same bits, skill model with its fine-tuned
+/// decoder and high level, as without them, and acts the same; its history carries the skill
+/// model's held-out ELBO terms and action error, the high level's held-out metrics and the
+/// fine-tune's held-out NLL at every log step of each (none without held-out data).
+#[test]
+fn held_out_episodes_change_no_bit_and_every_stage_reports_on_them() {
+    let data = cached_bev_features(1, 4, 30, 20).unwrap();
+    let raw = bev_task().dataset(9, 2, 30);
+    let held_out =
+        CachedFeatures::build(&raw, data.frozen_encoder().unwrap().clone(), 128).unwrap();
+    let mut cfg = small();
+    cfg.skill.log_every = 10;
+    let alg = HsoVp {
+        config: cfg.clone(),
+        variant: Variant::Full,
+    };
+    let plain = alg.train(&data, 11, &mut |_| {}).unwrap();
+    let mut phases = Vec::new();
+    let validated = alg
+        .train_with(&data, Some(&held_out), 11, &mut |p| {
+            phases.push((p.phase.clone(), has_val(&p.metrics)))
+        })
+        .unwrap();
+    for phase in ["skills", "high", "decoder_bc"] {
+        assert!(
+            phases.iter().any(|(p, _)| p == phase),
+            "no {phase}: {phases:?}"
+        );
+    }
+    assert!(
+        phases.iter().all(|(_, v)| *v),
+        "a report without held-out metrics: {phases:?}"
+    );
+
+    let root = std::env::temp_dir().join(format!("hsovp-held-out-{}", std::process::id()));
+    let (a, b) = (root.join("plain"), root.join("validated"));
+    plain.policy.save(&a).unwrap();
+    validated.policy.save(&b).unwrap();
+    assert_same_weights(&a, &b, "skills");
+    assert_same_weights(&a, &b, "high");
+    let _ = std::fs::remove_dir_all(&root);
+    let (mut p, mut v) = (plain.policy, validated.policy);
+    let (probe, _) = bev_task().probe(5, 8);
+    let obs = bev_task().observations(&probe, 8);
+    p.reset(0);
+    v.reset(0);
+    for o in &obs {
+        assert_eq!(
+            p.act(o).unwrap(),
+            v.act(o).unwrap(),
+            "the policies act differently"
+        );
+    }
+
+    assert!(
+        plain.history.iter().all(|(_, m)| !has_val(m)),
+        "held-out metrics without held-out data"
+    );
+    let entries = |key: &str| -> Vec<&Metrics> {
+        validated
+            .history
+            .iter()
+            .map(|(_, m)| m)
+            .filter(|m| m.contains_key(key))
+            .collect()
+    };
+    let (skill, high, bc) = (
+        entries("skill_nll"),
+        entries("q_loss"),
+        entries("decoder_bc_nll"),
+    );
+    assert_eq!(
+        (skill.len(), high.len(), bc.len()),
+        (2, 2, 1),
+        "{:?}",
+        validated.history
+    );
+    let s = &cfg.skill;
+    for m in &skill {
+        for k in [
+            "skill_nll",
+            "skill_kl_y",
+            "skill_kl_z",
+            "skill_loss",
+            "skill_action_mse",
+        ] {
+            let val = m.get(&format!("val_{k}")).copied();
+            assert!(val.is_some_and(f64::is_finite), "no finite val_{k}: {m:?}");
+        }
+        assert!(
+            m["val_skill_kl_y"] >= -1e-6 && m["val_skill_kl_z"] >= -1e-6,
+            "{m:?}"
+        );
+        let sum =
+            m["val_skill_nll"] + s.beta_y * m["val_skill_kl_y"] + s.beta_z * m["val_skill_kl_z"];
+        assert!(
+            (m["val_skill_loss"] - sum).abs() < 1e-4 * sum.abs().max(1.0),
+            "{m:?}"
+        );
+    }
+    for m in &high {
+        assert!(
+            has_val(m),
+            "a high-level entry without held-out metrics: {m:?}"
+        );
+    }
+    for m in &bc {
+        for k in ["val_decoder_bc_nll", "val_decoder_bc_action_mse"] {
+            assert!(
+                m.get(k).is_some_and(|v| v.is_finite()),
+                "no finite {k}: {m:?}"
+            );
+        }
+    }
+    for k in [
+        "val_skill_loss",
+        "val_decoder_bc_nll",
+        "skill_loss",
+        "decoder_bc_action_mse",
+    ] {
+        assert!(
+            validated.metrics.contains_key(k),
+            "final metrics lack {k}: {:?}",
+            validated.metrics
+        );
+    }
 }

@@ -2,12 +2,14 @@
 //! options separate the primitives on held-out windows, the continuous heads are selected by
 //! the option (decoding with another option's head is worse), the decoder reads z (a shuffled
 //! z reconstructs worse), and both KLs stay non-negative while the loss falls. Each check
-//! fails with the branch it tests wired wrong.
+//! fails with the branch it tests wired wrong. On held-out windows the action error is the
+//! decoder's squared error with the relabelling latent, and scoring them changes no bit.
 //! Run: `cargo test --release -p agent-hsovp`.
 
 use agent_core::candle_core::{Device, Tensor};
 use agent_core::testing::skill_task;
-use agent_core::{agent_rng, fit_windows, BatchSource};
+use agent_core::validation::ValidationSet;
+use agent_core::{agent_rng, fit_windows, BatchSource, WindowLearner};
 use agent_hsovp::{SkillConfig, SkillLearner};
 
 /// Small networks, and the settings under which the options carry the primitives on this
@@ -72,6 +74,7 @@ fn options_separate_primitives_and_every_branch_is_used() {
     let (_, history) = fit_windows(
         &mut learner,
         &train,
+        None,
         &mut agent_rng(4),
         STEPS,
         64,
@@ -132,5 +135,99 @@ fn options_separate_primitives_and_every_branch_is_used() {
     assert!(
         wrong_head > 2.0 * right,
         "the continuous heads ignore the option: {wrong_head} vs {right}"
+    );
+}
+
+/// The held-out metrics on the skill task: `skill_action_mse` equals the squared error,
+/// computed here, of the decoder's mean action with the relabelling latent (y*, μ_{y*}) on
+/// the validation set's windows (sampled and chunked: more windows than one chunk and than
+/// the sample); the loss is NLL + β_y·KL_y + β_z·KL_z; scoring twice gives the same numbers
+/// and changes no weight; and fitting with the validation set gives the weights fitting
+/// without it gives.
+#[test]
+fn the_held_out_action_error_is_the_decoders_error_with_the_relabelled_skill() {
+    let task = skill_task(8, 10);
+    let (train, _) = task.dataset(1, 20, 6);
+    let (test, _) = task.dataset(2, 12, 8);
+    let cfg = SkillConfig {
+        options: 3,
+        latent_dim: 3,
+        gru_hidden: 16,
+        hidden: vec![16, 16],
+        lr: 1e-3,
+        steps: 60,
+        temperature_start: 1.0,
+        ..Default::default()
+    };
+    let set = ValidationSet::new(&test);
+    let idx = set.window_indices(10);
+    assert!(
+        idx.len() < test.num_windows(10) && idx.len() > 256 / 10,
+        "{}",
+        idx.len()
+    );
+    let digest = |l: &SkillLearner| agent_core::weight_digest(l.weights()).unwrap();
+    let mut fitted = Vec::new();
+    for validation in [None, Some(&set)] {
+        let mut learner = SkillLearner::new(&cfg, &train, 3).unwrap();
+        let (_, history) = fit_windows(
+            &mut learner,
+            &train,
+            validation,
+            &mut agent_rng(4),
+            60,
+            32,
+            10,
+            20,
+            "skills",
+            &mut |_| {},
+        )
+        .unwrap();
+        assert_eq!(
+            history
+                .iter()
+                .all(|(_, m)| m.contains_key("val_skill_loss")),
+            validation.is_some(),
+            "{history:?}"
+        );
+        fitted.push(learner);
+    }
+    assert_eq!(
+        digest(&fitted[0]),
+        digest(&fitted[1]),
+        "validation changed the weights"
+    );
+    let learner = &fitted[1];
+    let before = digest(learner);
+    let m = learner.validate(&set).unwrap();
+    assert_eq!(m, learner.validate(&set).unwrap(), "two scorings differ");
+    assert_eq!(before, digest(learner), "scoring changed a weight");
+
+    let b = test.windows(&idx, 10);
+    let (_, z) = learner.relabel(&b).unwrap();
+    let (f, _) = learner.window_inputs(&b).unwrap();
+    let mu = learner.nets().decoder().decode(&f, &z).unwrap().0;
+    let mu = mu.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(mu.len(), b.actions.len());
+    let mse = mu
+        .iter()
+        .zip(&b.actions)
+        .map(|(&p, &a)| ((p - a) as f64).powi(2))
+        .sum::<f64>()
+        / mu.len() as f64;
+    eprintln!("held-out {m:?}; by hand: action mse {mse:.6}");
+    let got = m["skill_action_mse"];
+    assert!(
+        (got - mse).abs() < 1e-4 * mse.max(1e-3),
+        "{got} vs {mse} by hand"
+    );
+    let sum = m["skill_nll"] + cfg.beta_y * m["skill_kl_y"] + cfg.beta_z * m["skill_kl_z"];
+    assert!(
+        (m["skill_loss"] - sum).abs() < 1e-4 * sum.abs().max(1.0),
+        "{m:?}"
+    );
+    assert!(
+        m["skill_kl_y"] >= -1e-6 && m["skill_kl_z"] >= -1e-6,
+        "{m:?}"
     );
 }

@@ -50,8 +50,23 @@
 //!    which is then frozen: the high level trains on its cached features and the policy runs
 //!    it, so both levels read the same feature, as in the `default` preset.
 //!
-//! Logged metrics: the high level's IQL metrics, and at the end `skill_nll`, `skill_kl`,
-//! `skill_action_mse` of the skill model's last log interval.
+//! Logged metrics: the skill model's (`skill_nll`, `skill_kl`, `skill_loss` = NLL + β·KL,
+//! `skill_action_mse`), then the high level's IQL (or CQL) metrics; the history holds both
+//! phases' curves, the skill model's first.
+//!
+//! **Held-out validation** ([`agent_core::validation`]). With held-out episodes
+//! ([`agent_core::HeldOut`]) both stages score them at every log step, beside their training
+//! metrics: the skill model, on the held-out traffic-free windows, reports its negative ELBO
+//! term by term (`val_skill_nll`, `val_skill_kl`, `val_skill_loss`), the same estimator as
+//! training (one z = μ_z + σ_z·ε a window) with ε from a constant-seeded generator of its own,
+//! and the decoder's action error with the posterior mean, the relabelling latent
+//! (`val_skill_action_mse`); the high level, on the held-out windows of the row's data
+//! relabelled by the same encoder, reports its learner's validation (IQL: the actor's latent
+//! error, the critic's TD error and its gap to the semi-MDP Monte-Carlo return). A VAE's
+//! training loss cannot tell reconstruction from memorisation, and a high level's cannot say
+//! whether its latent policy and values hold on episodes it did not see; the held-out curves
+//! can. Validation draws from no training generator and writes no weight: a run trains to the
+//! same bits with or without it (tested).
 
 use std::path::{Path, PathBuf};
 
@@ -65,11 +80,12 @@ use agent_core::skills::{
     SkillDecoder,
 };
 use agent_core::train::scalar;
+use agent_core::validation::ValidationSet;
 use agent_core::{
     agent_rng, config_from_toml, fit, fit_windows, relabel, ActionSource, Activation, Adam,
-    Algorithm, BatchSource, CachedFeatures, DataNeeds, EncoderConfig, Featuriser, LearnedPolicy,
-    Metrics, Mlp, ParamBuilder, ProgressFn, SkillEmbedding, SkillPolicy, SkillShape, StageStore,
-    StateInput, Trained, TrainingData, WindowBatch, WindowLearner,
+    AgentRng, Algorithm, BatchSource, CachedFeatures, DataNeeds, EncoderConfig, Featuriser,
+    HeldOut, LearnedPolicy, Metrics, Mlp, ParamBuilder, ProgressFn, SkillEmbedding, SkillPolicy,
+    SkillShape, StageStore, StateInput, Trained, TrainingData, WindowBatch, WindowLearner,
 };
 use agent_cql::CqlConfig;
 use agent_iql::{Actor, ActorMean, IqlConfig, IqlLearner};
@@ -85,6 +101,9 @@ pub const TRANSFER_NAME: &str = "opal_tran";
 pub const LATENT_LOG_STD_RANGE: (f32, f32) = (-10.0, 2.0);
 /// Windows per forward pass when relabelling.
 const RELABEL_CHUNK: usize = 512;
+/// The seed of the held-out ELBO's noise ε ([`SkillLearner`]'s `validate`): a constant, so
+/// every log step and every training seed score the same draw, never the training generator.
+const VALIDATION_NOISE_SEED: u64 = 0x6f70_616c_2d76_616c;
 
 /// OPAL's hyperparameters (see the module docs for the sources).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -379,38 +398,91 @@ impl SkillLearner {
     }
 }
 
+/// The terms of the negative ELBO of windows with features `f` (n, c, F) and actions `a`
+/// (n, c, 2), one z = μ_z + σ_z·ε a window with ε from `rng`.
+struct Elbo {
+    /// −Σₜ log π(aₜ|sₜ, z), averaged over windows.
+    nll: Tensor,
+    /// KL(q(z|τ) ‖ ρ(z|s₀)), averaged over windows.
+    kl: Tensor,
+    /// nll + β·kl.
+    loss: Tensor,
+    /// The decoder's mean action at the sampled z, (n, c, 2).
+    mu_a: Tensor,
+    /// The posterior mean μ_z, (n, d).
+    mu_q: Tensor,
+}
+
+// ALGO LOGIC: the β-VAE objective.
+fn elbo(nets: &SkillNets, beta: f64, f: &Tensor, a: &Tensor, rng: &mut AgentRng) -> Result<Elbo> {
+    let (mu_q, log_std_q) = nets.posterior(f, a)?;
+    let eps = normal_tensor(rng, mu_q.shape().clone(), &Device::Cpu)?;
+    let z = (&mu_q + log_std_q.exp()?.mul(&eps)?)?;
+    let f0 = f.narrow(1, 0, 1)?.squeeze(1)?;
+    let (mu_p, log_std_p) = nets.prior(&f0)?;
+    let (mu_a, log_std_a) = nets.decode(f, &z)?;
+    // −Σₜ log π(aₜ|sₜ, z), averaged over windows.
+    let nll = agent_core::dist::gaussian_log_prob(a, &mu_a, &log_std_a)?
+        .sum(1)?
+        .mean_all()?
+        .neg()?;
+    let kl = agent_core::dist::gaussian_kl(&mu_q, &log_std_q, &mu_p, &log_std_p)?.mean_all()?;
+    let loss = (&nll + (&kl * beta)?)?;
+    Ok(Elbo {
+        nll,
+        kl,
+        loss,
+        mu_a,
+        mu_q,
+    })
+}
+
+/// The mean squared error of `mu` against `a` (every window, step and action dimension).
+fn action_mse(mu: &Tensor, a: &Tensor) -> Result<f64> {
+    scalar(&(mu - a)?.sqr()?.mean_all()?)
+}
+
 impl WindowLearner for SkillLearner {
-    // ALGO LOGIC: the β-VAE step.
     fn update(&mut self, b: &WindowBatch) -> Result<Metrics> {
         let f = window_features(&self.input, b)?;
         let a = window_actions_tensor(b, self.config.imitate)?;
-        let (mu_q, log_std_q) = self.nets.posterior(&f, &a)?;
-        let eps = normal_tensor(&mut self.rng, mu_q.shape().clone(), &Device::Cpu)?;
-        let z = (&mu_q + log_std_q.exp()?.mul(&eps)?)?;
-        let f0 = f.narrow(1, 0, 1)?.squeeze(1)?;
-        let (mu_p, log_std_p) = self.nets.prior(&f0)?;
-        let (mu_a, log_std_a) = self.nets.decode(&f, &z)?;
-        // −Σₜ log π(aₜ|sₜ, z), averaged over windows.
-        let nll = agent_core::dist::gaussian_log_prob(&a, &mu_a, &log_std_a)?
-            .sum(1)?
-            .mean_all()?
-            .neg()?;
-        let kl = agent_core::dist::gaussian_kl(&mu_q, &log_std_q, &mu_p, &log_std_p)?.mean_all()?;
-        let loss = (&nll + (&kl * self.config.beta)?)?;
-        let grads = loss.backward()?;
+        let e = elbo(&self.nets, self.config.beta, &f, &a, &mut self.rng)?;
+        let grads = e.loss.backward()?;
         self.adam.step(&grads)?;
         Ok(Metrics::from([
-            ("skill_nll".to_string(), scalar(&nll)?),
-            ("skill_kl".to_string(), scalar(&kl)?),
-            (
-                "skill_action_mse".to_string(),
-                scalar(&(&mu_a - &a)?.sqr()?.mean_all()?)?,
-            ),
+            ("skill_nll".to_string(), scalar(&e.nll)?),
+            ("skill_kl".to_string(), scalar(&e.kl)?),
+            ("skill_loss".to_string(), scalar(&e.loss)?),
+            ("skill_action_mse".to_string(), action_mse(&e.mu_a, &a)?),
         ]))
     }
 
     fn varmaps(&self) -> Vec<(&str, &VarMap)> {
         self.input.with_encoder(vec![("skills", &self.vm)])
+    }
+
+    /// On the held-out windows of length c: the negative ELBO's terms as training computes
+    /// them (`skill_nll`, `skill_kl`, `skill_loss` = NLL + β·KL, the objective), one sampled z
+    /// a window with ε drawn from a generator seeded with a constant of its own (the same
+    /// draw at every call, never the training generator: an honest ELBO needs a sample of
+    /// q(z|τ)); and `skill_action_mse`, the decoder's mean action with the posterior mean
+    /// z = μ_z (the relabelling latent, no sampling) against the imitated actions. Unlike the
+    /// training metric of that name, which reads the sampled z, it is the reconstruction the
+    /// high level's skills get.
+    fn validate(&self, validation: &ValidationSet<'_>) -> Result<Metrics> {
+        let mut rng = agent_rng(VALIDATION_NOISE_SEED);
+        validation.mean_over_windows(self.config.skill_len, &mut |b| {
+            let f = window_features(&self.input, b)?.detach();
+            let a = window_actions_tensor(b, self.config.imitate)?;
+            let e = elbo(&self.nets, self.config.beta, &f, &a, &mut rng)?;
+            let (mu_mean, _) = self.nets.decode(&f, &e.mu_q)?;
+            Ok(Metrics::from([
+                ("skill_nll".to_string(), scalar(&e.nll)?),
+                ("skill_kl".to_string(), scalar(&e.kl)?),
+                ("skill_loss".to_string(), scalar(&e.loss)?),
+                ("skill_action_mse".to_string(), action_mse(&mu_mean, &a)?),
+            ]))
+        })
     }
 }
 
@@ -481,10 +553,12 @@ impl Opal {
         }
     }
 
-    /// Trains the skill model on `skills` (stage 1) into `dir`; returns its last metrics.
+    /// Trains the skill model on `skills` (stage 1) into `dir`, scored on the held-out
+    /// windows of `held_out` at every log step when given.
     fn train_skills(
         &self,
         skills: &dyn BatchSource,
+        held_out: Option<&dyn BatchSource>,
         seed: u64,
         dir: &Path,
         progress: &mut ProgressFn<'_>,
@@ -492,9 +566,11 @@ impl Opal {
         let c = &self.config;
         let mut learner = SkillLearner::new(c, skills, seed)?;
         let mut rng = agent_rng(derive_seed(seed, 13));
+        let validation = held_out.map(ValidationSet::new);
         let (metrics, history) = fit_windows(
             &mut learner,
             skills,
+            validation.as_ref(),
             &mut rng,
             c.skill_steps,
             c.batch,
@@ -514,16 +590,19 @@ impl Opal {
     }
 
     /// Stage 1, shared with every row of the same skill config and seed: its folder in
-    /// `stages`, trained on `skills` first if it is not there.
+    /// `stages`, trained on `skills` (validated on `held_out`) first if it is not there.
+    /// The key does not name the held-out data: they change no weight, and the store's key
+    /// names the data (the held-out split included).
     fn skill_stage(
         &self,
         skills: &dyn BatchSource,
+        held_out: Option<&dyn BatchSource>,
         stages: &dyn StageStore,
         seed: u64,
         progress: &mut ProgressFn<'_>,
     ) -> Result<PathBuf> {
         stages.get_or_make("opal-skills", &self.config.skill_key(seed), &mut |dir| {
-            self.train_skills(skills, seed, dir, progress)
+            self.train_skills(skills, held_out, seed, dir, progress)
         })
     }
 
@@ -549,14 +628,16 @@ impl Algorithm for Opal {
         serde_json::to_value(&self.config).expect("config serialises")
     }
 
-    /// Trains on `data` alone: its windows serve as the skill data and as the high level's.
-    fn train(
+    /// Trains on `data` alone: its windows serve as the skill data and as the high level's,
+    /// and `validation`'s as the held-out part of both.
+    fn train_with(
         &self,
         data: &dyn BatchSource,
+        validation: Option<&dyn BatchSource>,
         seed: u64,
         progress: &mut ProgressFn<'_>,
     ) -> Result<Trained> {
-        agent_core::skills::train_on_one_source(self, data, seed, progress)
+        train_on_one_source(self, data, validation, seed, progress)
     }
 
     fn needs(&self) -> DataNeeds {
@@ -576,41 +657,61 @@ impl Algorithm for Opal {
         let skills = data.skills.context(
             "OPAL extracts its skills from the traffic-free data: add towns with role = \"skills\" to the preset's [[data.towns]]",
         )?;
-        let dir = self.skill_stage(skills, data.stages, seed, progress)?;
+        let dir = self.skill_stage(skills, data.validation.skills, data.stages, seed, progress)?;
         let (mut skill, skill_metrics) = self
             .load_skills(&dir, skills)
             .with_context(|| format!("loading the skill model in {}", dir.display()))?;
-        // Stage 2: relabel the row's data, IQL on the latents.
-        let encoded;
-        let main: &dyn BatchSource = match skill.input.clone() {
-            StateInput::EndToEnd(f) => {
-                // BEV data: the skill model's encoder, frozen, makes the high level's features,
-                // and the skill model reads them from now on.
-                encoded = CachedFeatures::build(data.main, f.clone(), 256)?;
-                skill.input = StateInput::Cached {
-                    dim: f.feature_dim(),
-                    featuriser: Some(f),
-                };
-                &encoded
-            }
-            StateInput::Cached { .. } => data.main,
-        };
+        // Stage 2: relabel the row's data (and its held-out episodes), IQL on the latents.
+        let (encoded, encoded_held_out);
+        let (main, held_out): (&dyn BatchSource, Option<&dyn BatchSource>) =
+            match skill.input.clone() {
+                StateInput::EndToEnd(f) => {
+                    // BEV data: the skill model's encoder, frozen, makes the high level's
+                    // features, and the skill model reads them from now on.
+                    encoded = CachedFeatures::build(data.main, f.clone(), 256)?;
+                    encoded_held_out = data
+                        .validation
+                        .main
+                        .map(|v| CachedFeatures::build(v, f.clone(), 256))
+                        .transpose()?;
+                    skill.input = StateInput::Cached {
+                        dim: f.feature_dim(),
+                        featuriser: Some(f),
+                    };
+                    (
+                        &encoded,
+                        encoded_held_out.as_ref().map(|v| v as &dyn BatchSource),
+                    )
+                }
+                StateInput::Cached { .. } => (data.main, data.validation.main),
+            };
         let mut high_cfg = c.high_config()?;
-        let latent = relabel(
-            main,
-            c.skill_len,
-            high_cfg.gamma() as f32,
-            RELABEL_CHUNK,
-            &mut |b| skill.encode_mean(b),
-        )?;
+        let gamma = high_cfg.gamma() as f32;
+        let latent = relabel(main, c.skill_len, gamma, RELABEL_CHUNK, &mut |b| {
+            skill.encode_mean(b)
+        })?;
+        // The held-out windows, relabelled as the training windows are (none without a
+        // window of c steps).
+        let held_out_latent = held_out
+            .filter(|v| v.num_windows(c.skill_len) > 0)
+            .map(|v| {
+                relabel(v, c.skill_len, gamma, RELABEL_CHUNK, &mut |b| {
+                    skill.encode_mean(b)
+                })
+            })
+            .transpose()?;
+        let validation = held_out_latent
+            .as_ref()
+            .map(|l| ValidationSet::new(l as &dyn BatchSource));
         let mut rng = agent_rng(derive_seed(seed, 21));
         let learner_seed = derive_seed(seed, 20);
-        let (mut metrics, history, actor, actor_vm) = match &mut high_cfg {
+        let (mut metrics, high_history, actor, actor_vm) = match &mut high_cfg {
             HighConfig::Iql(cfg) => {
                 let mut learner = IqlLearner::new(cfg, &latent, learner_seed)?;
                 let (m, h) = fit(
                     &mut learner,
                     &latent,
+                    validation.as_ref(),
                     &mut rng,
                     cfg.steps,
                     cfg.batch,
@@ -627,6 +728,7 @@ impl Algorithm for Opal {
                 let (m, h) = fit(
                     &mut learner,
                     &latent,
+                    validation.as_ref(),
                     &mut rng,
                     config.steps,
                     config.batch,
@@ -639,11 +741,17 @@ impl Algorithm for Opal {
             }
         };
         for (k, v) in &skill_metrics {
-            if k.starts_with("skill_") {
+            if k.starts_with("skill_") || k.starts_with("val_skill_") {
                 metrics.insert(k.clone(), *v);
             }
         }
         metrics.insert("windows".into(), latent.len() as f64);
+        if let Some(l) = &held_out_latent {
+            metrics.insert("val_windows".into(), l.len() as f64);
+        }
+        // The row's learning curve: the skill model's, then the high level's.
+        let mut history = agent_core::checkpoint::read_history(&dir)?;
+        history.extend(high_history);
         let featuriser = main
             .frozen_encoder()
             .cloned()
@@ -722,6 +830,45 @@ impl Algorithm for Opal {
     }
 }
 
+/// [`Algorithm::train_on`] with one source for every role: `data` serves as the skill data,
+/// the training towns' and the row's, and `validation` as the held-out part of each; the
+/// shared stages live in a temporary folder of this call alone, removed afterwards (agent-core's
+/// `train_on_one_source` without held-out data; the folder's name counts the calls, so
+/// concurrent trainings of one algorithm and seed in one process keep apart).
+fn train_on_one_source(
+    alg: &dyn Algorithm,
+    data: &dyn BatchSource,
+    validation: Option<&dyn BatchSource>,
+    seed: u64,
+    progress: &mut ProgressFn<'_>,
+) -> Result<Trained> {
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = std::env::temp_dir().join(format!(
+        "{}-stages-{}-{seed}-{call}",
+        alg.name(),
+        std::process::id()
+    ));
+    let stages = agent_core::FolderStages::new(&tmp);
+    let out = alg.train_on(
+        &TrainingData {
+            main: data,
+            train: data,
+            skills: Some(data),
+            stages: &stages,
+            validation: HeldOut {
+                main: validation,
+                train: validation,
+                skills: validation,
+            },
+        },
+        seed,
+        progress,
+    );
+    let _ = std::fs::remove_dir_all(&tmp);
+    out
+}
+
 fn configured(cfg: &toml::Table, transfer: bool) -> Result<Box<dyn Algorithm>> {
     let config: OpalConfig = config_from_toml(cfg)?;
     config.check()?;
@@ -756,7 +903,7 @@ pub fn skill_embedding(
         config,
         transfer: false,
     };
-    let dir = opal.skill_stage(skills, stages, seed, &mut |_| {})?;
+    let dir = opal.skill_stage(skills, None, stages, seed, &mut |_| {})?;
     let (skill, _) = opal
         .load_skills(&dir, skills)
         .with_context(|| format!("loading the skill model in {}", dir.display()))?;

@@ -1,12 +1,21 @@
 //! OPAL: on the synthetic skill task the skill model reconstructs held-out windows and its
 //! latents separate the primitives (a random encoder's do not); the whole algorithm trains on
 //! cached frozen features, a saved and reloaded policy acts the same, lockstep acting over
-//! episode slots equals one policy per episode, and unknown config keys are refused.
+//! episode slots equals one policy per episode, and unknown config keys are refused. Held-out
+//! episodes change no bit of the trained policy, both stages report on them at every log step,
+//! and the held-out action error is the decoder's squared error at the posterior mean.
 //! Run: `cargo test --release -p agent-opal`.
 
+use std::path::Path;
+
+use agent_core::candle_core::Device;
 use agent_core::skills::{silhouette, window_actions_tensor, window_features};
 use agent_core::testing::{bev_task, cached_bev_features, skill_task};
-use agent_core::{agent_rng, fit_windows, Algorithm, BatchSource, StateInput};
+use agent_core::validation::ValidationSet;
+use agent_core::{
+    agent_rng, fit_windows, Algorithm, BatchSource, CachedFeatures, Metrics, StateInput,
+    WindowLearner,
+};
 use agent_opal::{Opal, OpalConfig, SkillLearner};
 
 fn small() -> OpalConfig {
@@ -62,6 +71,7 @@ fn skills_reconstruct_held_out_windows_and_separate_the_primitives() {
     let (m, _) = fit_windows(
         &mut learner,
         &train,
+        None,
         &mut rng,
         400,
         64,
@@ -179,4 +189,232 @@ fn the_cql_high_level_trains_in_the_latent_box_and_reloads() {
         "{:?}",
         trained.metrics
     );
+}
+
+/// Every tensor of `part`.safetensors in `a` and `b` has the same bits.
+fn assert_same_weights(a: &Path, b: &Path, part: &str) {
+    let file = format!("{part}.safetensors");
+    let load = |dir: &Path| {
+        let mut t: Vec<_> =
+            agent_core::candle_core::safetensors::load(dir.join(&file), &Device::Cpu)
+                .unwrap()
+                .into_iter()
+                .collect();
+        t.sort_by(|x, y| x.0.cmp(&y.0));
+        t
+    };
+    let (x, y) = (load(a), load(b));
+    assert_eq!(x.len(), y.len(), "{file}: tensor count");
+    assert!(!x.is_empty(), "{file}: no tensor");
+    for ((nx, tx), (ny, ty)) in x.iter().zip(&y) {
+        assert_eq!(nx, ny, "{file}: tensor names");
+        let bits = |t: &agent_core::candle_core::Tensor| -> Vec<u32> {
+            t.flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+                .into_iter()
+                .map(f32::to_bits)
+                .collect()
+        };
+        assert!(bits(tx) == bits(ty), "{file}: {nx} differs");
+    }
+}
+
+fn has_val(m: &Metrics) -> bool {
+    m.keys().any(|k| k.starts_with("val_"))
+}
+
+/// The whole algorithm trained with held-out episodes (the same frozen encoder's features of
+/// other episodes) gives the same bits, skill model and high level, as without them, and acts
+/// the same; its history carries the skill model's held-out ELBO terms and action error at
+/// every skill log step and the high level's held-out metrics at every high log step (none
+/// without held-out data); the final metrics name the skill model's last held-out values.
+#[test]
+fn held_out_episodes_change_no_bit_and_both_stages_report_on_them() {
+    let data = cached_bev_features(1, 4, 30, 20).unwrap();
+    let raw = bev_task().dataset(9, 2, 30);
+    let held_out =
+        CachedFeatures::build(&raw, data.frozen_encoder().unwrap().clone(), 128).unwrap();
+    let alg = Opal {
+        config: OpalConfig {
+            skill_len: 3,
+            skill_steps: 30,
+            steps: 30,
+            log_every: 10,
+            ..small()
+        },
+        transfer: false,
+    };
+    let plain = alg.train(&data, 11, &mut |_| {}).unwrap();
+    let mut phases = Vec::new();
+    let validated = alg
+        .train_with(&data, Some(&held_out), 11, &mut |p| {
+            phases.push((p.phase.clone(), has_val(&p.metrics)))
+        })
+        .unwrap();
+    assert!(
+        phases.iter().any(|(p, _)| p == "skills") && phases.iter().any(|(p, _)| p == "high"),
+        "{phases:?}"
+    );
+    assert!(
+        phases.iter().all(|(_, v)| *v),
+        "a report without held-out metrics: {phases:?}"
+    );
+
+    let root = std::env::temp_dir().join(format!("opal-held-out-{}", std::process::id()));
+    let (a, b) = (root.join("plain"), root.join("validated"));
+    plain.policy.save(&a).unwrap();
+    validated.policy.save(&b).unwrap();
+    assert_same_weights(&a, &b, "skills");
+    assert_same_weights(&a, &b, "high");
+    let _ = std::fs::remove_dir_all(&root);
+    let (mut p, mut v) = (plain.policy, validated.policy);
+    let (probe, _) = bev_task().probe(5, 8);
+    let obs = bev_task().observations(&probe, 8);
+    p.reset(0);
+    v.reset(0);
+    for o in &obs {
+        assert_eq!(
+            p.act(o).unwrap(),
+            v.act(o).unwrap(),
+            "the policies act differently"
+        );
+    }
+
+    assert!(
+        plain.history.iter().all(|(_, m)| !has_val(m)),
+        "held-out metrics without held-out data"
+    );
+    let skill: Vec<&Metrics> = validated
+        .history
+        .iter()
+        .map(|(_, m)| m)
+        .filter(|m| m.contains_key("skill_nll"))
+        .collect();
+    let high: Vec<&Metrics> = validated
+        .history
+        .iter()
+        .map(|(_, m)| m)
+        .filter(|m| m.contains_key("q_loss"))
+        .collect();
+    assert_eq!((skill.len(), high.len()), (3, 3), "{:?}", validated.history);
+    for m in &skill {
+        for k in ["skill_nll", "skill_kl", "skill_loss", "skill_action_mse"] {
+            let val = m.get(&format!("val_{k}")).copied();
+            assert!(val.is_some_and(f64::is_finite), "no finite val_{k}: {m:?}");
+        }
+        assert!(m["val_skill_kl"] >= -1e-6, "{m:?}");
+        let beta = alg.config.beta;
+        let sum = m["val_skill_nll"] + beta * m["val_skill_kl"];
+        assert!(
+            (m["val_skill_loss"] - sum).abs() < 1e-4 * sum.abs().max(1.0),
+            "{m:?}"
+        );
+    }
+    for m in &high {
+        assert!(
+            has_val(m),
+            "a high-level entry without held-out metrics: {m:?}"
+        );
+    }
+    for k in ["val_skill_loss", "val_skill_action_mse", "skill_loss"] {
+        assert!(
+            validated.metrics.contains_key(k),
+            "final metrics lack {k}: {:?}",
+            validated.metrics
+        );
+    }
+}
+
+/// The skill model's held-out metrics on the synthetic skill task: `skill_action_mse` equals
+/// the squared error, computed here, of the decoder's mean action at the posterior mean on the
+/// validation set's windows (chunked and sampled: more windows than one chunk and than the
+/// sample); the loss is NLL + β·KL; scoring twice gives the same numbers and changes no weight;
+/// and fitting with the validation set gives the weights fitting without it gives.
+#[test]
+fn the_held_out_action_error_is_the_decoders_error_at_the_posterior_mean() {
+    let task = skill_task(8, 10);
+    let (train, _) = task.dataset(1, 20, 6);
+    let (test, _) = task.dataset(2, 12, 8);
+    let cfg = OpalConfig {
+        gru_hidden: 16,
+        hidden: vec![16, 16],
+        latent_dim: 3,
+        ..Default::default()
+    };
+    let set = ValidationSet::new(&test);
+    let idx = set.window_indices(10);
+    assert!(
+        idx.len() < test.num_windows(10) && idx.len() > 256 / 10,
+        "{}",
+        idx.len()
+    );
+    let digest = |l: &SkillLearner| -> Vec<u64> {
+        l.varmaps()
+            .iter()
+            .map(|(_, vm)| agent_core::weight_digest(vm).unwrap())
+            .collect()
+    };
+    let mut fitted = Vec::new();
+    for validation in [None, Some(&set)] {
+        let mut learner = SkillLearner::new(&cfg, &train, 3).unwrap();
+        let (_, history) = fit_windows(
+            &mut learner,
+            &train,
+            validation,
+            &mut agent_rng(4),
+            60,
+            32,
+            10,
+            20,
+            "skills",
+            &mut |_| {},
+        )
+        .unwrap();
+        assert_eq!(
+            history
+                .iter()
+                .all(|(_, m)| m.contains_key("val_skill_loss")),
+            validation.is_some(),
+            "{history:?}"
+        );
+        fitted.push(learner);
+    }
+    assert_eq!(
+        digest(&fitted[0]),
+        digest(&fitted[1]),
+        "validation changed the weights"
+    );
+    let learner = &fitted[1];
+    let before = digest(learner);
+    let m = learner.validate(&set).unwrap();
+    assert_eq!(m, learner.validate(&set).unwrap(), "two scorings differ");
+    assert_eq!(before, digest(learner), "scoring changed a weight");
+
+    let b = test.windows(&idx, 10);
+    let z = learner.encode_mean(&b).unwrap();
+    let input = StateInput::for_source(&test, &Default::default(), 0).unwrap();
+    let f = window_features(&input, &b).unwrap();
+    let (mu, _) = learner.nets().decode(&f, &z).unwrap();
+    let mu = mu.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(mu.len(), b.actions.len());
+    let mse = mu
+        .iter()
+        .zip(&b.actions)
+        .map(|(&p, &a)| ((p - a) as f64).powi(2))
+        .sum::<f64>()
+        / mu.len() as f64;
+    eprintln!("held-out {m:?}; by hand: action mse {mse:.6}");
+    let got = m["skill_action_mse"];
+    assert!(
+        (got - mse).abs() < 1e-4 * mse.max(1e-3),
+        "{got} vs {mse} by hand"
+    );
+    let sum = m["skill_nll"] + cfg.beta * m["skill_kl"];
+    assert!(
+        (m["skill_loss"] - sum).abs() < 1e-4 * sum.abs().max(1.0),
+        "{m:?}"
+    );
+    assert!(m["skill_kl"] >= -1e-6, "{m:?}");
 }
