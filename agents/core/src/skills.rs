@@ -813,17 +813,22 @@ pub fn save_skill_stage<C: serde::Serialize>(
     crate::checkpoint::write_history(dir, history)
 }
 
-/// [`crate::Algorithm::train`] for a skill planner given one source: its windows serve as
-/// the skill data and as the row's, and its shared stages live in a temporary folder removed
-/// afterwards.
+/// [`crate::Algorithm::train_with`] for a skill planner given one source: `data` serves as
+/// the skill data, the training towns' and the row's, and `validation` as the held-out part
+/// of each; the shared stages live in a temporary folder of this call alone (its name counts
+/// the calls, so concurrent trainings of one algorithm and seed in one process keep apart),
+/// removed afterwards.
 pub fn train_on_one_source(
     alg: &dyn crate::Algorithm,
     data: &dyn BatchSource,
+    validation: Option<&dyn BatchSource>,
     seed: u64,
     progress: &mut ProgressFn<'_>,
 ) -> Result<crate::Trained> {
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let tmp = std::env::temp_dir().join(format!(
-        "{}-stages-{}-{seed}",
+        "{}-stages-{}-{seed}-{call}",
         alg.name(),
         std::process::id()
     ));
@@ -834,7 +839,11 @@ pub fn train_on_one_source(
             train: data,
             skills: Some(data),
             stages: &stages,
-            validation: crate::HeldOut::default(),
+            validation: crate::HeldOut {
+                main: validation,
+                train: validation,
+                skills: validation,
+            },
         },
         seed,
         progress,

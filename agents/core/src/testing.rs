@@ -355,11 +355,7 @@ pub fn save_load_actions(
     Vec<sim::env::Action>,
 )> {
     let mut trained = alg.train(data, seed, &mut |_| {})?;
-    let dir = std::env::temp_dir().join(format!(
-        "agent-test-{}-{}-{seed}",
-        alg.name(),
-        std::process::id()
-    ));
+    let dir = scratch_dir(&format!("agent-test-{}-{seed}", alg.name()));
     let _ = std::fs::remove_dir_all(&dir);
     trained.policy.save(&dir)?;
     let mut loaded = alg.load(&dir)?;
@@ -450,11 +446,7 @@ pub fn check_lockstep_matches_alone(
         "{} is not a stateful lockstep policy",
         alg.name()
     );
-    let dir = std::env::temp_dir().join(format!(
-        "agent-lockstep-{}-{}-{seed}",
-        alg.name(),
-        std::process::id()
-    ));
+    let dir = scratch_dir(&format!("agent-lockstep-{}-{seed}", alg.name()));
     let _ = std::fs::remove_dir_all(&dir);
     policy.save(&dir)?;
     let lengths = [8usize, 5, 7];
@@ -734,4 +726,13 @@ impl SkillTask {
         }
         (idx, lab)
     }
+}
+
+/// A folder under the system's temporary folder for `name`, unique to this process and this
+/// call (tests of one crate run on several threads and may train one agent with one seed at
+/// the same time).
+fn scratch_dir(name: &str) -> std::path::PathBuf {
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    std::env::temp_dir().join(format!("{name}-{}-{call}", std::process::id()))
 }

@@ -60,9 +60,9 @@ use agent_core::train::{run_updates, scalar};
 use agent_core::validation::{weighted_mean, ValidationSet, VALIDATION_CHUNK};
 use agent_core::{
     agent_rng, config_from_toml, fit, fit_windows, relabel, Adam, Algorithm, BatchSource,
-    CachedFeatures, DataNeeds, EncoderConfig, Featuriser, HeldOut, LatentDataset, LearnedPolicy,
-    Metrics, ParamBuilder, ProgressFn, SkillEmbedding, SkillPolicy, SkillShape, StageStore,
-    StateInput, Trained, TrainingData, WindowSubset,
+    CachedFeatures, DataNeeds, EncoderConfig, Featuriser, LatentDataset, LearnedPolicy, Metrics,
+    ParamBuilder, ProgressFn, SkillEmbedding, SkillPolicy, SkillShape, StageStore, StateInput,
+    Trained, TrainingData, WindowSubset,
 };
 use agent_iql::{Actor, ActorMean, IqlConfig, IqlLearner};
 use anyhow::{Context, Result};
@@ -437,7 +437,7 @@ impl Algorithm for HsoVp {
         seed: u64,
         progress: &mut ProgressFn<'_>,
     ) -> Result<Trained> {
-        train_on_one_source(self, data, validation, seed, progress)
+        agent_core::skills::train_on_one_source(self, data, validation, seed, progress)
     }
 
     fn needs(&self) -> DataNeeds {
@@ -758,45 +758,6 @@ fn held_out_windows<'a>(
         (0..n).collect()
     };
     WindowSubset::new(held_out, c, kept)
-}
-
-/// [`Algorithm::train_on`] with one source for every role: `data` serves as the skill data,
-/// the training towns' and the row's, and `validation` as the held-out part of each; the
-/// shared stages live in a temporary folder of this call alone, removed afterwards (agent-core's
-/// `train_on_one_source` without held-out data; the folder's name counts the calls, so
-/// concurrent trainings of one row and seed in one process keep apart).
-fn train_on_one_source(
-    alg: &dyn Algorithm,
-    data: &dyn BatchSource,
-    validation: Option<&dyn BatchSource>,
-    seed: u64,
-    progress: &mut ProgressFn<'_>,
-) -> Result<Trained> {
-    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let tmp = std::env::temp_dir().join(format!(
-        "{}-stages-{}-{seed}-{call}",
-        alg.name(),
-        std::process::id()
-    ));
-    let stages = agent_core::FolderStages::new(&tmp);
-    let out = alg.train_on(
-        &TrainingData {
-            main: data,
-            train: data,
-            skills: Some(data),
-            stages: &stages,
-            validation: HeldOut {
-                main: validation,
-                train: validation,
-                skills: validation,
-            },
-        },
-        seed,
-        progress,
-    );
-    let _ = std::fs::remove_dir_all(&tmp);
-    out
 }
 
 fn configured(cfg: &toml::Table, variant: Variant) -> Result<Box<dyn Algorithm>> {
