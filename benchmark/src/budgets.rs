@@ -2,13 +2,18 @@
 //!
 //! **The rule.** A learner's objectives are its held-out metrics named `val_*loss`
 //! (`agent_core::validation`). For one objective of one run, logged at steps s₁ < s₂ < … of a
-//! budget of B updates, the *plateau step* is the first logged step s whose value v(s) the
-//! rest of a horizon of H = [`HORIZON_SHARE`] · B updates does not beat by more than
-//! [`TOLERANCE`] · |v(s)|: min over the logged steps in (s, s + H] of v ≥ v(s) − 1 % · |v(s)|.
-//! A step whose horizon runs past the last logged step cannot be judged, so a curve that still
-//! improves over its last fifth has no plateau ("still improving"): its budget is too short.
-//! The rule reads each run's own curve; the budget table gives the latest plateau over the
-//! seeds, since a budget has to serve every seed.
+//! budget of B updates, with windows of H = [`HORIZON_SHARE`] · B updates: the *plateau step*
+//! is the first logged step s at which the mean of the values logged in the next window
+//! (s, s + H] is no more than [`TOLERANCE`] (1 %) of |mean| below the mean of the values in the
+//! window before, (s − H, s]: over the next fifth of the updates it improves by less than 1 %.
+//! Windowed means, not single points, because a held-out loss measured on one fixed sample
+//! still moves from log step to log step with the weights (the encoder's reward term by
+//! ±30 %); a single low point would otherwise pass for a plateau. A step whose next window
+//! runs past the last logged step cannot be judged, so a curve that still improves over its
+//! last fifth has no plateau ("still improving"): its budget is too short. The value at the
+//! plateau is the mean of the window before it, the value at the end the mean of the last
+//! window. The table gives the latest plateau over the seeds, since a budget has to serve
+//! every seed.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -27,19 +32,30 @@ pub const FILE: &str = "budgets.md";
 /// The plateau step of the curve `points` ((step, value) in step order, lower is better)
 /// of a run of `budget` updates (see the module docs); `None` while it still improves.
 pub fn plateau_step(points: &[(usize, f64)], budget: usize) -> Option<usize> {
-    let horizon = (HORIZON_SHARE * budget as f64).ceil() as usize;
+    let h = horizon(budget);
     let last = points.last()?.0;
-    points.iter().enumerate().find_map(|(i, &(s, v))| {
-        if s + horizon > last || !v.is_finite() {
+    points.iter().find_map(|&(s, _)| {
+        if s < h || s + h > last {
             return None;
         }
-        let best_after = points[i + 1..]
-            .iter()
-            .take_while(|(t, _)| *t <= s + horizon)
-            .map(|&(_, w)| w)
-            .fold(f64::INFINITY, f64::min);
-        (best_after >= v - TOLERANCE * v.abs()).then_some(s)
+        let before = window_mean(points, s.saturating_sub(h), s)?;
+        let after = window_mean(points, s, s + h)?;
+        (after >= before - TOLERANCE * before.abs()).then_some(s)
     })
+}
+
+/// The window H of a budget of `budget` updates (at least one update).
+fn horizon(budget: usize) -> usize {
+    ((HORIZON_SHARE * budget as f64).ceil() as usize).max(1)
+}
+
+/// The mean of the finite values logged at steps in (from, to]; `None` when there are none.
+pub fn window_mean(points: &[(usize, f64)], from: usize, to: usize) -> Option<f64> {
+    let (sum, n) = points
+        .iter()
+        .filter(|(s, v)| *s > from && *s <= to && v.is_finite())
+        .fold((0.0, 0usize), |(sum, n), (_, v)| (sum + v, n + 1));
+    (n > 0).then(|| sum / n as f64)
 }
 
 /// Whether `name` is a held-out objective (`val_…loss`).
@@ -56,7 +72,8 @@ pub struct Plateau {
     pub metric: String,
     /// The updates its phase ran (the last logged step).
     pub budget: usize,
-    /// Per seed: (seed, plateau step or `None`, value there, value at the end).
+    /// Per seed: (seed, plateau step or `None`, the mean of the window before it, the mean
+    /// of the last window).
     pub seeds: Vec<(u64, Option<usize>, Option<f64>, f64)>,
 }
 
@@ -92,7 +109,9 @@ pub fn plateaus(runs: &[History]) -> Vec<Plateau> {
                 continue;
             };
             let at = plateau_step(&points, budget);
-            let value_at = at.and_then(|s| points.iter().find(|p| p.0 == s).map(|p| p.1));
+            let w = horizon(budget);
+            let value_at = at.and_then(|s| window_mean(&points, s.saturating_sub(w), s));
+            let end = window_mean(&points, budget.saturating_sub(w), budget).unwrap_or(end);
             let entry = by
                 .entry((h.agent.clone(), name.clone()))
                 .or_insert_with(|| Plateau {
@@ -116,9 +135,10 @@ pub fn markdown(runs: &[History]) -> String {
         s,
         "# Where the held-out losses stop improving\n\n\
          Plateau step: the first logged step after which the held-out loss improves by less \
-         than {:.0} % over the next {:.0} % of the updates (`benchmark::budgets`); \"still \
-         improving\": no such step, the budget is too short for it. Values are means over \
-         the seeds (at each seed's own plateau step).\n",
+         than {:.0} % over the next {:.0} % of the updates, comparing the mean of the next window \
+         with the mean of the window before (`benchmark::budgets`); \"still improving\": no \
+         such step, the budget is too short for it. Values: the window before each seed's \
+         plateau and the last window, means over the seeds.\n",
         TOLERANCE * 100.0,
         HORIZON_SHARE * 100.0
     );

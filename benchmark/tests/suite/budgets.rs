@@ -5,27 +5,24 @@ use benchmark::curves::{History, Metrics};
 
 #[test]
 fn a_curve_that_flattens_has_its_plateau_where_it_flattens() {
-    // Halves every 100 steps until step 500, then flat: 1000 updates, horizon 200.
-    let points: Vec<(usize, f64)> = (1..=10)
-        .map(|k| {
-            (
-                100 * k,
-                if k <= 5 {
-                    0.5f64.powi(k as i32)
-                } else {
-                    0.5f64.powi(5)
-                },
-            )
-        })
-        .collect();
-    assert_eq!(plateau_step(&points, 1000), Some(500));
-    // An improvement of less than 1 % of the value counts as flat.
+    // Halves every 100 steps until step 500, then flat: 1000 updates, windows of 200 (two
+    // log steps). At 500 the window before, (300, 500], still holds 0.0625: the first step
+    // whose window before is as flat as the one after is 600.
+    let value = |k: usize| 0.5f64.powi(k.min(5) as i32);
+    let points: Vec<(usize, f64)> = (1..=10).map(|k| (100 * k, value(k))).collect();
+    assert_eq!(plateau_step(&points, 1000), Some(600));
+    // An improvement of less than 1 % counts as flat.
     let mut p = points.clone();
-    p[6].1 *= 0.995;
-    assert_eq!(plateau_step(&p, 1000), Some(500));
-    // More than 1 % later on moves it.
-    p[6].1 = points[6].1 * 0.98;
-    assert_eq!(plateau_step(&p, 1000), Some(700));
+    p[7].1 *= 0.99;
+    assert_eq!(plateau_step(&p, 1000), Some(600));
+    // More than 1 % in the next window moves it on.
+    p[7].1 = points[7].1 * 0.9;
+    assert_eq!(plateau_step(&p, 1000), Some(800));
+    // One noisy low point does not pass for a plateau where the trend still falls: the
+    // windows' means decide.
+    let mut q: Vec<(usize, f64)> = (1..=20).map(|k| (50 * k, 1.0 / k as f64)).collect();
+    q[5].1 = 0.01;
+    assert_eq!(plateau_step(&q, 1000), None);
 }
 
 #[test]
@@ -36,7 +33,7 @@ fn a_curve_still_falling_in_its_last_fifth_has_no_plateau() {
     let nll: Vec<(usize, f64)> = (1..=10)
         .map(|k| (100 * k, if k <= 3 { -10.0 * k as f64 } else { -30.0 }))
         .collect();
-    assert_eq!(plateau_step(&nll, 1000), Some(300));
+    assert_eq!(plateau_step(&nll, 1000), Some(400));
 }
 
 #[test]
@@ -62,7 +59,7 @@ fn the_table_names_each_objective_and_the_seeds_that_still_improve() {
     };
     let md = markdown(&[run(0, false), run(1, true)]);
     assert!(
-        md.contains("| bc | `val_loss` | 1000 | s0: 300, s1: still improving | still improving |"),
+        md.contains("| bc | `val_loss` | 1000 | s0: 400, s1: still improving | still improving |"),
         "{md}"
     );
     assert!(
