@@ -20,7 +20,8 @@
 //! **The one number a critic has.** A TD error on held-out data says that Q is consistent
 //! with itself, not that it is right. [`critic_metrics`] also reports the gap between Q at the
 //! data's executed action and the discounted Monte-Carlo return of the held-out episode from
-//! that step on ([`ValidationSet::returns`]): for the demonstrator's own actions that return
+//! that step on ([`ValidationSet::returns`], [`critic_metrics`]' `mc_loss` = mean |Q − G|, the
+//! critics' objective): for the demonstrator's own actions that return
 //! is an unbiased sample of Q of the behaviour policy, so a critic far from it in either
 //! direction is diagnosed (the return stops at the episode's end; for a truncated episode it
 //! under-counts the last ~1/(1 − γ) steps, which the gap then shows as a small positive bias).
@@ -188,9 +189,15 @@ pub struct CriticPrediction {
 }
 
 /// The held-out critic metrics of `predict` over `validation` with discount `gamma`:
-/// `td_loss` (mean squared TD error, the critic's objective), `mc_gap` (mean of Q − G, G the
-/// discounted Monte-Carlo return of the held-out episode from that step) and `mc_abs_gap`
-/// (mean |Q − G|). A critic equal to the true return has zero gaps (tested on a chain).
+/// `td_error` (mean squared TD error), `mc_gap` (mean of Q − G, G the discounted Monte-Carlo
+/// return of the held-out episode from that step) and `mc_loss` (mean |Q − G|, the critic's
+/// objective). A critic equal to the true return has zero gaps (tested on a chain).
+///
+/// Why the gap and not the TD error is the objective: a critic that starts at zero satisfies
+/// its Bellman equation on held-out data almost trivially (the error is about r²), and its TD
+/// error grows as its values grow towards their fixed point, so a falling TD error does not
+/// mean learning and a rising one does not mean harm; the distance to the return falls while
+/// the values approach what the data's actions earned and levels off where they settle.
 pub fn critic_metrics(
     validation: &ValidationSet<'_>,
     gamma: f64,
@@ -222,9 +229,9 @@ fn gap_metrics(p: &CriticPrediction, g: &[f32]) -> Metrics {
         abs += ((q - g) as f64).abs();
     }
     Metrics::from([
-        ("td_loss".to_string(), td / n),
+        ("td_error".to_string(), td / n),
         ("mc_gap".to_string(), gap / n),
-        ("mc_abs_gap".to_string(), abs / n),
+        ("mc_loss".to_string(), abs / n),
     ])
 }
 

@@ -686,8 +686,8 @@ impl Learner for CqlLearner {
     }
 
     /// On held-out transitions: the actor mode's squared error on the labels
-    /// (`action_loss`, per dimension); the critics' TD error and Monte-Carlo gap (`td_loss`,
-    /// `mc_gap`, `mc_abs_gap`: Q the online twins' minimum at the executed action, the target
+    /// (`action_loss`, per dimension); the critics' TD error and Monte-Carlo gap (`td_error`,
+    /// `mc_gap`, `mc_loss`: Q the online twins' minimum at the executed action, the target
     /// r + γ(1 − d)·min Q_target(s′, mode π(s′)), deterministic, so without the entropy
     /// backup term and without drawing noise). The critics learn the reward scaled by
     /// `reward_scale`: Q and its target are divided by it so the gap is in reward units (a

@@ -429,9 +429,10 @@ impl Learner for IqlLearner {
 
     /// On held-out transitions: the actor mean's squared error on the labels
     /// (`action_loss`, per dimension for driving actions); the critic's TD error to its own
-    /// target r + γ(1 − d)·V(s′) and its gap to the discounted Monte-Carlo return (`td_loss`,
-    /// `mc_gap`, `mc_abs_gap`, with Q the online twins' minimum at the executed action); and
-    /// the value's expectile loss against the target twins (`value_loss`).
+    /// target r + γ(1 − d)·V(s′) and its gap to the discounted Monte-Carlo return
+    /// (`td_error`, `mc_gap`, `mc_loss`, with Q the online twins' minimum at the executed
+    /// action); and the value's expectile loss against the target twins (`value_error`, a
+    /// diagnostic: it grows with the values, as the TD error does).
     fn validate(&self, validation: &ValidationSet<'_>) -> Result<Metrics> {
         let dev = Device::Cpu;
         let c = &self.config;
@@ -454,7 +455,7 @@ impl Learner for IqlLearner {
             let adv = (self.target.min(&f, &a)? - self.value.forward(&f)?.squeeze(1)?)?;
             let value_loss = agent_core::dist::expectile_loss(&adv, c.expectile)?;
             Ok(Metrics::from([(
-                "value_loss".to_string(),
+                "value_error".to_string(),
                 scalar(&value_loss)?,
             )]))
         })?);

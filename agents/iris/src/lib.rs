@@ -75,8 +75,9 @@
 //! training loss, the squared error of its mean action on held-out windows); the proposal
 //! its ELBO terms `val_goal_recon`, `val_goal_kl` and `val_goal_loss`; the value the
 //! sampler's `val_sampler_recon`, `val_sampler_kl`, `val_sampler_loss` and the critics'
-//! `val_q_loss` (TD error to the learner's own target) with `val_q_mc_gap` and
-//! `val_q_mc_abs_gap` (Q₁ against the held-out episode's discounted return). The three parts
+//! `val_q_td_error` (TD error to the learner's own target) with `val_q_mc_gap` and
+//! `val_q_mc_loss` (Q₁ against the held-out episode's discounted return, the critics'
+//! objective; see [`agent_core::validation::critic_metrics`]). The three parts
 //! train separately and only meet at planning time, so one weak part hides behind the
 //! others' training losses; on unseen episodes each part says on its own whether it still
 //! generalises (a proposal or a low level that memorises its windows) and whether the
@@ -795,8 +796,8 @@ impl Learner for ValueLearner {
     ///
     /// - the behaviour model's ELBO terms `sampler_recon`, `sampler_kl` and `sampler_loss` =
     ///   recon + `sampler_kl_weight`·KL (an objective);
-    /// - the critics through [`critic_metrics`]: `q_loss`, the sum over Q₁ and Q₂ of the mean
-    ///   squared TD error (training's `q_loss`, the objective), and `q_mc_gap`, `q_mc_abs_gap`,
+    /// - the critics through [`critic_metrics`]: `q_td_error`, the sum over Q₁ and Q₂ of the
+    ///   mean squared TD error (training's `q_loss`), and `q_mc_gap`, `q_mc_loss` (the objective),
     ///   Q₁ (the critic V(g) reads) at the executed action against the held-out episode's
     ///   discounted Monte-Carlo return.
     ///
@@ -843,11 +844,11 @@ impl Learner for ValueLearner {
                 target: y,
             })
         })?;
-        if let Some(td) = critic.get("td_loss") {
+        if let Some(td) = critic.get("td_error") {
             let n = validation.indices().len().max(1) as f64;
-            out.insert("q_loss".into(), td + q2_sq / n);
+            out.insert("q_td_error".into(), td + q2_sq / n);
         }
-        for key in ["mc_gap", "mc_abs_gap"] {
+        for key in ["mc_gap", "mc_loss"] {
             if let Some(v) = critic.get(key) {
                 out.insert(format!("q_{key}"), *v);
             }

@@ -421,9 +421,9 @@ const PHASE_VAL_KEYS: [&[&str]; 3] = [
     &["val_actor_loss"],
     &["val_goal_recon", "val_goal_kl", "val_goal_loss"],
     &[
-        "val_q_loss",
+        "val_q_td_error",
         "val_q_mc_gap",
-        "val_q_mc_abs_gap",
+        "val_q_mc_loss",
         "val_sampler_recon",
         "val_sampler_kl",
         "val_sampler_loss",
@@ -479,7 +479,7 @@ fn check_validation_changes_nothing(data: &dyn BatchSource, held: &dyn BatchSour
     for key in [
         "val_actor_loss",
         "val_goal_loss",
-        "val_q_loss",
+        "val_q_mc_loss",
         "validation_seconds",
     ] {
         assert!(
@@ -656,14 +656,17 @@ fn held_out_metrics_match_a_hand_computation() {
         .map(|(&q, g)| (q as f64 - g).abs())
         .sum::<f64>()
         / 36.0;
-    eprintln!("value: {m:?}; by hand mc_gap {gap}, mc_abs_gap {abs}");
+    eprintln!("value: {m:?}; by hand mc_gap {gap}, mc_loss {abs}");
     assert!(
         (m["q_mc_gap"] - gap).abs() < 1e-4 * abs.max(1.0),
         "{m:?} against {gap}"
     );
     assert!(
-        (m["q_mc_abs_gap"] - abs).abs() < 1e-4 * abs.max(1.0),
+        (m["q_mc_loss"] - abs).abs() < 1e-4 * abs.max(1.0),
         "{m:?} against {abs}"
     );
-    assert!(m["q_loss"] >= 0.0 && m["sampler_loss"].is_finite(), "{m:?}");
+    assert!(
+        m["q_td_error"] >= 0.0 && m["sampler_loss"].is_finite(),
+        "{m:?}"
+    );
 }

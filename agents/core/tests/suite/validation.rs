@@ -98,7 +98,7 @@ fn a_critic_equal_to_the_true_return_has_zero_gap_and_td_error() {
         Ok(CriticPrediction { q, target })
     })
     .unwrap();
-    for k in ["td_loss", "mc_gap", "mc_abs_gap"] {
+    for k in ["td_error", "mc_gap", "mc_loss"] {
         assert!(
             m[k].abs() < 1e-9,
             "{k} = {} for the true critic: {m:?}",
@@ -119,9 +119,13 @@ fn a_critic_equal_to_the_true_return_has_zero_gap_and_td_error() {
     })
     .unwrap();
     assert!((m["mc_gap"] - 1.0).abs() < 1e-5, "{m:?}");
-    assert!((m["mc_abs_gap"] - 1.0).abs() < 1e-5, "{m:?}");
+    assert!((m["mc_loss"] - 1.0).abs() < 1e-5, "{m:?}");
     let td = ((len - 1) as f64 * 0.01 + 1.0) / len as f64;
-    assert!((m["td_loss"] - td).abs() < 1e-5, "{} vs {td}", m["td_loss"]);
+    assert!(
+        (m["td_error"] - td).abs() < 1e-5,
+        "{} vs {td}",
+        m["td_error"]
+    );
 }
 
 #[test]
