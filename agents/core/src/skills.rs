@@ -13,6 +13,45 @@
 //!   latent actions unchanged. Its states are served by the source it relabels (transition
 //!   t₀'s state is s₀, transition t₀ + c − 1's next state is s_c), so it works on cached
 //!   features and on rendered rasters alike, and it stores nothing per state.
+//! - **Two discounts.** A window is one step of the high level: its TD target bootstraps with
+//!   γ^c (the high level's `gamma`), while its reward is the window's own return
+//!   Σ_{t<c} γᵗ rₜ with the per-step γ. [`relabel`] takes the per-step γ; a planner whose
+//!   config names only the high level's discount derives it with [`step_gamma`]
+//!   (γ^c ↦ γ), as [`LatentDataset`]'s Monte-Carlo returns (what the held-out critic metrics
+//!   compare Q with) do, so the window returns, the bootstrap and the held-out reference are
+//!   one semi-MDP: G(t₀) = R(t₀) + γ^c·G(t₀ + c) (tested). Discounting every step of the
+//!   window by γ^c (0.904 for 0.99¹⁰) would make R about 30 % too small, and the critic's
+//!   fixed point with it.
+//! - **Two latents a window.** Where noise was injected the window's executed actions differ
+//!   from its labels, and so does what describes them. [`relabel`] encodes both: the latent
+//!   of the executed actions (what produced the window's return and s_c) is served as the
+//!   transition's `executed`, the one every critic, TD target and advantage reads (as the
+//!   flat learners score the executed action, [`crate::data`]); the latent of the labels (the
+//!   skill the expert meant) is served as `actions`. The encoder is handed a batch whose two
+//!   action fields agree, so a skill model that reads either field (its `imitate` setting)
+//!   encodes the intended actions; windows without noise are encoded once.
+//! - **The high level's actor imitates the label latent, weighted by its own advantage**
+//!   (OPAL's and HsO-VP's high-level IQL set agent-iql's `advantage_of_imitated`): its AWR
+//!   target and weight are of one action, exp(β·A(s, z_label)) · log π(z_label|s) with
+//!   A(s, z_label) = min Q̄(s, z_label) − V(s), V still the expectile of Q at the executed
+//!   latents. Why the label as the target: the data's noise is there to be recovered from,
+//!   not copied (`sim::expert::noise`: the label stays the expert's clean action while the
+//!   executed one is perturbed, or keeps the brake for 0.5–2 s after a standstill while the
+//!   label says go); imitating the executed actions is measured on the default preset's data
+//!   (its `imitate` comment): flat BC 0.0 DS (it copies the held brake), IQL 20.3 / 34.2
+//!   against 60.3 / 69.3 with the labels, and the executed latent of a delayed start is a
+//!   "keep braking" skill. Why its own advantage: the executed latent's advantage credits the
+//!   expert's skill with the outcome of a perturbation it did not choose (the same mismatch
+//!   this relabelling removes from the critic). Q(s, z_label) is a query of the critic off
+//!   the executed latent of a noise window, but not off the data's latents: outside the
+//!   noise windows the executed latents are the clean skills, so the critic is fitted at
+//!   latents like z_label from states like s (what IQL must avoid is the actor's own
+//!   proposals, never queried here). Without noise both latents and both weights are one.
+//!   Flat IQL keeps the official weight A(s, a_executed) (`advantage_of_imitated` = false).
+//!   Tested on [`crate::testing::label_credit_check`]'s data, where the best label is mostly
+//!   seen in noise windows: OPAL's high level ends 0.79 of the way to it, 0.45 with the
+//!   executed action's weight; HsO-VP's mixture picks it (1.0), the other label with the
+//!   executed action's weight (0.0).
 //! - **Acting.** [`SkillPolicy`] is the evaluation policy of every hierarchical planner: a
 //!   high level that picks a latent skill (or a goal) every c steps and a recurrent low level
 //!   that acts at every step from the current state, the skill and its hidden state. It keeps
@@ -30,7 +69,9 @@ use sim::env::Action;
 
 use crate::algorithm::{LearnedPolicy, Metrics, ProgressFn};
 use crate::checkpoint::save_checkpoint;
-use crate::data::{window_starts, BatchSource, DataSpec, TransitionBatch, WindowBatch};
+use crate::data::{
+    window_starts, ActionSource, BatchSource, DataSpec, TransitionBatch, WindowBatch,
+};
 use crate::features::{Featuriser, StateInput};
 use crate::obs::Observation;
 use crate::rng::{sample_indices, AgentRng};
@@ -108,6 +149,12 @@ pub fn window_features(input: &StateInput, b: &WindowBatch) -> candle_core::Resu
     f.reshape((b.len, b.steps, dim))
 }
 
+/// The per-step discount γ of a high level that discounts by `window_gamma` = γ^c a window of
+/// `c` steps (see the module docs): `window_gamma`^(1/c).
+pub fn step_gamma(window_gamma: f64, c: usize) -> f64 {
+    window_gamma.powf(1.0 / c.max(1) as f64)
+}
+
 /// The actions of a window batch, (n, c, 2): the labels or the executed ones.
 pub fn window_actions_tensor(
     b: &WindowBatch,
@@ -120,33 +167,39 @@ pub fn window_actions_tensor(
     Tensor::from_vec(values, (b.len, b.steps, crate::ACTION_DIM), &Device::Cpu)
 }
 
-/// The high level's data: every c-step window of `base` relabelled with a latent action
-/// (see the module docs). Transition j is window j: (s₀, z_j, Σ_{t<c} γᵗ rₜ, s_c, done).
+/// The high level's data: every c-step window of `base` relabelled with two latent actions
+/// (see the module docs). Transition j is window j: (s₀, z_j, Σ_{t<c} γᵗ rₜ, s_c, done),
+/// `executed` the latent of the window's executed actions, `actions` that of its labels.
 pub struct LatentDataset<'a> {
     base: &'a dyn BatchSource,
     c: usize,
     starts: Vec<usize>,
-    latents: Vec<f32>,
+    labels: Vec<f32>,
+    executed: Vec<f32>,
     dim: usize,
     returns: Vec<f32>,
     episodes: Vec<Range<usize>>,
 }
 
 impl<'a> LatentDataset<'a> {
-    /// The windows of `base` (in window order) with their latents (n·dim) and discounted
-    /// returns (n).
+    /// The windows of `base` (in window order) with the latents of their labels and of their
+    /// executed actions (n·dim each) and their discounted returns (n).
     pub fn new(
         base: &'a dyn BatchSource,
         c: usize,
-        latents: Vec<f32>,
+        labels: Vec<f32>,
+        executed: Vec<f32>,
         dim: usize,
         returns: Vec<f32>,
     ) -> Result<Self> {
         let starts = window_starts(base, c);
         anyhow::ensure!(
-            latents.len() == starts.len() * dim && returns.len() == starts.len(),
-            "relabelled windows: {} latents of width {dim} and {} returns for {} windows",
-            latents.len() / dim.max(1),
+            labels.len() == starts.len() * dim
+                && executed.len() == labels.len()
+                && returns.len() == starts.len(),
+            "relabelled windows: {} label and {} executed latents of width {dim} and {} returns for {} windows",
+            labels.len() / dim.max(1),
+            executed.len() / dim.max(1),
             returns.len(),
             starts.len()
         );
@@ -163,16 +216,21 @@ impl<'a> LatentDataset<'a> {
             base,
             c,
             starts,
-            latents,
+            labels,
+            executed,
             dim,
             returns,
             episodes,
         })
     }
 
-    /// The latent of every window, n·d_z.
-    pub fn latents(&self) -> &[f32] {
-        &self.latents
+    /// The latent of every window, n·d_z: encoded from its labels or from its executed
+    /// actions.
+    pub fn latents(&self, source: ActionSource) -> &[f32] {
+        match source {
+            ActionSource::Label => &self.labels,
+            ActionSource::Executed => &self.executed,
+        }
     }
 
     /// The discounted return of every window.
@@ -180,11 +238,12 @@ impl<'a> LatentDataset<'a> {
         &self.returns
     }
 
-    /// Per latent dimension, the smallest and largest relabelled value (bounds for
-    /// proposals over the latent space).
+    /// Per latent dimension, the smallest and largest relabelled value, of the labels' and
+    /// the executed actions' latents (bounds for proposals over the latent space).
     pub fn latent_bounds(&self) -> Vec<(f32, f32)> {
         let mut b = vec![(f32::INFINITY, f32::NEG_INFINITY); self.dim];
-        for row in self.latents.chunks(self.dim.max(1)) {
+        let rows = self.labels.chunks(self.dim.max(1));
+        for row in rows.chain(self.executed.chunks(self.dim.max(1))) {
             for (d, &v) in row.iter().enumerate() {
                 b[d].0 = b[d].0.min(v);
                 b[d].1 = b[d].1.max(v);
@@ -209,15 +268,17 @@ impl BatchSource for LatentDataset<'_> {
         let ends: Vec<usize> = starts.iter().map(|&s| s + self.c - 1).collect();
         let first = self.base.transitions_without_next(&starts);
         let last = self.base.transitions(&ends);
-        let mut latents = Vec::with_capacity(indices.len() * self.dim);
-        for &j in indices {
-            latents.extend_from_slice(&self.latents[j * self.dim..(j + 1) * self.dim]);
-        }
+        let pick = |all: &[f32]| -> Vec<f32> {
+            indices
+                .iter()
+                .flat_map(|&j| all[j * self.dim..(j + 1) * self.dim].iter().copied())
+                .collect()
+        };
         TransitionBatch {
             len: indices.len(),
             obs: first.obs,
-            executed: latents.clone(),
-            actions: latents,
+            executed: pick(&self.executed),
+            actions: pick(&self.labels),
             rewards: indices.iter().map(|&j| self.returns[j]).collect(),
             next_obs: last.next_obs,
             terminals: last.terminals,
@@ -255,12 +316,10 @@ impl BatchSource for LatentDataset<'_> {
     }
     /// Window j's return of the skill's own c steps and everything after them to the end of
     /// its episode, Σ_{k ≥ 0} γ_stepᵏ r_{t₀+k} of the base source with γ_step = `gamma`^(1/c)
-    /// (the high level discounts by γ^c a window): the semi-MDP value of window j's start,
-    /// not a sum over the overlapping stride-1 windows that follow it.
+    /// ([`step_gamma`]: the high level discounts by γ^c a window): the semi-MDP value of
+    /// window j's start, not a sum over the overlapping stride-1 windows that follow it.
     fn monte_carlo_returns(&self, gamma: f64) -> Vec<f32> {
-        let per_step = self
-            .base
-            .monte_carlo_returns(gamma.powf(1.0 / self.c as f64));
+        let per_step = self.base.monte_carlo_returns(step_gamma(gamma, self.c));
         self.starts.iter().map(|&s| per_step[s]).collect()
     }
     /// The relabelled latents' box widened by [`LATENT_BOUND_MARGIN`] of its range on each
@@ -283,8 +342,10 @@ impl BatchSource for LatentDataset<'_> {
 }
 
 /// Relabels every c-step window of `base`: `encode` maps a batch of windows to their latents
-/// (n, d_z) (a skill encoder's posterior mean), `chunk` windows at a time; returns are
-/// Σ_{t<c} γᵗ rₜ with `gamma`.
+/// (n, d_z) (a skill encoder's posterior mean), `chunk` windows at a time, once with the
+/// labels and once with the executed actions in both of the batch's action fields (once for
+/// a chunk without noise; see the module docs); returns are Σ_{t<c} γᵗ rₜ with `gamma`, the
+/// per-step discount (not the high level's γ^c: [`step_gamma`]).
 pub fn relabel<'a>(
     base: &'a dyn BatchSource,
     c: usize,
@@ -294,24 +355,39 @@ pub fn relabel<'a>(
 ) -> Result<LatentDataset<'a>> {
     let n = base.num_windows(c);
     anyhow::ensure!(n > 0, "relabelling: no window of {c} steps in the data");
-    let mut latents = Vec::new();
+    let (mut labels, mut executed) = (Vec::new(), Vec::new());
     let mut returns = Vec::with_capacity(n);
     let mut dim = 0;
     let all: Vec<usize> = (0..n).collect();
     for part in all.chunks(chunk.max(1)) {
-        let b = base.windows(part, c);
-        let z = encode(&b).context("relabelling windows with the skill encoder")?;
-        let (rows, d) = z.dims2()?;
-        anyhow::ensure!(
-            rows == part.len(),
-            "the skill encoder returned {rows} latents for {} windows",
-            part.len()
-        );
-        dim = d;
-        latents.extend(z.flatten_all()?.to_vec1::<f32>()?);
+        let mut b = base.windows(part, c);
         returns.extend(b.discounted_returns(gamma));
+        let mut encode_part = |b: &WindowBatch| -> Result<Vec<f32>> {
+            let z = encode(b).context("relabelling windows with the skill encoder")?;
+            let (rows, d) = z.dims2()?;
+            anyhow::ensure!(
+                rows == part.len(),
+                "the skill encoder returned {rows} latents for {} windows",
+                part.len()
+            );
+            dim = d;
+            Ok(z.flatten_all()?.to_vec1::<f32>()?)
+        };
+        // The labels in both action fields, then the executed actions in both.
+        let noisy = b.executed != b.actions;
+        let exec = std::mem::replace(&mut b.executed, b.actions.clone());
+        let z_label = encode_part(&b)?;
+        let z_exec = if noisy {
+            b.actions = exec.clone();
+            b.executed = exec;
+            encode_part(&b)?
+        } else {
+            z_label.clone()
+        };
+        labels.extend(z_label);
+        executed.extend(z_exec);
     }
-    LatentDataset::new(base, c, latents, dim, returns)
+    LatentDataset::new(base, c, labels, executed, dim, returns)
 }
 
 /// What a high level chooses for the episodes whose skill ends.

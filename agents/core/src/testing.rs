@@ -15,7 +15,7 @@
 
 use rand::Rng;
 
-use crate::data::{DataSpec, Episode, InMemoryDataset, StateBatch, StateKind};
+use crate::data::{BatchSource, DataSpec, Episode, InMemoryDataset, StateBatch, StateKind};
 use crate::encoder::EncoderConfig;
 use crate::obs::Observation;
 use crate::rng::{agent_rng, standard_normal, AgentRng};
@@ -735,4 +735,136 @@ fn scratch_dir(name: &str) -> std::path::PathBuf {
     static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     std::env::temp_dir().join(format!("{name}-{}-{call}", std::process::id()))
+}
+
+/// Checks a relabelled source against its base (for the skill planners' stage 2): window j's
+/// return is Σ_{t<c} `gamma_step`ᵗ r_{t₀+t} of the base's rewards (a hand computation, one
+/// term a step), and with the Monte-Carlo returns the held-out critic metrics read
+/// ([`crate::BatchSource::monte_carlo_returns`] at the high level's `gamma_window` = γ^c)
+/// every window satisfies the semi-MDP Bellman identity G(t₀) = R(t₀) + γ^c·G(t₀ + c) with
+/// the window c steps later in its episode. Errs with the first window that does not, and
+/// the largest error over all windows.
+pub fn check_window_returns(
+    base: &dyn crate::BatchSource,
+    latent: &crate::LatentDataset<'_>,
+    c: usize,
+    gamma_step: f64,
+    gamma_window: f64,
+) -> anyhow::Result<()> {
+    let rewards = base.rewards();
+    let starts = crate::data::window_starts(base, c);
+    let returns = latent.returns();
+    anyhow::ensure!(
+        returns.len() == starts.len(),
+        "{} window returns for {} windows",
+        returns.len(),
+        starts.len()
+    );
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * b.abs().max(1.0);
+    let mut first = None;
+    let mut worst = 0f64;
+    for (j, &s) in starts.iter().enumerate() {
+        let want: f64 = (0..c)
+            .map(|t| gamma_step.powi(t as i32) * rewards[s + t] as f64)
+            .sum();
+        let got = returns[j] as f64;
+        worst = worst.max((got - want).abs());
+        if !close(got, want) && first.is_none() {
+            first = Some(format!(
+                "window {j}: return {got:.4}, Σ_(t<{c}) γᵗ rₜ with γ = {gamma_step} is {want:.4}"
+            ));
+        }
+    }
+    if let Some(f) = first {
+        anyhow::bail!("{f} (largest error {worst:.4})");
+    }
+    let g = latent.monte_carlo_returns(gamma_window);
+    let mut first = None;
+    let mut worst = 0f64;
+    for ep in latent.episodes() {
+        for j in ep.start..ep.end.saturating_sub(c) {
+            let (lhs, rhs) = (
+                g[j] as f64,
+                returns[j] as f64 + gamma_window * g[j + c] as f64,
+            );
+            worst = worst.max((lhs - rhs).abs());
+            if !close(lhs, rhs) && first.is_none() {
+                first = Some(format!(
+                    "window {j}: Monte-Carlo return {lhs:.4}, R + γ^c·G(t₀ + c) = {rhs:.4}"
+                ));
+            }
+        }
+    }
+    match first {
+        Some(f) => anyhow::bail!("{f} (largest error {worst:.4})"),
+        None => Ok(()),
+    }
+}
+
+/// The label latent A of [`label_credit_check`]'s data (`[steer, accel]`).
+pub const CREDIT_LABEL_A: [f32; 2] = [0.6, 0.3];
+/// The other label B of [`label_credit_check`]'s data.
+pub const CREDIT_LABEL_B: [f32; 2] = [-0.6, 0.3];
+/// The action executed instead of A where noise was injected in [`label_credit_check`].
+pub const CREDIT_EXECUTED_C: [f32; 2] = [0.0, -0.6];
+
+/// Whose advantage weights an actor that imitates labels: one-step episodes (each ends at an
+/// absorbing terminal, so Q(s, a) is the reward of a) from states that say nothing, three
+/// kinds of transitions: 10 % A executed as labelled (reward 1), 45 % labelled A but executed
+/// as C (noise, reward 0), 45 % B executed as labelled (reward 0.6). A is the best action;
+/// its label is mostly seen where noise spoiled its execution. Trains `make`'s learner for
+/// `steps` updates of batch 64 and returns where its mean action lies on the way from B to A
+/// (its steer over 256 fresh states, 0 at B, 1 at A). An AWR actor (IQL, expectile 0.7,
+/// β = 3, V ≈ 0.5) whose label targets are weighted by their own advantage A(s, label) puts
+/// weight ≈ 0.55·e^{1.5} on A against 0.45·e^{0.3} on B, about 0.8; weighted by the executed
+/// action's, A's noisy labels get e^{−1.5} and the share falls to about 0.47.
+pub fn label_credit_check(make: MakeLearner<'_>, steps: usize) -> anyhow::Result<f64> {
+    let dim = 4;
+    let mut rng = agent_rng(0xc4ed17);
+    let mut eps = Vec::new();
+    for k in 0..2000 {
+        let (label, executed, reward) = match k % 20 {
+            0 | 1 => (CREDIT_LABEL_A, CREDIT_LABEL_A, 1.0),
+            2..=10 => (CREDIT_LABEL_A, CREDIT_EXECUTED_C, 0.0),
+            _ => (CREDIT_LABEL_B, CREDIT_LABEL_B, 0.6),
+        };
+        eps.push(Episode {
+            obs: StateBatch {
+                features: (0..2 * dim).map(|_| standard_normal(&mut rng)).collect(),
+                measurements: vec![0.0; 2],
+                ..Default::default()
+            },
+            actions: label.to_vec(),
+            executed: executed.to_vec(),
+            rewards: vec![reward],
+            terminal: true,
+            timeout: false,
+        });
+    }
+    let spec = DataSpec {
+        state: StateKind::Features { dim },
+        measurement_dim: 1,
+    };
+    let data = InMemoryDataset::new(spec, eps);
+    let mut learner = make(&data, 7)?;
+    crate::fit(
+        learner.as_mut(),
+        &data,
+        None,
+        &mut agent_rng(8),
+        steps,
+        64,
+        steps,
+        "credit",
+        &mut |_| {},
+    )?;
+    let probe = StateBatch {
+        features: (0..256 * dim).map(|_| standard_normal(&mut rng)).collect(),
+        measurements: vec![0.0; 256],
+        ..Default::default()
+    };
+    let a = learner.act(&probe, 256)?.to_vec2::<f32>()?;
+    let steer = a.iter().map(|r| r[0] as f64).sum::<f64>() / a.len() as f64;
+    let (sa, sb) = (CREDIT_LABEL_A[0] as f64, CREDIT_LABEL_B[0] as f64);
+    Ok((steer - sb) / (sa - sb))
 }

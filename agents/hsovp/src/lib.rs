@@ -14,14 +14,19 @@
 //!    (one per training seed, reused by all four rows).
 //! 2. **Relabelling** (§IV-D): every window of the row's data (with traffic, unfiltered; the
 //!    test town's for the transfer row) labelled with the deterministic (y*, z = μ_{y*}),
-//!    the same hard rule the policy acts with; returns Σ_{t<c} γᵗ rₜ, γ^c for bootstrapping
-//!    (as OPAL's, algorithms.md §8.2).
+//!    the same hard rule the policy acts with; returns Σ_{t<c} γᵗ rₜ with the per-step γ =
+//!    γ_high^(1/c) = 0.99, γ_high = γ^c for bootstrapping (as OPAL's, algorithms.md §8.2; the
+//!    per-step γ is derived from the one key `high.gamma`, as the held-out Monte-Carlo return
+//!    derives it, rather than a second key that could disagree); two latents a window, of its
+//!    executed actions (which the critic scores) and of its labels (which the high level's
+//!    actor imitates, weighted by their own advantage; [`agent_core::skills`] says why).
 //! 3. **High level**: agent-iql's IQL with a K-component mixture actor whose trunk and heads
 //!    are the priors' architecture and start from the priors' trained weights (the paper's
 //!    "initialised with the learned priors E_{y∼p(y|s)} p(z|s, y)"); its AWR log-likelihood is
 //!    the mixture's log-density, and it acts with the mean of its most likely component.
 //! 4. **Low-level fine-tune** (eq. 4): −Σₜ log π_l(aₜ|sₜ, z) of the decoder on every window
-//!    of the row's data with its relabelled z fixed, `bc_steps` updates at `bc_lr`.
+//!    of the row's data with its relabelled z fixed, `bc_steps` updates at `bc_lr`: z the
+//!    latent of the actions it reconstructs (the skill model's `imitate`, labels by default).
 //!
 //! Rows: `hsovp_raw` (priors + decoder, no downstream training), `hsovp_wo_bc` (stages
 //! 0–3), `hsovp` (0–4), `hsovp_tran` (0–4 with stages 2–4 on the test town's transfer data;
@@ -122,8 +127,11 @@ pub struct HsoVpConfig {
     pub steps: usize,
     /// Transitions per high-level update and windows per fine-tune update (default: 64).
     pub batch: usize,
-    /// The high level's IQL keys over HsO-VP's defaults for it (`gamma` = 0.99^c, a linear
-    /// mean, a K-component mixture on the skill model's hidden widths).
+    /// The high level's IQL keys over HsO-VP's defaults for it (`gamma` = 0.99^c, its
+    /// discount a window, the bootstrap's, whose c-th root discounts each step of a window's
+    /// return; a linear mean; a K-component mixture on the skill model's hidden widths;
+    /// `advantage_of_imitated` = true: the label latent it imitates weighted by its own
+    /// advantage).
     pub high: toml::Table,
     /// Whether the high level starts from the priors' weights (default: true, the paper's).
     pub init_from_priors: bool,
@@ -172,6 +180,7 @@ impl HsoVpConfig {
             actor_mean: ActorMean::Linear,
             mixture_components: self.skill.options,
             hidden: self.skill.hidden.clone(),
+            advantage_of_imitated: true,
             ..IqlConfig::default()
         };
         let mut table: toml::Table = toml::Table::try_from(&base)?;
@@ -510,14 +519,14 @@ impl Algorithm for HsoVp {
             // (none without a window of c steps).
             let held_out_latent = held_out
                 .filter(|v| v.num_windows(cfg.skill.skill_len) > 0)
-                .map(|v| relabel_with(&skill, v, cfg, &high_cfg).map(|l| (v, l)))
+                .map(|v| relabel_windows(&skill, v, cfg, &high_cfg).map(|l| (v, l)))
                 .transpose()?;
             let mut made = None;
             let high_dir = data.stages.get_or_make(
                 "hsovp-high",
                 &cfg.high_stage_key(seed, &high_cfg, on_transfer),
                 &mut |dir| {
-                    let latent = relabel_with(&skill, main, cfg, &high_cfg)?;
+                    let latent = relabel_windows(&skill, main, cfg, &high_cfg)?;
                     let mut learner = IqlLearner::new(&high_cfg, &latent, derive_seed(seed, 20))?;
                     if let Some(p) = &priors {
                         copy_priors(p, learner.actor_weights())?;
@@ -558,7 +567,7 @@ impl Algorithm for HsoVp {
             if matches!(self.variant, Variant::Full | Variant::Transfer) && cfg.bc_steps > 0 {
                 let latent = match made {
                     Some(l) => l,
-                    None => relabel_with(&skill, main, cfg, &high_cfg)?,
+                    None => relabel_windows(&skill, main, cfg, &high_cfg)?,
                 };
                 let (m, h) = fine_tune_decoder(
                     &skill,
@@ -634,20 +643,19 @@ impl Algorithm for HsoVp {
 }
 
 /// Stage 2: every window of `main` labelled with the skill model's hard rule, its return
-/// discounted with the high level's γ.
-fn relabel_with<'a>(
+/// discounted at each step by the per-step γ, the high level's γ^c to the 1/c
+/// ([`agent_core::skills::step_gamma`]).
+pub fn relabel_windows<'a>(
     skill: &SkillLearner,
     main: &'a dyn BatchSource,
     cfg: &HsoVpConfig,
     high: &IqlConfig,
 ) -> Result<agent_core::LatentDataset<'a>> {
-    relabel(
-        main,
-        cfg.skill.skill_len,
-        high.gamma as f32,
-        RELABEL_CHUNK,
-        &mut |b| Ok(skill.relabel(b)?.1),
-    )
+    let c = cfg.skill.skill_len;
+    let gamma = agent_core::skills::step_gamma(high.gamma, c) as f32;
+    relabel(main, c, gamma, RELABEL_CHUNK, &mut |b| {
+        Ok(skill.relabel(b)?.1)
+    })
 }
 
 /// Stage 4 (eq. 4): `bc_steps` updates of −Σₜ log π_l(aₜ|sₜ, z) on batches of windows of
@@ -729,9 +737,11 @@ fn decoder_bc_terms(
     let d = latent.action_dim();
     let b = source.windows(idx, c);
     let (f, a) = skill.window_inputs(&b)?;
+    // The latent of the actions `a` it reconstructs (the skill model's own pairing).
+    let imitate = skill.imitate();
     let z: Vec<f32> = idx
         .iter()
-        .flat_map(|&j| latent.latents()[j * d..(j + 1) * d].iter().copied())
+        .flat_map(|&j| latent.latents(imitate)[j * d..(j + 1) * d].iter().copied())
         .collect();
     let z = Tensor::from_vec(z, (idx.len(), d), &Device::Cpu)?;
     let (mu, log_std) = skill.nets().decoder().decode(&f.detach(), &z)?;

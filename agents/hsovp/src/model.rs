@@ -294,6 +294,11 @@ impl SkillLearner {
         self.input = input;
     }
 
+    /// Which actions the model reconstructs (and its encoder reads).
+    pub fn imitate(&self) -> ActionSource {
+        self.config.imitate
+    }
+
     /// Features (n, c, F) and actions (n, c, 2) of a window batch.
     pub fn window_inputs(&self, b: &WindowBatch) -> Result<(Tensor, Tensor)> {
         Ok((

@@ -317,3 +317,42 @@ fn held_out_episodes_change_no_bit_and_every_stage_reports_on_them() {
         );
     }
 }
+
+/// Stage 2's window returns discount each step of the window by the per-step γ = 0.99 (the
+/// high level's γ^c = 0.99¹⁰ is its bootstrap, one a window): against a hand computation on
+/// the skill task, and through the semi-MDP Bellman identity with the Monte-Carlo returns the
+/// high level's held-out critic metrics read ([`agent_core::testing::check_window_returns`]).
+#[test]
+fn window_returns_discount_each_step_by_the_per_step_gamma() {
+    let task = skill_task(8, 10);
+    let (data, _) = task.dataset(1, 3, 4);
+    let mut cfg = small();
+    cfg.skill.skill_len = 10;
+    cfg.encoder = Default::default();
+    let high = cfg.high_config().unwrap();
+    assert!((high.gamma - 0.99f64.powi(10)).abs() < 1e-12);
+    let skill = agent_hsovp::SkillLearner::new(&cfg.skill, &data, 0).unwrap();
+    let latent = agent_hsovp::relabel_windows(&skill, &data, &cfg, &high).unwrap();
+    agent_core::testing::check_window_returns(&data, &latent, 10, 0.99, high.gamma).unwrap();
+}
+
+/// The high level's actor imitates the label latent weighted by that latent's own advantage
+/// (agent-core's skills docs): HsO-VP's default high-level IQL (its mixture actor, acting with
+/// the mean of its most likely component), on data where the best label is mostly seen in
+/// noise windows that spoiled its execution ([`agent_core::testing::label_credit_check`]),
+/// acts near that label (share > 0.65 of the way from the other label).
+#[test]
+fn the_high_level_actor_weights_its_label_by_the_labels_own_advantage() {
+    let cfg = agent_iql::IqlConfig {
+        lr: 3e-3,
+        hidden: vec![32, 32],
+        steps: 1500,
+        ..HsoVpConfig::default().high_config().unwrap()
+    };
+    let make = |d: &dyn BatchSource, seed: u64| -> anyhow::Result<Box<dyn agent_core::Learner>> {
+        Ok(Box::new(agent_iql::IqlLearner::new(&cfg, d, seed)?))
+    };
+    let share = agent_core::testing::label_credit_check(&make, 1500).unwrap();
+    eprintln!("share of the way to the best label: {share:.3}");
+    assert!(share > 0.65, "share {share:.3}");
+}

@@ -12,7 +12,9 @@
 //!
 //! - value: u = sg(min(Q̄₁, Q̄₂)(s, a)) − V(s); L_V = mean(|τ − 1[u < 0]|·u²);
 //! - critic: y = r + γ(1 − terminal)·sg(V(s′)); L_Q = ½ Σᵢ MSE(Qᵢ(s, a), y) (CORL's mean);
-//! - actor (AWR): w = min(exp(β·sg(u)), 100); L_π = −mean(w · Σ_d log N(a_d; μ_d, σ_d)).
+//! - actor (AWR): w = min(exp(β·sg(u)), 100); L_π = −mean(w · Σ_d log N(a_d; μ_d, σ_d)),
+//!   a the imitated action (`imitate`); with `advantage_of_imitated`, u is that action's own
+//!   advantage sg(min(Q̄₁, Q̄₂)(s, a) − V(s)) rather than the executed action's.
 //!
 //! Evaluation acts with clip(μ(s), −1, 1).
 //!
@@ -21,8 +23,8 @@
 //! ([`agent_core::LatentDataset`]) for the hierarchical planners' high level, with
 //! `actor_mean = "linear"` since latents are unbounded.
 //!
-//! Logged metrics: `value_loss`, `q_loss`, `actor_loss`, `adv_mean`, `weight_mean`, `q_mean`,
-//! `v_mean`, `actor_lr`.
+//! Logged metrics: `value_loss`, `q_loss`, `actor_loss`, `adv_mean` (the advantage in the
+//! actor's weights), `weight_mean`, `q_mean`, `v_mean`, `actor_lr`.
 //!
 //! Implementation details:
 //! 1. Update order: CORL's. All three losses are built from the weights before this batch
@@ -88,6 +90,13 @@ pub struct IqlConfig {
     /// `executed` (what was applied where noise was injected) (default: label; see the
     /// module docs).
     pub imitate: agent_core::ActionSource,
+    /// Which action's advantage weights the actor's log-likelihood: `false` (default, the
+    /// official IQL's) the executed action's, A(s, a_executed), whatever the actor imitates;
+    /// `true` the imitated action's own, A(s, a_imitated) = min Q̄(s, a_imitated) − V(s), so
+    /// that the actor's target and its weight are of one action (the hierarchical planners'
+    /// high level, which imitates the label latents: agent-core's `skills` docs). Both are one
+    /// for a batch whose two actions agree.
+    pub advantage_of_imitated: bool,
     /// The actor's mean: `tanh` (μ = tanh(MLP(s)), for actions in [−1, 1], the official
     /// one) or `linear` (μ = MLP(s), for unbounded latent skills, where a tanh would cap the
     /// skill space at ±1) (default: tanh).
@@ -117,6 +126,7 @@ impl Default for IqlConfig {
             actor_cosine_decay: true,
             hidden: vec![256, 256],
             imitate: agent_core::ActionSource::Label,
+            advantage_of_imitated: false,
             actor_mean: ActorMean::Tanh,
             mixture_components: 1,
             log_every: 500,
@@ -379,7 +389,17 @@ impl Learner for IqlLearner {
         let (q1, q2) = self.critic.both(&f, &a)?;
         let q_loss = ((agent_core::dist::mse(&q1, &y)? + agent_core::dist::mse(&q2, &y)?)? * 0.5)?;
 
-        // Actor: advantage-weighted regression with the capped weights.
+        // Actor: advantage-weighted regression with the capped weights, of the executed
+        // action's advantage or (`advantage_of_imitated`) of the imitated action's own.
+        let imitated = match c.imitate {
+            agent_core::ActionSource::Label => &b.actions,
+            agent_core::ActionSource::Executed => &b.executed,
+        };
+        let adv = if c.advantage_of_imitated && *imitated != b.executed {
+            (self.target.min(&f_sg, &a_imitated)?.detach() - &v)?
+        } else {
+            adv
+        };
         let w = agent_core::dist::capped_exp_weights(&adv, c.beta, c.weight_cap)?;
         let actor_loss = w
             .mul(&self.actor.log_prob(&f_sg, &a_imitated)?)?

@@ -43,3 +43,29 @@ fn on_mostly_poor_data_the_rewards_beat_imitation() {
     agent_core::testing::check_rewards_beat_imitation(&flat_learner(learning_config()), "IQL")
         .unwrap();
 }
+
+/// The actor's weight (`advantage_of_imitated`): on data where the best action's label is
+/// mostly seen in noise windows that spoiled its execution
+/// ([`agent_core::testing::label_credit_check`]), weighting each label by its own advantage
+/// puts the actor's mean near that action (share > 0.65 of the way, ≈ 0.8 expected); the
+/// official weight, the executed action's advantage, credits those labels with the noise's
+/// outcome and leaves it between the two labels (< 0.6, ≈ 0.47 expected).
+#[test]
+fn the_actor_weights_a_label_by_its_own_advantage_when_asked() {
+    let run = |own: bool| {
+        let cfg = IqlConfig {
+            lr: 3e-3,
+            hidden: vec![32, 32],
+            steps: 1500,
+            advantage_of_imitated: own,
+            ..Default::default()
+        };
+        agent_core::testing::label_credit_check(&flat_learner(cfg), 1500).unwrap()
+    };
+    let (own, executed) = (run(true), run(false));
+    eprintln!(
+        "share of the way to the best label: own advantage {own:.3}, executed's {executed:.3}"
+    );
+    assert!(own > 0.65, "own advantage: {own:.3}");
+    assert!(executed < 0.6, "executed action's advantage: {executed:.3}");
+}

@@ -22,8 +22,11 @@
 //! **Stage 2, the high level.** Every window of the row's training data (with traffic,
 //! unfiltered; the test town's transfer data for OPAL Tran.) is relabelled with the
 //! posterior mean z = μ_z(τ), giving (s₀, z, Σ_{t<c} γᵗ rₜ, s_c, done)
-//! ([`agent_core::relabel`]); IQL ([`agent_iql`], the same learner as the flat row) learns a
-//! latent policy π(z|s) on them with an unbounded Gaussian actor and γ^c for bootstrapping.
+//! ([`agent_core::relabel`], [`SkillLearner::relabel`]): the window's return with the
+//! per-step γ, two latents a window (of its executed actions, which the critic scores, and of
+//! its labels, which the actor imitates; [`agent_core::skills`] says why); IQL ([`agent_iql`],
+//! the same learner as the flat row) learns a latent policy π(z|s) on them with an unbounded
+//! Gaussian actor and γ^c for bootstrapping.
 //!
 //! **Acting** ([`agent_core::SkillPolicy`]): every c steps z = mean π(z|s); in between the
 //! decoder acts with a = clip(μ_a(sₜ, z, hₜ), −1, 1), its hidden state restarting from zeros
@@ -45,8 +48,15 @@
 //!    (presets say how many; `paper` raises both).
 //! 4. Relabel with the posterior mean (the third-party `encode`); no decoder fine-tune
 //!    (OPAL's optional step, HsO-VP's eq. 4 is the HsO-VP row's own).
-//! 5. γ_high = γ^c = 0.99¹⁰ (the semi-MDP-consistent discount, algorithms.md §8.2).
-//! 6. In the `paper` preset (BEV rasters) the skill model trains its own encoder end to end,
+//! 5. γ_high = γ^c = 0.99¹⁰ (the semi-MDP-consistent discount, algorithms.md §8.2) for the
+//!    bootstrap, one a window; the window's return discounts its steps by the per-step
+//!    γ = γ_high^(1/c) = 0.99 ([`agent_core::skills::step_gamma`]), derived from the one key
+//!    `high.gamma` rather than a second key that could disagree with it: the held-out
+//!    Monte-Carlo return the critic is scored against derives it the same way.
+//! 6. The high level's IQL imitates the label latent, weighted by that latent's own advantage
+//!    (`advantage_of_imitated = true`), so its AWR target and weight are of one action
+//!    ([`agent_core::skills`] says why the label's).
+//! 7. In the `paper` preset (BEV rasters) the skill model trains its own encoder end to end,
 //!    which is then frozen: the high level trains on its cached features and the policy runs
 //!    it, so both levels read the same feature, as in the `default` preset.
 //!
@@ -84,8 +94,9 @@ use agent_core::validation::ValidationSet;
 use agent_core::{
     agent_rng, config_from_toml, fit, fit_windows, relabel, ActionSource, Activation, Adam,
     AgentRng, Algorithm, BatchSource, CachedFeatures, DataNeeds, EncoderConfig, Featuriser,
-    LearnedPolicy, Metrics, Mlp, ParamBuilder, ProgressFn, SkillEmbedding, SkillPolicy, SkillShape,
-    StageStore, StateInput, Trained, TrainingData, WindowBatch, WindowLearner,
+    LatentDataset, LearnedPolicy, Metrics, Mlp, ParamBuilder, ProgressFn, SkillEmbedding,
+    SkillPolicy, SkillShape, StageStore, StateInput, Trained, TrainingData, WindowBatch,
+    WindowLearner,
 };
 use agent_cql::CqlConfig;
 use agent_iql::{Actor, ActorMean, IqlConfig, IqlLearner};
@@ -138,8 +149,10 @@ pub struct OpalConfig {
     /// own, with the relabelled latents' box for its proposals; ~10× slower an update).
     pub high_level: HighLevel,
     /// The high level's keys (agent-iql's `IqlConfig` or agent-cql's `CqlConfig`) over OPAL's
-    /// defaults for it: `gamma` = 0.99^c and, for IQL, `actor_mean` = "linear"; its `steps`,
-    /// `batch` and `log_every` are the ones above.
+    /// defaults for it: `gamma` = 0.99^c (its discount a window, the bootstrap's; the window
+    /// returns discount each step by its c-th root, 0.99) and, for IQL, `actor_mean` =
+    /// "linear" and `advantage_of_imitated` = true (the label latent it imitates weighted by
+    /// its own advantage); its `steps`, `batch` and `log_every` are the ones above.
     pub high: toml::Table,
     /// The encoder trained end to end on BEV data (`paper` preset).
     pub encoder: EncoderConfig,
@@ -194,8 +207,8 @@ pub enum HighConfig {
 }
 
 impl HighConfig {
-    /// Its discount.
-    fn gamma(&self) -> f64 {
+    /// Its discount γ^c, one a window (a high-level step).
+    pub fn gamma(&self) -> f64 {
         match self {
             HighConfig::Iql(c) => c.gamma,
             HighConfig::Cql { config, .. } => config.gamma,
@@ -222,6 +235,7 @@ impl OpalConfig {
                 let base = IqlConfig {
                     gamma,
                     actor_mean: ActorMean::Linear,
+                    advantage_of_imitated: true,
                     ..IqlConfig::default()
                 };
                 let mut cfg = overlay(&base, &self.high)?;
@@ -395,6 +409,19 @@ impl SkillLearner {
         let f = window_features(&self.input, b)?.detach();
         let a = window_actions_tensor(b, self.config.imitate)?;
         Ok(self.nets.posterior(&f, &a)?.0.detach())
+    }
+
+    /// Stage 2's relabelling of every window of `data` with the posterior mean, for the high
+    /// level `high` ([`agent_core::relabel`]): the window returns discount each step by the
+    /// per-step γ, `high`'s γ^c to the 1/c ([`agent_core::skills::step_gamma`]).
+    pub fn relabel<'a>(
+        &self,
+        data: &'a dyn BatchSource,
+        high: &HighConfig,
+    ) -> Result<LatentDataset<'a>> {
+        let c = self.config.skill_len;
+        let gamma = agent_core::skills::step_gamma(high.gamma(), c) as f32;
+        relabel(data, c, gamma, RELABEL_CHUNK, &mut |b| self.encode_mean(b))
     }
 }
 
@@ -686,19 +713,12 @@ impl Algorithm for Opal {
                 StateInput::Cached { .. } => (data.main, data.validation.main),
             };
         let mut high_cfg = c.high_config()?;
-        let gamma = high_cfg.gamma() as f32;
-        let latent = relabel(main, c.skill_len, gamma, RELABEL_CHUNK, &mut |b| {
-            skill.encode_mean(b)
-        })?;
+        let latent = skill.relabel(main, &high_cfg)?;
         // The held-out windows, relabelled as the training windows are (none without a
         // window of c steps).
         let held_out_latent = held_out
             .filter(|v| v.num_windows(c.skill_len) > 0)
-            .map(|v| {
-                relabel(v, c.skill_len, gamma, RELABEL_CHUNK, &mut |b| {
-                    skill.encode_mean(b)
-                })
-            })
+            .map(|v| skill.relabel(v, &high_cfg))
             .transpose()?;
         let validation = held_out_latent
             .as_ref()

@@ -418,3 +418,158 @@ fn the_held_out_action_error_is_the_decoders_error_at_the_posterior_mean() {
     );
     assert!(m["skill_kl"] >= -1e-6, "{m:?}");
 }
+
+/// Stage 2's window returns discount each step of the window by the per-step γ = 0.99 (the
+/// high level's γ^c = 0.99¹⁰ is its bootstrap, one a window): against a hand computation on
+/// the skill task, and through the semi-MDP Bellman identity with the Monte-Carlo returns the
+/// high level's held-out critic metrics read ([`agent_core::testing::check_window_returns`]).
+#[test]
+fn window_returns_discount_each_step_by_the_per_step_gamma() {
+    let task = skill_task(8, 10);
+    let (data, _) = task.dataset(1, 3, 4);
+    let cfg = small();
+    let high = cfg.high_config().unwrap();
+    assert!((high.gamma() - 0.99f64.powi(10)).abs() < 1e-12);
+    let learner = SkillLearner::new(&cfg, &data, 0).unwrap();
+    let latent = learner.relabel(&data, &high).unwrap();
+    agent_core::testing::check_window_returns(&data, &latent, 10, 0.99, high.gamma()).unwrap();
+}
+
+/// `episodes` episodes of `steps` steps (c = 10), each ending at an absorbing terminal, reward
+/// 0.2 a step; a state is (time to go / steps, three standard-normal features), so the return
+/// from a state is a function of it; the actions are standard-normal noise (the skill model's
+/// latents carry nothing about the return, as the features' noise does not).
+fn terminal_episodes(seed: u64, episodes: usize, steps: usize) -> agent_core::InMemoryDataset {
+    use agent_core::{Episode, StateBatch};
+    let mut rng = agent_rng(seed);
+    let mut normal = || agent_core::rng::standard_normal(&mut rng);
+    let eps = (0..episodes)
+        .map(|_| {
+            let mut obs = StateBatch::default();
+            for t in 0..=steps {
+                obs.features.extend([
+                    (steps - t) as f32 / steps as f32,
+                    normal(),
+                    normal(),
+                    normal(),
+                ]);
+                obs.measurements.push(0.0);
+            }
+            Episode {
+                obs,
+                actions: (0..2 * steps).map(|_| 0.5 * normal()).collect(),
+                executed: Vec::new(),
+                rewards: vec![0.2; steps],
+                terminal: true,
+                timeout: false,
+            }
+        })
+        .collect();
+    agent_core::InMemoryDataset::new(
+        agent_core::DataSpec {
+            state: agent_core::StateKind::Features { dim: 4 },
+            measurement_dim: 1,
+        },
+        eps,
+    )
+}
+
+/// The high level's critic on stage 2's relabelled windows: IQL (expectile 0.5, so that its
+/// values are the data's, not an upper expectile; lr 3e-3 and τ 0.05 so that 4000 updates
+/// reach the fixed point) trained on them approaches the held-out semi-MDP Monte-Carlo return
+/// (`mc_loss` = mean |Q − G| on held-out episodes relabelled the same way) far closer than
+/// the same IQL on the same windows with each step discounted by γ^c, whose fixed point is
+/// Σ 0.904ᵗ rₜ a window instead of Σ 0.99ᵗ rₜ, about 30 % low. Measured: mean return 10.3,
+/// `mc_loss` 0.18 (`mc_gap` +0.12) against 2.43 (`mc_gap` −2.25).
+#[test]
+fn the_high_level_critic_approaches_the_held_out_monte_carlo_return() {
+    let (train, held_out) = (terminal_episodes(1, 24, 150), terminal_episodes(2, 8, 150));
+    let cfg = small();
+    let high = cfg.high_config().unwrap();
+    let skill = SkillLearner::new(&cfg, &train, 0).unwrap();
+    let iql = agent_iql::IqlConfig {
+        gamma: high.gamma(),
+        expectile: 0.5,
+        hidden: vec![64, 64],
+        actor_mean: agent_iql::ActorMean::Linear,
+        lr: 3e-3,
+        tau: 0.05,
+        steps: 4000,
+        ..Default::default()
+    };
+    let critic_gap = |train: &agent_core::LatentDataset<'_>,
+                      held_out: &agent_core::LatentDataset<'_>|
+     -> Metrics {
+        let mut learner = agent_iql::IqlLearner::new(&iql, train, 5).unwrap();
+        agent_core::fit(
+            &mut learner,
+            train,
+            None,
+            &mut agent_rng(6),
+            iql.steps,
+            64,
+            iql.steps,
+            "high",
+            &mut |_| {},
+        )
+        .unwrap();
+        agent_core::Learner::validate(&learner, &ValidationSet::new(held_out)).unwrap()
+    };
+    let fixed = critic_gap(
+        &skill.relabel(&train, &high).unwrap(),
+        &skill.relabel(&held_out, &high).unwrap(),
+    );
+    // The bug: γ^c at every step of the window.
+    let wrong = critic_gap(
+        &agent_core::relabel(&train, 10, high.gamma() as f32, 512, &mut |b| {
+            skill.encode_mean(b)
+        })
+        .unwrap(),
+        &agent_core::relabel(&held_out, 10, high.gamma() as f32, 512, &mut |b| {
+            skill.encode_mean(b)
+        })
+        .unwrap(),
+    );
+    let mean_return = {
+        let l = skill.relabel(&held_out, &high).unwrap();
+        let g = ValidationSet::new(&l).returns(high.gamma());
+        g.iter().map(|&x| x as f64).sum::<f64>() / g.len() as f64
+    };
+    eprintln!(
+        "mean held-out return {mean_return:.3}; per-step γ: {fixed:?}; γ^c a step: {wrong:?}"
+    );
+    let (ok, bad) = (fixed["mc_loss"], wrong["mc_loss"]);
+    assert!(
+        ok < 0.5 * bad,
+        "held-out mean |Q − G| {ok:.3} with the per-step γ, {bad:.3} with γ^c a step"
+    );
+    assert!(
+        fixed["mc_gap"].abs() < 0.1 * mean_return,
+        "held-out mean Q − G {:.3} for a mean return of {mean_return:.3}",
+        fixed["mc_gap"]
+    );
+}
+
+/// The high level's actor imitates the label latent weighted by that latent's own advantage
+/// (agent-core's skills docs): OPAL's default high-level IQL, on data where the best label is
+/// mostly seen in noise windows that spoiled its execution
+/// ([`agent_core::testing::label_credit_check`]), puts its mean near that label (share > 0.65
+/// of the way; the executed action's advantage leaves it near 0.47).
+#[test]
+fn the_high_level_actor_weights_its_label_by_the_labels_own_advantage() {
+    let cfg = match small().high_config().unwrap() {
+        agent_opal::HighConfig::Iql(c) => agent_iql::IqlConfig {
+            lr: 3e-3,
+            hidden: vec![32, 32],
+            steps: 1500,
+            ..c
+        },
+        other => panic!("the default high level is IQL: {other:?}"),
+    };
+    let make = |d: &dyn BatchSource, seed: u64| -> anyhow::Result<Box<dyn agent_core::Learner>> {
+        Ok(Box::new(agent_iql::IqlLearner::new(&cfg, d, seed)?))
+    };
+    let share = agent_core::testing::label_credit_check(&make, 1500).unwrap();
+    eprintln!("share of the way to the best label: {share:.3}");
+    assert!(share > 0.65, "share {share:.3}");
+}

@@ -190,7 +190,10 @@ fn windows_relabel_into_latent_transitions() {
         )?)
     })
     .unwrap();
-    assert_eq!(calls, 2, "4 windows in chunks of 3");
+    assert_eq!(
+        calls, 3,
+        "4 windows in chunks of 3, the second (episode 1's, noisy) encoded twice"
+    );
     assert_eq!(latent.len(), 4);
     assert_eq!(latent.action_dim(), 3);
     assert_eq!(latent.episodes(), vec![0..3, 3..4]);
@@ -212,4 +215,53 @@ fn windows_relabel_into_latent_transitions() {
     );
     assert_eq!(t.terminals, vec![0.0, 1.0]);
     assert_eq!(latent.latent_bounds()[1], (0.0, 2.0));
+}
+
+/// Relabelled windows carry two latents: `executed`, encoded from the window's executed
+/// actions (what produced its return and next state: what a critic scores), and `actions`,
+/// encoded from its labels. The encoder is handed a batch whose two action fields agree, so
+/// an encoder that reads either (a skill model imitating labels or executed actions) encodes
+/// the same actions; windows without noise are encoded once; the latent box covers both.
+#[test]
+fn relabelling_encodes_the_executed_and_the_label_actions_apart() {
+    let d = dataset();
+    let c = 3;
+    for read_executed in [false, true] {
+        let mut calls = 0;
+        // The latent is the window's first action, as the encoder reads it.
+        let latent = relabel(&d, c, 0.5, 3, &mut |b| {
+            calls += 1;
+            let a = if read_executed {
+                &b.executed
+            } else {
+                &b.actions
+            };
+            let rows: Vec<f32> = (0..b.len)
+                .flat_map(|i| [a[i * c * 2], a[i * c * 2 + 1]])
+                .collect();
+            Ok(candle_core::Tensor::from_vec(
+                rows,
+                (b.len, 2),
+                &candle_core::Device::Cpu,
+            )?)
+        })
+        .unwrap();
+        // Window 1 is of episode 0 (no noise), window 3 of episode 1 (executed = label + 1).
+        let t = latent.transitions(&[1, 3]);
+        assert_eq!(
+            t.actions,
+            vec![0.1, -0.1, 0.0, 0.0],
+            "labels ({read_executed})"
+        );
+        assert_eq!(
+            t.executed,
+            vec![0.1, -0.1, 1.0, 1.0],
+            "executed ({read_executed})"
+        );
+        assert_eq!(
+            calls, 3,
+            "chunks [0, 1, 2] (no noise: once) and [3] (twice)"
+        );
+        assert_eq!(latent.latent_bounds(), vec![(0.0, 1.0), (-0.2, 1.0)]);
+    }
 }
