@@ -30,18 +30,31 @@ pub const TOLERANCE: f64 = 0.01;
 pub const FILE: &str = "budgets.md";
 
 /// The plateau step of the curve `points` ((step, value) in step order, lower is better)
-/// of a run of `budget` updates (see the module docs); `None` while it still improves.
+/// of a phase of `budget` updates ending at its last logged step (see the module docs);
+/// `None` while it still improves.
 pub fn plateau_step(points: &[(usize, f64)], budget: usize) -> Option<usize> {
     let h = horizon(budget);
     let last = points.last()?.0;
+    let start = last.saturating_sub(budget);
     points.iter().find_map(|&(s, _)| {
-        if s < h || s + h > last {
+        if s < start + h || s + h > last {
             return None;
         }
         let before = window_mean(points, s.saturating_sub(h), s)?;
         let after = window_mean(points, s, s + h)?;
         (after >= before - TOLERANCE * before.abs()).then_some(s)
     })
+}
+
+/// The updates of the phase that logged `points`: from one log interval before its first
+/// point to its last. A learner whose phases share one step axis (IRIS's low level, proposal
+/// and value, one after another) logs each phase's metrics from where the last one ended.
+pub fn phase_updates(points: &[(usize, f64)]) -> usize {
+    match points {
+        [] => 0,
+        [(s, _)] => *s,
+        [(a, _), (b, _), ..] => points[points.len() - 1].0 - a + (b - a),
+    }
 }
 
 /// The window H of a budget of `budget` updates (at least one update).
@@ -70,7 +83,7 @@ pub struct Plateau {
     pub agent: String,
     /// The held-out metric.
     pub metric: String,
-    /// The updates its phase ran (the last logged step).
+    /// The updates its phase ran ([`phase_updates`]).
     pub budget: usize,
     /// Per seed: (seed, plateau step or `None`, the mean of the window before it, the mean
     /// of the last window).
@@ -105,13 +118,14 @@ pub fn plateaus(runs: &[History]) -> Vec<Plateau> {
                 .iter()
                 .filter_map(|(s, m)| m.get(name).map(|v| (*s, *v)))
                 .collect();
-            let Some(&(budget, end)) = points.last() else {
+            let Some(&(last, end)) = points.last() else {
                 continue;
             };
+            let budget = phase_updates(&points);
             let at = plateau_step(&points, budget);
             let w = horizon(budget);
             let value_at = at.and_then(|s| window_mean(&points, s.saturating_sub(w), s));
-            let end = window_mean(&points, budget.saturating_sub(w), budget).unwrap_or(end);
+            let end = window_mean(&points, last.saturating_sub(w), last).unwrap_or(end);
             let entry = by
                 .entry((h.agent.clone(), name.clone()))
                 .or_insert_with(|| Plateau {

@@ -23,6 +23,11 @@ fn a_curve_that_flattens_has_its_plateau_where_it_flattens() {
     let mut q: Vec<(usize, f64)> = (1..=20).map(|k| (50 * k, 1.0 / k as f64)).collect();
     q[5].1 = 0.01;
     assert_eq!(plateau_step(&q, 1000), None);
+    // A phase that starts where an earlier one ended (IRIS's value after its low level and
+    // proposal): the same curve shifted by 3,000 steps has its plateau shifted too.
+    let shifted: Vec<(usize, f64)> = points.iter().map(|&(s, v)| (s + 3000, v)).collect();
+    assert_eq!(benchmark::budgets::phase_updates(&shifted), 1000);
+    assert_eq!(plateau_step(&shifted, 1000), Some(3600));
 }
 
 #[test]
