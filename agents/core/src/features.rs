@@ -65,7 +65,6 @@ use crate::obs::{Normaliser, Observation};
 use crate::optim::{Adam, AdamConfig};
 use crate::rng::sample_indices;
 use crate::rng::{agent_rng, derive_seed};
-use crate::train::run_updates;
 
 /// A BEV encoder + measurement MLP with the normaliser of its measurement input: states →
 /// features f(s). Its weights live in their own [`VarMap`].
@@ -602,33 +601,31 @@ pub fn pretrain_featuriser_validated(
     seed: u64,
     progress: &mut ProgressFn<'_>,
 ) -> anyhow::Result<(Featuriser, Metrics)> {
-    let (learner, mut rng) = Pretrainer::new(data, config, seed)?;
+    let (mut learner, mut rng) = Pretrainer::new(data, config, seed)?;
     let validation = validation.map(crate::validation::ValidationSet::new);
-    let learner = std::cell::RefCell::new(learner);
-    let mut validate = validation.as_ref().map(|v| {
-        let learner = &learner;
-        move || -> anyhow::Result<Metrics> {
-            let l = learner.borrow();
-            v.mean_over_transitions(&mut |b, _| {
+    let validate = validation.as_ref().map(|v| {
+        move |l: &Pretrainer| {
+            v.mean_over_states(&mut |b, _| {
                 let z = l.targets(b)?;
                 Ok(l.loss(b, z.as_ref())?.1)
             })
         }
     });
-    let (metrics, _) = run_updates(
+    let (metrics, _) = crate::train::run_learner_updates(
+        &mut learner,
         config.steps,
         config.log_every,
         "encoder",
         progress,
-        &mut || {
+        &mut |l| {
             let idx = sample_indices(&mut rng, data.len(), config.batch);
-            Ok(learner.borrow_mut().step(data, &idx)?.0)
+            Ok(l.step(data, &idx)?.0)
         },
         validate
-            .as_mut()
-            .map(|f| f as &mut dyn FnMut() -> anyhow::Result<Metrics>),
+            .as_ref()
+            .map(|f| f as &dyn Fn(&Pretrainer) -> anyhow::Result<Metrics>),
     )?;
-    Ok((learner.into_inner().featuriser, metrics))
+    Ok((learner.featuriser, metrics))
 }
 
 /// Where the time of one step of [`pretrain_featuriser`] goes (see [`pretrain_step_profile`]),

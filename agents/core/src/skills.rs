@@ -75,7 +75,6 @@ use crate::data::{
 use crate::features::{Featuriser, StateInput};
 use crate::obs::Observation;
 use crate::rng::{sample_indices, AgentRng};
-use crate::train::run_updates;
 use crate::validation::ValidationSet;
 
 /// The share of a latent dimension's range that [`LatentDataset`]'s action box adds on each
@@ -104,8 +103,8 @@ pub trait WindowLearner {
 /// uniformly with replacement from `rng`; reports and returns as [`crate::fit`] does, with
 /// the learner's [`WindowLearner::validate`] on `validation` at every log step when given.
 #[allow(clippy::too_many_arguments)]
-pub fn fit_windows(
-    learner: &mut dyn WindowLearner,
+pub fn fit_windows<'l>(
+    learner: &mut (dyn WindowLearner + 'l),
     data: &dyn BatchSource,
     validation: Option<&ValidationSet<'_>>,
     rng: &mut AgentRng,
@@ -121,23 +120,20 @@ pub fn fit_windows(
         n > 0,
         "no window of {c} steps in the data: every episode is shorter than {c} steps"
     );
-    let learner = std::cell::RefCell::new(learner);
-    let mut validate = validation.map(|v| {
-        let learner = &learner;
-        move || learner.borrow().validate(v)
-    });
-    run_updates(
+    let validate = validation.map(|v| move |l: &(dyn WindowLearner + 'l)| l.validate(v));
+    crate::train::run_learner_updates(
+        learner,
         steps,
         log_every,
         phase,
         progress,
-        &mut || {
+        &mut |l| {
             let idx = sample_indices(rng, n, batch);
-            learner.borrow_mut().update(&data.windows(&idx, c))
+            l.update(&data.windows(&idx, c))
         },
         validate
-            .as_mut()
-            .map(|f| f as &mut dyn FnMut() -> Result<Metrics>),
+            .as_ref()
+            .map(|f| f as &dyn Fn(&(dyn WindowLearner + 'l)) -> Result<Metrics>),
     )
 }
 
@@ -926,6 +922,18 @@ pub fn train_on_one_source(
     );
     let _ = std::fs::remove_dir_all(&tmp);
     out
+}
+
+/// Every state of `main` and of its held-out episodes `held_out` encoded once by `f` (a
+/// skill model's own encoder, trained end to end on rasters), for the high level that reads
+/// them as cached features from then on.
+pub fn encode_with(
+    f: &Featuriser,
+    main: &dyn BatchSource,
+    held_out: Option<&dyn BatchSource>,
+) -> Result<(crate::CachedFeatures, Option<crate::CachedFeatures>)> {
+    let encode = |d: &dyn BatchSource| crate::CachedFeatures::build(d, f.clone(), 256);
+    Ok((encode(main)?, held_out.map(encode).transpose()?))
 }
 
 /// A skill model's view of a fixed sample of windows, for the skill analysis of the

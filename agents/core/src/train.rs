@@ -67,8 +67,8 @@ pub fn learner_digest(learner: &dyn Learner) -> Result<u64> {
 /// held-out sample is given; returns the last averaged metrics (plus `updates` and
 /// `train_seconds`) and the history.
 #[allow(clippy::too_many_arguments)]
-pub fn fit(
-    learner: &mut dyn Learner,
+pub fn fit<'l>(
+    learner: &mut (dyn Learner + 'l),
     data: &dyn BatchSource,
     validation: Option<&ValidationSet<'_>>,
     rng: &mut AgentRng,
@@ -78,23 +78,52 @@ pub fn fit(
     phase: &str,
     progress: &mut ProgressFn<'_>,
 ) -> Result<(Metrics, Vec<(usize, Metrics)>)> {
+    let validate = validation.map(|v| move |l: &(dyn Learner + 'l)| l.validate(v));
+    run_learner_updates(
+        learner,
+        steps,
+        log_every,
+        phase,
+        progress,
+        &mut |l| {
+            let idx = sample_indices(rng, data.len(), batch);
+            let b = batch_for(l, data, &idx);
+            l.update(&b, &idx)
+        },
+        validate
+            .as_ref()
+            .map(|f| f as &dyn Fn(&(dyn Learner + 'l)) -> Result<Metrics>),
+    )
+}
+
+/// A held-out score of a learner of type `L` ([`run_learner_updates`]).
+pub type ValidateFn<'a, L> = dyn Fn(&L) -> Result<Metrics> + 'a;
+
+/// [`run_updates`] over one learner: `update` makes one update of it and `validate`, when
+/// given, scores it on held-out data without changing it at every log step; the learner is
+/// lent to one of the two at a time. The loop of [`fit`], [`crate::skills::fit_windows`] and
+/// the encoder's pre-training.
+pub fn run_learner_updates<L: ?Sized>(
+    learner: &mut L,
+    steps: usize,
+    log_every: usize,
+    phase: &str,
+    progress: &mut ProgressFn<'_>,
+    update: &mut dyn FnMut(&mut L) -> Result<Metrics>,
+    validate: Option<&ValidateFn<'_, L>>,
+) -> Result<(Metrics, Vec<(usize, Metrics)>)> {
     let learner = std::cell::RefCell::new(learner);
-    let mut validate = validation.map(|v| {
+    let mut held_out = validate.map(|f| {
         let learner = &learner;
-        move || learner.borrow().validate(v)
+        move || f(&**learner.borrow())
     });
     run_updates(
         steps,
         log_every,
         phase,
         progress,
-        &mut || {
-            let idx = sample_indices(rng, data.len(), batch);
-            let mut l = learner.borrow_mut();
-            let b = batch_for(&**l, data, &idx);
-            l.update(&b, &idx)
-        },
-        validate
+        &mut || update(&mut **learner.borrow_mut()),
+        held_out
             .as_mut()
             .map(|f| f as &mut dyn FnMut() -> Result<Metrics>),
     )

@@ -51,6 +51,10 @@ const SAMPLE_SEED: u64 = 0x7661_6c69_6461_7465;
 pub struct ValidationSet<'a> {
     source: &'a dyn BatchSource,
     indices: Vec<usize>,
+    /// The sampled windows per window length, drawn at first use.
+    windows: std::sync::Mutex<Vec<(usize, std::sync::Arc<Vec<usize>>)>>,
+    /// The sample's Monte-Carlo returns per discount (by its bits), computed at first use.
+    returns: std::sync::Mutex<Vec<(u64, std::sync::Arc<Vec<f32>>)>>,
 }
 
 impl<'a> ValidationSet<'a> {
@@ -64,6 +68,8 @@ impl<'a> ValidationSet<'a> {
         Self {
             source,
             indices: fixed_sample(source.len(), size),
+            windows: Default::default(),
+            returns: Default::default(),
         }
     }
 
@@ -83,16 +89,22 @@ impl<'a> ValidationSet<'a> {
     }
 
     /// The sampled window indices of length `c` ([`VALIDATION_WINDOWS`] of them, fewer when
-    /// the source has fewer; sorted, distinct).
+    /// the source has fewer; sorted, distinct; drawn once per length).
     pub fn window_indices(&self, c: usize) -> Vec<usize> {
-        fixed_sample(self.source.num_windows(c), VALIDATION_WINDOWS)
+        memo(&self.windows, c, || {
+            fixed_sample(self.source.num_windows(c), VALIDATION_WINDOWS)
+        })
+        .to_vec()
     }
 
     /// The discounted Monte-Carlo return Σ_{k ≥ 0} γᵏ r_{t+k} to the end of its episode of
-    /// every sampled transition, in sample order.
+    /// every sampled transition, in sample order (computed once per discount).
     pub fn returns(&self, gamma: f64) -> Vec<f32> {
-        let all = self.source.monte_carlo_returns(gamma);
-        self.indices.iter().map(|&i| all[i]).collect()
+        memo(&self.returns, gamma.to_bits(), || {
+            let all = self.source.monte_carlo_returns(gamma);
+            self.indices.iter().map(|&i| all[i]).collect()
+        })
+        .to_vec()
     }
 
     /// `score` of every chunk of the sample (with next states, at most [`VALIDATION_CHUNK`]
@@ -102,9 +114,32 @@ impl<'a> ValidationSet<'a> {
         &self,
         score: &mut dyn FnMut(&TransitionBatch, usize) -> Result<Metrics>,
     ) -> Result<Metrics> {
+        self.mean_over_chunks(true, score)
+    }
+
+    /// As [`ValidationSet::mean_over_transitions`], the chunks without next states
+    /// ([`BatchSource::transitions_without_next`]: a rendering source renders half as much),
+    /// for scores that read sₜ only.
+    pub fn mean_over_states(
+        &self,
+        score: &mut dyn FnMut(&TransitionBatch, usize) -> Result<Metrics>,
+    ) -> Result<Metrics> {
+        self.mean_over_chunks(false, score)
+    }
+
+    /// The chunks of the sample with (`next`) or without next states, scored and averaged.
+    fn mean_over_chunks(
+        &self,
+        next: bool,
+        score: &mut dyn FnMut(&TransitionBatch, usize) -> Result<Metrics>,
+    ) -> Result<Metrics> {
         let mut parts = Vec::new();
         for (k, chunk) in self.indices.chunks(VALIDATION_CHUNK).enumerate() {
-            let b = self.source.transitions(chunk);
+            let b = if next {
+                self.source.transitions(chunk)
+            } else {
+                self.source.transitions_without_next(chunk)
+            };
             parts.push((chunk.len(), score(&b, k * VALIDATION_CHUNK)?));
         }
         Ok(weighted_mean(&parts))
@@ -123,6 +158,21 @@ impl<'a> ValidationSet<'a> {
         }
         Ok(weighted_mean(&parts))
     }
+}
+
+/// The value of `key` in `cache`, made by `make` the first time it is asked for.
+fn memo<K: PartialEq + Copy, V>(
+    cache: &std::sync::Mutex<Vec<(K, std::sync::Arc<V>)>>,
+    key: K,
+    make: impl FnOnce() -> V,
+) -> std::sync::Arc<V> {
+    let mut held = cache.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some((_, v)) = held.iter().find(|(k, _)| *k == key) {
+        return v.clone();
+    }
+    let v = std::sync::Arc::new(make());
+    held.push((key, v.clone()));
+    v
 }
 
 /// The mean of each metric over `parts` (size, metrics), weighted by size; a metric missing
@@ -260,7 +310,7 @@ pub fn action_errors(
     weights: &[f64],
     act: &mut dyn FnMut(&crate::data::StateBatch, usize) -> Result<candle_core::Tensor>,
 ) -> Result<Metrics> {
-    validation.mean_over_transitions(&mut |b, _| {
+    validation.mean_over_states(&mut |b, _| {
         let pred = values(&act(&b.obs, b.len)?)?;
         let d = b.action_dim().max(1);
         anyhow::ensure!(

@@ -65,9 +65,9 @@ use agent_core::train::{run_updates, scalar};
 use agent_core::validation::{weighted_mean, ValidationSet, VALIDATION_CHUNK};
 use agent_core::{
     agent_rng, config_from_toml, fit, fit_windows, relabel, Adam, Algorithm, BatchSource,
-    CachedFeatures, DataNeeds, EncoderConfig, Featuriser, LatentDataset, LearnedPolicy, Metrics,
-    ParamBuilder, ProgressFn, SkillEmbedding, SkillPolicy, SkillShape, StageStore, StateInput,
-    Trained, TrainingData, WindowSubset,
+    DataNeeds, EncoderConfig, Featuriser, LatentDataset, LearnedPolicy, Metrics, ParamBuilder,
+    ProgressFn, SkillEmbedding, SkillPolicy, SkillShape, StageStore, StateInput, Trained,
+    TrainingData, WindowSubset,
 };
 use agent_iql::{Actor, ActorMean, IqlConfig, IqlLearner};
 use anyhow::{Context, Result};
@@ -474,12 +474,8 @@ impl Algorithm for HsoVp {
         let (main, held_out): (&dyn BatchSource, Option<&dyn BatchSource>) =
             match skill.input().clone() {
                 StateInput::EndToEnd(f) => {
-                    encoded = CachedFeatures::build(data.main, f.clone(), 256)?;
-                    encoded_held_out = data
-                        .validation
-                        .main
-                        .map(|v| CachedFeatures::build(v, f.clone(), 256))
-                        .transpose()?;
+                    (encoded, encoded_held_out) =
+                        agent_core::skills::encode_with(&f, data.main, data.validation.main)?;
                     skill.set_input(StateInput::Cached {
                         dim: f.feature_dim(),
                         featuriser: Some(f),

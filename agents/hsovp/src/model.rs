@@ -369,11 +369,6 @@ fn elbo(
     })
 }
 
-/// The mean squared error of `mu` against `a` (every window, step and action dimension).
-fn action_mse(mu: &Tensor, a: &Tensor) -> Result<f64> {
-    scalar(&(mu - a)?.sqr()?.mean_all()?)
-}
-
 impl SkillLearner {
     /// The Gumbel-softmax temperature of update `step` (counted from 0): `temperature_start`
     /// annealed exponentially to `temperature` over `steps`.
@@ -407,7 +402,10 @@ impl WindowLearner for SkillLearner {
             ("skill_loss".to_string(), scalar(&e.loss)?),
             ("skill_option_entropy".to_string(), entropy),
             ("skill_temperature".to_string(), temperature),
-            ("skill_action_mse".to_string(), action_mse(&e.mu_a, &a)?),
+            (
+                "skill_action_mse".to_string(),
+                scalar(&agent_core::dist::mse(&e.mu_a, &a)?)?,
+            ),
         ]))
     }
 
@@ -438,7 +436,10 @@ impl WindowLearner for SkillLearner {
                 ("skill_kl_y".to_string(), scalar(&e.kl_y)?),
                 ("skill_kl_z".to_string(), scalar(&e.kl_z)?),
                 ("skill_loss".to_string(), scalar(&e.loss)?),
-                ("skill_action_mse".to_string(), action_mse(&mu, &a)?),
+                (
+                    "skill_action_mse".to_string(),
+                    scalar(&agent_core::dist::mse(&mu, &a)?)?,
+                ),
             ]))
         })
     }

@@ -93,10 +93,9 @@ use agent_core::train::scalar;
 use agent_core::validation::ValidationSet;
 use agent_core::{
     agent_rng, config_from_toml, fit, fit_windows, relabel, ActionSource, Activation, Adam,
-    AgentRng, Algorithm, BatchSource, CachedFeatures, DataNeeds, EncoderConfig, Featuriser,
-    LatentDataset, LearnedPolicy, Metrics, Mlp, ParamBuilder, ProgressFn, SkillEmbedding,
-    SkillPolicy, SkillShape, StageStore, StateInput, Trained, TrainingData, WindowBatch,
-    WindowLearner,
+    AgentRng, Algorithm, BatchSource, DataNeeds, EncoderConfig, Featuriser, LatentDataset,
+    LearnedPolicy, Metrics, Mlp, ParamBuilder, ProgressFn, SkillEmbedding, SkillPolicy, SkillShape,
+    StageStore, StateInput, Trained, TrainingData, WindowBatch, WindowLearner,
 };
 use agent_cql::CqlConfig;
 use agent_iql::{Actor, ActorMean, IqlConfig, IqlLearner};
@@ -464,11 +463,6 @@ fn elbo(nets: &SkillNets, beta: f64, f: &Tensor, a: &Tensor, rng: &mut AgentRng)
     })
 }
 
-/// The mean squared error of `mu` against `a` (every window, step and action dimension).
-fn action_mse(mu: &Tensor, a: &Tensor) -> Result<f64> {
-    scalar(&(mu - a)?.sqr()?.mean_all()?)
-}
-
 impl WindowLearner for SkillLearner {
     fn update(&mut self, b: &WindowBatch) -> Result<Metrics> {
         let f = window_features(&self.input, b)?;
@@ -480,7 +474,10 @@ impl WindowLearner for SkillLearner {
             ("skill_nll".to_string(), scalar(&e.nll)?),
             ("skill_kl".to_string(), scalar(&e.kl)?),
             ("skill_loss".to_string(), scalar(&e.loss)?),
-            ("skill_action_mse".to_string(), action_mse(&e.mu_a, &a)?),
+            (
+                "skill_action_mse".to_string(),
+                scalar(&agent_core::dist::mse(&e.mu_a, &a)?)?,
+            ),
         ]))
     }
 
@@ -507,7 +504,10 @@ impl WindowLearner for SkillLearner {
                 ("skill_nll".to_string(), scalar(&e.nll)?),
                 ("skill_kl".to_string(), scalar(&e.kl)?),
                 ("skill_loss".to_string(), scalar(&e.loss)?),
-                ("skill_action_mse".to_string(), action_mse(&mu_mean, &a)?),
+                (
+                    "skill_action_mse".to_string(),
+                    scalar(&agent_core::dist::mse(&mu_mean, &a)?)?,
+                ),
             ]))
         })
     }
@@ -695,12 +695,8 @@ impl Algorithm for Opal {
                 StateInput::EndToEnd(f) => {
                     // BEV data: the skill model's encoder, frozen, makes the high level's
                     // features, and the skill model reads them from now on.
-                    encoded = CachedFeatures::build(data.main, f.clone(), 256)?;
-                    encoded_held_out = data
-                        .validation
-                        .main
-                        .map(|v| CachedFeatures::build(v, f.clone(), 256))
-                        .transpose()?;
+                    (encoded, encoded_held_out) =
+                        agent_core::skills::encode_with(&f, data.main, data.validation.main)?;
                     skill.input = StateInput::Cached {
                         dim: f.feature_dim(),
                         featuriser: Some(f),
